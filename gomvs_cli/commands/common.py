@@ -1,0 +1,42 @@
+"""Options and helpers shared by the commands."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from pipelines.errors import GomvsError, NotBuiltError
+from pipelines.workspace import Workspace
+
+workspace_option = click.option(
+    "-w", "--workspace", "workspace", type=click.Path(file_okay=False, path_type=Path), required=True,
+    help="Workspace folder for this scene (created if missing).")
+force_option = click.option("--force", is_flag=True, help="Rerun this stage even if its cache key matches.")
+
+
+def open_workspace(path: Path) -> Workspace:
+    if path.exists() and not path.is_dir():
+        raise GomvsError(f"{path}: the workspace path is a file; give a folder")
+    return Workspace(path)
+
+
+def parse_views(spec: str | None) -> list[int] | None:
+    """'0,3,5-8' -> [0, 3, 5, 6, 7, 8]."""
+    if not spec:
+        return None
+    views: list[int] = []
+    try:
+        for part in spec.split(","):
+            if "-" in part:
+                a, b = part.split("-")
+                views.extend(range(int(a), int(b) + 1))
+            elif part.strip():
+                views.append(int(part))
+    except ValueError:
+        raise GomvsError(f"--views '{spec}': expected ids like 0,3,5-8") from None
+    return views
+
+
+def not_built(command: str, issue: int) -> None:
+    raise NotBuiltError(f"`gomvs {command}` is not built yet (tracked in issue #{issue}); nothing was written")
