@@ -18,6 +18,8 @@ class GomvsGroup(click.Group):
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
+        except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort):
+            raise  # click's own usage errors, --help and exits keep their behaviour
         except GomvsError as e:
             click.echo(f"error: {e}", err=True)
             ctx.exit(e.exit_code)
