@@ -1,0 +1,191 @@
+"""Point-set operations shared by the evaluators: loading, mesh up-sampling, greedy thinning, voxel cells.
+
+Everything here is vectorised: no Python loop runs over points or triangles (loops run over a
+handful of batches or rounds).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .. import io, log
+from ..errors import GomvsError
+
+
+# ------------------------------------------------------------------------------------------ loading
+def load_cloud(path: Path, mode: str = "auto", dst: float = 0.2) -> tuple[np.ndarray, dict]:
+    """Read a PLY into float64 [N,3] points; a mesh is up-sampled with :func:`mesh_supsamp`.
+
+    ``mode``: "points" uses the vertices only, "mesh" requires faces, "auto" samples faces when the
+    file has any and otherwise treats it as a point cloud (DTUeval-python crashes there instead).
+    Returns (points, info) where info records what was read.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise GomvsError(f"{path}: reconstruction not found; give a .ply point cloud or mesh")
+    ply = io.read_ply(path)
+    xyz = ply["xyz"]
+    faces = ply.get("faces")
+    info = {"path": str(path), "vertices": int(len(xyz)), "faces": int(0 if faces is None else len(faces))}
+    if len(xyz) == 0:
+        raise GomvsError(f"{path}: the PLY has no vertices; nothing to evaluate")
+    if not np.isfinite(xyz).all():
+        bad = int((~np.isfinite(xyz).all(1)).sum())
+        log.warn(f"{path}: dropping {bad} vertices with NaN/inf coordinates")
+        xyz = xyz[np.isfinite(xyz).all(1)]
+    if mode == "mesh" and faces is None:
+        raise GomvsError(f"{path}: --mode mesh but the PLY has no faces; use --mode points (or auto)")
+    if faces is not None and mode != "points":
+        if faces.min() < 0 or faces.max() >= len(ply["xyz"]):
+            raise GomvsError(f"{path}: a face refers to a vertex that does not exist; the mesh is corrupt")
+        samples = mesh_supsamp(ply["xyz"], faces, dst)
+        info["samples"] = int(len(samples))
+        xyz = np.concatenate([xyz, samples])
+        info["representation"] = "mesh"
+    else:
+        info["representation"] = "points"
+    return xyz, info
+
+
+def mesh_supsamp(vertices: np.ndarray, faces: np.ndarray, dst: float, chunk: int = 4_000_000) -> np.ndarray:
+    """The official DTU triangle up-sampling (MeshSupSamp.cpp): returns the added samples [M,3].
+
+    Per triangle (v0, v1, v2) with e1 = v1 - v0, e2 = v2 - v0: Thr = dst * sqrt(|e1| |e2| / |e1 x e2|),
+    n_i = floor(|e_i| / Thr), and samples v0 + k1 e1 + k2 e2 at k_i = (c_i + 0.5) / n_i wherever
+    k1 + k2 < 1. (c_i = n_i gives k_i > 1, so c_i only runs to n_i - 1.) Degenerate triangles add
+    nothing, as in the mex (Thr = inf) and DTUeval-python (dropped).
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    v0 = v[f[:, 0]]
+    e1, e2 = v[f[:, 1]] - v0, v[f[:, 2]] - v0
+    l1, l2 = np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1)
+    a2 = np.linalg.norm(np.cross(e1, e2), axis=1)
+    ok = a2 > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        thr = dst * np.sqrt(l1 * l2 / np.where(ok, a2, 1.0))
+        n1 = np.where(ok, np.floor(l1 / thr), 0).astype(np.int64)
+        n2 = np.where(ok, np.floor(l2 / thr), 0).astype(np.int64)
+    count = n1 * n2
+    tri = np.flatnonzero(count > 0)
+    out = []
+    # chunks of triangles whose candidate grids hold about `chunk` points, to bound memory
+    csum = np.cumsum(count[tri])
+    starts = np.searchsorted(csum, np.arange(0, csum[-1] if len(csum) else 0, chunk), side="right")
+    bounds = list(starts) + [len(tri)]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b <= a:
+            continue
+        t = tri[a:b]
+        cnt = count[t]
+        rep = np.repeat(np.arange(len(t)), cnt)
+        local = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        m2 = n2[t][rep]
+        c1, c2 = local // m2, local % m2
+        k1 = (c1 + 0.5) / n1[t][rep]
+        k2 = (c2 + 0.5) / m2
+        keep = k1 + k2 < 1
+        ti, k1, k2 = t[rep[keep]], k1[keep, None], k2[keep, None]
+        out.append(k1 * e1[ti] + k2 * e2[ti] + v0[ti])
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+# ------------------------------------------------------------------------------------------ thinning
+def spatial_order(points: np.ndarray, cell: float) -> np.ndarray:
+    """A permutation that groups points by cells of side ``cell`` (row-major cell order).
+
+    KD-tree queries issued in this order touch the tree coherently; on a randomly ordered cloud they
+    run about 3x faster (the random reduction order would otherwise scatter every batch).
+    """
+    if len(points) == 0:
+        return np.zeros(0, np.int64)
+    c = np.floor((points - points.min(0)) / cell).astype(np.int64)
+    dims = c.max(0) + 1
+    return np.argsort((c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2], kind="stable")
+
+
+def _greedy_rounds(p: np.ndarray, prio: np.ndarray, dst: float) -> np.ndarray:
+    """Sequential greedy thinning of ``p`` in increasing ``prio``, computed in parallel rounds.
+
+    A point is kept iff no *kept* point of lower priority lies within ``dst`` (<=). Each round
+    keeps every undecided point with no undecided lower-priority neighbour (all those neighbours
+    are then decided and none was kept, or it would have been removed), then removes the
+    higher-priority neighbours of the points just kept. By induction on the priority this is
+    exactly the sequential result; with random priorities the rounds are few (O(log^2 n)).
+    """
+    m = len(p)
+    state = np.zeros(m, np.int8)  # 0 undecided, 1 kept, 2 removed
+    if m == 0:
+        return state.astype(bool)
+    pairs = cKDTree(p).query_pairs(dst, output_type="ndarray")
+    first = prio[pairs[:, 0]] < prio[pairs[:, 1]]
+    src = np.where(first, pairs[:, 0], pairs[:, 1]).astype(np.int32)  # the lower-priority end
+    tgt = np.where(first, pairs[:, 1], pairs[:, 0]).astype(np.int32)
+    del pairs, first
+    while len(src):
+        blocked = np.zeros(m, bool)
+        blocked[tgt] = True
+        kept_now = (state == 0) & ~blocked
+        state[kept_now] = 1
+        state[tgt[kept_now[src]]] = 2
+        live = (state[src] == 0) & (state[tgt] == 0)
+        src, tgt = src[live], tgt[live]
+    state[state == 0] = 1
+    return state == 1
+
+
+def reduce_points(pts: np.ndarray, dst: float = 0.2, seed: int | None = 0,
+                  order: np.ndarray | None = None) -> np.ndarray:
+    """reducePts_haa: greedy maximal subset with pairwise distances > dst, in a random order.
+
+    Returns a bool keep-mask over ``pts``. ``order`` (a permutation: the processing order)
+    overrides the seeded one; ``seed=None`` draws a fresh order like the official, unseeded code.
+
+    How it avoids listing every close pair of a dense cloud (34 M pairs and 5 s for 2 M points):
+    the order is cut into growing batches. A point of a batch within ``dst`` of a point kept by an
+    earlier batch is removed at once (a k=1 query: removal needs one kept neighbour, and only kept
+    points ever remove points); the survivors are resolved among themselves by
+    :func:`_greedy_rounds`. That is the sequential greedy exactly. Work happens in a spatially
+    sorted copy so that every query runs in a coherent order.
+    """
+    n = len(pts)
+    if order is None:
+        order = np.random.default_rng(seed).permutation(n)
+    srt = spatial_order(np.asarray(pts, np.float64), 1.0)
+    p = np.asarray(pts, np.float64)[srt]
+    rank = np.empty(n, np.int64)
+    rank[np.asarray(order)] = np.arange(n)
+    rank = rank[srt]  # processing rank of each sorted point
+    keep = np.zeros(n, bool)  # over the sorted points
+    b = max(min(n, 50_000), n // 16)
+    bounds = [0]
+    while bounds[-1] < n:
+        bounds.append(min(n, bounds[-1] + b))
+        b *= 2
+    batch_of = np.searchsorted(np.array(bounds[1:]), rank, side="right")
+    reach = np.nextafter(dst, np.inf)  # scipy's upper bound is strict; <= dst is wanted
+    for k in range(len(bounds) - 1):
+        batch = np.flatnonzero(batch_of == k)  # ascending = spatially sorted
+        if k:
+            d, _ = cKDTree(p[keep]).query(p[batch], k=1, distance_upper_bound=reach, workers=-1)
+            batch = batch[~(d <= dst)]
+        keep[batch[_greedy_rounds(p[batch], rank[batch], dst)]] = True
+    out = np.zeros(n, bool)
+    out[srt[keep]] = True
+    return out
+
+
+# ------------------------------------------------------------------------------------------ cells
+def cell_ids(points: np.ndarray, voxel: float, shift: float) -> np.ndarray:
+    """Dense ids of the voxel cells floor(p / voxel + shift), computed in float32 as ETH3D does."""
+    p = np.asarray(points, np.float32)
+    c = np.floor(p / np.float32(voxel) + np.float32(shift)).astype(np.int64)
+    if len(c) == 0:
+        return np.zeros(0, np.int64)
+    c -= c.min(0)
+    dims = c.max(0) + 1
+    key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
+    return np.unique(key, return_inverse=True)[1].ravel()

@@ -1,0 +1,173 @@
+"""The evaluation report: terminal table, report.json, report.md, PNG plots, error-coloured PLYs.
+
+A benchmark result is a dict: {"benchmark", "name", "source", "scores", "plots", "vis", ...}.
+``plots`` is a list of {"file", "title", "xlabel", "ylabel", "x", "series": {label: ys}, "logx"?,
+"vlines"?}; ``vis`` a list of {"file", "xyz" [N,3], "rgb" uint8 [N,3]}. Everything except the vis
+arrays goes into report.json.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from .. import __version__, io, log
+
+# (key, heading, format) of the summary columns per benchmark
+COLUMNS = {
+    "dtu": [("accuracy", "acc.", "{:.4f}"), ("completeness", "comp.", "{:.4f}"), ("overall", "overall", "{:.4f}"),
+            ("accuracy_median", "acc. med.", "{:.4f}"), ("completeness_median", "comp. med.", "{:.4f}"),
+            ("n_reduced", "points", "{:d}"), ("n_in_mask", "in mask", "{:d}")],
+    "tnt": [("tau", "tau (m)", "{:.4f}"), ("precision", "precision", "{:.4f}"), ("recall", "recall", "{:.4f}"),
+            ("fscore", "F-score", "{:.4f}"), ("n_source", "rec. points", "{:d}"), ("n_target", "GT points", "{:d}")],
+    "gt_depth": [("views", "views", "{:d}"), ("coverage", "coverage", "{:.4f}"), ("abs_mean", "abs. err", "{:.5g}"),
+                 ("abs_median", "abs. median", "{:.5g}"), ("rel_mean", "rel. err", "{:.5f}"),
+                 ("rmse", "RMSE", "{:.5g}")],
+}
+
+
+TITLES = {"dtu": "DTU (mm; points = after the 0.2 mm reduction)", "eth3d": "ETH3D", "tnt": "Tanks and Temples",
+          "gt_depth": "depth maps vs GT depth"}
+
+
+def _fmt(fmt: str, v) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return fmt.format(int(v) if fmt.endswith("d}") else v)
+
+
+def _dtu_mean(results: list[dict]) -> dict | None:
+    if len(results) < 2:
+        return None
+    keys = ("accuracy", "completeness", "overall")
+    return {k: float(np.mean([r["scores"][k] for r in results])) for k in keys}
+
+
+def rows(rep: dict) -> tuple[list[str], list[list[str]]]:
+    """The summary table as (headings, rows of strings), shared by the terminal and Markdown."""
+    kind = rep["benchmark"]
+    if kind == "eth3d":
+        heads = ["scene", "tolerance (m)", "accuracy", "completeness", "F1"]
+        out = []
+        for r in rep["results"]:
+            s = r["scores"]
+            for t, a, c, f in zip(s["tolerances"], s["accuracy"], s["completeness"], s["f1"]):
+                out.append([r["name"], f"{t:g}", f"{a:.6f}", f"{c:.6f}", f"{f:.6f}"])
+        return heads, out
+    cols = list(COLUMNS[kind])
+    if kind == "gt_depth":
+        extra = [k for k in rep["results"][0]["scores"] if k.startswith(("within_", "rel_within_"))]
+        cols += [(k, k.replace("rel_within_", "rel<").replace("within_", "abs<"), "{:.4f}") for k in extra]
+    heads = ["name"] + [h for _, h, _ in cols]
+    out = [[r["name"]] + [_fmt(f, r["scores"].get(k)) for k, _, f in cols] for r in rep["results"]]
+    if rep.get("mean"):
+        out.append(["mean"] + [_fmt(f, rep["mean"].get(k)) for k, _, f in cols])
+    return heads, out
+
+
+def print_table(rep: dict, console: Console | None = None) -> None:
+    """The rich table on stdout (so `gomvs eval ... > scores.txt` keeps it)."""
+    console = console or Console()
+    heads, body = rows(rep)
+    table = Table(title=f"gomvs eval: {TITLES[rep['benchmark']]}", title_justify="left")
+    for i, h in enumerate(heads):
+        table.add_column(h, justify="left" if i == 0 else "right")
+    for r in body:
+        table.add_row(*r, end_section=r[0] == "mean")
+    console.print(table)
+    console.file.flush()  # before the summary line on stderr
+
+
+def _markdown(rep: dict) -> str:
+    heads, body = rows(rep)
+    lines = [f"# gomvs eval: {TITLES[rep['benchmark']]}", "", f"gomvs {rep['version']}", "",
+             "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    lines += ["| " + " | ".join(r) + " |" for r in body]
+    for r in rep["results"]:
+        lines += ["", f"## {r['name']}", "", f"- reconstruction: `{r['source']}`"]
+        for k, v in r.get("options", {}).items():
+            lines.append(f"- {k}: {v}")
+        lines.append(f"- scored in {r['seconds']:.2f} s")
+        for key in ("notes",):
+            for note in r.get(key, []):
+                lines.append(f"- note: {note}")
+        for f in r.get("files", []):
+            lines.append(f"- `{f}`" if not f.endswith(".png") else f"\n![{f}]({f})")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(spec: dict, path: Path) -> bool:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # plots are an extra: scores and clouds do not need them
+        return False
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+    for label, ys in spec["series"].items():
+        ax.plot(spec["x"], ys, label=label, marker="o" if len(spec["x"]) <= 12 else None)
+    for v in spec.get("vlines", []):
+        ax.axvline(v["x"], color="grey", linestyle="--", linewidth=1, label=v.get("label"))
+    if spec.get("logx"):
+        ax.set_xscale("log")
+    ax.set(title=spec["title"], xlabel=spec["xlabel"], ylabel=spec["ylabel"], ylim=(0, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
+    return True
+
+
+def write_vis(result: dict, out: Path, clouds: bool = True) -> None:
+    """Write (if ``clouds``) and drop the result's coloured clouds, recording their file names."""
+    result.setdefault("files", [])
+    for v in result.pop("vis", []):
+        if clouds:
+            out.mkdir(parents=True, exist_ok=True)
+            io.write_ply(out / v["file"], v["xyz"], v["rgb"])
+            result["files"].append(v["file"])
+
+
+def write(results: list[dict], out: Path, kind: str, plots: bool = True) -> dict:
+    """Write plots, report.json and report.md to ``out`` and return the JSON-able report
+    (coloured clouds are written before, per result, by :func:`write_vis`)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    missing_mpl = False
+    for r in results:
+        r.setdefault("files", [])
+        if plots:
+            for p in r.get("plots", []):
+                if _plot(p, out / p["file"]):
+                    r["files"].append(p["file"])
+                else:
+                    missing_mpl = True
+    if missing_mpl:
+        log.warn("matplotlib is not installed: no PNG plots (pip install matplotlib==3.10.8); the curves are in "
+                 "report.json")
+    rep = {"benchmark": kind, "version": __version__, "out": str(out),
+           "results": [{k: v for k, v in r.items() if k != "vis"} for r in results]}
+    if kind == "dtu":
+        rep["mean"] = _dtu_mean(results)
+    io.atomic_write_bytes(out / "report.json", json.dumps(rep, indent=1, default=_json_default).encode())
+    io.atomic_write_bytes(out / "report.md", _markdown(rep).encode())
+    return rep
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o))
