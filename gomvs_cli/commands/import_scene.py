@@ -1,11 +1,46 @@
-"""`gomvs import`."""
+"""`gomvs import SCENE -w WS`: a scene with cameras (MVSNet layout or COLMAP model) into the workspace."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
 
 import click
 
-from .common import not_built
+from pipelines.errors import GomvsError
+from pipelines.import_scene import ImportConf
+from pipelines.view_selection import SelectionConf
+
+from .common import force_option, open_workspace, workspace_option
 
 
-@click.command("import", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-def command() -> None:
-    """Not built yet (issue #2)."""
-    not_built("import", 2)
+@click.command("import")
+@click.argument("scene", type=click.Path(path_type=Path))
+@workspace_option
+@force_option
+@click.option("--max-size", type=int, default=ImportConf().max_size, show_default=True,
+              help="COLMAP models: longest side of the undistorted workspace images (-1 keeps the size).")
+@click.option("--num-src", type=int, default=SelectionConf().num_src, show_default=True,
+              help="Source views per view when pairs are computed (COLMAP models, MVSNet scenes without pair.txt).")
+@click.option("--recompute-pairs", is_flag=True,
+              help="MVSNet layout: compute pair.txt from the cameras even when the scene ships one.")
+@click.option("--threads", type=int, default=-1, show_default=True, help="Threads for undistortion (-1: all cores).")
+def command(scene: Path, workspace: Path, force: bool, max_size: int, num_src: int, recompute_pairs: bool,
+            threads: int) -> None:
+    """Import SCENE, a scene that already has cameras, into the workspace (same layout as `gomvs sfm`).
+
+    \b
+    SCENE is either
+      - an MVSNet-layout scene (DTU, BlendedMVS, Tanks and Temples): images/ (or blended_images/),
+        cams/XXXXXXXX_cam.txt and pair.txt (or cams/pair.txt); K is rescaled when it was made for
+        another resolution than the images;
+      - a COLMAP sparse model (cameras, images, points3D as .txt or .bin) with its images, e.g. an
+        ETH3D scene; non-PINHOLE cameras are undistorted.
+    """
+    from pipelines import import_scene
+
+    if num_src < 1:
+        raise GomvsError(f"--num-src {num_src}: need at least 1 source view")
+    conf = ImportConf(scene=scene, selection=replace(SelectionConf(), num_src=num_src), max_size=max_size,
+                      recompute_pairs=recompute_pairs, num_threads=threads)
+    import_scene.run(open_workspace(workspace), conf, force=force)

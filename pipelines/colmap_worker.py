@@ -1,0 +1,265 @@
+"""COLMAP work (pycolmap) run in a child process, so that a C++ abort becomes a clean GomvsError.
+
+pycolmap aborts the whole process on some internal failures (glog CHECKs, e.g. an unsupported
+extractor). :func:`run_isolated` runs one job function in a ``spawn``-ed child that writes COLMAP's
+log to a file, and turns a child that dies into a one-line error that names the log.
+
+Jobs (module-level functions taking keyword arguments, returning a small picklable dict):
+``features_job`` (extraction), ``matching_job`` (exhaustive / sequential / retrieval pairs),
+``mapping_job`` (incremental or global), ``undistort_job`` (to PINHOLE).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import shutil
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+from .errors import GomvsError
+
+
+# ----------------------------------------------------------------------------------------- isolation
+def run_isolated(job: str, log_path: Path, verbose: bool = False, **kwargs) -> dict:
+    """Run ``<job>(**kwargs)`` of this module in a spawned child; return its result dict."""
+    ctx = mp.get_context("spawn")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(send, job, str(log_path), verbose, kwargs), daemon=True)
+    proc.start()
+    send.close()
+    try:
+        try:
+            status, payload = recv.recv()
+        except EOFError:
+            proc.join()
+            raise GomvsError(f"COLMAP crashed during {job.replace('_job', '')} (exit code {proc.exitcode}); "
+                             f"see its log {log_path}") from None
+        proc.join()
+    except BaseException:
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(5)
+        raise
+    finally:
+        recv.close()
+        _collect_log(Path(log_path))
+    if status == "ok":
+        return payload
+    if status == "user":
+        raise GomvsError(payload)
+    raise GomvsError(f"COLMAP failed during {job.replace('_job', '')}: {payload}; see its log {log_path}")
+
+
+def _collect_log(log_path: Path) -> None:
+    """glog appends a timestamp to the destination it is given: fold those files into one log."""
+    parts = sorted(log_path.parent.glob(log_path.name + ".part*"))
+    with open(log_path, "ab") as out:
+        for p in parts:
+            out.write(p.read_bytes())
+            p.unlink()
+
+
+def _child(conn, job: str, log_path: str, verbose: bool, kwargs: dict) -> None:
+    import pycolmap
+
+    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, log_path + ".part")
+    pycolmap.logging.alsologtostderr = bool(verbose)
+    pycolmap.logging.minloglevel = 0
+    try:
+        conn.send(("ok", globals()[job](**kwargs)))
+    except GomvsError as e:
+        conn.send(("user", str(e)))
+    except Exception as e:  # pycolmap raises ValueError/RuntimeError with COLMAP's message
+        with open(log_path + ".part~traceback", "a") as f:
+            f.write(traceback.format_exc())
+        conn.send(("error", f"{e.__class__.__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"))
+    finally:
+        conn.close()
+
+
+# ----------------------------------------------------------------------------------------- jobs
+def features_job(database: str, image_dir: str, image_names: list[str], camera_model: str, camera_mode: str,
+                 intrinsics: list[float] | None, max_features: int, peak_threshold: float, max_image_size: int,
+                 num_threads: int, seed: int) -> dict:
+    """SIFT extraction into ``database``; returns how many images got keypoints and EXIF priors."""
+    import pycolmap
+
+    pycolmap.set_random_seed(seed)
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera_model
+    if intrinsics:
+        reader.camera_params = ",".join(f"{v:.10g}" for v in intrinsics)
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.num_threads = num_threads
+    ext.max_image_size = max_image_size
+    ext.sift.max_num_features = max_features
+    ext.sift.peak_threshold = peak_threshold
+    mode = {"single": pycolmap.CameraMode.SINGLE, "per-image": pycolmap.CameraMode.PER_IMAGE}[camera_mode]
+    pycolmap.extract_features(database, image_dir, image_names=image_names, camera_mode=mode,
+                              reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
+    db = pycolmap.Database.open(database)
+    try:
+        images = db.read_all_images()
+        counts = [db.num_keypoints_for_image(im.image_id) for im in images]
+        priors = sum(bool(c.has_prior_focal_length) for c in db.read_all_cameras())
+    finally:
+        db.close()
+    return {"images": len(counts), "keypoints_min": int(min(counts, default=0)),
+            "keypoints_median": float(np.median(counts)) if counts else 0.0,
+            "images_without_keypoints": int(sum(c == 0 for c in counts)), "cameras_with_focal_prior": priors}
+
+
+def matching_job(database: str, method: str, num_threads: int, seed: int, overlap: int = 10,
+                 retrieval_k: int = 20, pairs_path: str | None = None, clear: bool = False) -> dict:
+    """Match and verify. ``retrieval`` matches each image with its ``retrieval_k`` most similar
+    images (VLAD of its SIFT descriptors) plus its ``overlap`` neighbours in name order."""
+    import pycolmap
+
+    if clear:  # features reused from an earlier run, matches made with other options
+        db = pycolmap.Database.open(database)
+        db.clear_matches()
+        db.clear_two_view_geometries()
+        db.close()
+    pycolmap.set_random_seed(seed)
+    m = pycolmap.FeatureMatchingOptions()
+    m.num_threads = num_threads
+    dev = pycolmap.Device.cpu
+    if method == "exhaustive":
+        pycolmap.match_exhaustive(database, matching_options=m, device=dev)
+    elif method == "sequential":
+        p = pycolmap.SequentialPairingOptions()
+        p.overlap = overlap
+        pycolmap.match_sequential(database, matching_options=m, pairing_options=p, device=dev)
+    elif method == "retrieval":
+        pairs = retrieval_pairs(database, retrieval_k, overlap, seed)
+        Path(pairs_path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
+        p = pycolmap.ImportedPairingOptions()
+        p.match_list_path = pairs_path
+        pycolmap.match_image_pairs(database, matching_options=m, pairing_options=p, device=dev)
+    else:
+        raise GomvsError(f"unknown matcher '{method}'; use exhaustive, sequential or retrieval")
+    db = pycolmap.Database.open(database)
+    try:
+        _, geoms = db.read_two_view_geometries()
+        verified = sum(len(g.inlier_matches) >= 15 for g in geoms)  # COLMAP's min_num_matches
+    finally:
+        db.close()
+    return {"verified_pairs": int(verified)}
+
+
+def retrieval_pairs(database: str, k: int, overlap: int, seed: int, words: int = 64,
+                    sample: int = 100_000) -> list[tuple[str, str]]:
+    """Image pairs by global-descriptor similarity, for sets too large to match exhaustively.
+
+    No vocabulary tree can be downloaded here, so a small codebook is built from the scene's own
+    SIFT descriptors (k-means on a sample), and every image becomes a VLAD vector (residuals to the
+    nearest centre summed per centre, intra- and power-normalised), compared by cosine. VLAD keeps
+    far more of the descriptors than a hard word histogram at this codebook size.
+    """
+    import cv2
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        images = sorted(db.read_all_images(), key=lambda im: im.name)
+        desc = [np.asarray(db.read_descriptors(im.image_id).data, dtype=np.float32) for im in images]
+    finally:
+        db.close()
+    names = [im.name for im in images]
+    rng = np.random.default_rng(seed)
+    pool = np.concatenate([d for d in desc if len(d)])
+    pool = pool[rng.choice(len(pool), min(sample, len(pool)), replace=False)]
+    words = min(words, max(2, len(pool) // 50))
+    cv2.setRNGSeed(seed)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-3)
+    _, _, centers = cv2.kmeans(pool, words, None, crit, 1, cv2.KMEANS_PP_CENTERS)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    vlad = np.zeros((len(names), words * desc[0].shape[1] if desc else 1), np.float32)
+    for i, d in enumerate(desc):
+        if not len(d):
+            continue
+        nearest = np.array([m.trainIdx for m in matcher.match(d, centers)])
+        v = np.zeros_like(centers)
+        np.add.at(v, nearest, d - centers[nearest])
+        v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)  # intra-normalisation
+        v = np.sign(v) * np.sqrt(np.abs(v))  # power law: damps bursty, repeated structure
+        vlad[i] = v.ravel() / max(np.linalg.norm(v), 1e-12)
+    sim = vlad @ vlad.T
+    np.fill_diagonal(sim, -np.inf)
+    pairs = set()
+    for i in range(len(names)):
+        for j in np.argsort(-sim[i])[:k]:
+            pairs.add((min(i, j), max(i, j)))
+        for j in range(i + 1, min(i + 1 + overlap, len(names))):
+            pairs.add((i, j))
+    return [(names[i], names[j]) for i, j in sorted(pairs)]
+
+
+def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_intrinsics: bool,
+                num_threads: int, seed: int) -> dict:
+    """Map, keep the model with the most registered images, write it to ``output`` (binary).
+
+    If incremental mapping leaves images out, it is retried once with relaxed registration
+    thresholds (weakly linked views, e.g. a sparse ring) and the better model is kept.
+    """
+    import pycolmap
+
+    def incremental(relaxed: bool):
+        pycolmap.set_random_seed(seed)
+        o = pycolmap.IncrementalPipelineOptions()
+        o.num_threads = num_threads
+        o.random_seed = seed
+        if fixed_intrinsics:
+            o.ba_refine_focal_length = o.ba_refine_principal_point = o.ba_refine_extra_params = False
+        if relaxed:
+            o.mapper.abs_pose_min_num_inliers = 15
+            o.mapper.abs_pose_min_inlier_ratio = 0.1
+        return pycolmap.incremental_mapping(database, image_dir, str(out_try), options=o)
+
+    def global_():
+        pycolmap.set_random_seed(seed)
+        o = pycolmap.GlobalPipelineOptions()
+        o.num_threads = num_threads
+        o.random_seed = seed
+        if fixed_intrinsics:
+            ba = o.mapper.bundle_adjustment
+            ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+        return pycolmap.global_mapping(database, image_dir, str(out_try), options=o)
+
+    db = pycolmap.Database.open(database)
+    n_images = db.num_images()
+    db.close()
+    out = Path(output)
+    out_try = out.parent / (out.name + ".try")
+    out_try.mkdir(parents=True, exist_ok=True)
+    recs = global_() if mapper == "global" else incremental(False)
+    best = max(recs.values(), key=lambda r: r.num_reg_images(), default=None)
+    relaxed = False
+    if mapper == "incremental" and (best is None or best.num_reg_images() < n_images):
+        retry = max(incremental(True).values(), key=lambda r: r.num_reg_images(), default=None)
+        if retry is not None and (best is None or retry.num_reg_images() > best.num_reg_images()):
+            best, relaxed = retry, True
+    if best is None or best.num_reg_images() < 2:
+        raise GomvsError(f"SfM registered {0 if best is None else best.num_reg_images()} of {n_images} images: "
+                         "they share too few features (different scenes, no overlap or no texture); "
+                         "take overlapping photos of one scene")
+    out.mkdir(parents=True, exist_ok=True)
+    best.write(str(out))
+    shutil.rmtree(out_try, ignore_errors=True)
+    return {"registered": best.num_reg_images(), "images": n_images, "points": best.num_points3D(),
+            "reprojection_error": float(best.compute_mean_reprojection_error()), "relaxed_retry": relaxed,
+            "models": len(recs)}
+
+
+def undistort_job(model: str, image_dir: str, output: str, max_image_size: int, num_threads: int) -> dict:
+    """Undistort a model and its images to PINHOLE (``output/images``, ``output/sparse``)."""
+    import pycolmap
+
+    opts = pycolmap.UndistortCameraOptions()
+    opts.max_image_size = max_image_size
+    pycolmap.undistort_images(output, model, image_dir, output_type="COLMAP", undistort_options=opts,
+                              num_threads=num_threads)
+    return {"output": output}

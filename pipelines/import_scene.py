@@ -1,0 +1,354 @@
+"""`gomvs import`: a scene that already has cameras, into the workspace's MVSNet layout.
+
+Two kinds of input:
+- MVSNet layout (DTU test, BlendedMVS ``blended_images/``, Tanks and Temples): ``images/``, ``cams/``,
+  ``pair.txt`` (or ``cams/pair.txt``). K may sit at another resolution than the images (e.g. K at
+  full resolution beside downscaled photos): it is rescaled so that K is at the resolution of the
+  image beside it (DESIGN.md). The given pairs and depth ranges are kept; without a pair.txt the
+  pairs come from the same score as sfm, on points sampled in the camera frusta.
+- A COLMAP sparse model (``cameras``/``images``/``points3D`` as .txt or .bin) and its images, as
+  ETH3D ships them: undistorted to PINHOLE when it is not, then the same view selection and depth
+  ranges as ``gomvs sfm`` (:mod:`pipelines.view_selection`).
+
+The workspace stage is "sfm" (its outputs are what sfm writes), with ``source: import`` recorded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass, field
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from . import log
+from .errors import GomvsError
+from .io import (
+    IMAGE_EXTS,
+    Camera,
+    numeric_id,
+    read_cam,
+    read_image,
+    read_pair,
+    view_name,
+    write_cam,
+    write_pair,
+)
+from .view_selection import (
+    DEPTH_NUM,
+    SelectionConf,
+    depth_ranges,
+    frustum_points,
+    pair_scores,
+    reconstruction_arrays,
+    select_pairs,
+)
+
+MODEL_FILES = ("cameras", "images", "points3D")
+
+
+@dataclass(frozen=True)
+class ImportConf:
+    """Options of `gomvs import` (all but ``scene`` and ``num_threads`` are part of the cache key)."""
+
+    scene: Path | None = None
+    """The scene folder. Not in the key itself: the names and contents of the files read are."""
+    selection: SelectionConf = field(default_factory=SelectionConf)
+    """Source views and depth ranges (COLMAP models, and MVSNet scenes without pair.txt)."""
+    max_size: int = -1
+    """COLMAP models: longest image side after undistortion (-1 keeps the size)."""
+    recompute_pairs: bool = False
+    """MVSNet layout: recompute pair.txt from the cameras even when the scene has one."""
+    num_threads: int = -1
+    """Threads for COLMAP's undistortion (not part of the cache key)."""
+
+
+# ----------------------------------------------------------------------------------------- helpers
+def fingerprint(files: list[Path], root: Path) -> str:
+    """Content hash of the input files (relative names, sizes, bytes): the input part of a cache key."""
+    h = hashlib.sha1()
+    for p in sorted(files):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(str(p.stat().st_size).encode())
+        with open(p, "rb") as f:
+            while chunk := f.read(1 << 22):
+                h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file (reads the image; raises GomvsError on a bad file)."""
+    img = read_image(path)
+    return img.shape[1], img.shape[0]
+
+
+def copy_image(src: Path, dst_stem: Path, link: bool = False) -> Path:
+    """jpg/png are copied byte for byte (hard-linked with ``link``: files we made and never modify);
+    other formats are re-encoded as png."""
+    ext = src.suffix.lower()
+    if ext in (".jpg", ".jpeg", ".png"):
+        dst = dst_stem.with_suffix(".png" if ext == ".png" else ".jpg")
+        try:
+            if not link:
+                raise OSError
+            os.link(src, dst)
+        except OSError:
+            shutil.copyfile(src, dst)
+    else:
+        import cv2
+
+        dst = dst_stem.with_suffix(".png")
+        cv2.imwrite(str(dst), cv2.cvtColor(read_image(src), cv2.COLOR_RGB2BGR))
+    return dst
+
+
+def depth_line(dmin: float, dmax: float) -> dict:
+    return {"depth_min": float(dmin), "depth_interval": float(dmax - dmin) / DEPTH_NUM, "depth_num": DEPTH_NUM,
+            "depth_max": float(dmax)}
+
+
+# ----------------------------------------------------------------------------------------- model -> workspace
+def pinhole_like(cam) -> bool:
+    """PINHOLE, or a perspective model whose distortion is all zero (COLMAP's undistorter keeps those)."""
+    return cam.model_name in ("SIMPLE_PINHOLE", "PINHOLE") or (cam.is_undistorted() and not cam.is_perspective_fisheye())
+
+
+def write_model_scene(run, rec, image_dir: Path, sel: SelectionConf, link: bool = False) -> dict:
+    """Write images/, cams/, pair.txt and sfm/names.json for a PINHOLE pycolmap Reconstruction.
+
+    Views are numbered 0..N-1 in image-name order. Returns manifest info.
+    """
+    for cam in rec.cameras.values():
+        if not pinhole_like(cam):
+            raise GomvsError(f"camera {cam.camera_id} is {cam.model_name} with distortion after undistortion; "
+                             "this camera model is not supported, convert the model to PINHOLE")
+    a = reconstruction_arrays(rec)
+    # COLMAP puts pixel centres at +0.5 (the image corner is 0,0); the workspace convention puts
+    # them at integers (K^-1 [x, y, 1] for pixel x, y), so the principal point moves by half a pixel.
+    a["Ks"][:, 0, 2] -= 0.5
+    a["Ks"][:, 1, 2] -= 0.5
+    n = len(a["names"])
+    ranges = depth_ranges(a["Ks"], a["extrinsics"], a["sizes"], a["points"], sel)
+    missing = np.isnan(ranges[:, 0])
+    if missing.all():
+        raise GomvsError("the sparse model has no 3D points inside any view; cannot set depth ranges "
+                         "(re-run SfM, or export the model with its points3D)")
+    if missing.any():
+        log.warn(f"{int(missing.sum())} view(s) see no sparse point; they get the widest range of the others")
+        ranges[missing] = (np.nanmin(ranges[:, 0]), np.nanmax(ranges[:, 1]))
+    scores = pair_scores(a["centers"], a["points"], a["point_index"], a["view_index"], sel)
+    pairs = select_pairs(scores, list(range(n)), sel.num_src)
+    lonely = [v for v, s in pairs.items() if not s]
+    if lonely:
+        log.warn(f"{len(lonely)} view(s) share no sparse point with any other view (e.g. view {lonely[0]}); "
+                 "the depth stage has no source view for them")
+    names = {}
+    for v in log.track(range(n), "writing views"):
+        src = image_dir / a["names"][v]
+        dst = copy_image(src, run.out("images", view_name(v)), link)
+        K = a["Ks"][v].copy()
+        w, h = image_size(dst)
+        if (w, h) != tuple(a["sizes"][v]):  # keep K at the resolution of the image beside it
+            K[0] *= w / a["sizes"][v][0]
+            K[1] *= h / a["sizes"][v][1]
+        write_cam(run.out("cams", f"{view_name(v)}_cam.txt"),
+                  Camera(a["extrinsics"][v], K, **depth_line(*ranges[v])))
+        names[view_name(v)] = a["names"][v]
+    write_pair(run.out("pair.txt"), pairs)
+    run.out("sfm", "names.json").write_text(json.dumps(names, indent=1) + "\n")
+    return {"views": n, "points": int(len(a["points"])),
+            "mean_sources": float(np.mean([len(s) for s in pairs.values()])),
+            "depth_range_median": [float(np.median(ranges[:, 0])), float(np.median(ranges[:, 1]))]}
+
+
+# ----------------------------------------------------------------------------------------- MVSNet layout
+def _snap_ratio(r: float) -> float:
+    """A resolution ratio snapped to the nearest simple fraction (1600 -> 640 is 2/5)."""
+    return float(Fraction(r).limit_denominator(8))
+
+
+def _k_scale(K: np.ndarray, w: int, h: int) -> float:
+    """Factor that brings K to a w x h image: 1 when its principal point fits the image, else the ratio
+    of the image to the resolution K was made for (principal point near the centre of that one)."""
+    sx, sy = w / (2 * K[0, 2]), h / (2 * K[1, 2])
+    s = np.sqrt(sx * sy)
+    if abs(np.log(s)) < np.log(1.3) or abs(sx - sy) > 0.15 * s:
+        return 1.0
+    return _snap_ratio(s)
+
+
+def find_mvsnet(scene: Path) -> dict | None:
+    img = next((scene / d for d in ("images", "blended_images") if (scene / d).is_dir()), None)
+    cams = scene / "cams"
+    if img is None or not cams.is_dir():
+        return None
+    pair = next((p for p in (scene / "pair.txt", cams / "pair.txt") if p.exists()), None)
+    return {"images": img, "cams": cams, "pair": pair}
+
+
+def _mvsnet_views(layout: dict) -> tuple[dict[int, Path], dict[int, Path]]:
+    cams = {i: p for p in layout["cams"].glob("*_cam.txt") if (i := numeric_id(p.name)) is not None}
+    imgs = {}
+    for p in sorted(layout["images"].iterdir()):
+        if p.suffix.lower() in IMAGE_EXTS and "mask" not in p.stem.lower() and (i := numeric_id(p.name)) is not None:
+            imgs.setdefault(i, p)
+    if not cams:
+        raise GomvsError(f"{layout['cams']}: no cam files (XXXXXXXX_cam.txt); not an MVSNet-layout scene")
+    lost = sorted(set(cams) - set(imgs))
+    if lost:
+        raise GomvsError(f"{layout['images']}: no image for view {lost[0]} (cams/{view_name(lost[0])}_cam.txt has one); "
+                         "every cam file needs an image with the same number")
+    return cams, imgs
+
+
+def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> dict | None:
+    cams_p, imgs_p = _mvsnet_views(layout)
+    ids = sorted(cams_p)
+    cams = {i: read_cam(cams_p[i]) for i in ids}  # malformed files raise one line here
+    for i, c in cams.items():
+        if not (c.depth_range()[1] > c.depth_range()[0] > 0):
+            raise GomvsError(f"{cams_p[i]}: the depth line gives no valid range ({c.depth_min} {c.depth_interval}); "
+                             "expected 'depth_min depth_interval [depth_num depth_max]' with depth_min > 0")
+    pairs = None
+    if layout["pair"] is not None and not conf.recompute_pairs:
+        pairs = read_pair(layout["pair"])
+        for ref, srcs in pairs.items():
+            bad = [v for v in [ref] + [s for s, _ in srcs] if v not in cams]
+            if bad:
+                raise GomvsError(f"{layout['pair']}: view {bad[0]} has no cam file in {layout['cams']}; "
+                                 "the pair file does not belong to this scene")
+    files = [cams_p[i] for i in ids] + [imgs_p[i] for i in ids] + ([layout["pair"]] if layout["pair"] else [])
+    options = {"source": "import", "layout": "mvsnet", **_key_options(conf),
+               "inputs": fingerprint(files, layout["cams"].parent)}
+    run = ws.begin("sfm", options, {}, force)
+    if run is None:
+        return None
+    sizes, scaled = {}, 0
+    for i in log.track(ids, "importing views"):
+        dst = copy_image(imgs_p[i], run.out("images", view_name(i)))
+        w, h = sizes[i] = image_size(dst)
+        s = _k_scale(cams[i].K, w, h)
+        cam = cams[i].scaled(s) if s != 1.0 else cams[i]
+        scaled += s != 1.0
+        dmin, dmax = cam.depth_range()
+        write_cam(run.out("cams", f"{view_name(i)}_cam.txt"), Camera(cam.extrinsic, cam.K, **depth_line(dmin, dmax)))
+        cams[i] = cam
+    if scaled:
+        log.warn(f"{scaled} cam file(s) had K at another resolution than their image; rescaled to the image")
+    if pairs is None:
+        Ks = np.array([cams[i].K for i in ids])
+        Es = np.array([cams[i].extrinsic for i in ids])
+        wh = np.array([sizes[i] for i in ids])
+        rng = np.array([cams[i].depth_range() for i in ids])
+        pts, pidx, vidx = frustum_points(Ks, Es, wh, rng)
+        centers = np.array([cams[i].center for i in ids])
+        pairs = select_pairs(pair_scores(centers, pts, pidx, vidx, conf.selection), ids, conf.selection.num_src)
+    write_pair(run.out("pair.txt"), pairs)
+    run.out("sfm", "names.json").write_text(json.dumps({view_name(i): imgs_p[i].name for i in ids}, indent=1) + "\n")
+    return run.commit({"views": len(ids), "rescaled_K": scaled, "pairs_from": "file" if layout["pair"] and not
+                       conf.recompute_pairs else "frusta"})
+
+
+# ----------------------------------------------------------------------------------------- COLMAP model
+def _is_model(d: Path) -> bool:
+    return all(any((d / f"{n}{e}").exists() for e in (".txt", ".bin")) for n in MODEL_FILES)
+
+
+def find_model(scene: Path) -> Path | None:
+    """The COLMAP model folder in ``scene`` (itself or below, 3 levels); undistorted ones first."""
+    found = [scene] if _is_model(scene) else []
+    for depth in ("*", "*/*", "*/*/*"):
+        found += [d for d in sorted(scene.glob(depth)) if d.is_dir() and _is_model(d)]
+    if not found:
+        return None
+    return min(found, key=lambda d: ("undistort" not in str(d.relative_to(scene)).lower(), len(d.parts)))
+
+
+def find_image_root(scene: Path, model: Path, names: list[str]) -> Path | None:
+    for root in (scene / "images", scene, model / "images", model.parent / "images", model.parent,
+                 model.parent.parent / "images"):
+        if names and all((root / n).is_file() for n in names):
+            return root
+    return None
+
+
+def import_colmap(ws, scene: Path, model: Path, conf: ImportConf, force: bool, verbose: bool = False) -> dict | None:
+    import pycolmap
+
+    try:
+        rec = pycolmap.Reconstruction(str(model))
+    except Exception as e:
+        raise GomvsError(f"{model}: not a readable COLMAP model ({str(e).strip().splitlines()[-1][:120]})") from None
+    names = sorted(rec.image(i).name for i in rec.reg_image_ids())
+    if len(names) < 2:
+        raise GomvsError(f"{model}: the model has {len(names)} registered image(s); need at least 2")
+    root = find_image_root(scene, model, names)
+    if root is None:
+        raise GomvsError(f"{scene}: cannot find the model's images (e.g. '{names[0]}') under {scene}/images or "
+                         f"beside {model}; put them in SCENE/images/")
+    for n in names:
+        read_image(root / n)  # unreadable or truncated images fail here, before anything is written
+    files = [model / f for f in (f"{n}{e}" for n in MODEL_FILES for e in (".txt", ".bin")) if (model / f).exists()]
+    options = {"source": "import", "layout": "colmap", **_key_options(conf),
+               "inputs": fingerprint(files + [root / n for n in names], scene)}
+    run = ws.begin("sfm", options, {}, force)
+    if run is None:
+        return None
+    models = {c.model_name for c in rec.cameras.values()}
+    undistort = not all(pinhole_like(c) for c in rec.cameras.values()) or conf.max_size > 0
+    image_dir = root
+    if undistort:
+        from .colmap_worker import run_isolated
+
+        out = run.out("sfm", "undistorted")
+        with log.status(f"undistorting {len(names)} images ({', '.join(sorted(models))} -> PINHOLE)"):
+            run_isolated("undistort_job", run.out("sfm", "colmap.log"), verbose, model=str(model),
+                         image_dir=str(root), output=str(out), max_image_size=conf.max_size,
+                         num_threads=conf.num_threads)
+        rec = pycolmap.Reconstruction(str(out / "sparse"))
+        image_dir = out / "images"
+    info = write_model_scene(run, rec, image_dir, conf.selection)
+    sparse = run.out("sfm", "sparse", "x").parent
+    rec.write(str(sparse))
+    if undistort:
+        shutil.rmtree(run.out("sfm", "undistorted"))
+    return run.commit({**info, "undistorted": undistort})
+
+
+def _key_options(conf: ImportConf) -> dict:
+    d = asdict(conf)
+    d.pop("num_threads")
+    d.pop("scene")
+    return d
+
+
+# ----------------------------------------------------------------------------------------- entry point
+def run(ws, conf: ImportConf, force: bool = False) -> dict | None:
+    """Import ``conf.scene`` into workspace ``ws``. Returns the manifest, or None on a cache hit."""
+    if conf.scene is None:
+        raise GomvsError("no scene folder given")
+    scene = Path(conf.scene).expanduser()
+    verbose = log.verbose()
+    if not scene.exists():
+        raise GomvsError(f"{scene}: scene folder not found")
+    if not scene.is_dir():
+        raise GomvsError(f"{scene}: not a folder; give the scene folder (with images/ and cams/, or a COLMAP model)")
+    timer = log.Timer()
+    layout = find_mvsnet(scene)
+    model = None if layout else find_model(scene)
+    if layout:
+        manifest = import_mvsnet(ws, layout, conf, force)
+    elif model is not None:
+        manifest = import_colmap(ws, scene, model, conf, force, verbose)
+    else:
+        raise GomvsError(f"{scene}: neither an MVSNet-layout scene (images/ + cams/ + pair.txt) nor a COLMAP model "
+                         "(cameras, images, points3D .txt/.bin); see `gomvs import --help`")
+    if manifest is None:
+        log.summary("import", "cache hit, nothing to do", timer.elapsed, str(ws.root))
+    else:
+        log.summary("import", f"{manifest['views']} views", timer.elapsed, str(ws.root))
+    return manifest

@@ -1,0 +1,306 @@
+"""`gomvs sfm`: photos -> calibrated PINHOLE cameras, view pairs and depth ranges (MVSNet layout).
+
+Steps (pycolmap, CPU, each in a child process: :mod:`pipelines.colmap_worker`):
+  1. features   SIFT extraction; EXIF focal lengths become COLMAP's prior when present, known
+                intrinsics (``intrinsics``) make a fixed PINHOLE camera.
+  2. matches    exhaustive up to ``exhaustive_max`` images, else retrieval (visual words + name
+                order neighbours); ``matcher`` overrides.
+  3. mapping    incremental (default) or global (GLOMAP); the largest model is kept.
+  4. undistort  to PINHOLE, images renamed XXXXXXXX.jpg|png (``sfm/names.json`` maps them back).
+  5. select     source views and depth ranges from the sparse points (:mod:`pipelines.view_selection`).
+
+The stage is cached as a whole (key = options + image contents), and inside it step by step:
+``sfm/steps.json`` keeps each step's key, so a changed option reruns only the steps after the
+first one it affects (e.g. ``num_src`` reruns only the selection; the database is reused).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from . import log
+from .errors import GomvsError
+from .import_scene import fingerprint, write_model_scene
+from .io import IMAGE_EXTS, read_image
+from .view_selection import SelectionConf
+from .workspace import Workspace, stage_key
+
+MIN_IMAGES = 2
+_SIGNATURES = (b"\xff\xd8", b"\x89PNG", b"II*\x00", b"MM\x00*", b"BM")
+
+
+@dataclass(frozen=True)
+class SfmConf:
+    """Options of `gomvs sfm` (all but ``images`` and ``num_threads`` are part of the cache key)."""
+
+    images: Path | None = None
+    """Folder of photos. Not in the key itself: the photos' names and contents are."""
+    matcher: Literal["auto", "exhaustive", "sequential", "retrieval"] = "auto"
+    """Pair generation: auto = exhaustive up to ``exhaustive_max`` images, retrieval above."""
+    exhaustive_max: int = 50
+    """Largest image count that auto matches exhaustively."""
+    overlap: int = 10
+    """Sequential / retrieval: neighbours in file-name order matched with each image."""
+    retrieval_k: int = 20
+    """Retrieval: most similar images matched with each image."""
+    mapper: Literal["incremental", "global"] = "incremental"
+    """Incremental (COLMAP) or global (GLOMAP) mapping."""
+    camera_model: str = "SIMPLE_RADIAL"
+    """COLMAP camera model for unknown intrinsics (any model undistort_images supports)."""
+    camera_mode: Literal["auto", "single", "per-image"] = "auto"
+    """auto = one shared camera when all images have the same size, else one per image."""
+    intrinsics: tuple[float, float, float, float] | None = None
+    """Known fx, fy, cx, cy at the photos' resolution: a fixed PINHOLE camera shared by all."""
+    max_features: int = 8192
+    """SIFT features per image."""
+    peak_threshold: float = 0.002
+    """SIFT detection threshold. Lower than COLMAP's 0.0067: small or smooth images get enough
+    features for sub-0.1 degree poses; large photos hit ``max_features`` first anyway."""
+    max_image_size: int = 3200
+    """Longest side used for feature extraction (COLMAP downscales larger images)."""
+    max_size: int = -1
+    """Longest side of the undistorted workspace images (-1 keeps the photos' size)."""
+    seed: int = 0
+    """Random seed for COLMAP (RANSAC, mapping) and retrieval."""
+    selection: SelectionConf = field(default_factory=SelectionConf)
+    """Source views and depth ranges."""
+    num_threads: int = -1
+    """COLMAP threads (-1: all cores)."""
+
+
+# ----------------------------------------------------------------------------------------- inputs
+def list_inputs(folder: Path) -> list[Path]:
+    """Image files in ``folder`` (by extension); one-line errors for a missing or empty folder."""
+    folder = Path(folder).expanduser()
+    if not folder.exists():
+        raise GomvsError(f"{folder}: image folder not found")
+    if not folder.is_dir():
+        raise GomvsError(f"{folder}: not a folder; give the folder that holds the photos")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+    if not files:
+        raise GomvsError(f"{folder}: no images (.jpg, .png, .tif, .bmp) in the folder; put the photos there")
+    return files
+
+
+def check_images(files: list[Path]) -> tuple[list[Path], dict[str, tuple[int, int]], list[str]]:
+    """Decode every image. A file that is not an image at all is an error (misnamed or a stray file);
+    a truncated or corrupt image is skipped (returned in the third list, for a warning) as long as
+    enough remain."""
+    good, sizes, bad = [], {}, []
+    for p in log.track(files, "checking images"):
+        with open(p, "rb") as f:
+            head = f.read(8)
+        if not head.startswith(_SIGNATURES):
+            raise GomvsError(f"{p}: not an image file (no JPEG/PNG/TIFF/BMP signature); remove or convert it")
+        try:
+            img = read_image(p)
+        except GomvsError as e:
+            bad.append(str(e))
+            continue
+        good.append(p)
+        sizes[p.name] = (img.shape[1], img.shape[0])
+    if len(good) < MIN_IMAGES:
+        why = f"; skipped: {bad[0]}" if bad else ""
+        raise GomvsError(f"{files[0].parent}: {len(good)} readable image(s), SfM needs at least {MIN_IMAGES} "
+                         f"overlapping photos{why}")
+    return good, sizes, bad
+
+
+# ----------------------------------------------------------------------------------------- step plan
+def _h(*parts) -> str:
+    return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def step_keys(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict[str, str]:
+    feat = _h("features", inputs, conf.camera_model, camera_mode, conf.intrinsics, conf.max_features,
+              conf.peak_threshold, conf.max_image_size, conf.seed)
+    match = _h("matches", feat, matcher, conf.overlap, conf.retrieval_k)
+    mapping = _h("mapping", match, conf.mapper)
+    undist = _h("undistort", mapping, conf.max_size)
+    return {"features": feat, "matches": match, "mapping": mapping, "undistort": undist}
+
+
+def _link_or_copy(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def reuse_steps(ws: Workspace, sfm_dir: Path, keys: dict[str, str]) -> list[str]:
+    """Bring the outputs of the leading steps whose keys match the last run's into staging."""
+    try:
+        prev = json.loads(ws.path("sfm", "steps.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return []
+    done = []
+    for step in ("features", "matches", "mapping", "undistort"):
+        if prev.get(step) != keys[step]:
+            break
+        done.append(step)
+    old = ws.path("sfm")
+    need = {"features": ["database.db"], "matches": ["database.db"], "mapping": ["database.db", "sparse_raw"],
+            "undistort": ["database.db", "sparse_raw", "undistorted"]}
+    if done and not all((old / p).exists() for p in need[done[-1]]):
+        return []
+    for rel in need[done[-1]] if done else []:
+        src, dst = old / rel, sfm_dir / rel
+        if src.is_dir():
+            shutil.copytree(src, dst, copy_function=_link_or_copy)
+        else:
+            shutil.copy2(src, dst)  # a real copy: matching writes into the database
+    return done
+
+
+# ----------------------------------------------------------------------------------------- stage
+def _colmap_intrinsics(k: tuple[float, float, float, float] | None) -> list[float] | None:
+    """fx, fy, cx, cy in the workspace convention (pixel centres at integers, as OpenCV) -> COLMAP's (+0.5)."""
+    return None if k is None else [k[0], k[1], k[2] + 0.5, k[3] + 0.5]
+
+
+def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict:
+    d = asdict(conf)
+    d.pop("num_threads")
+    d.pop("images")
+    return {**d, "source": "sfm", "inputs": inputs, "camera_mode": camera_mode, "matcher": matcher}
+
+
+def _check_conf(conf: SfmConf) -> None:
+    import pycolmap
+
+    models = [m for m in pycolmap.CameraModelId.__members__ if m not in ("INVALID", "EQUIRECTANGULAR")]
+    if conf.camera_model not in models:
+        raise GomvsError(f"--camera-model {conf.camera_model}: not a COLMAP camera model; use one of {', '.join(models)}")
+    if conf.max_features < 16 or conf.peak_threshold <= 0:
+        raise GomvsError("--max-features must be >= 16 and --peak-threshold > 0")
+
+
+def _is_hit(ws: Workspace, options: dict) -> bool:
+    m = ws.manifest("sfm")
+    return bool(m) and m.get("key") == stage_key("sfm", options, {}) and all(
+        ws.path(o).exists() for o in m.get("outputs", []))
+
+
+def run(ws: Workspace, conf: SfmConf, force: bool = False) -> dict | None:
+    """Run SfM on the photos in ``conf.images`` into ``ws``. Returns the manifest, or None on a cache hit."""
+    timer = log.Timer()
+    _check_conf(conf)
+    if conf.images is None:
+        raise GomvsError("no image folder given")
+    images = Path(conf.images).expanduser().absolute()
+    verbose = log.verbose()
+    files = list_inputs(images)
+    inputs = fingerprint(files, images)
+    if len(files) < MIN_IMAGES:
+        raise GomvsError(f"{images}: only {len(files)} image; SfM needs at least {MIN_IMAGES} overlapping photos")
+    matcher = conf.matcher if conf.matcher != "auto" else (
+        "exhaustive" if len(files) <= conf.exhaustive_max else "retrieval")
+    # The camera mode depends on image sizes, which need decoding; a cache hit must not pay for
+    # that, so the hit test tries both resolutions of "auto" first.
+    modes = [conf.camera_mode] if conf.camera_mode != "auto" else ["single", "per-image"]
+    if conf.intrinsics:
+        modes = ["single"]
+    for mode in modes:
+        if not force and _is_hit(ws, _options(conf, inputs, mode, matcher)):
+            ws.begin("sfm", _options(conf, inputs, mode, matcher), {})
+            log.summary("sfm", "cache hit, nothing to do", timer.elapsed, str(ws.root))
+            return None
+    good, sizes, skipped = check_images(files)
+    same_size = len(set(sizes.values())) == 1
+    mode = conf.camera_mode if conf.camera_mode != "auto" else ("single" if same_size else "per-image")
+    if conf.intrinsics and not same_size:
+        raise GomvsError(f"{images}: --intrinsics needs photos of one size, found {sorted(set(sizes.values()))}")
+    options = _options(conf, inputs, mode, matcher)
+    run_ = ws.begin("sfm", options, {}, force)
+    if run_ is None:
+        log.summary("sfm", "cache hit, nothing to do", timer.elapsed, str(ws.root))
+        return None
+    for msg in skipped:  # after begin(): an unwritable workspace is the one error line
+        log.warn(f"skipped: {msg}")
+    log_path = ws.root / ".staging" / f"sfm-{run_.key}-colmap.log"
+    log_path.unlink(missing_ok=True)  # left by an earlier failed try of the same key
+    try:
+        info = _run_steps(ws, run_, images, [p.name for p in good], conf, mode, matcher, inputs, log_path, verbose)
+    except BaseException:
+        shutil.rmtree(run_.dir, ignore_errors=True)
+        raise
+    if log_path.exists():
+        os.replace(log_path, run_.out("sfm", "colmap.log"))
+    manifest = run_.commit(info)
+    log.summary("sfm", f"{info['registered']}/{len(files)} images registered, {info['points']} points, "
+                f"{info['views']} views", timer.elapsed, str(ws.root))
+    return manifest
+
+
+def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: str, matcher: str, inputs: str,
+               log_path: Path, verbose: bool) -> dict:
+    from .colmap_worker import run_isolated as _isolated
+
+    seconds: dict[str, float] = {}
+
+    def run_isolated(job, *args, **kwargs):  # times each step for the manifest
+        t = log.Timer()
+        try:
+            return _isolated(job, *args, **kwargs)
+        finally:
+            seconds[job.replace("_job", "")] = round(t.elapsed, 2)
+
+    sfm_dir = run_.out("sfm", "x").parent
+    keys = step_keys(conf, inputs, mode, matcher)
+    reused = reuse_steps(ws, sfm_dir, keys)
+    db = str(sfm_dir / "database.db")
+    common = {"num_threads": conf.num_threads}
+    stats: dict = {}
+    if "features" not in reused:
+        with log.status(f"extracting SIFT features from {len(names)} images"):
+            stats["features"] = run_isolated(
+                "features_job", log_path, verbose, database=db, image_dir=str(images), image_names=names,
+                camera_model="PINHOLE" if conf.intrinsics else conf.camera_model, camera_mode=mode,
+                intrinsics=_colmap_intrinsics(conf.intrinsics), max_features=conf.max_features,
+                peak_threshold=conf.peak_threshold, max_image_size=conf.max_image_size, seed=conf.seed, **common)
+        empty = stats["features"]["images_without_keypoints"]
+        if empty > len(names) - MIN_IMAGES:
+            raise GomvsError(f"{images}: no features found in {empty} of {len(names)} images "
+                             "(blank or textureless?); SfM cannot register them")
+    if "matches" not in reused:
+        with log.status(f"matching ({matcher})"):
+            stats["matches"] = run_isolated(
+                "matching_job", log_path, verbose, database=db, method=matcher, seed=conf.seed,
+                overlap=conf.overlap, retrieval_k=conf.retrieval_k, pairs_path=str(sfm_dir / "pairs.txt"),
+                clear="features" in reused, **common)
+        if stats["matches"]["verified_pairs"] == 0:
+            raise GomvsError(f"{images}: no two images share enough features (0 verified pairs); "
+                             "SfM registers nothing; take overlapping photos of one scene")
+    if "mapping" not in reused:
+        with log.status(f"mapping ({conf.mapper})"):
+            stats["mapping"] = run_isolated(
+                "mapping_job", log_path, verbose, database=db, image_dir=str(images),
+                output=str(sfm_dir / "sparse_raw"), mapper=conf.mapper, fixed_intrinsics=bool(conf.intrinsics),
+                seed=conf.seed, **common)
+        m = stats["mapping"]
+        if m["registered"] < m["images"]:
+            log.warn(f"SfM registered {m['registered']} of {m['images']} images; the others are left out")
+    if "undistort" not in reused:
+        with log.status("undistorting to PINHOLE"):
+            run_isolated("undistort_job", log_path, verbose, model=str(sfm_dir / "sparse_raw"),
+                         image_dir=str(images), output=str(sfm_dir / "undistorted"),
+                         max_image_size=conf.max_size, **common)
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(sfm_dir / "undistorted" / "sparse"))
+    info = write_model_scene(run_, rec, sfm_dir / "undistorted" / "images", conf.selection, link=True)
+    (sfm_dir / "steps.json").write_text(json.dumps(keys, indent=1) + "\n")
+    for junk in ("stereo", "run-colmap-geometric.sh", "run-colmap-photometric.sh"):
+        p = sfm_dir / "undistorted" / junk
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    registered = {rec.image(i).name for i in rec.reg_image_ids()}
+    return {**info, "registered": len(registered), "images": len(names),
+            "unregistered": sorted(set(names) - registered), "reused_steps": reused, "steps": stats, "step_seconds": seconds,
+            "reprojection_error": float(rec.compute_mean_reprojection_error())}
+
