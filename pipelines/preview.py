@@ -41,3 +41,51 @@ def confidence_png(path: Path, conf: np.ndarray) -> None:
     """Confidence in [0,1] as a grey-to-white-hot colour map (inferno)."""
     c = (255 * np.clip(np.nan_to_num(conf), 0, 1)).astype(np.uint8)
     _png(path, cv2.applyColorMap(c, cv2.COLORMAP_INFERNO))
+
+
+def _splat(xyz: np.ndarray, rgb: np.ndarray, K: np.ndarray, E: np.ndarray, hw: tuple[int, int],
+           radius: int = 1) -> np.ndarray:
+    """Point splats [H,W,3] uint8 with a painter's z-buffer (background dark grey): points sorted far
+    to near and written in that order, so the nearest splat ends up in each pixel."""
+    h, w = hw
+    cam = xyz @ E[:3, :3].T + E[:3, 3]
+    z = cam[:, 2]
+    front = z > 1e-9
+    uv = (cam[front] @ K.T)[:, :2] / z[front, None]
+    order = np.argsort(-z[front], kind="stable")
+    u = np.rint(uv[order, 0]).astype(np.int64)
+    v = np.rint(uv[order, 1]).astype(np.int64)
+    col = rgb[front][order]
+    dx, dy = (a.reshape(-1) for a in np.meshgrid(np.arange(-radius, radius + 1), np.arange(-radius, radius + 1)))
+    uu, vv = u[:, None] + dx[None], v[:, None] + dy[None]  # [N, k], point-major, far to near
+    ok = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+    pix = (vv * w + uu)[ok]
+    cols = np.repeat(col, len(dx), 0)[ok.reshape(-1)]
+    last = len(pix) - 1 - np.unique(pix[::-1], return_index=True)[1]  # the nearest write per pixel
+    out = np.full((h * w, 3), 32, np.uint8)
+    out[pix[last]] = cols[last]
+    return out.reshape(h, w, 3)
+
+
+def cloud_png(path: Path, xyz: np.ndarray, rgb: np.ndarray, K: np.ndarray, E: np.ndarray,
+              hw: tuple[int, int], width: int = 640) -> None:
+    """A look-at-able render of a point cloud: the view from camera (K, E) at image size hw beside
+    an oblique view (the same camera orbited 30 degrees about the cloud's median point)."""
+    xyz = np.asarray(xyz, np.float64)
+    h, w = hw
+    s = width / w
+    Ks = K.copy().astype(np.float64)
+    Ks[:2] *= s
+    size = (max(1, int(round(h * s))), width)
+    left = _splat(xyz, rgb, Ks, E, size)
+    centre = np.median(xyz, 0) if len(xyz) else np.zeros(3)
+    a = np.deg2rad(30.0)
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])  # about camera y (up)
+    R, t = E[:3, :3], E[:3, 3]
+    c_cam = R @ centre + t  # orbit in the camera frame around the centre, then back out 20 %
+    R2 = Ry @ R
+    t2 = Ry @ (t - c_cam) + c_cam * 1.2
+    E2 = np.eye(4)
+    E2[:3, :3], E2[:3, 3] = R2, t2
+    right = _splat(xyz, rgb, Ks, E2, size)
+    _png(path, cv2.cvtColor(np.concatenate([left, right], 1), cv2.COLOR_RGB2BGR))
