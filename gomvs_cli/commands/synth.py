@@ -1,11 +1,45 @@
-"""`gomvs synth`."""
+"""`gomvs synth`: render a synthetic scene with exact ground truth (MVSNet layout + gt/)."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import click
 
-from .common import not_built
+from pipelines.synth_geometry import KINDS
 
 
-@click.command("synth", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-def command() -> None:
-    """Not built yet (issue #2)."""
-    not_built("synth", 2)
+@click.command("synth")
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--kind", default="object", show_default=True, metavar="|".join(KINDS),
+              help="Scene type: object (primitives on a table), street (ground and facades), room (inside).")
+@click.option("--views", type=int, default=16, show_default=True, help="Number of views (at least 2).")
+@click.option("--size", type=int, nargs=2, default=(640, 480), show_default=True, metavar="W H",
+              help="Image width and height in pixels.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Random seed: a new seed gives new geometry, textures, lighting and cameras.")
+@click.option("--textureless", is_flag=True,
+              help="Give one large surface a flat colour (mask in gt/textureless/) to test low confidence.")
+@click.option("--points", type=int, default=200_000, show_default=True,
+              help="Number of GT surface samples written to gt/points.ply.")
+@click.option("--noise", "noise", type=float, default=0.0, show_default=True,
+              help="Gaussian image noise, standard deviation in 8-bit grey levels.")
+def command(out: Path, kind: str, views: int, size: tuple[int, int], seed: int, textureless: bool,
+            points: int, noise: float) -> None:
+    """Render a synthetic scene into OUT: images/, cams/, pair.txt and exact GT in gt/.
+
+    \b
+    Example:  gomvs synth scenes/obj --kind object --views 16 --size 640 480 --seed 3
+    Then:     gomvs import scenes/obj -w ws   (or run the later stages on it directly)
+    """
+    from pipelines.errors import GomvsError
+    from pipelines.synth import render_scene
+
+    if kind not in KINDS:
+        raise GomvsError(f"--kind {kind}: unknown scene kind; choose one of {', '.join(KINDS)}")
+    if points < 1:
+        raise GomvsError(f"--points {points}: must be at least 1")
+    if noise < 0:
+        raise GomvsError(f"--noise {noise}: must be >= 0")
+    render_scene(out, kind=kind, views=views, size=size, seed=seed, textureless=textureless,
+                 points=points, noise_sigma=noise)

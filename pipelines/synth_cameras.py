@@ -1,0 +1,86 @@
+"""Camera samplers for synthetic scenes: look-at poses that suit MVS for each scene kind.
+
+OpenCV camera frame (x right, y down, z forward), world->camera extrinsics, K at image resolution
+with the principal point at the image centre in the integer-pixel convention ((W-1)/2, (H-1)/2).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import GomvsError
+from .io import Camera
+from .synth_geometry import KINDS, UP, Scene
+
+
+def look_at(center, target, up=UP, roll: float = 0.0) -> np.ndarray:
+    """World->camera 4x4 for an OpenCV camera at ``center`` looking at ``target``."""
+    f = np.asarray(target, float) - np.asarray(center, float)
+    f /= np.linalg.norm(f)
+    x = np.cross(f, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(f, x)
+    c, s = np.cos(roll), np.sin(roll)
+    x, y = c * x + s * y, -s * x + c * y
+    E = np.eye(4)
+    E[:3, :3] = np.stack([x, y, f])
+    E[:3, 3] = -E[:3, :3] @ np.asarray(center, float)
+    return E
+
+
+def intrinsics(size: tuple[int, int], fov_deg: float) -> np.ndarray:
+    """Pinhole K at image resolution, principal point at the image centre in integer-pixel terms."""
+    w, h = size
+    f = (w / 2) / np.tan(np.radians(fov_deg) / 2)
+    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def sample_cameras(scene: Scene, views: int, size: tuple[int, int], seed: int = 0) -> list[Camera]:
+    """Look-at cameras for ``scene``: a ring/hemisphere around an object, a walk along a street
+    (looking at the facades), an inward ring inside a room. One K for all views (horizontal FOV
+    50-65 deg). Neighbouring views are ~10-25 deg apart (object/room) or ~0.5-1 unit (street):
+    baselines that suit MVS. Depth-range fields are left 0; ``render_scene`` fills them from GT."""
+    if views < 1:
+        raise GomvsError(f"need at least 1 view, got {views}")
+    rng = np.random.default_rng([int(seed), 7919, KINDS.index(scene.kind)])
+    K = intrinsics(size, rng.uniform(50, 65))
+    poses = []
+    if scene.kind == "object":
+        hx, hy = scene.hint["half"]
+        dist = max(hx, hy) * rng.uniform(1.6, 2.1)  # the table fills most of the frame
+        step = np.radians(rng.uniform(12, 22))
+        arc = min(2 * np.pi, step * views)
+        start = rng.uniform(0, 2 * np.pi)
+        el0 = rng.uniform(25, 45)
+        for i in range(views):
+            az = start + arc * i / (views if arc >= 2 * np.pi else max(views - 1, 1)) + rng.normal(0, 0.03)
+            el = np.radians(np.clip(el0 + rng.normal(0, 6), 15, 65))
+            d = dist * rng.uniform(0.92, 1.08)
+            C = d * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            target = np.array([0, 0, scene.hint["top"] * 0.3]) + rng.normal(0, 0.25, 3)
+            poses.append(look_at(C, target, roll=rng.normal(0, 0.03)))
+    elif scene.kind == "street":
+        L = scene.hint["length"]
+        step = min(rng.uniform(0.5, 0.9), 0.6 * L / max(views - 1, 1))
+        x0 = rng.uniform(-0.1, 0.1) * L - step * (views - 1) / 2
+        yaw0, y = rng.uniform(-20, 20), rng.uniform(-5.0, -3.0)
+        for i in range(views):
+            C = np.array([x0 + i * step + rng.normal(0, 0.05), y + rng.normal(0, 0.1), rng.uniform(1.4, 2.0)])
+            yaw = np.radians(yaw0 + rng.normal(0, 6))
+            pitch = np.radians(rng.uniform(-8, 6))
+            f = np.array([np.sin(yaw) * np.cos(pitch), np.cos(yaw) * np.cos(pitch), np.sin(pitch)])
+            poses.append(look_at(C, C + f, roll=rng.normal(0, 0.02)))
+    else:
+        W, D, H = scene.hint["size"]
+        a, bb = 0.3 * W, 0.3 * D
+        step = np.radians(rng.uniform(12, 22))
+        arc = min(2 * np.pi, step * views)
+        start = rng.uniform(0, 2 * np.pi)
+        for i in range(views):
+            az = start + arc * i / (views if arc >= 2 * np.pi else max(views - 1, 1)) + rng.normal(0, 0.03)
+            C = np.array([a * np.cos(az), bb * np.sin(az), rng.uniform(1.4, min(1.9, H - 0.6))])
+            # look across the room, past the centre: walls and furniture on the far side fill the view
+            across = -C[:2] * rng.uniform(0.3, 1.0) + rng.normal(0, 0.4, 2)
+            target = np.array([across[0], across[1], rng.uniform(0.7, 1.4)])
+            poses.append(look_at(C, target, roll=rng.normal(0, 0.02)))
+    return [Camera(E, K.copy(), 0.0, 0.0) for E in poses]
