@@ -1,0 +1,391 @@
+"""The depth stage: per-view depth and confidence maps (shared/DESIGN.md; issue #3).
+
+``run(ws, conf, force=False)`` reads images, cams, pair.txt and normals from the workspace, prepares
+one *sample* per reference view and hands it to a method backend (``conf.method``):
+
+- ``"gomvs"``: the GoMVS network (pipelines/gomvs_net; needs ``conf.weights``);
+- ``"classic"``: the training-free plane sweep (pipelines/classic_mvs, imported lazily);
+- ``"auto"``: gomvs when weights are given, else classic.
+
+A backend is ``make_backend(conf, device) -> predict`` with ``predict(sample) -> dict`` (and
+optionally ``predict.predict_batch(list) -> list``); the sample/result contract is documented in
+:func:`prepare_sample` and /work/notes/depth_interface.md.
+
+Resolution (official test loader): images are downscaled, keeping the aspect ratio, so that
+W <= max_size[0] and H <= max_size[1]; then padded (replicate, bottom/right) to a multiple of 32 for
+the network and cropped back, so maps are at the resized size and K is scaled by the resize only.
+
+Writes ``depth/XXXXXXXX.pfm`` (+ ``.png``), ``confidence/XXXXXXXX.pfm`` (the product of the stage
+confidences for gomvs, as the official test script saves; + ``.png``) and ``confidence/XXXXXXXX_S.pfm``
+per stage. Per-view resume under the same key; views already written are kept after interruption.
+
+Bad input is checked for every view before any work: a NaN or malformed cam (one line naming it),
+an image whose size does not fit its K (principal point far outside the image), a missing image.
+Views without usable sources are skipped with a warning (listed in the manifest); a missing normal
+map falls back to normals of the coarser stage's depth (warned once).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from . import log, preview
+from .errors import GomvsError
+from .io import Camera, find_normal_file, read_image, read_normal, view_name, write_pfm
+from .workspace import Workspace
+
+METHODS = ("auto", "gomvs", "classic")
+PRECISIONS = ("fp32", "bf16", "fp16")
+BASE = 32  # the network's size multiple (three stride-2 levels below the 1/4 stage)
+LIST_LEN = 192  # the official initial hypothesis list length
+
+
+@dataclass
+class DepthConf:
+    """Options of the depth stage (every field is recorded in the manifest)."""
+
+    method: str = "auto"
+    """"gomvs" (network, needs weights), "classic" (training-free) or "auto" (gomvs iff weights)."""
+    weights: str | None = None
+    """GoMVS checkpoint ({"model": state_dict}, official names)."""
+    views: list[int] | None = None
+    """Reference views to compute (None = every view with a cam file)."""
+    num_views: int = 5
+    """Views per sample: the reference plus num_views-1 sources from pair.txt (official test: 5)."""
+    max_size: tuple[int, int] = (1152, 864)
+    """Largest (W, H) fed to the network; larger images are downscaled keeping their aspect."""
+    precision: str = "fp32"
+    """fp32 | bf16 (fast on CPUs with AMX/AVX512-BF16, and Ampere+ GPUs) | fp16 (CUDA only)."""
+    device: str = "auto"
+    """auto (CUDA when present) | cpu | cuda | cuda:N."""
+    batch_size: int = 1
+    """Reference views per forward pass (same-size views are stacked)."""
+    ndepths: tuple[int, int, int] = (48, 32, 8)
+    """Hypotheses per stage (official 48/32/8)."""
+    interval_ratios: tuple[float, float, float] = (4.0, 1.0, 0.5)
+    """Hypothesis spacing per stage in initial intervals (DTU 4/1/0.5; BlendedMVS/TNT weights 4/1/0.25)."""
+    interval_scale: float = 1.0
+    """Multiplies the cam file's depth interval (the official DTU test script uses 1.06)."""
+    inverse_depth: bool = False
+    """Hypotheses uniform in inverse depth (GCP index computed in 1/d); for unbounded scenes."""
+    max_elems: int = 64 * 1024 * 1024
+    """Memory budget per chunk of the GCP gather / warping, in tensor elements (0 = unbounded)."""
+    method_options: dict = field(default_factory=dict)
+    """Free-form options of the chosen backend (e.g. classic_mvs knobs)."""
+
+
+# ------------------------------------------------------------------------------------ helpers
+def resolve_method(conf: DepthConf) -> str:
+    if conf.method not in METHODS:
+        raise GomvsError(f"unknown depth method '{conf.method}'; choose one of {', '.join(METHODS)}")
+    if conf.method == "auto":
+        return "gomvs" if conf.weights else "classic"
+    return conf.method
+
+
+def resolve_device(spec: str) -> torch.device:
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if spec.startswith("cuda") and not torch.cuda.is_available():
+        raise GomvsError(f"--device {spec}: CUDA is not available on this machine; use --device cpu")
+    try:
+        return torch.device(spec)
+    except RuntimeError:
+        raise GomvsError(f"--device '{spec}': expected auto, cpu, cuda or cuda:N") from None
+
+
+def make_backend(conf: DepthConf, method: str, device: torch.device):
+    """The predict callable of the chosen method."""
+    if method == "gomvs":
+        from .gomvs_net.backend import make_backend as make
+    else:
+        try:
+            from .classic_mvs import make_backend as make
+        except ModuleNotFoundError as e:
+            if e.name and e.name.endswith("classic_mvs"):
+                raise GomvsError("the training-free depth method (pipelines/classic_mvs.py) is not installed; "
+                                 "give --weights CKPT to run the GoMVS network") from None
+            raise
+    return make(conf, device)
+
+
+def file_digest(path: str | None) -> str | None:
+    """sha256 (16 hex) of a checkpoint, so a changed file at the same path reruns the stage."""
+    if not path:
+        return None
+    p = Path(path)
+    if not p.is_file():
+        raise GomvsError(f"{p}: checkpoint not found; give --weights a .ckpt/.pth file")
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(W, H) from a PNG/JPEG header without decoding; other formats are decoded."""
+    with open(path, "rb") as f:
+        head = f.read(26)
+        if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
+            w, h = struct.unpack(">II", head[16:24])
+            return int(w), int(h)
+        if head[:2] == b"\xff\xd8":
+            f.seek(2)
+            while True:
+                marker = f.read(2)
+                if len(marker) < 2 or marker[0] != 0xFF:
+                    break
+                if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:
+                    continue
+                (length,) = struct.unpack(">H", f.read(2))
+                if 0xC0 <= marker[1] <= 0xCF and marker[1] not in (0xC4, 0xC8, 0xCC):
+                    h, w = struct.unpack(">HH", f.read(5)[1:5])
+                    return int(w), int(h)
+                f.seek(length - 2, 1)
+    img = read_image(path)
+    return img.shape[1], img.shape[0]
+
+
+def check_camera_fits(cam: Camera, size: tuple[int, int], cam_path: Path, img_path: Path) -> None:
+    """An image whose size differs from its K shows as a principal point far outside the image."""
+    w, h = size
+    cx, cy = cam.K[0, 2], cam.K[1, 2]
+    if not (-0.1 * w <= cx <= 1.1 * w and -0.1 * h <= cy <= 1.1 * h):
+        raise GomvsError(f"{cam_path}: principal point ({cx:.1f}, {cy:.1f}) lies far outside the {w}x{h} image "
+                         f"{img_path.name}; K must be at the image's resolution (rescale K or the image)")
+
+
+def depth_values(cam: Camera, interval_scale: float) -> np.ndarray:
+    """The official 192-value initial list: arange(min, min + 191.5*interval, interval) (float32).
+
+    With depth_num on line 11 the interval is (num * interval) / 192 (general_eval); with an explicit
+    depth_max (4 fields) the span is max - min. Then times interval_scale.
+    """
+    dmin, dint = float(cam.depth_min), float(cam.depth_interval)
+    if cam.depth_max is not None:
+        dint = (float(cam.depth_max) - dmin) / LIST_LEN
+    elif cam.depth_num is not None:
+        dint = (cam.depth_num * dint) / LIST_LEN
+    dint *= interval_scale
+    return np.arange(dmin, dint * (LIST_LEN - 0.5) + dmin, dint, dtype=np.float64).astype(np.float32)
+
+
+def network_size(w: int, h: int, max_size: tuple[int, int]) -> tuple[int, int]:
+    """Resized (w, h) keeping the aspect so that w <= max W and h <= max H (never upscaled)."""
+    s = min(1.0, max_size[0] / w, max_size[1] / h)
+    return (w, h) if s >= 1.0 else (max(1, int(round(w * s))), max(1, int(round(h * s))))
+
+
+def _pad_to(a: np.ndarray, ph: int, pw: int) -> np.ndarray:
+    """Replicate-pad an [H,W,(C)] array at the bottom/right to (ph, pw)."""
+    h, w = a.shape[:2]
+    if (h, w) == (ph, pw):
+        return a
+    return cv2.copyMakeBorder(a, 0, ph - h, 0, pw - w, cv2.BORDER_REPLICATE)
+
+
+# ------------------------------------------------------------------------------------ samples
+@dataclass
+class ViewPlan:
+    """One reference view, checked before any work: its sources, cameras and depth list."""
+
+    view: int
+    sources: list[int]
+    cams: dict[int, Camera]
+    sizes: dict[int, tuple[int, int]]
+    dvals: np.ndarray
+
+
+def plan_views(ws: Workspace, conf: DepthConf) -> tuple[list[ViewPlan], list[int]]:
+    """Check every selected view and its sources up front; returns (plans, views without sources)."""
+    ids = ws.view_ids()
+    views = conf.views if conf.views is not None else ids
+    unknown = [v for v in views if v not in ids]
+    if unknown:
+        raise GomvsError(f"{ws.cams_dir}: no cam file for view(s) {unknown[:5]}; check --views")
+    pairs = ws.pairs()
+    cams: dict[int, Camera] = {}
+    sizes: dict[int, tuple[int, int]] = {}
+
+    def load(v: int) -> None:
+        if v not in cams:
+            cam = ws.camera(v)  # NaN / malformed cams raise one line naming the file
+            img = ws.image_path(v)
+            sizes[v] = image_size(img)
+            check_camera_fits(cam, sizes[v], ws.cam_path(v), img)
+            cams[v] = cam
+
+    plans, lonely, dropped = [], [], set()
+    for v in views:
+        load(v)
+        srcs = []
+        for s, _ in pairs.get(v, []):
+            if s == v or s in srcs:
+                continue
+            if s not in ids:
+                dropped.add(s)
+                continue
+            srcs.append(s)
+            if len(srcs) == conf.num_views - 1:
+                break
+        if not srcs:
+            lonely.append(v)
+            continue
+        for s in srcs:
+            load(s)
+        cam = cams[v]
+        if not (cam.depth_min > 0 and cam.depth_interval > 0):
+            raise GomvsError(f"{ws.cam_path(v)}: no usable depth range on line 11 (depth_min {cam.depth_min}, "
+                             f"interval {cam.depth_interval}); rerun `gomvs sfm` or fix the cam file")
+        # Official loader: fewer sources than asked -> pad with the first source.
+        srcs = srcs + [srcs[0]] * (conf.num_views - 1 - len(srcs))
+        plans.append(ViewPlan(v, srcs, {u: cams[u] for u in [v, *srcs]}, {u: sizes[u] for u in [v, *srcs]},
+                              depth_values(cam, conf.interval_scale)))
+    if dropped:
+        log.warn(f"pair.txt lists source views with no cam file ({sorted(dropped)[:5]}); they are left out")
+    if lonely:
+        log.warn(f"{len(lonely)} view(s) have no source views in pair.txt and are skipped: {lonely[:8]}")
+    return plans, lonely
+
+
+def prepare_sample(ws: Workspace, plan: ViewPlan, conf: DepthConf, device: torch.device) -> dict:
+    """The backend's input for one reference view.
+
+    Keys: ``imgs`` [V,3,H,W] float32 RGB/255 (reference first, padded to a multiple of 32);
+    ``extrinsics`` [V,4,4]; ``intrinsics`` [V,3,3] at (H, W); ``depth_values`` [192] (official list);
+    ``depth_range`` (dmin, dmax); ``depth_interval`` (dmax - dmin) / 192; ``normal`` [3,H,W] unit
+    camera-frame normals or None; ``view_id``; ``valid_hw`` (h, w) of the real pixels (top-left).
+    """
+    ref_w, ref_h = plan.sizes[plan.view]
+    w, h = network_size(ref_w, ref_h, conf.max_size)
+    ph, pw = -(-h // BASE) * BASE, -(-w // BASE) * BASE
+    imgs, exts, Ks = [], [], []
+    for u in [plan.view, *plan.sources]:
+        img = read_image(ws.image_path(u))
+        iw, ih = img.shape[1], img.shape[0]
+        if (iw, ih) != (w, h):
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+        cam = plan.cams[u].scaled(w / iw, h / ih)
+        imgs.append(_pad_to(img, ph, pw))
+        exts.append(cam.extrinsic)
+        Ks.append(cam.K)
+    normal = None
+    npath = find_normal_file(ws.path("normals"), plan.view)
+    if npath is not None:
+        n = read_normal(npath)  # [3,Hn,Wn] unit
+        if n.shape[1:] != (h, w):
+            n = torch.nn.functional.interpolate(torch.from_numpy(n)[None], size=(h, w), mode="bilinear",
+                                                align_corners=False)[0].numpy()
+        normal = torch.from_numpy(np.ascontiguousarray(_pad_to(n.transpose(1, 2, 0), ph, pw).transpose(2, 0, 1)))
+    arr = np.stack(imgs).astype(np.float32) / 255.0
+    dv = plan.dvals
+    return {
+        "imgs": torch.from_numpy(arr).permute(0, 3, 1, 2).contiguous().to(device),
+        "extrinsics": torch.from_numpy(np.stack(exts)).float().to(device),
+        "intrinsics": torch.from_numpy(np.stack(Ks)).float().to(device),
+        "depth_values": torch.from_numpy(dv).to(device),
+        "depth_range": (float(dv[0]), float(dv[-1])),
+        "depth_interval": float(dv[-1] - dv[0]) / LIST_LEN,
+        "normal": None if normal is None else normal.float().to(device),
+        "view_id": plan.view,
+        "valid_hw": (h, w),
+    }
+
+
+def _files(v: int) -> list[str]:
+    return [f"depth/{view_name(v)}.pfm", f"confidence/{view_name(v)}.pfm"]
+
+
+def write_result(run, sample: dict, result: dict) -> None:
+    """Crop back to the real pixels and write confidences, previews, then the depth PFM last."""
+    h, w = sample["valid_hw"]
+    name = view_name(sample["view_id"])
+
+    def crop(t) -> np.ndarray:
+        a = t.detach().float().cpu().numpy() if torch.is_tensor(t) else np.asarray(t, np.float32)
+        return np.ascontiguousarray(a[:h, :w]).astype(np.float32)
+
+    depth = np.nan_to_num(crop(result["depth"]), nan=0.0, posinf=0.0, neginf=0.0)
+    depth[depth < 0] = 0.0
+    conf = np.clip(np.nan_to_num(crop(result["confidence"])), 0.0, 1.0)
+    for s, c in enumerate(result.get("confidence_stages") or [], start=1):
+        c = np.clip(np.nan_to_num(crop(c)), 0.0, 1.0)
+        write_pfm(run.out("confidence", f"{name}_{s}.pfm"), c)
+        preview.confidence_png(run.out("confidence", f"{name}_{s}.png"), c)
+    preview.confidence_png(run.out("confidence", f"{name}.png"), conf)
+    preview.depth_png(run.out("depth", f"{name}.png"), depth)
+    write_pfm(run.out("confidence", f"{name}.pfm"), conf)
+    write_pfm(run.out("depth", f"{name}.pfm"), depth)
+
+
+# ------------------------------------------------------------------------------------ stage
+def options_of(conf: DepthConf, method: str) -> dict:
+    """The options that define the results (device, batch size and memory budget do not)."""
+    opts = asdict(conf)
+    for k in ("device", "batch_size", "max_elems"):
+        opts.pop(k)
+    opts["method"] = method
+    opts["weights_sha256"] = file_digest(conf.weights) if method == "gomvs" else None
+    opts["weights"] = str(Path(conf.weights).name) if conf.weights else None
+    return opts
+
+
+def validate(conf: DepthConf) -> None:
+    if conf.precision not in PRECISIONS:
+        raise GomvsError(f"--precision '{conf.precision}': choose fp32, bf16 or fp16")
+    if conf.num_views < 2:
+        raise GomvsError("--num-views must be at least 2 (the reference and one source)")
+    if conf.batch_size < 1:
+        raise GomvsError("--batch-size must be at least 1")
+    if len(conf.ndepths) != 3 or len(conf.interval_ratios) != 3 or min(conf.ndepths) < 2:
+        raise GomvsError("--ndepths / --interval-ratios need three values each (ndepths >= 2)")
+    if min(conf.max_size) < BASE:
+        raise GomvsError(f"--max-size must be at least {BASE}x{BASE}")
+
+
+def run(ws: Workspace, conf: DepthConf, force: bool = False) -> dict | None:
+    """Run the depth stage; returns the manifest (None on a cache hit)."""
+    timer = log.Timer()
+    validate(conf)
+    ws.require_scene()
+    sfm_key = ws.require_key("sfm", f"run `gomvs sfm IMAGES -w {ws.root}` or `gomvs import SCENE -w {ws.root}` first")
+    method = resolve_method(conf)
+    device = resolve_device(conf.device)
+    plans, lonely = plan_views(ws, conf)
+    if not plans:
+        raise GomvsError(f"{ws.pair_path}: no view has source views; check pair.txt (rerun `gomvs sfm`)")
+    opts = options_of(conf, method)
+    stage = ws.begin("depth", opts, {"sfm": sfm_key, "normals": ws.key("normals")}, force)
+    if stage is None:
+        log.summary("depth", f"{len(plans)} views up to date (cache hit)", timer.elapsed, str(ws.path("depth")))
+        return None
+    todo_ids = set(stage.pending([p.view for p in plans], _files))
+    todo = [p for p in plans if p.view in todo_ids]
+    predict = make_backend(conf, method, device) if todo else None  # a bad checkpoint fails here, first
+    no_normal = [p.view for p in todo if find_normal_file(ws.path("normals"), p.view) is None]
+    if no_normal:
+        log.warn(f"no normal map for {len(no_normal)} view(s) (e.g. {view_name(no_normal[0])}) in "
+                 f"{ws.path('normals')}; using normals from the coarser stage's depth (run `gomvs normals` "
+                 "for monocular normals)")
+    if todo:
+        batched = getattr(predict, "predict_batch", None) if conf.batch_size > 1 else None
+        batches = [todo[i:i + conf.batch_size] for i in range(0, len(todo), conf.batch_size)]
+        for batch in log.track(batches, f"depth ({method}, {device.type}, {conf.precision})"):
+            samples = [prepare_sample(ws, p, conf, device) for p in batch]
+            results = batched(samples) if batched else [predict(s) for s in samples]
+            for s, r in zip(samples, results):
+                write_result(stage, s, r)
+            del samples, results
+    manifest = stage.commit({"views": [p.view for p in plans], "skipped_views": lonely,
+                             "views_without_normals": no_normal, "device": str(device), "method": method})
+    log.summary("depth", f"{len(todo)} views computed, {stage.resumed} resumed ({method})", timer.elapsed,
+                str(ws.path("depth")))
+    return manifest

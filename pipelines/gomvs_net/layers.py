@@ -1,0 +1,196 @@
+"""GoMVS building blocks: FPN feature net, PixelwiseNet, GoConv3D / GoUpConv3D and the GCA U-Net.
+
+Attribute names mirror the official release (reference/golden/state_dict.tsv) so that
+``{"model": state_dict}`` checkpoints load with strict=True; topology per gomvs.md 1.1, 1.5, 1.6.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from . import gcp
+
+
+@dataclass
+class GcpOptions:
+    """How GoConv3D evaluates GCP (results agree to float rounding)."""
+
+    impl: str = "banded"  # "banded" (gather + conv per row band) | "reference" (official 5-D grid_sample)
+    max_elems: int | None = gcp.DEFAULT_MAX_ELEMS  # band budget of the 9x tensor, elements
+    channels_last: bool = False  # keep every volume channels_last_3d (the banded GCP output always is)
+    inverse: bool = False  # hypotheses uniform in inverse depth: GCP index in 1/d
+
+
+# ------------------------------------------------------------------------------------ 2-D
+class ConvBnReLU2d(nn.Module):
+    """conv (no bias) + BN + ReLU; official name ``Conv2d`` with children ``conv`` and ``bn``."""
+
+    def __init__(self, cin: int, cout: int, k: int, stride: int = 1, pad: int = 1):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, k, stride=stride, padding=pad, bias=False)
+        self.bn = nn.BatchNorm2d(cout, momentum=0.1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.relu(self.bn(self.conv(x)), inplace=True)
+
+
+class FeatureNet(nn.Module):
+    """CasMVSNet-style FPN (base 8). imgs [B,3,H,W] -> {stage1 [B,32,H/4,W/4], stage2 [B,16,H/2,W/2],
+    stage3 [B,8,H,W]}."""
+
+    def __init__(self, base: int = 8):
+        super().__init__()
+        b = base
+        self.conv0 = nn.Sequential(ConvBnReLU2d(3, b, 3), ConvBnReLU2d(b, b, 3))
+        self.conv1 = nn.Sequential(ConvBnReLU2d(b, 2 * b, 5, 2, 2), ConvBnReLU2d(2 * b, 2 * b, 3),
+                                   ConvBnReLU2d(2 * b, 2 * b, 3))
+        self.conv2 = nn.Sequential(ConvBnReLU2d(2 * b, 4 * b, 5, 2, 2), ConvBnReLU2d(4 * b, 4 * b, 3),
+                                   ConvBnReLU2d(4 * b, 4 * b, 3))
+        self.out1 = nn.Conv2d(4 * b, 4 * b, 1, bias=False)
+        self.inner1 = nn.Conv2d(2 * b, 4 * b, 1, bias=True)
+        self.inner2 = nn.Conv2d(b, 4 * b, 1, bias=True)
+        self.out2 = nn.Conv2d(4 * b, 2 * b, 3, padding=1, bias=False)
+        self.out3 = nn.Conv2d(4 * b, b, 3, padding=1, bias=False)
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        c0 = self.conv0(x)
+        c1 = self.conv1(c0)
+        c2 = self.conv2(c1)
+        out = {"stage1": self.out1(c2)}
+        intra = F.interpolate(c2, scale_factor=2.0, mode="nearest") + self.inner1(c1)
+        out["stage2"] = self.out2(intra)
+        intra = F.interpolate(intra, scale_factor=2.0, mode="nearest") + self.inner2(c0)
+        out["stage3"] = self.out3(intra)
+        return out
+
+
+# ------------------------------------------------------------------------------------ view weights
+class ConvBnReLU3d(nn.Module):
+    """1x1x1 conv (no bias) + BN + ReLU (PixelwiseNet's blocks)."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.conv = nn.Conv3d(cin, cout, 1, bias=False)
+        self.bn = nn.BatchNorm3d(cout, momentum=0.1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.relu(self.bn(self.conv(x)), inplace=True)
+
+
+class PixelwiseNet(nn.Module):
+    """Per-pixel visibility weight of one source view: similarity [B,1,D,H,W] -> [B,1,H,W] in (0,1)."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv0 = ConvBnReLU3d(1, 16)
+        self.conv1 = ConvBnReLU3d(16, 8)
+        self.conv2 = nn.Conv3d(8, 1, 1, bias=True)
+
+    def forward(self, sim: Tensor) -> Tensor:
+        x = torch.sigmoid(self.conv2(self.conv1(self.conv0(sim))).squeeze(1))  # [B,D,H,W]
+        return x.max(dim=1, keepdim=True)[0]
+
+
+# ------------------------------------------------------------------------------------ GCA 3-D
+class GoConv3D(nn.Module):
+    """GCP + (3,1,1) aggregation conv over C*9 channels (+ BN + ReLU). [B,C,D,h,w] -> [B,C_out,D,h/s,w/s].
+
+    ``out_mult`` = 4 gives GoUpConv3D's pre-shuffle conv (no BN here; the subclass adds it).
+    """
+
+    def __init__(self, cin: int, cout: int, stride: int = 1, bn: bool = True, relu: bool = True,
+                 out_mult: int = 1):
+        super().__init__()
+        self.stride, self.relu = stride, relu
+        self.conv3d = nn.Conv3d(cin * gcp.K2, cout * out_mult, (3, 1, 1), padding=(1, 0, 0), bias=False)
+        self.bn = nn.BatchNorm3d(cout, momentum=0.1) if bn else None
+        self.opts = GcpOptions()
+
+    def aggregate(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
+        o = self.opts
+        if o.impl == "reference":
+            g = gcp.gcp_sample_reference(x, hyp, normal, K, self.stride, o.inverse)
+            return self.conv3d(g)
+        return gcp.gcp_conv(x, hyp, normal, K, self.conv3d.weight, self.stride, o.inverse,
+                            max_elems=o.max_elems, channels_last=True)
+
+    def post(self, y: Tensor) -> Tensor:
+        if self.bn is not None:
+            y = self.bn(y)
+        return F.relu(y, inplace=True) if self.relu else y
+
+    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
+        return self.post(self.aggregate(x, hyp, normal, K))
+
+
+def pixel_shuffle_3d(y: Tensor, r: int = 2) -> Tensor:
+    """[B, C*r*r, D, h, w] -> [B, C, D, r*h, r*w]; channel order (c, r_y, r_x) as the official."""
+    b, c4, d, h, w = y.shape
+    c = c4 // (r * r)
+    y = y.view(b, c, r, r, d, h, w).permute(0, 1, 4, 5, 2, 6, 3)
+    return y.reshape(b, c, d, h * r, w * r)
+
+
+class GoUpConv3D(GoConv3D):
+    """GoConv3D at the low resolution with 4x the channels, then a 2x pixel shuffle in H, W, BN, ReLU."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__(cin, cout, stride=1, out_mult=4)
+
+    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
+        y = pixel_shuffle_3d(self.aggregate(x, hyp, normal, K))
+        if self.opts.channels_last:
+            y = y.contiguous(memory_format=torch.channels_last_3d)
+        return self.post(y)
+
+
+def geometry_pyramid(hyp: Tensor, normal: Tensor, K: Tensor, levels: int = 4) -> list[tuple[Tensor, Tensor, Tensor]]:
+    """(hyp, normal, K) per U-Net level: nearest x0.5 (even pixels), K rows 0-1 halved (gomvs.md 1.6)."""
+    out = [(hyp, normal, K)]
+    for _ in range(levels - 1):
+        hyp = F.interpolate(hyp, scale_factor=0.5, mode="nearest")
+        normal = F.interpolate(normal, scale_factor=0.5, mode="nearest")
+        K = torch.cat([K[:, 0:2] * 0.5, K[:, 2:3]], 1)
+        out.append((hyp, normal, K))
+    return out
+
+
+class GCACostRegNet(nn.Module):
+    """Geometrically consistent 3-D U-Net (base 8): cost [B,1,D,h,w] -> logits [B,1,D,h,w].
+
+    hyp [B,D,h,w], normal [B,3,h,w] and K [B,3,3] at the stage resolution; h, w divisible by 8.
+    """
+
+    def __init__(self, cin: int = 1, base: int = 8):
+        super().__init__()
+        b = base
+        self.conv0 = GoConv3D(cin, b)
+        self.conv1 = GoConv3D(b, 2 * b, stride=2)
+        self.conv2 = GoConv3D(2 * b, 2 * b)
+        self.conv3 = GoConv3D(2 * b, 4 * b, stride=2)
+        self.conv4 = GoConv3D(4 * b, 4 * b)
+        self.conv5 = GoConv3D(4 * b, 8 * b, stride=2)
+        self.conv6 = GoConv3D(8 * b, 8 * b)
+        self.conv7 = GoUpConv3D(8 * b, 4 * b)
+        self.conv9 = GoUpConv3D(4 * b, 2 * b)
+        self.conv11 = GoUpConv3D(2 * b, b)
+        self.prob = GoConv3D(b, 1, bn=False, relu=False)
+
+    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
+        g = geometry_pyramid(hyp, normal, K)
+        c0 = self.conv0(x, *g[0])
+        c2 = self.conv2(self.conv1(c0, *g[0]), *g[1])
+        c4 = self.conv4(self.conv3(c2, *g[1]), *g[2])
+        x = self.conv6(self.conv5(c4, *g[2]), *g[3])
+        x = c4 + self.conv7(x, *g[3])
+        del c4
+        x = c2 + self.conv9(x, *g[2])
+        del c2
+        x = c0 + self.conv11(x, *g[1])
+        del c0
+        return self.prob(x, *g[0])

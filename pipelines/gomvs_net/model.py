@@ -1,0 +1,256 @@
+"""The GoMVS cascade (gomvs.md 1.0-1.8): FPN features, per-stage hypotheses, homography warping,
+pixel-wise view weights, GCA U-Net, softmax and winner-take-all depth.
+
+Parameter names equal the official release (``feature``, ``cost_regularization.{0,1,2}``,
+``DepthNet.pixel_wise_net``). Beyond the release: any batch size, bounded memory (warping chunked
+over depth, GCP in row bands), bf16/fp16 compute with geometry kept in float32, optional
+inverse-depth hypotheses with a consistent GCP index, and a normals-from-depth fallback.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from . import gcp
+from .layers import FeatureNet, GCACostRegNet, GcpOptions, GoConv3D, PixelwiseNet
+
+STAGE_SCALES = (4, 2, 1)  # stage s works at 1/scale of the input
+
+
+# ------------------------------------------------------------------------------------ geometry
+def homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: Tensor, hyp: Tensor,
+                         max_elems: int | None = None) -> Tensor:
+    """Channel-mean correlation of ref with the source warped at every hypothesis: [B,1,D,H,W].
+
+    src, ref [B,C,H,W] (float32); *_proj [B,2,4,4] ([0] extrinsic, [1][:3,:3] K at this resolution);
+    hyp [B,D,H,W]. Bilinear, zero padding, align_corners=True; points behind the source camera
+    (z < 1e-6) sample zero. Chunked over D so the warped [B,C,D,H,W] volume stays under max_elems.
+    """
+    b, c, h, w = src.shape
+    d = hyp.shape[1]
+
+    def full(p: Tensor) -> Tensor:
+        m = p[:, 0].clone()
+        m[:, :3, :4] = p[:, 1, :3, :3] @ p[:, 0, :3, :4]
+        return m
+
+    proj = full(src_proj) @ torch.inverse(full(ref_proj))
+    rot, trans = proj[:, :3, :3], proj[:, :3, 3:4]
+    y, x = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=src.device),
+                          torch.arange(w, dtype=torch.float32, device=src.device), indexing="ij")
+    xyz = torch.stack([x.reshape(-1), y.reshape(-1), torch.ones(h * w, device=src.device)], 0)
+    rot_xyz = rot @ xyz  # [B,3,HW]
+    chunk = d if max_elems is None else max(1, min(d, max_elems // max(b * c * h * w, 1)))
+    sims = []
+    for k0 in range(0, d, chunk):
+        dh = hyp[:, k0:k0 + chunk].reshape(b, 1, -1, h * w)
+        p = rot_xyz[:, :, None] * dh + trans[:, :, None]  # [B,3,Dc,HW]
+        z = p[:, 2]
+        gx = p[:, 0] / z / ((w - 1) / 2) - 1
+        gy = p[:, 1] / z / ((h - 1) / 2) - 1
+        behind = z < 1e-6
+        gx = torch.where(behind, torch.full_like(gx, -99.0), gx)
+        gy = torch.where(behind, torch.full_like(gy, -99.0), gy)
+        grid = torch.stack([gx, gy], -1).view(b, -1, w, 2)  # [B, Dc*H, W, 2]
+        warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        warped = warped.view(b, c, -1, h, w)
+        sims.append((warped * ref[:, :, None]).mean(1, keepdim=True))
+        del warped, grid
+    return torch.cat(sims, 2) if len(sims) > 1 else sims[0]
+
+
+def first_stage_hypotheses(dmin: Tensor, dmax: Tensor, n: int, hw: tuple[int, int], inverse: bool) -> Tensor:
+    """Stage 1: n samples from dmin to dmax inclusive, the same for every pixel: [B,n,h,w]."""
+    k = torch.arange(n, dtype=torch.float32, device=dmin.device)[None]
+    if inverse:
+        lo, hi = 1.0 / dmax[:, None], 1.0 / dmin[:, None]
+        v = 1.0 / (hi - k * (hi - lo) / (n - 1))
+    else:
+        v = dmin[:, None] + k * ((dmax - dmin)[:, None] / (n - 1))
+    return v[:, :, None, None].expand(-1, -1, *hw).contiguous()
+
+
+def next_stage_hypotheses(prev_depth: Tensor, n: int, ratio: float, interval: Tensor, full_hw: tuple[int, int],
+                          scale: int, inverse: bool, inv_interval: Tensor | None = None,
+                          max_elems: int | None = None) -> Tensor:
+    """Stages 2, 3: n samples centred on the upsampled previous depth, half-range (n/2)*ratio*interval.
+
+    As the official: the previous depth is bilinearly upsampled to full resolution, the [n, H, W]
+    grid is built there (min + k * (max - min) / (n - 1), in float32 with the same operation order,
+    since the GCP index divides by the tiny hypothesis step and amplifies any rounding) and
+    trilinearly resized to the stage. The depth axis keeps its size, so the resize is done in chunks
+    of hypotheses (bounded memory, same values). No clamping to the depth range (as the official).
+    interval [B] float64. Returns [B,n,H/scale,W/scale] float32.
+    """
+    H, W = full_hw
+    h, w = H // scale, W // scale
+    cur = F.interpolate(prev_depth[:, None], size=full_hw, mode="bilinear", align_corners=False)[:, 0]
+    b = cur.shape[0]
+    if inverse:
+        # Uniform in 1/d around 1/cur; the window slides (keeps its spacing) rather than cross 1/d = 0.
+        half = (n / 2 * ratio * inv_interval).to(torch.float32).view(-1, 1, 1)
+        inv_far = torch.maximum(1.0 / cur.clamp(min=1e-12) - half, 1e-3 * half)
+        inv_near, inv_step = inv_far + 2 * half, 2 * half / (n - 1)
+    else:
+        half = (n / 2 * ratio * interval).to(torch.float32).view(-1, 1, 1)
+        lo = cur - half
+        step = ((cur + half) - lo) / (n - 1)
+    out = torch.empty(b, n, h, w, dtype=torch.float32, device=cur.device)
+    chunk = n if max_elems is None else max(1, min(n, max_elems // max(b * H * W, 1)))
+    for k0 in range(0, n, chunk):
+        k = torch.arange(k0, min(n, k0 + chunk), dtype=torch.float32, device=cur.device).view(1, -1, 1, 1)
+        # Inverse mode resizes the inverse depths, so the stage's lists stay exactly uniform in 1/d.
+        grid = inv_near[:, None] - k * inv_step[:, None] if inverse else lo[:, None] + k * step[:, None]
+        if scale != 1:
+            grid = F.interpolate(grid[:, None], size=(grid.shape[1], h, w), mode="trilinear",
+                                 align_corners=False)[:, 0]
+        out[:, k0:k0 + grid.shape[1]] = 1.0 / grid if inverse else grid
+    return out
+
+
+def winner_take_all(prob: Tensor, hyp: Tensor) -> tuple[Tensor, Tensor]:
+    """prob, hyp [B,D,H,W] -> depth (hypothesis of the argmax) and confidence (max prob), [B,H,W]."""
+    conf, idx = prob.max(dim=1, keepdim=True)
+    return torch.gather(hyp, 1, idx).squeeze(1), conf.squeeze(1)
+
+
+def fronto_parallel_normals(b: int, h: int, w: int, device) -> Tensor:
+    """(0, 0, -1) everywhere: rho = 1, GCP reduces to the plain 3x3 neighbourhood."""
+    n = torch.zeros(b, 3, h, w, device=device)
+    n[:, 2] = -1.0
+    return n
+
+
+# ------------------------------------------------------------------------------------ network
+class DepthNet(nn.Module):
+    """Holds the stage-1 pixel-wise view weight net (official name ``DepthNet.pixel_wise_net``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.pixel_wise_net = PixelwiseNet()
+
+
+class GoMVS(nn.Module):
+    """GoMVS cascade. See :meth:`forward` for inputs and outputs."""
+
+    def __init__(self, ndepths=(48, 32, 8), depth_interval_ratios=(4.0, 1.0, 0.5), inverse_depth: bool = False):
+        super().__init__()
+        if len(ndepths) != 3 or len(depth_interval_ratios) != 3:
+            raise ValueError("GoMVS has three stages: give 3 ndepths and 3 interval ratios")
+        self.ndepths = tuple(int(n) for n in ndepths)
+        self.ratios = tuple(float(r) for r in depth_interval_ratios)
+        self.inverse_depth = inverse_depth
+        self.feature = FeatureNet(8)
+        self.cost_regularization = nn.ModuleList([GCACostRegNet(1, 8) for _ in range(3)])
+        self.DepthNet = DepthNet()
+        self.compute_dtype = torch.float32
+        self.warp_max_elems: int | None = gcp.DEFAULT_MAX_ELEMS
+        self.configure()
+
+    def configure(self, impl: str = "banded", max_elems: int | None = gcp.DEFAULT_MAX_ELEMS,
+                  channels_last: bool = False, dtype: torch.dtype | None = None) -> "GoMVS":
+        """Choose the GCP implementation, the memory budget (elements; None = unbounded) and dtype."""
+        for m in self.modules():
+            if isinstance(m, GoConv3D):
+                m.opts = GcpOptions(impl, max_elems, channels_last, self.inverse_depth)
+        self.warp_max_elems = max_elems
+        if dtype is not None:
+            self.compute_dtype = dtype
+            self.to(dtype)
+        return self
+
+    def forward(self, imgs: Tensor, proj_matrices: dict[str, Tensor], depth_values: Tensor,
+                normal: Tensor | None = None,
+                normal_fn: Callable[[Tensor, Tensor], Tensor] | None = None) -> dict:
+        """Run the three stages.
+
+        Args:
+            imgs: [B,V,3,H,W] RGB/255, reference first; H, W multiples of 32.
+            proj_matrices: {"stage1".."stage3": [B,V,2,4,4]}, [..,0] extrinsic, [..,1][:3,:3] K at the
+                stage's resolution (H/4, H/2, H).
+            depth_values: [B,L] the initial hypothesis list (official 192 values); only its first and
+                last value and its length are used: interval = (last - first) / L.
+            normal: [B,3,Hn,Wn] reference normals (camera frame, any resolution), or None: stage 1
+                then uses fronto-parallel normals and later stages normals of the previous stage's
+                depth via ``normal_fn(depth [B,h,w], K [B,3,3]) -> [B,3,h,w]``.
+        Returns:
+            {"stage1".."stage3": {"depth" [B,h,w], "photometric_confidence" [B,h,w],
+             "prob_volume" [B,D,h,w], "depth_values" [B,D,h,w]}, plus the last stage's "depth" and
+             "photometric_confidence"}; float32.
+        """
+        b, v, _, H, W = imgs.shape
+        if H % 32 or W % 32:
+            raise ValueError(f"image size {W}x{H} must be a multiple of 32 (pad it)")
+        dt = self.compute_dtype
+        dv = depth_values.to(torch.float32)
+        dmin, dmax = dv[:, 0], dv[:, -1]
+        # Official: interval computed in double from the list's ends; divisor = the list length.
+        interval = (dmax.double() - dmin.double()) / dv.shape[1]
+        inv_interval = (1.0 / dmin.double() - 1.0 / dmax.double()) / dv.shape[1]
+        feats = [self.feature(imgs[:, i].to(dt)) for i in range(v)]
+        outputs: dict = {}
+        depth = view_weights = None
+        for s in range(3):
+            key = f"stage{s + 1}"
+            scale = STAGE_SCALES[s]
+            h, w = H // scale, W // scale
+            if s == 0:
+                hyp = first_stage_hypotheses(dmin, dmax, self.ndepths[0], (h, w), self.inverse_depth)
+            else:
+                hyp = next_stage_hypotheses(depth.detach().float(), self.ndepths[s], self.ratios[s], interval,
+                                            (H, W), scale, self.inverse_depth, inv_interval,
+                                            self.warp_max_elems)
+            proj = proj_matrices[key].to(torch.float32)
+            K = proj[:, 0, 1, :3, :3]
+            if normal is not None:
+                n_s = F.interpolate(normal.to(torch.float32), size=(h, w), mode="bilinear", align_corners=False)
+            elif s == 0 or normal_fn is None:
+                n_s = fronto_parallel_normals(b, h, w, imgs.device)
+            else:
+                n_s = normal_fn(F.interpolate(depth[:, None], size=(h, w), mode="nearest")[:, 0], K).float()
+            ref = feats[0][key].float()
+            cost = wsum = None
+            new_weights = []
+            for i in range(1, v):
+                sim = homo_warp_similarity(feats[i][key].float(), ref, proj[:, i], proj[:, 0], hyp,
+                                           self.warp_max_elems).to(dt)
+                if s == 0:
+                    wgt = self.DepthNet.pixel_wise_net(sim).detach()  # [B,1,h,w]
+                    new_weights.append(wgt)
+                else:
+                    wgt = view_weights[i - 1]
+                cost = sim * wgt[:, :, None] if cost is None else cost + sim * wgt[:, :, None]
+                wsum = wgt[:, :, None] if wsum is None else wsum + wgt[:, :, None]
+                del sim
+            if s == 0:
+                view_weights = new_weights
+            cost = cost / (wsum + 1e-5)
+            logits = self.cost_regularization[s](cost, hyp, n_s, K).squeeze(1).float()
+            del cost
+            prob = torch.exp(F.log_softmax(logits, dim=1))
+            depth, conf = winner_take_all(prob, hyp)
+            outputs[key] = {"depth": depth, "photometric_confidence": conf, "prob_volume": prob,
+                            "depth_values": hyp}
+            if s < 2:
+                view_weights = [F.interpolate(wv, scale_factor=2.0, mode="nearest") for wv in view_weights]
+        outputs["depth"] = outputs["stage3"]["depth"]
+        outputs["photometric_confidence"] = outputs["stage3"]["photometric_confidence"]
+        return outputs
+
+
+def stage_projections(extrinsics: Tensor, intrinsics: Tensor) -> dict[str, Tensor]:
+    """[B,V,4,4] extrinsics and [B,V,3,3] full-resolution K -> {"stageS": [B,V,2,4,4]} (K rows 0-1 / scale)."""
+    out = {}
+    for s, scale in enumerate(STAGE_SCALES):
+        p = torch.zeros(*extrinsics.shape[:2], 2, 4, 4, dtype=torch.float32, device=extrinsics.device)
+        p[:, :, 0] = extrinsics
+        K = intrinsics.clone().float()
+        K[:, :, :2] = K[:, :, :2] / scale
+        p[:, :, 1, :3, :3] = K
+        out[f"stage{s + 1}"] = p
+    return out

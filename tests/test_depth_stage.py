@@ -1,0 +1,168 @@
+"""`gomvs depth` end to end: the golden vector through a workspace, resume/cache, bad inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from gomvs_cli.main import cli
+from pipelines import depth as depth_stage
+from pipelines.errors import GomvsError
+from pipelines.io import Camera, read_pfm, write_cam, write_image, write_normal, write_pair
+from pipelines.workspace import Workspace
+
+
+def golden(shared_dir):
+    g = shared_dir / "reference" / "golden"
+    return g, np.load(g / "inputs.npz"), np.load(g / "outputs.npz")
+
+
+def build_workspace(root, inp, with_normal=True, pairs=None):
+    """The golden inputs as a workspace (golden/README.md, "The same through a workspace")."""
+    ws = Workspace(root)
+    dv = inp["depth_values"].astype(np.float64)
+    run = ws.begin("sfm", {"golden": True}, {}, force=True)
+    n_views = inp["imgs"].shape[0]
+    for v in range(n_views):
+        rgb = np.round(inp["imgs"][v].transpose(1, 2, 0) * 255).astype(np.uint8)
+        write_image(run.out("images", f"{v:08d}.png"), rgb)
+        p = inp["proj_stage3"][v].astype(np.float64)
+        cam = Camera(p[0], p[1, :3, :3], dv[0], (dv[-1] - dv[0]) / 191)
+        write_cam(run.out("cams", f"{v:08d}_cam.txt"), cam)
+    if pairs is None:
+        pairs = {v: [(u, 1.0) for u in range(n_views) if u != v] for v in range(n_views)}
+    write_pair(run.out("pair.txt"), pairs)
+    run.commit()
+    if with_normal:
+        write_normal(ws.path("normals", "00000000.npy"), inp["normal"])
+    return ws
+
+
+def invoke(*args):
+    return CliRunner().invoke(cli, ["depth", *map(str, args)], catch_exceptions=False)
+
+
+def test_cli_reproduces_golden_stage3_depth(shared_dir, tmp_path):
+    g, inp, out = golden(shared_dir)
+    ws = build_workspace(tmp_path / "ws", inp)
+    r = invoke("-w", ws.root, "--weights", g / "gomvs_random.ckpt", "--views", "0", "--num-views", 3,
+               "--precision", "fp32", "--device", "cpu")
+    assert r.exit_code == 0, r.output
+    d = read_pfm(ws.path("depth", "00000000.pfm"))
+    ref = out["stage3.depth"]
+    assert d.shape == ref.shape
+    same = np.abs(d - ref) <= 1e-4 * np.abs(ref)
+    assert same.mean() >= 0.995, same.mean()
+    # Confidence = conf3 * resize(conf1) * resize(conf2) (official test.py); stage 3 saved as _3.
+    c3 = read_pfm(ws.path("confidence", "00000000_3.pfm"))
+    np.testing.assert_allclose(c3[same], out["stage3.photometric_confidence"][same], atol=1e-4)
+    c = read_pfm(ws.path("confidence", "00000000.pfm"))
+    prod = c3 * read_pfm(ws.path("confidence", "00000000_1.pfm")) * read_pfm(ws.path("confidence", "00000000_2.pfm"))
+    np.testing.assert_allclose(c, prod, atol=1e-6)
+    assert ws.manifest("depth")["options"]["method"] == "gomvs"
+    # A second run is a cache hit and leaves the files alone.
+    before = ws.path("depth", "00000000.pfm").stat().st_mtime_ns
+    assert invoke("-w", ws.root, "--weights", g / "gomvs_random.ckpt", "--views", "0", "--num-views", 3,
+                  "--device", "cpu").exit_code == 0
+    assert ws.path("depth", "00000000.pfm").stat().st_mtime_ns == before
+
+
+def _small_ws(tmp_path, inp, **kw):
+    """The golden scene; the tests below shrink it with max_size so the runs stay cheap."""
+    return build_workspace(tmp_path / "ws", inp, **kw)
+
+
+def test_missing_normal_falls_back_and_says_so(shared_dir, tmp_path, caplog):
+    g, inp, _ = golden(shared_dir)
+    ws = _small_ws(tmp_path, inp, with_normal=False)
+    conf = depth_stage.DepthConf(weights=str(g / "gomvs_random.ckpt"), views=[0], num_views=3, max_size=(96, 77),
+                                 device="cpu")
+    with caplog.at_level("WARNING", logger="gomvs"):
+        m = depth_stage.run(ws, conf)
+    assert "no normal map" in caplog.text
+    assert m["views_without_normals"] == [0]
+    d = read_pfm(ws.path("depth", "00000000.pfm"))
+    # 320x256 -> 96x77 (aspect kept), padded to 96x96 inside and cropped back.
+    assert d.shape == (77, 96) and np.isfinite(d).all() and (d > 0).mean() > 0.99
+
+
+def test_view_without_sources_is_skipped(shared_dir, tmp_path):
+    g, inp, _ = golden(shared_dir)
+    ws = _small_ws(tmp_path, inp, pairs={0: [(1, 1.0), (2, 1.0)], 1: [], 2: [(0, 1.0)]})
+    conf = depth_stage.DepthConf(weights=str(g / "gomvs_random.ckpt"), views=[0, 1], num_views=3,
+                                 max_size=(64, 64), device="cpu")
+    m = depth_stage.run(ws, conf)
+    assert m["skipped_views"] == [1] and m["views"] == [0]
+    assert ws.path("depth", "00000000.pfm").exists() and not ws.path("depth", "00000001.pfm").exists()
+
+
+def test_nan_cam_fails_before_any_work(shared_dir, tmp_path):
+    g, inp, _ = golden(shared_dir)
+    ws = _small_ws(tmp_path, inp)
+    p = ws.cam_path(2)
+    lines = p.read_text().splitlines()
+    k = lines.index("intrinsic") + 1
+    lines[k] = "nan " + " ".join(lines[k].split()[1:])
+    p.write_text("\n".join(lines) + "\n")
+    r = invoke("-w", ws.root, "--weights", g / "gomvs_random.ckpt", "--views", "0", "--device", "cpu")
+    assert r.exit_code == 1 and r.output.count("\n") == 1
+    assert "00000002_cam.txt" in r.output and "NaN" in r.output
+    assert not ws.path("depth").exists()
+
+
+def test_image_size_not_matching_K(shared_dir, tmp_path):
+    g, inp, _ = golden(shared_dir)
+    ws = _small_ws(tmp_path, inp)
+    # A 4x smaller image next to the full-resolution K: principal point far outside.
+    img = np.zeros((64, 80, 3), np.uint8)
+    write_image(ws.image_path(1), img)
+    with pytest.raises(GomvsError, match="principal point"):
+        depth_stage.run(ws, depth_stage.DepthConf(weights=str(g / "gomvs_random.ckpt"), views=[0], device="cpu"))
+    assert not ws.path("depth").exists()
+
+
+def test_missing_sfm_and_classic_fallback_messages(shared_dir, tmp_path):
+    ws = Workspace(tmp_path / "empty")
+    r = invoke("-w", ws.root, "--device", "cpu")
+    assert r.exit_code == 1 and "error:" in r.output and r.output.count("\n") == 1
+    g, inp, _ = golden(shared_dir)
+    ws = _small_ws(tmp_path, inp)
+    r = invoke("-w", ws.root, "--method", "gomvs", "--device", "cpu")
+    assert r.exit_code == 1 and "--weights" in r.output
+    r = invoke("-w", ws.root, "--weights", tmp_path / "nope.ckpt", "--device", "cpu")
+    assert r.exit_code == 1 and "nope.ckpt" in r.output
+    # A checkpoint with the wrong key set: one line naming the first mismatched key, nothing written.
+    sd = torch.load(g / "gomvs_random.ckpt", map_location="cpu", weights_only=True)["model"]
+    sd["feature.conv0.0.conv.weights"] = sd.pop("feature.conv0.0.conv.weight")
+    torch.save({"model": sd}, tmp_path / "renamed.ckpt")
+    r = invoke("-w", ws.root, "--weights", tmp_path / "renamed.ckpt", "--device", "cpu")
+    assert r.exit_code == 1 and r.output.count("\n") == 1
+    assert "missing key 'feature.conv0.0.conv.weight'" in r.output
+    assert ws.key("depth") is None and not ws.path("depth").exists()
+
+
+def test_resume_keeps_finished_views(shared_dir, tmp_path, monkeypatch):
+    g, inp, _ = golden(shared_dir)
+    ws = _small_ws(tmp_path, inp)
+    conf = depth_stage.DepthConf(weights=str(g / "gomvs_random.ckpt"), views=[0, 1], num_views=2,
+                                 max_size=(64, 64), device="cpu")
+    real = depth_stage.write_result
+    calls = []
+
+    def flaky(run, sample, result):
+        calls.append(sample["view_id"])
+        if sample["view_id"] == 1:
+            raise KeyboardInterrupt
+        real(run, sample, result)
+
+    monkeypatch.setattr(depth_stage, "write_result", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        depth_stage.run(ws, conf)
+    assert ws.key("depth") is None and not ws.path("depth").exists()  # nothing half-committed
+    second = []
+    monkeypatch.setattr(depth_stage, "write_result", lambda run, s, r: (second.append(s["view_id"]), real(run, s, r)))
+    m = depth_stage.run(ws, conf)
+    assert m["resumed_views"] == 1 and ws.path("depth", "00000001.pfm").exists()
+    assert calls == [0, 1] and second == [1]  # view 0 was kept, not recomputed
