@@ -371,10 +371,13 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> dict | None:
     todo = [p for p in plans if p.view in todo_ids]
     predict = make_backend(conf, method, device) if todo else None  # a bad checkpoint fails here, first
     no_normal = [p.view for p in todo if find_normal_file(ws.path("normals"), p.view) is None]
+    deferred = (ws.manifest("normals") or {}).get("options", {}).get("source") == "coarse"
     if no_normal:
-        log.warn(f"no normal map for {len(no_normal)} view(s) (e.g. {view_name(no_normal[0])}) in "
-                 f"{ws.path('normals')}; using normals from the coarser stage's depth (run `gomvs normals` "
-                 "for monocular normals)")
+        # Chosen by the normals stage (no monocular checkpoint): say so quietly; otherwise warn.
+        say = log.logger.info if deferred else log.warn
+        say(f"no normal map for {len(no_normal)} view(s) (e.g. {view_name(no_normal[0])}) in "
+            f"{ws.path('normals')}; using normals from the coarser stage's depth"
+            + ("" if deferred else " (run `gomvs normals` for monocular normals)"))
     if todo:
         batched = getattr(predict, "predict_batch", None) if conf.batch_size > 1 else None
         batches = [todo[i:i + conf.batch_size] for i in range(0, len(todo), conf.batch_size)]

@@ -63,7 +63,7 @@ def status(message: str) -> Iterator[None]:
 def summary(stage: str, what: str, seconds: float, where: str) -> None:
     """The one line each stage prints when it finishes: what, how many, how long, where."""
     if not _state["quiet"]:
-        console.print(f"[green]✓[/green] {stage}: {what} in {seconds:.1f} s → {where}", highlight=False)
+        console.print(f"[green]✓[/green] {stage}: {what} in {seconds:.1f} s → {where}", highlight=False, soft_wrap=True)
 
 
 class Timer:
