@@ -90,6 +90,19 @@ def resolve_method(conf: DepthConf) -> str:
     return conf.method
 
 
+# The release thresholds the product of the three stage probabilities at 0.03 (gomvs.md 3.4).
+GOMVS_FUSION_CONF = 0.03
+
+
+def fusion_conf_thresh(conf: DepthConf, method: str) -> float:
+    """The confidence threshold fusion should default to for this method's maps (in the manifest)."""
+    if method == "classic":
+        from .classic.mvs import ClassicConf
+
+        return ClassicConf.from_options(conf.method_options).fusion_threshold
+    return GOMVS_FUSION_CONF
+
+
 def resolve_device(spec: str) -> torch.device:
     if spec == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -388,7 +401,8 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> dict | None:
                 write_result(stage, s, r)
             del samples, results
     manifest = stage.commit({"views": [p.view for p in plans], "skipped_views": lonely,
-                             "views_without_normals": no_normal, "device": str(device), "method": method})
+                             "views_without_normals": no_normal, "device": str(device), "method": method,
+                             "fusion_conf_thresh": fusion_conf_thresh(conf, method)})
     log.summary("depth", f"{len(todo)} views computed, {stage.resumed} resumed ({method})", timer.elapsed,
                 str(ws.path("depth")))
     return manifest

@@ -22,7 +22,7 @@ and memory does not grow with the number of views (the cloud is streamed to disk
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -66,8 +66,9 @@ class FuseConf:
     """Name of the preset these values came from (default, dtu, tnt, eth3d)."""
     method: Literal["standard", "dynamic", "o3d"] = "dynamic"
     """Geometric filter: standard reprojection check, dynamic consistency, or DTU 3-D distance."""
-    conf_thresh: float = 0.03
-    """Photometric filter: keep pixels whose confidence (product of the stage confidences) > this."""
+    conf_thresh: float | None = None
+    """Photometric filter: keep pixels whose confidence (product of the stage confidences) > this.
+    None = what the depth stage recorded for its method (GoMVS 0.03 as the release, classic 0.3)."""
     stage_conf_thresh: tuple[float, float, float] | None = None
     """Per-stage thresholds (t0, t1, t2) as in the release's table: conf_3 > t2, conf_1 > t1, conf_2 > t0.
     Replaces conf_thresh. Without per-stage files the product is tested against t0*t1*t2."""
@@ -112,9 +113,12 @@ class FuseConf:
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
+# Product-confidence threshold when the depth stage recorded none: the release's 0.03 (gomvs.md 3.4).
+DEFAULT_CONF = 0.03
+
 PRESETS: dict[str, dict] = {
     # Generic photos: dynamic consistency with a lenient product threshold.
-    "default": dict(method="dynamic", conf_thresh=0.03, min_views=5),
+    "default": dict(method="dynamic", conf_thresh=None, min_views=5),
     # GoMVS test_dtu.sh: --filter_method o3d (prob 0.03 on the product, 0.2 mm, 3 incl. self, all views).
     "dtu": dict(method="o3d", conf_thresh=0.03, dist_3d=0.2, min_views=3, o3d_views="all"),
     # GoMVS dynamic_fusion.sh: thres_view 5, per-stage thresholds (the release's DTU row when no scene given).
@@ -156,6 +160,8 @@ def fuse(source: Source, pairs: dict[int, list[int]], conf: FuseConf, sink) -> d
 
     ``pairs`` maps a view to its source views (file order; missing views are dropped here).
     """
+    if conf.conf_thresh is None:
+        conf = replace(conf, conf_thresh=DEFAULT_CONF)
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, conf.threads))
     try:
@@ -343,6 +349,9 @@ def run(ws: Workspace, conf: FuseConf | None = None, force: bool = False) -> Pat
                 "depth": ws.require_key("depth", f"run `gomvs depth -w {ws.root}` first")}
     if conf.normals == "auto":
         upstream["normals"] = ws.key("normals")
+    if conf.conf_thresh is None and conf.stage_conf_thresh is None:
+        # Confidence scales differ between depth methods: the depth stage says which threshold fits.
+        conf = replace(conf, conf_thresh=(ws.manifest("depth") or {}).get("fusion_conf_thresh", DEFAULT_CONF))
     stage = ws.begin("fuse", conf.options(), upstream, force)
     if stage is None:
         log.summary("fuse", "cached", timer.elapsed, str(ws.fused_path))

@@ -26,7 +26,7 @@ def _triple(spec: str | None) -> tuple[float, float, float] | None:
 @click.option("--preset", type=click.Choice(["default", "dtu", "tnt", "eth3d"]), default="default", show_default=True,
               help="Filter settings of a release script: dtu = GeoMVSNet o3d filter (0.03 prob, 0.2 mm, 3 views "
                    "incl. self), tnt = dynamic fusion (per-stage 0.3, 5 views), eth3d = IterMVS check (1 px, 1 %, "
-                   "prob 0.3, 2 views), default = dynamic fusion with product prob 0.03.")
+                   "prob 0.3, 2 views), default = dynamic fusion, confidence threshold from the depth method (GoMVS 0.03, classic 0.3).")
 @click.option("--scene", default=None, help="Tanks and Temples scene name: use the release's per-scene "
                                             "photometric thresholds (e.g. Family, Horse, Auditorium).")
 @click.option("--dynamic", "method", flag_value="dynamic", default=None,
