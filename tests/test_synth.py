@@ -11,8 +11,15 @@ from click.testing import CliRunner
 from pipelines import io
 from pipelines.errors import GomvsError
 from pipelines.geometry import backproject, project
-from pipelines.synth import (KINDS, gt_pairs, make_scene, render_sample, render_scene, render_views,
-                             sample_cameras)
+from pipelines.synth import (
+    KINDS,
+    gt_pairs,
+    make_scene,
+    render_sample,
+    render_scene,
+    render_views,
+    sample_cameras,
+)
 
 SIZE = (96, 72)
 
