@@ -25,6 +25,8 @@ Three implementations with the same result:
 - :func:`gcp_sample`: gather + lerp along depth, optionally for a band of output rows.
 - :func:`gcp_conv`: sample + aggregation conv in row bands, so the 9x tensor never exists for the
   whole volume (peak memory bounded by ``max_elems``). Exact, because the conv is 1x1 spatially.
+- :func:`gcp_fast.gcp_conv_fast` (gcp_fast.py): the network's default ("banded") path; same operator
+  with pixel-major volumes, cache-sized bands and a GEMM, ~2-3x faster than :func:`gcp_conv` on CPU.
 """
 
 from __future__ import annotations

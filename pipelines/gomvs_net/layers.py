@@ -13,16 +13,18 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from . import gcp
+from . import gcp, gcp_fast
 
 
 @dataclass
 class GcpOptions:
     """How GoConv3D evaluates GCP (results agree to float rounding)."""
 
-    impl: str = "banded"  # "banded" (gather + conv per row band) | "reference" (official 5-D grid_sample)
+    # "banded": cache-sized bands, pixel-major volumes, GEMM aggregation (gcp_fast; the default);
+    # "gather": the earlier banded gather + conv3d (gcp.gcp_conv); "reference": official 5-D grid_sample.
+    impl: str = "banded"
     max_elems: int | None = gcp.DEFAULT_MAX_ELEMS  # band budget of the 9x tensor, elements
-    channels_last: bool = False  # keep every volume channels_last_3d (the banded GCP output always is)
+    channels_last: bool = False  # "gather"/"reference": keep volumes channels_last_3d
     inverse: bool = False  # hypotheses uniform in inverse depth: GCP index in 1/d
 
 
@@ -112,12 +114,36 @@ class GoConv3D(nn.Module):
         self.opts = GcpOptions()
 
     def aggregate(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
+        """GCP + aggregation conv: [B, C_out*out_mult, D, h', w'] (a pixel-major view for "banded")."""
         o = self.opts
+        if o.impl == "banded":
+            return gcp_fast.to_logical(gcp_fast.gcp_conv_fast(x, hyp, normal, K, self.conv3d.weight, self.stride,
+                                                              o.inverse, o.max_elems))
+        x = x.to(self.conv3d.weight.dtype)  # a layer may run in another precision than its input
         if o.impl == "reference":
             g = gcp.gcp_sample_reference(x, hyp, normal, K, self.stride, o.inverse)
             return self.conv3d(g)
         return gcp.gcp_conv(x, hyp, normal, K, self.conv3d.weight, self.stride, o.inverse,
                             max_elems=o.max_elems, channels_last=True)
+
+    def bn_affine(self, repeat: int = 1) -> tuple[Tensor | None, Tensor | None]:
+        """Eval-mode BN as (scale, shift) per aggregation-conv output channel (float32), or (None, None)."""
+        bn = self.bn
+        if bn is None or self.training or bn.running_var is None:
+            return None, None
+        scale = bn.weight.float() / torch.sqrt(bn.running_var.float() + bn.eps)
+        shift = bn.bias.float() - bn.running_mean.float() * scale
+        return scale.repeat_interleave(repeat), shift.repeat_interleave(repeat)
+
+    def fast_forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, repeat: int = 1) -> Tensor | None:
+        """The "banded" path in eval mode with BN + ReLU fused into each band: physical
+        [B,h',w',D,C_out*repeat]; None where it does not apply (training, other impls)."""
+        scale, shift = self.bn_affine(repeat)
+        if self.opts.impl != "banded" or (self.bn is not None and scale is None):
+            return None
+        # ReLU commutes with the pixel shuffle, so the up-conv can fuse it too.
+        return gcp_fast.gcp_conv_fast(x, hyp, normal, K, self.conv3d.weight, self.stride, self.opts.inverse,
+                                      self.opts.max_elems, scale, shift, self.relu)
 
     def post(self, y: Tensor) -> Tensor:
         if self.bn is not None:
@@ -125,6 +151,9 @@ class GoConv3D(nn.Module):
         return F.relu(y, inplace=True) if self.relu else y
 
     def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
+        y = self.fast_forward(x, hyp, normal, K)
+        if y is not None:
+            return gcp_fast.to_logical(y)
         return self.post(self.aggregate(x, hyp, normal, K))
 
 
@@ -143,6 +172,13 @@ class GoUpConv3D(GoConv3D):
         super().__init__(cin, cout, stride=1, out_mult=4)
 
     def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
+        # BN after the shuffle = BN of pre-shuffle channels (c, r_y, r_x) with channel c's statistics.
+        y = self.fast_forward(x, hyp, normal, K, repeat=4)
+        if y is not None:  # shuffle in the pixel-major layout, so the output stays in it
+            return gcp_fast.to_logical(gcp_fast.pixel_shuffle_pixel_major(y))
+        if self.opts.impl == "banded":  # training: BN needs batch statistics after the shuffle
+            y = gcp_fast.to_pixel_major(self.aggregate(x, hyp, normal, K))
+            return self.post(gcp_fast.to_logical(gcp_fast.pixel_shuffle_pixel_major(y)))
         y = pixel_shuffle_3d(self.aggregate(x, hyp, normal, K))
         if self.opts.channels_last:
             y = y.contiguous(memory_format=torch.channels_last_3d)

@@ -153,8 +153,15 @@ class GoMVS(nn.Module):
         self.configure()
 
     def configure(self, impl: str = "banded", max_elems: int | None = gcp.DEFAULT_MAX_ELEMS,
-                  channels_last: bool = False, dtype: torch.dtype | None = None) -> "GoMVS":
-        """Choose the GCP implementation, the memory budget (elements; None = unbounded) and dtype."""
+                  channels_last: bool = False, dtype: torch.dtype | None = None,
+                  gca_dtype: torch.dtype | None = None) -> "GoMVS":
+        """Choose the GCP implementation, the memory budget (elements; None = unbounded) and dtype.
+
+        ``gca_dtype``: precision of the three GCA U-Nets; None = float32 when dtype is bf16 (on CPU
+        the "banded" GCP is bound by its float32 gather, so bf16 there gains nothing measurable and
+        flips winner-take-all near-ties: 93.5 % vs 99.4 % same depth, benchmarks/bench_gomvs.py),
+        else dtype. The FPN, view weights and matching run in dtype.
+        """
         for m in self.modules():
             if isinstance(m, GoConv3D):
                 m.opts = GcpOptions(impl, max_elems, channels_last, self.inverse_depth)
@@ -162,6 +169,9 @@ class GoMVS(nn.Module):
         if dtype is not None:
             self.compute_dtype = dtype
             self.to(dtype)
+            if gca_dtype is None:
+                gca_dtype = torch.float32 if dtype == torch.bfloat16 else dtype
+            self.cost_regularization.to(gca_dtype)
         return self
 
     def forward(self, imgs: Tensor, proj_matrices: dict[str, Tensor], depth_values: Tensor,

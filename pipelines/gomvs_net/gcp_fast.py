@@ -1,0 +1,158 @@
+"""Fast CPU/GPU GoConv3D core: GCP gather + aggregation conv as one cache-sized, pixel-major GEMM.
+
+Same operator as :func:`gcp.gcp_conv` (gomvs.md 1.7) and the same index formula, evaluated so that
+memory traffic stays small, which is what bounds the gather on a CPU:
+
+- **Pixel-major layout.** Volumes are kept physically as ``[B, h, w, D, C]`` (C innermost; as a
+  tensor they are a [B,C,D,h,w] *view*, see :func:`to_logical`). One pixel's whole cost column is
+  then D*C contiguous values, so the 9 neighbours of an output pixel read 9 small contiguous blocks,
+  and the two depth taps floor(idx), floor(idx)+1 of a sample are *adjacent* rows: one gather of a
+  2C "pair row" (an overlapping view, no copy) fetches both.
+- **Cache-sized bands.** The 9x gathered tensor is built for a few output rows at a time
+  (``FAST_ELEMS`` elements, a few MB) and consumed at once, so it never leaves the cache; the
+  previous 64M-element bands were bound by DRAM writes.
+- **Aggregation conv as a GEMM.** The (3,1,1) conv over 9C channels is
+  ``Y = G[P*D, 9C] @ W[9C, 3*C_out]`` followed by a shift-add over the three depth taps (zero
+  padding of 1 in depth), so the output is produced directly in the pixel-major layout (no
+  permute copies); bf16 GEMMs go to oneDNN (AMX where the CPU has it).
+
+Rounding differs from the conv3d path only by summation order (~1e-6 relative in fp32).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .gcp import K2, _out_size, depth_ratio, neighbour_coords
+
+# Band budget for the gathered tensor (elements): small enough to stay in L2/L3 cache.
+FAST_ELEMS = 1 << 20
+
+
+def to_pixel_major(x: Tensor) -> Tensor:
+    """Logical [B,C,D,h,w] (any strides) -> physical [B,h,w,D,C] (a no-op view for our outputs)."""
+    return x.permute(0, 3, 4, 2, 1)
+
+
+def to_logical(xp: Tensor) -> Tensor:
+    """Physical [B,h,w,D,C] -> logical [B,C,D,h,w] view (what the rest of the network indexes)."""
+    return xp.permute(0, 4, 3, 1, 2)
+
+
+def pixel_shuffle_pixel_major(y: Tensor, r: int = 2) -> Tensor:
+    """Physical [B,h,w,D,C*r*r] -> [B,r*h,r*w,D,C]; channel order (c, r_y, r_x) as the official shuffle."""
+    b, h, w, d, c4 = y.shape
+    c = c4 // (r * r)
+    y = y.reshape(b, h, w, d, c, r, r).permute(0, 1, 5, 2, 6, 3, 4)  # [B,h,r_y,w,r_x,D,C]
+    return y.reshape(b, h * r, w * r, d, c)
+
+
+def pair_rows(x: Tensor, dtype: torch.dtype = torch.float32) -> tuple[Tensor, int]:
+    """x [B,C,D,h,w] -> (pairs [R, 2C] in dtype, D+3): row r of pixel q holds depth slices (r-1, r) of q.
+
+    Depth is zero-padded to slices -1, D, D+1 (grid_sample's zero padding: with the index clamped
+    to [-1, D] both taps of every sample land inside the padded column). ``pairs`` is an overlapping
+    view of the padded volume, so fetching one row reads both taps at once.
+    """
+    b, c, d, h, w = x.shape
+    xp = x.new_empty((b, h, w, d + 3, c), dtype=dtype)
+    xp[:, :, :, 0] = 0
+    xp[:, :, :, d + 1:] = 0
+    xp[:, :, :, 1:d + 1] = to_pixel_major(x)  # one copy: layout change and dtype cast together
+    flat = xp.view(-1)
+    return flat.as_strided((flat.numel() // c - 1, 2 * c), (c, 1)), d + 3
+
+
+def gemm_weight(weight: Tensor) -> Tensor:
+    """Aggregation weight [C_out, C*9, 3, 1, 1] (channel c*9+j) -> [9*C, 3*C_out], rows (j, c), cols (t, o)."""
+    co, c9 = weight.shape[:2]
+    wt = weight.reshape(co, c9 // K2, K2, 3)  # [o, c, j, t]
+    return wt.permute(2, 1, 3, 0).reshape(c9, 3 * co).contiguous()
+
+
+def layer_geometry(hyp: Tensor, normal: Tensor, K: Tensor, stride: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per-layer float32 geometry, computed once (all small next to the 9x volume).
+
+    Returns centre hypotheses [B,h',w',D], rho_j [B,h',w',9] and each neighbour's first two
+    hypotheses hyp_j[0], hyp_j[1] [B,h',w',9] (all at output pixels; neighbours replicate-clamped).
+    """
+    b, d, h, w = hyp.shape
+    rows = neighbour_coords(h, stride, device=hyp.device)  # [3, h']
+    cols = neighbour_coords(w, stride, device=hyp.device)  # [3, w']
+    hyp = hyp.to(torch.float32)
+    centre = hyp[:, :, rows[1]][:, :, :, cols[1]].permute(0, 2, 3, 1).contiguous()
+    first = hyp[:, 0:2, rows[:, :, None, None], cols[None, None, :, :]]  # [B,2,3,h',3,w']
+    first = first.permute(0, 1, 3, 5, 2, 4).reshape(b, 2, rows.shape[1], cols.shape[1], K2)
+    ratio = depth_ratio(normal, K, stride).permute(0, 2, 3, 1).contiguous()
+    return centre, ratio, first[:, 0].contiguous(), first[:, 1].contiguous()
+
+
+def _band(x: Tensor, pairs: Tensor, dpad: int, geo: tuple[Tensor, Tensor, Tensor, Tensor], wm: Tensor,
+          stride: int, inverse: bool, r0: int, r1: int) -> Tensor:
+    """Output rows r0..r1 of the layer: [B, r, w', D, C_out] in wm's dtype (pixel-major).
+
+    pairs: :func:`pair_rows` of x (float32), geo: :func:`layer_geometry`, wm: :func:`gemm_weight`.
+    """
+    b, c, d, h, w = x.shape
+    rows = neighbour_coords(h, stride, r0, r1, x.device)  # [3, r]
+    cols = neighbour_coords(w, stride, device=x.device)  # [3, w']
+    nr, nc = rows.shape[1], cols.shape[1]
+    centre, ratio, h0, h1 = (g[:, r0:r1] for g in geo)
+    # Official formula and operation order: idx = (rho_j * hyp_c[k] - hyp_j[0]) / (hyp_j[1] - hyp_j[0]),
+    # broadcast straight into the GEMM's row order [B,r,w',D,9] (rows (pixel, k), columns (j, c)).
+    h0, h1 = h0[:, :, :, None], h1[:, :, :, None]  # [B,r,w',1,9]
+    idx = ratio[:, :, :, None] * centre[..., None]  # [B,r,w',D,9]
+    if inverse:
+        idx.reciprocal_().sub_(1.0 / h0).div_(1.0 / h1 - 1.0 / h0)
+    else:
+        idx.sub_(h0).div_(h1 - h0)
+    torch.nan_to_num_(idx, nan=-1.0, posinf=float(d), neginf=-1.0).clamp_(-1.0, float(d))
+    f = idx.floor()
+    frac = idx.sub_(f)
+    # Pair row of the taps (f, f+1) of neighbour pixel q: q * (D+3) + f + 1 (padded slice f+1 = depth f).
+    q = (rows.t()[:, None, :, None] * w + cols.t()[None, :, None, :]).reshape(nr, nc, K2)  # [r,w',9]
+    itype = torch.int32 if pairs.shape[0] < 2**31 - 1 else torch.int64
+    base = ((torch.arange(b, device=x.device).view(b, 1, 1, 1) * (h * w) + q) * dpad + 1).to(itype)
+    t = f.to(itype).add_(base[:, :, :, None, :])
+    v = pairs.index_select(0, t.view(-1))  # [M, 2C]
+    g = torch.lerp(v[:, :c], v[:, c:], frac.view(-1, 1))  # [M, C] = [(B,r,w',D), 9*C] row-major
+    co = wm.shape[1] // 3
+    y = (g.view(-1, K2 * c).to(wm.dtype) @ wm).view(b * nr * nc, d, 3, co)
+    # Depth taps t = 0,1,2 read hypotheses k-1, k, k+1 (zero outside).
+    out = y[:, :, 1].clone()
+    out[:, 1:] += y[:, :-1, 0]
+    out[:, :-1] += y[:, 1:, 2]
+    return out.view(b, nr, nc, d, co)
+
+
+def gcp_conv_fast(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: Tensor, stride: int = 1,
+                  inverse: bool = False, max_elems: int | None = None, scale: Tensor | None = None,
+                  shift: Tensor | None = None, relu: bool = False) -> Tensor:
+    """GCP + aggregation conv: physical [B, h', w', D, C_out] (use :func:`to_logical` for [B,C_out,D,h',w']).
+
+    x [B,C,D,h,w] any strides and dtype (our pixel-major views copy fastest), hyp [B,D,h,w],
+    normal [B,3,h,w], K [B,3,3], weight [C_out, C*9, 3, 1, 1]; the GEMM and the output use the
+    weight's dtype. ``max_elems`` caps the band further (None: FAST_ELEMS). Optional epilogue, applied
+    per band while it is in cache: ``y * scale + shift`` (per output channel, e.g. an eval-mode
+    BatchNorm folded to an affine map), then ReLU.
+    """
+    b, c, d, h, w = x.shape
+    ho, wo = _out_size(h, stride), _out_size(w, stride)
+    # The gather and lerp run in float32 even for bf16 volumes: CPU bf16 lerp/strided kernels are
+    # slower than float32 ones here, and it keeps the sampled values exact; only the GEMM is bf16.
+    pairs, dpad = pair_rows(x, torch.float32)
+    geo = layer_geometry(hyp, normal, K, stride)
+    wm = gemm_weight(weight)
+    budget = FAST_ELEMS if max_elems is None else min(FAST_ELEMS, max_elems)
+    band = max(1, min(ho, budget // max(b * wo * d * K2 * c, 1)))
+    out = x.new_empty((b, ho, wo, d, wm.shape[1] // 3), dtype=wm.dtype)
+    for r0 in range(0, ho, band):
+        r1 = min(ho, r0 + band)
+        y = _band(x, pairs, dpad, geo, wm, stride, inverse, r0, r1)
+        if scale is not None:
+            y.mul_(scale.to(y.dtype)).add_(shift.to(y.dtype))
+        if relu:
+            y.relu_()
+        out[:, r0:r1] = y
+    return out

@@ -1,0 +1,104 @@
+"""The fast GoConv3D core (pipelines/gomvs_net/gcp_fast.py) against the official formulation.
+
+Reference = gcp.gcp_sample_reference (one 5-D grid_sample, gomvs.md 1.7) + F.conv3d; tolerance 1e-5
+absolute in fp32 (only the summation order differs).
+"""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from pipelines.gomvs_net import gcp, gcp_fast
+from pipelines.gomvs_net.layers import GcpOptions, GoConv3D, GoUpConv3D
+
+
+def _inputs(b=2, c=3, d=7, h=11, w=13, inverse=False, seed=0):
+    """Random volume and geometry; per-pixel hypothesis offsets and slanted normals push many
+    propagated hypotheses outside the neighbour's range (zero-padding fade and clamping)."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(b, c, d, h, w, generator=g)
+    base = torch.rand(b, 1, h, w, generator=g) * 2 + 5
+    k = torch.arange(d).view(1, d, 1, 1)
+    if inverse:
+        hyp = 1 / (1 / base - 0.004 * k)
+    else:
+        hyp = base + (torch.rand(b, 1, h, w, generator=g) * 0.3 + 0.05) * k
+    n = torch.randn(b, 3, h, w, generator=g)
+    n[:, 2] = -n[:, 2].abs() - 0.3
+    n[0, :, 2, 3] = 0.0  # a degenerate normal: ratio falls back to 1
+    K = torch.tensor([[20.0, 0, 6.5], [0, 21, 5.5], [0, 0, 1]]).expand(b, 3, 3)
+    return x, hyp, n, K
+
+
+def _weight(co, c, seed=1):
+    """Aggregation weight at the usual init scale (outputs O(1), so 1e-5 absolute is ~10 ulp)."""
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(co, c * 9, 3, 1, 1, generator=g) / (27 * c) ** 0.5
+
+
+def _index_range(x, hyp, n, K, stride, inverse):
+    idx = gcp.gcp_index(hyp, gcp.depth_ratio(n, K, stride), stride, inverse)
+    return ((idx < 0) | (idx > x.shape[2] - 1)).float().mean().item()
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("inverse", [False, True])
+@pytest.mark.parametrize("max_elems", [None, 3000])  # one band / bands of one output row
+def test_fast_conv_equals_reference(stride, inverse, max_elems):
+    x, hyp, n, K = _inputs(inverse=inverse)
+    out_of_range = _index_range(x, hyp, n, K, stride, inverse)
+    assert 0.05 < out_of_range < 0.95  # both in-range samples and zero-padded ones are exercised
+    weight = _weight(5, x.shape[1])
+    want = F.conv3d(gcp.gcp_sample_reference(x, hyp, n, K, stride, inverse), weight, padding=(1, 0, 0))
+    got = gcp_fast.to_logical(gcp_fast.gcp_conv_fast(x, hyp, n, K, weight, stride, inverse, max_elems))
+    assert got.shape == want.shape
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+
+
+def test_fast_conv_accepts_strided_input():
+    """Inputs in any layout (e.g. the pixel-major view the previous fast layer returns)."""
+    x, hyp, n, K = _inputs(b=1)
+    weight = _weight(4, x.shape[1])
+    want = F.conv3d(gcp.gcp_sample_reference(x, hyp, n, K), weight, padding=(1, 0, 0))
+    x_pm = gcp_fast.to_logical(gcp_fast.to_pixel_major(x).contiguous())
+    got = gcp_fast.to_logical(gcp_fast.gcp_conv_fast(x_pm, hyp, n, K, weight))
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("up", [False, True])
+def test_layers_fast_equal_reference(up):
+    """GoConv3D (stride 2, BN, ReLU) and GoUpConv3D (pixel shuffle) through the module API."""
+    torch.manual_seed(3)
+    x, hyp, n, K = _inputs(b=2, c=4, h=10, w=12)
+    layer = GoUpConv3D(4, 3) if up else GoConv3D(4, 6, stride=2)
+    with torch.no_grad():
+        layer.bn.running_mean.uniform_(-0.5, 0.5)
+        layer.bn.running_var.uniform_(0.5, 2.0)
+        layer.bn.weight.uniform_(0.5, 1.5)
+        layer.bn.bias.uniform_(-0.2, 0.2)
+    layer.eval()
+    with torch.inference_mode():
+        layer.opts = GcpOptions(impl="reference", max_elems=None)
+        want = layer(x, hyp, n, K)
+        layer.opts = GcpOptions(impl="banded", max_elems=2000)
+        got = layer(x, hyp, n, K)
+    assert got.shape == want.shape == ((2, 3, 7, 20, 24) if up else (2, 6, 7, 5, 6))
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_fast_conv_gradients_equal_reference(stride):
+    """Training goes through the fast path too: gradients w.r.t. the volume and the weight match."""
+    x, hyp, n, K = _inputs(b=1, c=2, d=5, h=8, w=9)
+    grads = []
+    for fast in (False, True):
+        xv = x.clone().requires_grad_(True)
+        wv = _weight(3, 2).requires_grad_(True)
+        if fast:
+            y = gcp_fast.to_logical(gcp_fast.gcp_conv_fast(xv, hyp, n, K, wv, stride, max_elems=500))
+        else:
+            y = F.conv3d(gcp.gcp_sample_reference(xv, hyp, n, K, stride), wv, padding=(1, 0, 0))
+        (y * torch.linspace(-1, 1, y.numel()).view_as(y)).sum().backward()
+        grads.append((xv.grad, wv.grad))
+    torch.testing.assert_close(grads[1][0], grads[0][0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(grads[1][1], grads[0][1], atol=1e-5, rtol=1e-5)
