@@ -20,6 +20,10 @@ agreement is reported against the ``official`` config at the same size: "same" =
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch: see gomvs_cli/__init__.py
+
 import argparse
 import json
 import os
