@@ -30,7 +30,17 @@ def homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: T
     src, ref [B,C,H,W] (float32); *_proj [B,2,4,4] ([0] extrinsic, [1][:3,:3] K at this resolution);
     hyp [B,D,H,W]. Bilinear, zero padding, align_corners=True; points behind the source camera
     (z < 1e-6) sample zero. Chunked over D so the warped [B,C,D,H,W] volume stays under max_elems.
+
+    Always float32, also under autocast: in bf16 the projection moves sampled pixels by up to ~1 px
+    at 320 px (the warped similarity changed by 0.5 against a mean of 0.2 in training).
     """
+    with torch.autocast(src.device.type, enabled=False):
+        return _homo_warp_similarity(src.float(), ref.float(), src_proj.float(), ref_proj.float(), hyp.float(),
+                                     max_elems)
+
+
+def _homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: Tensor, hyp: Tensor,
+                          max_elems: int | None) -> Tensor:
     b, c, h, w = src.shape
     d = hyp.shape[1]
 

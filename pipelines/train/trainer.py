@@ -76,33 +76,9 @@ def lr_factor(step: int, spe: int, milestones: list[float], gamma: float, warmup
     return f
 
 
-def fp32_geometry() -> None:
-    """Keep the homography in float32 under autocast.
-
-    Autocast runs every matmul in bf16/fp16, including the projection in the network's
-    ``homo_warp_similarity``: in bf16 that moves sampled pixels by up to ~1 px at 320 px (measured: the
-    warped similarity changes by 0.5 against a mean of 0.2). The network's own half-precision path
-    (``configure(dtype=...)``) keeps geometry in float32; autocast does not, so the function is wrapped to
-    run with autocast off. Idempotent; a no-op once the network does this itself (``fp32_under_autocast``).
-    """
-    from pipelines.gomvs_net import model as net
-
-    orig = net.homo_warp_similarity
-    if getattr(orig, "fp32_under_autocast", False):
-        return
-
-    def wrapped(src, ref, src_proj, ref_proj, hyp, *args, **kwargs):
-        with torch.autocast(src.device.type, enabled=False):
-            return orig(src.float(), ref.float(), src_proj.float(), ref_proj.float(), hyp.float(), *args, **kwargs)
-
-    wrapped.fp32_under_autocast = True
-    net.homo_warp_similarity = wrapped
-
-
 def autocast_for(precision: str, device: torch.device):
     if precision == "fp32":
         return nullcontext()
-    fp32_geometry()
     if precision == "fp16" and device.type != "cuda":
         raise GomvsError("--precision fp16 needs a CUDA GPU (loss scaling); use bf16 or fp32 on CPU")
     dtype = torch.bfloat16 if precision == "bf16" else torch.float16
