@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 from pathlib import Path
 
@@ -10,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from helpers import ws_digest
 
 from gomvs_cli.main import cli
 from pipelines.io import read_cam, read_pair, read_pfm, read_ply
@@ -28,14 +28,6 @@ def scene(tmp_path_factory) -> Path:
 def gomvs(*args: str):
     return CliRunner().invoke(cli, ["-q", *map(str, args)])
 
-
-def ws_digest(ws: Path) -> str:
-    """Hash of every file in the workspace outside .staging (what 'untouched' must preserve)."""
-    h = hashlib.sha1()
-    for p in sorted(ws.rglob("*")):
-        if p.is_file() and ".staging" not in p.parts:
-            h.update(str(p.relative_to(ws)).encode() + p.read_bytes())
-    return h.hexdigest()
 
 
 def assert_cams_equal(ws: Path, scene: Path, atol_K=1e-6, atol_E=1e-6, scale=1.0):

@@ -6,7 +6,6 @@ on synthetic scenes rendered with exact cameras (pipelines.synth) and on the Mid
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import time
@@ -16,6 +15,7 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from helpers import ws_digest
 
 from gomvs_cli.main import cli
 from pipelines.io import read_cam, read_pfm
@@ -33,13 +33,6 @@ def gomvs(*args: str):
 def sfm(images: Path, ws: Path, *extra: str):
     return gomvs("sfm", images, "-w", ws, "--threads", THREADS, *extra)
 
-
-def ws_digest(ws: Path) -> str:
-    h = hashlib.sha1()
-    for p in sorted(ws.rglob("*")):
-        if p.is_file() and ".staging" not in p.parts:
-            h.update(str(p.relative_to(ws)).encode() + p.read_bytes())
-    return h.hexdigest()
 
 
 def one_error_line(result) -> str:
