@@ -9,7 +9,7 @@ one *sample* per reference view and hands it to a method backend (``conf.method`
 
 A backend is ``make_backend(conf, device) -> predict`` with ``predict(sample) -> dict`` (and
 optionally ``predict.predict_batch(list) -> list``); the sample/result contract is documented in
-:func:`prepare_sample` and /work/notes/depth_interface.md.
+:func:`prepare_sample` and docs/depth_backends.md.
 
 Resolution (official test loader): images are downscaled, keeping the aspect ratio, so that
 W <= max_size[0] and H <= max_size[1]; then padded (replicate, bottom/right) to a multiple of 32 for

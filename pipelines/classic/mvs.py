@@ -245,7 +245,7 @@ def _local_step(hyp, k, inverse, depth):
 def predict(sample: dict, conf: ClassicConf | None = None) -> dict:
     """One prepared depth-stage sample -> {"depth", "confidence", "confidence_stages"} ([H,W] each).
 
-    See /work/notes/depth_interface.md: imgs [V,3,H,W] in [0,1] ref first, extrinsics [V,4,4],
+    See docs/depth_backends.md: imgs [V,3,H,W] in [0,1] ref first, extrinsics [V,4,4],
     intrinsics [V,3,3], depth_range (dmin, dmax), normal [3,H,W] or None, valid_hw (h, w) optional.
     """
     conf = conf or ClassicConf()
