@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: see gomvs_cli/__init__.py
+os.environ.setdefault("GOMP_SPINCOUNT", "10000")  # before torch loads: see gomvs_cli/__init__.py
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("GOMVS_SHARED", REPO.parent / "shared"))
