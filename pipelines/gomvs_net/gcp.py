@@ -48,6 +48,22 @@ def _out_size(n: int, stride: int) -> int:
     return (n - 1) // stride + 1
 
 
+def index_taps_(idx: Tensor, h0: Tensor, h1: Tensor, inverse: bool, d: int) -> tuple[Tensor, Tensor]:
+    """Propagated depths -> (floor index, fraction) into each neighbour's own hypothesis list, in place.
+
+    idx holds d_kj = rho_j * hyp_c[k]; h0, h1 are the neighbour's first two hypotheses (broadcast).
+    Official formula and order: (d_kj - h0) / (h1 - h0), or the same in 1/d for inverse-depth lists.
+    Non-finite indices and anything beyond one step outside [0, D-1] become -1 or D (zero weight).
+    """
+    if inverse:
+        idx.reciprocal_().sub_(1.0 / h0).div_(1.0 / h1 - 1.0 / h0)
+    else:
+        idx.sub_(h0).div_(h1 - h0)
+    torch.nan_to_num_(idx, nan=-1.0, posinf=float(d), neginf=-1.0).clamp_(-1.0, float(d))
+    f = idx.floor()
+    return f, idx.sub_(f)
+
+
 def neighbour_coords(n: int, stride: int, start: int = 0, stop: int | None = None,
                      device=None) -> Tensor:
     """Replicate-clamped input coordinates of the 3 window taps per output position: [3, n_out]."""
@@ -148,13 +164,7 @@ def _gather_jc(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, stride: int, i
     first = first.permute(0, 1, 3, 5, 2, 4).reshape(b, 2, nr, nc, K2)  # [B,2,r,w',9]
     h0, h1 = first[:, 0:1], first[:, 1:2]
     idx = ratio * centre  # propagated depth d_kj, [B,D,r,w',9]
-    if inverse:
-        idx.reciprocal_().sub_(1.0 / h0).div_(1.0 / h1 - 1.0 / h0)
-    else:
-        idx.sub_(h0).div_(h1 - h0)
-    torch.nan_to_num_(idx, nan=-1.0, posinf=float(d), neginf=-1.0).clamp_(-1.0, float(d))
-    f = idx.floor()
-    w1 = idx.sub_(f)  # fraction towards the second tap (float32)
+    f, w1 = index_taps_(idx, h0, h1, inverse, d)  # w1: fraction towards the second tap (float32)
     # Flat row of the first tap (padded depth index f + 1) and of the second (one depth slice on).
     sp = (rows[:, None, :, None] * w + cols[None, :, None, :]).reshape(K2, nr, nc).permute(1, 2, 0)
     # int32 rows halve the index traffic (the padded volume has far fewer than 2**31 rows).

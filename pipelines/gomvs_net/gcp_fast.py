@@ -24,7 +24,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .gcp import K2, _out_size, depth_ratio, neighbour_coords
+from .gcp import K2, _out_size, depth_ratio, index_taps_, neighbour_coords
 
 # Band budget for the gathered tensor (elements): small enough to stay in L2/L3 cache.
 FAST_ELEMS = 1 << 20
@@ -103,13 +103,7 @@ def _band(x: Tensor, pairs: Tensor, dpad: int, geo: tuple[Tensor, Tensor, Tensor
     # broadcast straight into the GEMM's row order [B,r,w',D,9] (rows (pixel, k), columns (j, c)).
     h0, h1 = h0[:, :, :, None], h1[:, :, :, None]  # [B,r,w',1,9]
     idx = ratio[:, :, :, None] * centre[..., None]  # [B,r,w',D,9]
-    if inverse:
-        idx.reciprocal_().sub_(1.0 / h0).div_(1.0 / h1 - 1.0 / h0)
-    else:
-        idx.sub_(h0).div_(h1 - h0)
-    torch.nan_to_num_(idx, nan=-1.0, posinf=float(d), neginf=-1.0).clamp_(-1.0, float(d))
-    f = idx.floor()
-    frac = idx.sub_(f)
+    f, frac = index_taps_(idx, h0, h1, inverse, d)
     # Pair row of the taps (f, f+1) of neighbour pixel q: q * (D+3) + f + 1 (padded slice f+1 = depth f).
     q = (rows.t()[:, None, :, None] * w + cols.t()[None, :, None, :]).reshape(nr, nc, K2)  # [r,w',9]
     itype = torch.int32 if pairs.shape[0] < 2**31 - 1 else torch.int64
