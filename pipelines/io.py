@@ -414,6 +414,18 @@ def read_ply(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+def parse_id_list(spec: str) -> list[int]:
+    """'0,3,5-8' -> [0, 3, 5, 6, 7, 8]; raises ValueError on anything else (callers word the error)."""
+    ids: list[int] = []
+    for part in spec.split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            ids.extend(range(int(a), int(b) + 1))
+        elif part.strip():
+            ids.append(int(part))
+    return ids
+
+
 _ID_RE = re.compile(r"(\d+)")
 
 

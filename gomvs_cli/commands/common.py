@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from pipelines.errors import GomvsError, NotBuiltError
+from pipelines.io import parse_id_list
 from pipelines.workspace import Workspace
 
 workspace_option = click.option(
@@ -25,17 +26,10 @@ def parse_views(spec: str | None) -> list[int] | None:
     """'0,3,5-8' -> [0, 3, 5, 6, 7, 8]."""
     if not spec:
         return None
-    views: list[int] = []
     try:
-        for part in spec.split(","):
-            if "-" in part:
-                a, b = part.split("-")
-                views.extend(range(int(a), int(b) + 1))
-            elif part.strip():
-                views.append(int(part))
+        return parse_id_list(spec)
     except ValueError:
         raise GomvsError(f"--views '{spec}': expected ids like 0,3,5-8") from None
-    return views
 
 
 def not_built(command: str, issue: int) -> None:

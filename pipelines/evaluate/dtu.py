@@ -219,14 +219,7 @@ def parse_scans(spec: str) -> list[int]:
         return list(TEST_SCANS)
     if spec == "all":
         return list(ALL_SCANS)
-    scans: list[int] = []
     try:
-        for part in spec.split(","):
-            if "-" in part:
-                a, b = part.split("-")
-                scans.extend(range(int(a), int(b) + 1))
-            elif part.strip():
-                scans.append(int(part))
+        return io.parse_id_list(spec)
     except ValueError:
         raise GomvsError(f"--scan '{spec}': expected a scan number, a list like 1,4,9-12, 'test' or 'all'") from None
-    return scans
