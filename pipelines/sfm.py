@@ -29,7 +29,7 @@ from .errors import GomvsError
 from .import_scene import fingerprint, write_model_scene
 from .io import IMAGE_EXTS, read_image
 from .view_selection import SelectionConf
-from .workspace import Workspace, stage_key
+from .workspace import Workspace
 
 MIN_IMAGES = 2
 _SIGNATURES = (b"\xff\xd8", b"\x89PNG", b"II*\x00", b"MM\x00*", b"BM")
@@ -181,12 +181,6 @@ def _check_conf(conf: SfmConf) -> None:
         raise GomvsError("--max-features must be >= 16 and --peak-threshold > 0")
 
 
-def _is_hit(ws: Workspace, options: dict) -> bool:
-    m = ws.manifest("sfm")
-    return bool(m) and m.get("key") == stage_key("sfm", options, {}) and all(
-        ws.path(o).exists() for o in m.get("outputs", []))
-
-
 def run(ws: Workspace, conf: SfmConf, force: bool = False) -> dict | None:
     """Run SfM on the photos in ``conf.images`` into ``ws``. Returns the manifest, or None on a cache hit."""
     timer = log.Timer()
@@ -207,8 +201,8 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> dict | None:
     if conf.intrinsics:
         modes = ["single"]
     for mode in modes:
-        if not force and _is_hit(ws, _options(conf, inputs, mode, matcher)):
-            ws.begin("sfm", _options(conf, inputs, mode, matcher), {})
+        if not force and ws.cached("sfm", _options(conf, inputs, mode, matcher), {}):
+            ws.ensure_writable()
             log.summary("sfm", "cache hit, nothing to do", timer.elapsed, str(ws.root))
             return None
     good, sizes, skipped = check_images(files)

@@ -132,13 +132,18 @@ class Workspace:
             raise GomvsError(f"{self.root}: workspace is not writable ({e.strerror}); choose another -w folder") from None
 
     # ------------------------------------------------------------------ stage runs
+    def cached(self, stage: str, options: dict, upstream: dict[str, str | None]) -> bool:
+        """True when the stage's manifest has this key and every output it wrote is still there."""
+        m = self.manifest(stage)
+        return bool(m) and m.get("key") == stage_key(stage, options, upstream) and all(
+            self.path(o).exists() for o in m.get("outputs", []))
+
     def begin(self, stage: str, options: dict, upstream: dict[str, str | None], force: bool = False
               ) -> "StageRun | None":
         """Start a stage. Returns None on a cache hit (same key, outputs present), else a :class:`StageRun`."""
         self.ensure_writable()
         key = stage_key(stage, options, upstream)
-        m = self.manifest(stage)
-        if not force and m and m.get("key") == key and all(self.path(o).exists() for o in m.get("outputs", [])):
+        if not force and self.cached(stage, options, upstream):
             return None
         staging_root = self.root / ".staging"
         for old in staging_root.glob(f"{stage}-*"):
