@@ -1,7 +1,7 @@
 """Depth benchmark of the training-free method on synthetic scenes with exact GT (issue #4).
 
 Renders FRESH seeds (never the ones the method was developed on) of several scene kinds with
-`pipelines.synth.render_scene`, runs `pipelines.classic.estimate` per reference view with its
+`pipelines.synth.render_scene`, runs `pipelines.depth.classic.estimate` per reference view with its
 first N pair.txt sources, and prints per-view statistics over pixels with GT:
 
   med%     median |d - gt| / gt over confident pixels (confidence > the fusion threshold)
@@ -39,7 +39,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pipelines import io  # noqa: E402
-from pipelines.classic import ClassicConf, estimate  # noqa: E402
+from pipelines.depth.classic import ClassicConf, estimate  # noqa: E402
 
 
 class PeakRSS:

@@ -303,7 +303,7 @@ def colmap_fusion(sc: dict, root: Path, max_depth_error: float = 0.01) -> tuple[
     (text model whose 3-D points carry the view overlap COLMAP needs, .bin depth and normal maps)."""
     import pycolmap
 
-    from pipelines import fusion_filters as ff
+    from pipelines.fusion import filters as ff
     from pipelines.io import read_ply
 
     pycolmap.logging.minloglevel = 2

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipelines.gomvs_net import gcp, gcp_fast  # noqa: E402
+from pipelines.depth.gomvs_net import gcp, gcp_fast  # noqa: E402
 
 # (name, C_in, C_out, D, h, w, stride): U-Net layers of the 640x512 forward pass.
 LAYERS = [

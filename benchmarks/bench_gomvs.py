@@ -80,7 +80,7 @@ def synthetic_scene(w: int, h: int, views: int = 5, seed: int = 0):
 
 
 def build(config: str, device: torch.device):
-    from pipelines.gomvs_net import GoMVS, load_gomvs
+    from pipelines.depth.gomvs_net import GoMVS, load_gomvs
 
     model = load_gomvs(GOLDEN) if GOLDEN.exists() else GoMVS().eval()
     dtype = {"official": torch.float32, "fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[config]
@@ -93,7 +93,7 @@ def build(config: str, device: torch.device):
 
 def one(config: str, size: str, device: str, views: int, repeat: int, out: str | None) -> dict:
     """Run one config in this process and return its figures (peak RSS / GPU memory included)."""
-    from pipelines.gomvs_net import stage_projections
+    from pipelines.depth.gomvs_net import stage_projections
 
     dev = torch.device(device)
     w, h = (int(v) for v in size.split("x"))

@@ -22,8 +22,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipelines import log  # noqa: E402
+from pipelines.cameras.sfm import SfmConf, run  # noqa: E402
 from pipelines.io import read_cam  # noqa: E402
-from pipelines.sfm import SfmConf, run  # noqa: E402
 from pipelines.synth import render_scene  # noqa: E402
 from pipelines.workspace import Workspace  # noqa: E402
 

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from pipelines import io, log
+from pipelines.cameras.import_scene import ImportConf
+from pipelines.cameras.import_scene import run as import_run
 from pipelines.depth import DepthConf
 from pipelines.depth import run as depth_run
-from pipelines.import_scene import ImportConf
-from pipelines.import_scene import run as import_run
 from pipelines.synth import KINDS, render_scene
 from pipelines.workspace import Workspace
 

@@ -1,4 +1,4 @@
-"""`gomvs reconstruct`: the whole chain, sfm -> normals -> depth -> fuse, reusing the cache.
+"""`gomvs reconstruct`: the whole chain, cameras -> normals -> depth -> fuse, reusing the cache.
 
 Each stage is skipped when its manifest key matches (its options and its upstream keys), so a
 rerun with only a changed fusion option redoes fusion only. Without a monocular normal checkpoint
@@ -12,11 +12,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from . import log
+from .cameras.sfm import SfmConf
 from .depth import DepthConf
 from .fusion import FuseConf
 from .normals.stage import NormalsConf
-from .sfm import SfmConf
-from .workspace import Workspace
+from .workspace import StageResult, Workspace
 
 
 @dataclass
@@ -35,21 +35,13 @@ def has_cameras(folder: Path) -> bool:
     return any(any(folder.glob(p)) for p in patterns)
 
 
-def _stamp(ws: Workspace, stage: str) -> tuple[int, int] | None:
-    p = ws.manifest_path(stage)
-    if not p.exists():
-        return None
-    st = p.stat()
-    return st.st_ino, st.st_mtime_ns
-
-
-def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False) -> dict[str, str]:
-    """Run every stage in order. Returns {stage: "ran" | "cached"}."""
-    from . import depth, fusion, import_scene, sfm
+def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False) -> dict[str, StageResult]:
+    """Run every stage in order. Returns {stage: its result} (``.ran`` False for a cache hit)."""
+    from . import depth, fusion
+    from .cameras import import_scene, sfm
     from .normals import stage as normals
 
     timer = log.Timer()
-    done: dict[str, str] = {}
     images = Path(images)
     if has_cameras(images):
         # A scene that already has cameras (MVSNet layout or a COLMAP model) enters by import.
@@ -63,15 +55,12 @@ def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False)
         ("depth", lambda: depth.run(ws, conf.depth, force=force)),
         ("fuse", lambda: fusion.run(ws, conf.fuse, force=force)),
     )
+    done: dict[str, StageResult] = {}
     for name, step in steps:
-        before = _stamp(ws, name)
-        step()
-        # A stage that ran rewrote its manifest (atomic rename: a new inode); a cache hit left it alone.
-        cached = before is not None and before == _stamp(ws, name)
-        done[name] = "cached" if cached else "ran"
-        if cached:
+        done[name] = step()
+        if not done[name].ran:
             log.logger.info(f"{name}: cache hit (same options and inputs), skipped")
-    ran = [k for k, v in done.items() if v == "ran"]
+    ran = [k for k, r in done.items() if r.ran]
     log.summary("reconstruct", f"ran {', '.join(ran) or 'nothing (all cached)'}", timer.elapsed,
                 str(ws.fused_path))
     return done

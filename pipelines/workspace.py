@@ -138,6 +138,10 @@ class Workspace:
         return bool(m) and m.get("key") == stage_key(stage, options, upstream) and all(
             self.path(o).exists() for o in m.get("outputs", []))
 
+    def hit(self, stage: str) -> "StageResult":
+        """The result of a stage that was a cache hit: its manifest as it stands."""
+        return StageResult(self, stage, ran=False, manifest=self.manifest(stage) or {})
+
     def begin(self, stage: str, options: dict, upstream: dict[str, str | None], force: bool = False
               ) -> "StageRun | None":
         """Start a stage. Returns None on a cache hit (same key, outputs present), else a :class:`StageRun`."""
@@ -150,6 +154,24 @@ class Workspace:
             if old.name != f"{stage}-{key}" or force:
                 shutil.rmtree(old, ignore_errors=True)
         return StageRun(self, stage, key, options, upstream, staging_root / f"{stage}-{key}")
+
+
+@dataclass
+class StageResult:
+    """What a stage's ``run()`` returns: whether it ran (False: cache hit), its manifest, its outputs."""
+
+    ws: Workspace
+    stage: str
+    ran: bool
+    manifest: dict
+
+    @property
+    def cached(self) -> bool:
+        return not self.ran
+
+    @property
+    def outputs(self) -> list[Path]:
+        return [self.ws.path(o) for o in self.manifest.get("outputs", [])]
 
 
 @dataclass
@@ -181,7 +203,7 @@ class StageRun:
         self.resumed = len(views) - len(todo)
         return todo
 
-    def commit(self, info: dict | None = None) -> dict:
+    def commit(self, info: dict | None = None) -> StageResult:
         """Swap the staged outputs into the workspace, then write the manifest last."""
         outputs = STAGE_OUTPUTS[self.stage]
         (self.dir / self.stage).mkdir(exist_ok=True)
@@ -212,4 +234,4 @@ class StageRun:
                            (json.dumps(manifest, indent=2, sort_keys=False, default=str) + "\n").encode())
         shutil.rmtree(trash, ignore_errors=True)
         shutil.rmtree(self.dir, ignore_errors=True)
-        return manifest
+        return StageResult(self.ws, self.stage, ran=True, manifest=manifest)

@@ -15,7 +15,7 @@ def _run_depth(ws, opts, views, fail_at=None):
         if v == fail_at:
             raise RuntimeError("boom")
         run.out("depth", f"{v}.pfm").write_text(json.dumps(opts))
-    return run.commit({"views": len(views)})
+    return run.commit({"views": len(views)}).manifest
 
 
 def test_key_depends_on_everything():

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import click
 
+from pipelines.cameras.import_scene import ImportConf
+from pipelines.cameras.view_selection import SelectionConf
 from pipelines.errors import GomvsError
-from pipelines.import_scene import ImportConf
-from pipelines.view_selection import SelectionConf
 
 from .common import force_option, open_workspace, workspace_option
 
@@ -37,7 +37,7 @@ def command(scene: Path, workspace: Path, force: bool, max_size: int, num_src: i
       - a COLMAP sparse model (cameras, images, points3D as .txt or .bin) with its images, e.g. an
         ETH3D scene; non-PINHOLE cameras are undistorted.
     """
-    from pipelines import import_scene
+    from pipelines.cameras import import_scene
 
     if num_src < 1:
         raise GomvsError(f"--num-src {num_src}: need at least 1 source view")

@@ -42,7 +42,8 @@ def command(images, workspace, weights, normal_weights, intrinsics, matcher, max
     they affect (and the ones after them). Run single stages (gomvs sfm/normals/depth/fuse) for
     all of their options.
     """
-    from pipelines import depth, fusion, reconstruct, sfm
+    from pipelines import depth, fusion, reconstruct
+    from pipelines.cameras import sfm
     from pipelines.normals.stage import NormalsConf
 
     conf = reconstruct.ReconstructConf(

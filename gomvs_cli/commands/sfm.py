@@ -7,9 +7,9 @@ from pathlib import Path
 
 import click
 
+from pipelines.cameras.sfm import SfmConf
+from pipelines.cameras.view_selection import SelectionConf
 from pipelines.errors import GomvsError
-from pipelines.sfm import SfmConf
-from pipelines.view_selection import SelectionConf
 
 from .common import force_option, open_workspace, workspace_option
 
@@ -67,7 +67,7 @@ def command(images: Path, workspace: Path, force: bool, matcher: str, exhaustive
     (database, sparse models, COLMAP's log, names.json). A rerun with the same photos and options
     is a cache hit; a changed option reruns only the steps it affects.
     """
-    from pipelines import sfm
+    from pipelines.cameras import sfm
 
     if num_src < 1:
         raise GomvsError(f"--num-src {num_src}: need at least 1 source view")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipelines.synth_geometry import KINDS
+from pipelines.synth.geometry import KINDS
 
 
 @click.command("synth")

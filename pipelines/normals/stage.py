@@ -32,7 +32,7 @@ import torch
 
 from .. import io, log, preview
 from ..errors import GomvsError
-from ..workspace import Workspace
+from ..workspace import StageResult, Workspace
 from .from_depth import normals_from_depth
 from .tiling import TilingConf, predict_tiled
 
@@ -214,11 +214,8 @@ def _run_files(ws: Workspace, conf: NormalsConf, run, views: list[int]) -> dict:
 # ----------------------------------------------------------------------------- the stage
 
 
-def run(ws: Workspace, conf: NormalsConf, force: bool = False) -> dict | None:
-    """Compute (or record the source of) normals for the workspace's views.
-
-    Returns the manifest, or None on a cache hit.
-    """
+def run(ws: Workspace, conf: NormalsConf, force: bool = False) -> StageResult:
+    """Compute (or record the source of) normals for the workspace's views: ran (and the manifest) or cached."""
     timer = log.Timer()
     _check(conf)
     ws.require_scene()
@@ -267,7 +264,7 @@ def run(ws: Workspace, conf: NormalsConf, force: bool = False) -> dict | None:
     stage_run = ws.begin("normals", options, upstream, force)
     if stage_run is None:
         log.summary("normals", f"cached ({source})", timer.elapsed, str(ws.path("normals")))
-        return None
+        return ws.hit("normals")
     todo = [] if source == "coarse" else stage_run.pending(views, _files)
     if source == "mono":
         info = _run_mono(ws, conf, stage_run, todo) if todo else {"model": conf.model}
@@ -278,7 +275,7 @@ def run(ws: Workspace, conf: NormalsConf, force: bool = False) -> dict | None:
     else:
         info = {"note": "no maps written: gomvs depth derives normals from its coarse-stage depth"}
     written = len(list((stage_run.dir / "normals").glob("*.npy")))
-    manifest = stage_run.commit({"source": source, "maps": written, **info})
+    result = stage_run.commit({"source": source, "maps": written, **info})
     what = f"{written} normal maps ({source})" if source != "coarse" else "deferred to the coarse depth (coarse)"
     log.summary("normals", what, timer.elapsed, str(ws.path("normals")))
-    return manifest
+    return result

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import torch
 
+from pipelines.depth.gomvs_net.checkpoint import check_state_dict, read_state_dict
 from pipelines.errors import GomvsError
-from pipelines.gomvs_net.checkpoint import check_state_dict, read_state_dict
 from pipelines.io import atomic_save
 
 FORMAT = "gomvs-train-1"

@@ -20,8 +20,8 @@ import torch.distributed as dist
 from torch.utils.data import default_collate
 
 from pipelines import log
+from pipelines.depth.gomvs_net import GoMVS
 from pipelines.errors import GomvsError
-from pipelines.gomvs_net import GoMVS
 
 from . import checkpoints as ck
 from .augment import TrainingSamples, prepare

@@ -16,12 +16,12 @@ import pytest
 import torch
 
 from pipelines import fusion, log
-from pipelines import fusion_filters as ff
 from pipelines.errors import GomvsError
+from pipelines.fusion import filters as ff
 from pipelines.io import read_pfm, read_ply, view_name, write_cam, write_pfm
 from pipelines.workspace import Workspace
 
-_spec = importlib.util.spec_from_file_location("bench_fusion", Path(__file__).parents[1] / "benchmarks" / "bench_fusion.py")
+_spec = importlib.util.spec_from_file_location("bench_fusion", Path(__file__).parents[2] / "benchmarks" / "bench_fusion.py")
 bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench)
 

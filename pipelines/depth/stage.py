@@ -3,8 +3,8 @@
 ``run(ws, conf, force=False)`` reads images, cams, pair.txt and normals from the workspace, prepares
 one *sample* per reference view and hands it to a method backend (``conf.method``):
 
-- ``"gomvs"``: the GoMVS network (pipelines/gomvs_net; needs ``conf.weights``);
-- ``"classic"``: the training-free plane sweep (pipelines/classic_mvs, imported lazily);
+- ``"gomvs"``: the GoMVS network (pipelines/depth/gomvs_net; needs ``conf.weights``);
+- ``"classic"``: the training-free plane sweep (pipelines/depth/classic, imported lazily);
 - ``"auto"``: gomvs when weights are given, else classic.
 
 A backend is ``make_backend(conf, device) -> predict`` with ``predict(sample) -> dict`` (and
@@ -36,10 +36,10 @@ import cv2
 import numpy as np
 import torch
 
-from . import log, preview
-from .errors import GomvsError
-from .io import Camera, find_normal_file, read_image, read_normal, view_name, write_pfm
-from .workspace import Workspace
+from .. import log, preview
+from ..errors import GomvsError
+from ..io import Camera, find_normal_file, read_image, read_normal, view_name, write_pfm
+from ..workspace import StageResult, Workspace
 
 METHODS = ("auto", "gomvs", "classic")
 PRECISIONS = ("fp32", "bf16", "fp16")
@@ -78,7 +78,7 @@ class DepthConf:
     max_elems: int = 64 * 1024 * 1024
     """Memory budget per chunk of the GCP gather / warping, in tensor elements (0 = unbounded)."""
     method_options: dict = field(default_factory=dict)
-    """Free-form options of the chosen backend (e.g. classic_mvs knobs)."""
+    """Free-form options of the chosen backend (e.g. the classic method's knobs)."""
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -119,13 +119,7 @@ def make_backend(conf: DepthConf, method: str, device: torch.device):
     if method == "gomvs":
         from .gomvs_net.backend import make_backend as make
     else:
-        try:
-            from .classic_mvs import make_backend as make
-        except ModuleNotFoundError as e:
-            if e.name and e.name.endswith("classic_mvs"):
-                raise GomvsError("the training-free depth method (pipelines/classic_mvs.py) is not installed; "
-                                 "give --weights CKPT to run the GoMVS network") from None
-            raise
+        from .classic.mvs import make_backend as make
     return make(conf, device)
 
 
@@ -364,8 +358,8 @@ def validate(conf: DepthConf) -> None:
         raise GomvsError(f"--max-size must be at least {BASE}x{BASE}")
 
 
-def run(ws: Workspace, conf: DepthConf, force: bool = False) -> dict | None:
-    """Run the depth stage; returns the manifest (None on a cache hit)."""
+def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
+    """Run the depth stage: ran (and the manifest) or cached."""
     timer = log.Timer()
     validate(conf)
     ws.require_scene()
@@ -379,7 +373,7 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> dict | None:
     stage = ws.begin("depth", opts, {"sfm": sfm_key, "normals": ws.key("normals")}, force)
     if stage is None:
         log.summary("depth", f"{len(plans)} views up to date (cache hit)", timer.elapsed, str(ws.path("depth")))
-        return None
+        return ws.hit("depth")
     todo_ids = set(stage.pending([p.view for p in plans], _files))
     todo = [p for p in plans if p.view in todo_ids]
     predict = make_backend(conf, method, device) if todo else None  # a bad checkpoint fails here, first
@@ -400,9 +394,9 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> dict | None:
             for s, r in zip(samples, results):
                 write_result(stage, s, r)
             del samples, results
-    manifest = stage.commit({"views": [p.view for p in plans], "skipped_views": lonely,
+    result = stage.commit({"views": [p.view for p in plans], "skipped_views": lonely,
                              "views_without_normals": no_normal, "device": str(device), "method": method,
                              "fusion_conf_thresh": fusion_conf_thresh(conf, method)})
     log.summary("depth", f"{len(todo)} views computed, {stage.resumed} resumed ({method})", timer.elapsed,
                 str(ws.path("depth")))
-    return manifest
+    return result

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import GomvsError
+from ..errors import GomvsError
 
 KINDS = ("object", "street", "room")
 UP = np.array([0.0, 0.0, 1.0])
@@ -101,7 +101,7 @@ class Scene:
     def texture(self, points: np.ndarray, parts: np.ndarray | None = None) -> np.ndarray:
         """The scene's texture function: linear-RGB albedo [N,3] at world points [N,3] on the
         surface (``parts`` [N] part ids; looked up from the closest triangle when omitted)."""
-        from .synth_render import albedo
+        from .render import albedo
 
         points = np.asarray(points, np.float64)
         if parts is None:

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import GomvsError
-from .io import Camera
-from .synth_geometry import KINDS, UP, Scene
+from ..errors import GomvsError
+from ..io import Camera
+from .geometry import KINDS, UP, Scene
 
 
 def look_at(center, target, up=UP, roll: float = 0.0) -> np.ndarray:

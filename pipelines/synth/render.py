@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .io import Camera
+from ..io import Camera
 
 _MASK32 = np.uint32(0xFFFFFFFF)
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .io import Pairs
+from ..io import Pairs
 
 DEPTH_NUM = 192  # depth line written as `depth_min interval 192 depth_max` (MVSNet layout)
 

@@ -1,4 +1,4 @@
-"""The fast GoConv3D core (pipelines/gomvs_net/gcp_fast.py) against the official formulation.
+"""The fast GoConv3D core (pipelines/depth/gomvs_net/gcp_fast.py) against the official formulation.
 
 Reference = gcp.gcp_sample_reference (one 5-D grid_sample, gomvs.md 1.7) + F.conv3d; tolerance 1e-5
 absolute in fp32 (only the summation order differs).
@@ -8,8 +8,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pipelines.gomvs_net import gcp, gcp_fast
-from pipelines.gomvs_net.layers import GcpOptions, GoConv3D, GoUpConv3D
+from pipelines.depth.gomvs_net import gcp, gcp_fast
+from pipelines.depth.gomvs_net.layers import GcpOptions, GoConv3D, GoUpConv3D
 
 
 def _inputs(b=2, c=3, d=7, h=11, w=13, inverse=False, seed=0):

@@ -5,12 +5,12 @@ aggregated (reference/gomvs.md 1.7). Without a learned 3D U-Net the aggregation 
 edge-aware weighted mean of the 9 propagated costs, applied at several dilations (1, 2, 4, ...)
 so that the support grows to ~15-30 px while every step still follows the plane.
 
-The propagation is the network's GCP operator (`pipelines.gomvs_net.gcp.gcp_sample`: ratio
+The propagation is the network's GCP operator (`pipelines.depth.gomvs_net.gcp.gcp_sample`: ratio
 rho_j = n_j.r_c / n_j.r_j, fractional index into the neighbour's own list, linear interpolation along
 depth, zero outside), fused here with the weighted mean and extended to a dilation r: gcp_sample
 materialises a [B,C*9,D,h,w] tensor at stride 1 or 2 only, which at full resolution costs seconds per
 pass on a CPU; this version streams one neighbour at a time over shifted views. At r=1 it is
-tested equal to gcp_sample (tests/test_classic_mvs.py).
+tested equal to gcp_sample (tests/depth/test_classic.py).
 """
 
 from __future__ import annotations

@@ -1,13 +1,13 @@
 """`gomvs sfm`: photos -> calibrated PINHOLE cameras, view pairs and depth ranges (MVSNet layout).
 
-Steps (pycolmap, CPU, each in a child process: :mod:`pipelines.colmap_worker`):
+Steps (pycolmap, CPU, each in a child process: :mod:`pipelines.cameras.colmap_worker`):
   1. features   SIFT extraction; EXIF focal lengths become COLMAP's prior when present, known
                 intrinsics (``intrinsics``) make a fixed PINHOLE camera.
   2. matches    exhaustive up to ``exhaustive_max`` images, else retrieval (visual words + name
                 order neighbours); ``matcher`` overrides.
   3. mapping    incremental (default) or global (GLOMAP); the largest model is kept.
   4. undistort  to PINHOLE, images renamed XXXXXXXX.jpg|png (``sfm/names.json`` maps them back).
-  5. select     source views and depth ranges from the sparse points (:mod:`pipelines.view_selection`).
+  5. select     source views and depth ranges from the sparse points (:mod:`pipelines.cameras.view_selection`).
 
 The stage is cached as a whole (key = options + image contents), and inside it step by step:
 ``sfm/steps.json`` keeps each step's key, so a changed option reruns only the steps after the
@@ -24,12 +24,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from . import log
-from .errors import GomvsError
+from .. import log
+from ..errors import GomvsError
+from ..io import IMAGE_EXTS, read_image
+from ..workspace import StageResult, Workspace
 from .import_scene import fingerprint, write_model_scene
-from .io import IMAGE_EXTS, read_image
 from .view_selection import SelectionConf
-from .workspace import Workspace
 
 MIN_IMAGES = 2
 _SIGNATURES = (b"\xff\xd8", b"\x89PNG", b"II*\x00", b"MM\x00*", b"BM")
@@ -181,8 +181,8 @@ def _check_conf(conf: SfmConf) -> None:
         raise GomvsError("--max-features must be >= 16 and --peak-threshold > 0")
 
 
-def run(ws: Workspace, conf: SfmConf, force: bool = False) -> dict | None:
-    """Run SfM on the photos in ``conf.images`` into ``ws``. Returns the manifest, or None on a cache hit."""
+def run(ws: Workspace, conf: SfmConf, force: bool = False) -> StageResult:
+    """Run SfM on the photos in ``conf.images`` into ``ws``: ran (and the manifest) or cached."""
     timer = log.Timer()
     _check_conf(conf)
     if conf.images is None:
@@ -204,7 +204,7 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> dict | None:
         if not force and ws.cached("sfm", _options(conf, inputs, mode, matcher), {}):
             ws.ensure_writable()
             log.summary("sfm", "cache hit, nothing to do", timer.elapsed, str(ws.root))
-            return None
+            return ws.hit("sfm")
     good, sizes, skipped = check_images(files)
     same_size = len(set(sizes.values())) == 1
     mode = conf.camera_mode if conf.camera_mode != "auto" else ("single" if same_size else "per-image")
@@ -214,7 +214,7 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> dict | None:
     run_ = ws.begin("sfm", options, {}, force)
     if run_ is None:
         log.summary("sfm", "cache hit, nothing to do", timer.elapsed, str(ws.root))
-        return None
+        return ws.hit("sfm")
     for msg in skipped:  # after begin(): an unwritable workspace is the one error line
         log.warn(f"skipped: {msg}")
     log_path = ws.root / ".staging" / f"sfm-{run_.key}-colmap.log"
@@ -226,10 +226,10 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> dict | None:
         raise
     if log_path.exists():
         os.replace(log_path, run_.out("sfm", "colmap.log"))
-    manifest = run_.commit(info)
+    result = run_.commit(info)
     log.summary("sfm", f"{info['registered']}/{len(files)} images registered, {info['points']} points, "
                 f"{info['views']} views", timer.elapsed, str(ws.root))
-    return manifest
+    return result
 
 
 def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: str, matcher: str, inputs: str,

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import GomvsError
+from ..errors import GomvsError
 
 
 # ----------------------------------------------------------------------------------------- isolation

@@ -27,11 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io, log, preview
-from .errors import GomvsError
-from .synth_cameras import intrinsics, look_at, sample_cameras  # noqa: F401
-from .synth_geometry import KINDS, Scene, make_scene  # noqa: F401
-from .synth_render import albedo, render_views  # noqa: F401
+from .. import io, log, preview
+from ..errors import GomvsError
+from .cameras import intrinsics, look_at, sample_cameras  # noqa: F401
+from .geometry import KINDS, Scene, make_scene  # noqa: F401
+from .render import albedo, render_views  # noqa: F401
 
 DEPTH_NUM = 192
 
@@ -249,7 +249,7 @@ def _write(root: Path, scene: Scene, cams: list[io.Camera], size, seed, n_points
         (root / sub).mkdir(parents=True, exist_ok=True)
     if scene.textureless:
         (root / "gt/textureless").mkdir(parents=True)
-    from .synth_render import planar_mask, render_view
+    from .render import planar_mask, render_view
 
     rng = np.random.default_rng([int(seed), 31])
     depth = np.zeros((V, h, w), np.float32)

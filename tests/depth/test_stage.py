@@ -8,7 +8,7 @@ import torch
 from click.testing import CliRunner
 
 from gomvs_cli.main import cli
-from pipelines import depth as depth_stage
+from pipelines.depth import stage as depth_stage
 from pipelines.errors import GomvsError
 from pipelines.io import Camera, read_pfm, write_cam, write_image, write_normal, write_pair
 from pipelines.workspace import Workspace
@@ -80,7 +80,7 @@ def test_missing_normal_falls_back_and_says_so(shared_dir, tmp_path, caplog):
     conf = depth_stage.DepthConf(weights=str(g / "gomvs_random.ckpt"), views=[0], num_views=3, max_size=(96, 77),
                                  device="cpu")
     with caplog.at_level("WARNING", logger="gomvs"):
-        m = depth_stage.run(ws, conf)
+        m = depth_stage.run(ws, conf).manifest
     assert "no normal map" in caplog.text
     assert m["views_without_normals"] == [0]
     d = read_pfm(ws.path("depth", "00000000.pfm"))
@@ -93,7 +93,7 @@ def test_view_without_sources_is_skipped(shared_dir, tmp_path):
     ws = _small_ws(tmp_path, inp, pairs={0: [(1, 1.0), (2, 1.0)], 1: [], 2: [(0, 1.0)]})
     conf = depth_stage.DepthConf(weights=str(g / "gomvs_random.ckpt"), views=[0, 1], num_views=3,
                                  max_size=(64, 64), device="cpu")
-    m = depth_stage.run(ws, conf)
+    m = depth_stage.run(ws, conf).manifest
     assert m["skipped_views"] == [1] and m["views"] == [0]
     assert ws.path("depth", "00000000.pfm").exists() and not ws.path("depth", "00000001.pfm").exists()
 
@@ -163,6 +163,6 @@ def test_resume_keeps_finished_views(shared_dir, tmp_path, monkeypatch):
     assert ws.key("depth") is None and not ws.path("depth").exists()  # nothing half-committed
     second = []
     monkeypatch.setattr(depth_stage, "write_result", lambda run, s, r: (second.append(s["view_id"]), real(run, s, r)))
-    m = depth_stage.run(ws, conf)
+    m = depth_stage.run(ws, conf).manifest
     assert m["resumed_views"] == 1 and ws.path("depth", "00000001.pfm").exists()
     assert calls == [0, 1] and second == [1]  # view 0 was kept, not recomputed

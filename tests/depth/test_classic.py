@@ -1,4 +1,4 @@
-"""Training-free depth (pipelines.classic): accuracy on analytic textured planes with exact GT,
+"""Training-free depth (pipelines.depth.classic): accuracy on analytic textured planes with exact GT,
 GCP vs the fronto-parallel ablation, textureless confidence, the GCP operator vs the network's,
 and the backend interface. Tiny scenes (160x120, 5 views): the whole file runs in seconds."""
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines.classic import ClassicConf, estimate, make_backend, predict
-from pipelines.classic import cost as C
-from pipelines.classic.propagate import gcp_neighbours
+from pipelines.depth.classic import ClassicConf, estimate, make_backend, predict
+from pipelines.depth.classic import cost as C
+from pipelines.depth.classic.propagate import gcp_neighbours
 from pipelines.errors import GomvsError
 
 # ----------------------------------------------------------------------------- analytic scenes
@@ -205,7 +205,7 @@ def test_textureless_region_gets_low_confidence():
 
 
 def test_gcp_neighbours_equal_network_operator():
-    gcp = pytest.importorskip("pipelines.gomvs_net.gcp")
+    gcp = pytest.importorskip("pipelines.depth.gomvs_net.gcp")
     torch.manual_seed(0)
     D, h, w = 8, 14, 18
     K = torch.tensor([[25.0, 0, 8.5], [0, 25.0, 6.5], [0, 0, 1]])
@@ -228,7 +228,7 @@ def test_gcp_neighbours_equal_network_operator():
 def test_gcp_follows_exact_plane_at_dilation():
     """A cost that peaks exactly at a slanted plane's depth keeps its peak there after dilated GCP
     passes with the plane's normal, while fronto-parallel aggregation smears it off the plane."""
-    from pipelines.classic.propagate import aggregate
+    from pipelines.depth.classic.propagate import aggregate
 
     h, w, D = 40, 48, 16
     K = torch.tensor([[40.0, 0, 23.5], [0, 40.0, 19.5], [0, 0, 1]])

@@ -18,10 +18,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from . import log
-from .errors import GomvsError
-from .io import Camera, find_normal_file, read_image, read_normal, read_pfm, view_name
-from .workspace import Workspace
+from .. import log
+from ..errors import GomvsError
+from ..io import Camera, find_normal_file, read_image, read_normal, read_pfm, view_name
+from ..workspace import Workspace
 
 
 # ---------------------------------------------------------------------------------------- inputs

@@ -16,8 +16,8 @@ import torch
 from click.testing import CliRunner
 
 from gomvs_cli.main import cli
+from pipelines.depth.gomvs_net import load_gomvs
 from pipelines.errors import GomvsError
-from pipelines.gomvs_net import load_gomvs
 from pipelines.io import Camera, write_cam, write_pair, write_pfm
 from pipelines.train import TrainConf, run
 from pipelines.train.augment import prepare
@@ -56,7 +56,7 @@ def test_checkpoint_loads_strict_and_reproduces_outputs(smoke):
     out, _ = smoke
     ckpt = torch.load(out / "last.ckpt", weights_only=True)
     model = load_gomvs(out / "last.ckpt", ndepths=TINY["ndepths"])  # strict=True inside
-    ref_keys = Path(__file__).resolve().parents[2] / "shared/reference/golden/state_dict.tsv"
+    ref_keys = Path(__file__).resolve().parents[3] / "shared/reference/golden/state_dict.tsv"
     if ref_keys.is_file():  # the official parameter names, exactly
         names = [ln.split("\t")[0] for ln in ref_keys.read_text().splitlines() if ln.strip()]
         assert set(names) <= set(ckpt["model"]) and len(ckpt["model"]) - len(names) <= 60  # + BN counters

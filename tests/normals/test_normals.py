@@ -380,17 +380,17 @@ def _workspace(tmp_path, views=2, h=72, w=96, with_depth=True):
 
 def test_stage_from_depth_cache_and_coarse(tmp_path):
     ws, depth, gt, part = _workspace(tmp_path)
-    m = run_stage(ws, NormalsConf(source="depth"))
+    m = run_stage(ws, NormalsConf(source="depth")).manifest
     assert m["source"] == "depth" and m["maps"] == 2
     n = read_view_normal(ws.path("normals"), 1)
     assert n.shape == (3, 36, 48) and ws.path("normals", "00000001.png").exists()
     ok = away_from_edges(part[::2, ::2], depth[::2, ::2])
     assert np.median(angle_deg(n, gt[:, ::2, ::2])[ok]) < 2.0  # half-res depth with K scaled
-    assert run_stage(ws, NormalsConf(source="depth")) is None  # cache hit
-    m2 = run_stage(ws, NormalsConf(source="coarse"))
+    assert not run_stage(ws, NormalsConf(source="depth")).ran  # cache hit
+    m2 = run_stage(ws, NormalsConf(source="coarse")).manifest
     assert m2["source"] == "coarse" and m2["maps"] == 0 and io.find_normal_file(ws.path("normals"), 0) is None
     # auto without weights = coarse (no churn with the depth stage).
-    assert run_stage(ws, NormalsConf()) is None
+    assert not run_stage(ws, NormalsConf()).ran
 
 
 def test_stage_mono_with_registered_standin_model_and_resume(tmp_path, monkeypatch):
@@ -411,11 +411,11 @@ def test_stage_mono_with_registered_standin_model_and_resume(tmp_path, monkeypat
     weights = tmp_path / "standin.bin"
     weights.write_bytes(b"w")
     conf = NormalsConf(model="standin", weights=weights, tile_size=32, overlap=16, batch_size=4)
-    m = run_stage(ws, conf)
+    m = run_stage(ws, conf).manifest
     assert m["source"] == "mono" and m["maps"] == 2 and m["options"]["model"] == "standin"
     n = read_view_normal(ws.path("normals"), 0)
     assert n.shape == gt.shape and np.median(angle_deg(n, gt)) < 2.0
-    assert run_stage(ws, conf) is None
+    assert not run_stage(ws, conf).ran
     # Interrupted run: view 0 done, crash on view 1; the rerun keeps view 0 and finishes.
     conf2 = NormalsConf(model="standin", weights=weights, tile_size=32, overlap=8, batch_size=4)
     real = sys.modules["pipelines.normals.stage"].predict_tiled
@@ -432,7 +432,7 @@ def test_stage_mono_with_registered_standin_model_and_resume(tmp_path, monkeypat
         run_stage(ws, conf2)
     assert ws.manifest("normals")["options"]["overlap"] == 16  # workspace as before
     monkeypatch.setattr("pipelines.normals.stage.predict_tiled", real)
-    m3 = run_stage(ws, conf2)
+    m3 = run_stage(ws, conf2).manifest
     assert m3["resumed_views"] == 1 and m3["maps"] == 2
 
 
@@ -442,7 +442,7 @@ def test_stage_imports_released_maps_unchanged(tmp_path):
     released.mkdir()
     for v in range(2):
         np.save(released / f"{v:06d}_normal.npy", ((gt + 1) / 2).astype(np.float32))
-    m = run_stage(ws, NormalsConf(source="files", normals_dir=released))
+    m = run_stage(ws, NormalsConf(source="files", normals_dir=released)).manifest
     assert m["maps"] == 2
     assert (ws.path("normals", "00000001.npy").read_bytes() == (released / "000001_normal.npy").read_bytes())
 

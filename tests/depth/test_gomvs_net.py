@@ -7,9 +7,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from pipelines.depth.gomvs_net import GoMVS, gcp, load_gomvs, stage_projections
+from pipelines.depth.gomvs_net.checkpoint import check_state_dict
 from pipelines.errors import GomvsError
-from pipelines.gomvs_net import GoMVS, gcp, load_gomvs, stage_projections
-from pipelines.gomvs_net.checkpoint import check_state_dict
 
 
 def _golden(shared_dir):

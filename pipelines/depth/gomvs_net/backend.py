@@ -1,6 +1,6 @@
 """The GoMVS network as a depth-stage backend: ``make_backend(conf, device)(sample) -> dict``.
 
-The sample / result contract is the depth stage's (pipelines/depth.py, notes/depth_interface.md).
+The sample / result contract is the depth stage's (pipelines/depth/stage.py, docs/depth_backends.md).
 """
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import torch
 
-from .. import log
-from ..errors import GomvsError
+from ... import log
+from ...errors import GomvsError
 from . import gcp
 from .checkpoint import load_gomvs
 from .model import stage_projections
@@ -21,7 +21,7 @@ DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 def _normals_fn():
     """normals_from_depth of the normals package (gomvs.md section 2), or None when it is missing."""
     try:
-        from ..normals.from_depth import normals_from_depth
+        from ...normals.from_depth import normals_from_depth
     except ImportError:  # not built: GCP then stays fronto-parallel for every stage
         return None
     return lambda depth, K: normals_from_depth(depth.float(), K.float())

@@ -23,17 +23,18 @@ and memory does not grow with the number of views (the cloud is streamed to disk
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 from typing import Literal
 
 import cv2
 import numpy as np
 import torch
 
-from . import fusion_filters as ff
-from . import log
-from .errors import GomvsError
-from .fusion_io import (
+from .. import log
+from ..errors import GomvsError
+from ..preview import cloud_png
+from ..workspace import StageResult, Workspace
+from . import filters as ff
+from .views import (
     ArraySource,
     MemorySink,
     PlySink,
@@ -44,8 +45,6 @@ from .fusion_io import (
     depth_camera,
     reference_order,
 )
-from .preview import cloud_png
-from .workspace import Workspace
 
 # ---------------------------------------------------------------------------------------- config
 # GoMVS dynamic_fusion.py per-scene photometric thresholds (t0, t1, t2), reference 3.5.
@@ -340,8 +339,10 @@ def _empty_advice(conf: FuseConf, stats: dict) -> str:
     return f"no pixel passed the geometric filter ({conf.method}): lower --min-views (now {conf.min_views}) or {geo}"
 
 
-def run(ws: Workspace, conf: FuseConf | None = None, force: bool = False) -> Path:
-    """The fuse stage: WS/depth (+ confidence, cams, images, pair.txt, normals) -> WS/fused.ply."""
+def run(ws: Workspace, conf: FuseConf | None = None, force: bool = False) -> StageResult:
+    """The fuse stage: WS/depth (+ confidence, cams, images, pair.txt, normals) -> WS/fused.ply.
+
+    Returns whether it ran (and the manifest) or was cached."""
     conf = conf or FuseConf()
     timer = log.Timer()
     ws.require_scene()
@@ -355,7 +356,7 @@ def run(ws: Workspace, conf: FuseConf | None = None, force: bool = False) -> Pat
     stage = ws.begin("fuse", conf.options(), upstream, force)
     if stage is None:
         log.summary("fuse", "cached", timer.elapsed, str(ws.fused_path))
-        return ws.fused_path
+        return ws.hit("fuse")
     source = WorkspaceSource(ws, conf.normals == "auto")
     pairs = _pairs_dict(ws.pairs())
     refs = [v for v in source.ids if conf.views is None or v in set(conf.views)]
@@ -375,9 +376,9 @@ def run(ws: Workspace, conf: FuseConf | None = None, force: bool = False) -> Pat
     cam = depth_camera(first[0], first[1], first[2].shape[:2] if first[2] is not None else None, source.where(refs[0]))
     cloud_png(stage.out("fuse", "preview.png"), xyz, rgb, cam.K, cam.extrinsic, first[0].shape)
     stats["seconds"] = round(timer.elapsed, 2)
-    stage.commit({"stats": stats})
+    result = stage.commit({"stats": stats})
     log.summary("fuse", f"{stats['points']:,} points from {stats['views']} views", timer.elapsed, str(ws.fused_path))
-    return ws.fused_path
+    return result
 
 
 __all__ = ["FuseConf", "PRESETS", "TNT_SCENES", "make_conf", "fuse", "fuse_arrays", "run"]

@@ -18,8 +18,14 @@ from click.testing import CliRunner
 from helpers import ws_digest
 
 from gomvs_cli.main import cli
+from pipelines.cameras.view_selection import (
+    SelectionConf,
+    depth_ranges,
+    pair_scores,
+    select_pairs,
+    track_pairs,
+)
 from pipelines.io import read_cam, read_pfm
-from pipelines.view_selection import SelectionConf, depth_ranges, pair_scores, select_pairs, track_pairs
 from pipelines.workspace import Workspace
 
 THREADS = "2"
@@ -299,7 +305,7 @@ def _jpeg_with_exif_focal(path: Path, img: np.ndarray, f35: int) -> None:
 
 
 def test_exif_focal_length_becomes_the_prior(tmp_path):
-    from pipelines.colmap_worker import run_isolated
+    from pipelines.cameras.colmap_worker import run_isolated
 
     img = cv2.GaussianBlur(np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8), (3, 3), 0)
     _jpeg_with_exif_focal(tmp_path / "exif.jpg", img, 50)
@@ -332,7 +338,7 @@ def test_retrieval_pairs_find_true_neighbours(small):
     """Retrieval (the matcher for large sets) on the small run's database: most proposed pairs are
     real neighbours, i.e. score at least 0.3 of the view's best source in the GT pair file. A hard
     bag of 256 words reached 0.4 here; VLAD 0.8."""
-    from pipelines.colmap_worker import retrieval_pairs
+    from pipelines.cameras.colmap_worker import retrieval_pairs
     from pipelines.io import read_pair
 
     assert small["result"].exit_code == 0

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from ..errors import GomvsError
+from ...errors import GomvsError
 from .model import GoMVS
 
 

@@ -8,7 +8,7 @@ Two kinds of input:
   pairs come from the same score as sfm, on points sampled in the camera frusta.
 - A COLMAP sparse model (``cameras``/``images``/``points3D`` as .txt or .bin) and its images, as
   ETH3D ships them: undistorted to PINHOLE when it is not, then the same view selection and depth
-  ranges as ``gomvs sfm`` (:mod:`pipelines.view_selection`).
+  ranges as ``gomvs sfm`` (:mod:`pipelines.cameras.view_selection`).
 
 The workspace stage is "sfm" (its outputs are what sfm writes), with ``source: import`` recorded.
 """
@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import log
-from .errors import GomvsError
-from .io import (
+from .. import log
+from ..errors import GomvsError
+from ..io import (
     IMAGE_EXTS,
     Camera,
     numeric_id,
@@ -38,6 +38,7 @@ from .io import (
     write_cam,
     write_pair,
 )
+from ..workspace import StageResult
 from .view_selection import (
     DEPTH_NUM,
     SelectionConf,
@@ -205,7 +206,7 @@ def _mvsnet_views(layout: dict) -> tuple[dict[int, Path], dict[int, Path]]:
     return cams, imgs
 
 
-def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> dict | None:
+def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> StageResult:
     cams_p, imgs_p = _mvsnet_views(layout)
     ids = sorted(cams_p)
     cams = {i: read_cam(cams_p[i]) for i in ids}  # malformed files raise one line here
@@ -226,7 +227,7 @@ def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> dict | Non
                "inputs": fingerprint(files, layout["cams"].parent)}
     run = ws.begin("sfm", options, {}, force)
     if run is None:
-        return None
+        return ws.hit("sfm")
     sizes, scaled = {}, 0
     for i in log.track(ids, "importing views"):
         dst = copy_image(imgs_p[i], run.out("images", view_name(i)))
@@ -276,7 +277,7 @@ def find_image_root(scene: Path, model: Path, names: list[str]) -> Path | None:
     return None
 
 
-def import_colmap(ws, scene: Path, model: Path, conf: ImportConf, force: bool, verbose: bool = False) -> dict | None:
+def import_colmap(ws, scene: Path, model: Path, conf: ImportConf, force: bool, verbose: bool = False) -> StageResult:
     import pycolmap
 
     try:
@@ -297,7 +298,7 @@ def import_colmap(ws, scene: Path, model: Path, conf: ImportConf, force: bool, v
                "inputs": fingerprint(files + [root / n for n in names], scene)}
     run = ws.begin("sfm", options, {}, force)
     if run is None:
-        return None
+        return ws.hit("sfm")
     models = {c.model_name for c in rec.cameras.values()}
     undistort = not all(pinhole_like(c) for c in rec.cameras.values()) or conf.max_size > 0
     image_dir = root
@@ -327,8 +328,8 @@ def _key_options(conf: ImportConf) -> dict:
 
 
 # ----------------------------------------------------------------------------------------- entry point
-def run(ws, conf: ImportConf, force: bool = False) -> dict | None:
-    """Import ``conf.scene`` into workspace ``ws``. Returns the manifest, or None on a cache hit."""
+def run(ws, conf: ImportConf, force: bool = False) -> StageResult:
+    """Import ``conf.scene`` into workspace ``ws`` (as the sfm stage): ran (and the manifest) or cached."""
     if conf.scene is None:
         raise GomvsError("no scene folder given")
     scene = Path(conf.scene).expanduser()
@@ -341,14 +342,14 @@ def run(ws, conf: ImportConf, force: bool = False) -> dict | None:
     layout = find_mvsnet(scene)
     model = None if layout else find_model(scene)
     if layout:
-        manifest = import_mvsnet(ws, layout, conf, force)
+        result = import_mvsnet(ws, layout, conf, force)
     elif model is not None:
-        manifest = import_colmap(ws, scene, model, conf, force, verbose)
+        result = import_colmap(ws, scene, model, conf, force, verbose)
     else:
         raise GomvsError(f"{scene}: neither an MVSNet-layout scene (images/ + cams/ + pair.txt) nor a COLMAP model "
                          "(cameras, images, points3D .txt/.bin); see `gomvs import --help`")
-    if manifest is None:
+    if not result.ran:
         log.summary("import", "cache hit, nothing to do", timer.elapsed, str(ws.root))
     else:
-        log.summary("import", f"{manifest['views']} views", timer.elapsed, str(ws.root))
-    return manifest
+        log.summary("import", f"{result.manifest['views']} views", timer.elapsed, str(ws.root))
+    return result
