@@ -7,4 +7,5 @@ if ! ldconfig -p 2>/dev/null | grep -q "libusb-1.0.so.0"; then
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null
 fi
-python3 -m pip install -q -e ".[test]"
+# Extras: GOMVS_EXTRAS (comma-separated, default "test"); CI adds the ones its tests need.
+python3 -m pip install -q -e ".[${GOMVS_EXTRAS:-test}]"
