@@ -16,7 +16,7 @@ from .cameras.sfm import SfmConf
 from .depth import DepthConf
 from .fusion import FuseConf
 from .normals.stage import NormalsConf
-from .workspace import StageResult, Workspace
+from .workspace import StageResult, Workspace, exclusive
 
 
 @dataclass
@@ -35,6 +35,7 @@ def has_cameras(folder: Path) -> bool:
     return any(any(folder.glob(p)) for p in patterns)
 
 
+@exclusive
 def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False) -> dict[str, StageResult]:
     """Run every stage in order. Returns {stage: its result} (``.ran`` False for a cache hit)."""
     from . import depth, fusion

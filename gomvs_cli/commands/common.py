@@ -16,10 +16,22 @@ workspace_option = click.option(
 force_option = click.option("--force", is_flag=True, help="Rerun this stage even if its cache key matches.")
 
 
+def _remember_verify(ctx: click.Context, _param, value: bool) -> bool:
+    ctx.meta["gomvs.verify"] = value  # read by open_workspace: no extra argument in every command
+    return value
+
+
+verify_option = click.option(
+    "--verify", is_flag=True, expose_value=False, callback=_remember_verify,
+    help="Check the content digest of every cached output (not only its size and time); "
+         "recompute what changed.")
+
+
 def open_workspace(path: Path) -> Workspace:
     if path.exists() and not path.is_dir():
         raise GomvsError(f"{path}: the workspace path is a file; give a folder")
-    return Workspace(path)
+    ctx = click.get_current_context(silent=True)
+    return Workspace(path, verify=bool(ctx and ctx.meta.get("gomvs.verify")))
 
 
 def parse_views(spec: str | None) -> list[int] | None:

@@ -8,7 +8,7 @@ import click
 
 from pipelines.errors import GomvsError
 
-from .common import force_option, open_workspace, parse_views, workspace_option
+from .common import force_option, open_workspace, parse_views, verify_option, workspace_option
 
 
 def _numbers(spec: str, kind, what: str) -> tuple:
@@ -57,6 +57,7 @@ def _size(spec: str) -> tuple[int, int]:
 @click.option("--max-elems", type=int, default=64 * 1024 * 1024, show_default=True,
               help="Memory budget per GCP/warping chunk, in tensor elements (0 = unbounded).")
 @force_option
+@verify_option
 def command(workspace, weights, method, views, num_views, max_size, precision, device, batch_size, ndepths,
             interval_ratios, interval_scale, inverse_depth, max_elems, force) -> None:
     """Depth and confidence per view: WS/depth/XXXXXXXX.pfm, WS/confidence/XXXXXXXX.pfm (+ PNG previews)."""

@@ -6,7 +6,7 @@ import click
 
 from pipelines.errors import GomvsError
 
-from .common import force_option, open_workspace, parse_views, workspace_option
+from .common import force_option, open_workspace, parse_views, verify_option, workspace_option
 
 
 def _triple(spec: str | None) -> tuple[float, float, float] | None:
@@ -58,6 +58,7 @@ def _triple(spec: str | None) -> tuple[float, float, float] | None:
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
               help="Where the filters run.")
 @force_option
+@verify_option
 def command(workspace, preset, scene, method, conf_thresh, stage_conf_thresh, reproj_px, rel_depth, min_views,
             dyn_pix_base, dyn_depth_base, dist_3d, o3d_views, max_sources, views, normals, no_extras, device, force) -> None:
     """Filter the depth maps (confidence, then geometric consistency) and fuse them into WS/fused.ply.

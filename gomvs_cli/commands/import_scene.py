@@ -11,13 +11,14 @@ from pipelines.cameras.import_scene import ImportConf
 from pipelines.cameras.view_selection import SelectionConf
 from pipelines.errors import GomvsError
 
-from .common import force_option, open_workspace, workspace_option
+from .common import force_option, open_workspace, verify_option, workspace_option
 
 
 @click.command("import")
 @click.argument("scene", type=click.Path(path_type=Path))
 @workspace_option
 @force_option
+@verify_option
 @click.option("--max-size", type=int, default=ImportConf().max_size, show_default=True,
               help="COLMAP models: longest side of the undistorted workspace images (-1 keeps the size).")
 @click.option("--num-src", type=int, default=SelectionConf().num_src, show_default=True,

@@ -10,7 +10,7 @@ import click
 from pipelines.normals.models import MODELS
 from pipelines.normals.stage import NormalsConf
 
-from .common import force_option, open_workspace, parse_views, workspace_option
+from .common import force_option, open_workspace, parse_views, verify_option, workspace_option
 
 _D = NormalsConf()
 
@@ -18,6 +18,7 @@ _D = NormalsConf()
 @click.command("normals")
 @workspace_option
 @force_option
+@verify_option
 @click.option("--from", "source", type=click.Choice(["auto", "mono", "depth", "coarse", "files"]), default=_D.source,
               show_default=True,
               help="mono: tiled monocular model (needs --weights); depth: closed form from the workspace's depth "

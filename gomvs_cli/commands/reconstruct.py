@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .common import force_option, open_workspace, workspace_option
+from .common import force_option, open_workspace, verify_option, workspace_option
 from .depth import _size
 from .sfm import parse_intrinsics
 
@@ -34,6 +34,7 @@ from .sfm import parse_intrinsics
 @click.option("--fuse-preset", type=click.Choice(["default", "dtu", "tnt", "eth3d"]), default="default",
               show_default=True, help="Fusion thresholds (see `gomvs fuse --help`).")
 @force_option
+@verify_option
 def command(images, workspace, weights, normal_weights, intrinsics, matcher, max_size, num_views, precision, device,
             fuse_preset, force) -> None:
     """Photos in IMAGES -> WS/fused.ply: sfm, normals, depth, fuse.

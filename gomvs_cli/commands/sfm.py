@@ -11,7 +11,7 @@ from pipelines.cameras.sfm import SfmConf
 from pipelines.cameras.view_selection import SelectionConf
 from pipelines.errors import GomvsError
 
-from .common import force_option, open_workspace, workspace_option
+from .common import force_option, open_workspace, verify_option, workspace_option
 
 _D = SfmConf()
 
@@ -32,6 +32,7 @@ def parse_intrinsics(spec: str | None) -> tuple[float, float, float, float] | No
 @click.argument("images", type=click.Path(path_type=Path))
 @workspace_option
 @force_option
+@verify_option
 @click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential", "retrieval"]), default=_D.matcher,
               show_default=True, help="Which image pairs to match: auto = exhaustive up to --exhaustive-max images, "
               "retrieval (visual-word similarity + file-order neighbours) above; sequential for video frames.")

@@ -38,7 +38,7 @@ from ..io import (
     write_cam,
     write_pair,
 )
-from ..workspace import StageResult
+from ..workspace import StageResult, exclusive
 from .view_selection import (
     DEPTH_NUM,
     SelectionConf,
@@ -328,6 +328,7 @@ def _key_options(conf: ImportConf) -> dict:
 
 
 # ----------------------------------------------------------------------------------------- entry point
+@exclusive
 def run(ws, conf: ImportConf, force: bool = False) -> StageResult:
     """Import ``conf.scene`` into workspace ``ws`` (as the sfm stage): ran (and the manifest) or cached."""
     if conf.scene is None:

@@ -27,7 +27,7 @@ from typing import Literal
 from .. import log
 from ..errors import GomvsError
 from ..io import IMAGE_EXTS, read_image
-from ..workspace import StageResult, Workspace
+from ..workspace import StageResult, Workspace, exclusive
 from .import_scene import fingerprint, write_model_scene
 from .view_selection import SelectionConf
 
@@ -181,6 +181,7 @@ def _check_conf(conf: SfmConf) -> None:
         raise GomvsError("--max-features must be >= 16 and --peak-threshold > 0")
 
 
+@exclusive
 def run(ws: Workspace, conf: SfmConf, force: bool = False) -> StageResult:
     """Run SfM on the photos in ``conf.images`` into ``ws``: ran (and the manifest) or cached."""
     timer = log.Timer()
@@ -215,6 +216,7 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> StageResult:
     if run_ is None:
         log.summary("sfm", "cache hit, nothing to do", timer.elapsed, str(ws.root))
         return ws.hit("sfm")
+    run_.clear()  # SfM never resumes from staging (its steps reuse WS/sfm): start from an empty one
     for msg in skipped:  # after begin(): an unwritable workspace is the one error line
         log.warn(f"skipped: {msg}")
     log_path = ws.root / ".staging" / f"sfm-{run_.key}-colmap.log"

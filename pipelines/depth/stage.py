@@ -39,7 +39,7 @@ import torch
 from .. import log, preview
 from ..errors import GomvsError
 from ..io import Camera, find_normal_file, read_image, read_normal, view_name, write_pfm
-from ..workspace import StageResult, Workspace
+from ..workspace import StageResult, Workspace, exclusive
 
 METHODS = ("auto", "gomvs", "classic")
 PRECISIONS = ("fp32", "bf16", "fp16")
@@ -339,6 +339,9 @@ def options_of(conf: DepthConf, method: str) -> dict:
     opts = asdict(conf)
     for k in ("device", "batch_size", "max_elems"):
         opts.pop(k)
+    # Views are not part of the key: a view's maps do not depend on which others were asked for, so a
+    # `--views` run is checked and merged view by view (Workspace.begin's per-view manifest).
+    opts["views"] = None
     opts["method"] = method
     opts["weights_sha256"] = file_digest(conf.weights) if method == "gomvs" else None
     opts["weights"] = str(Path(conf.weights).name) if conf.weights else None
@@ -358,6 +361,7 @@ def validate(conf: DepthConf) -> None:
         raise GomvsError(f"--max-size must be at least {BASE}x{BASE}")
 
 
+@exclusive
 def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
     """Run the depth stage: ran (and the manifest) or cached."""
     timer = log.Timer()
@@ -370,7 +374,8 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
     if not plans:
         raise GomvsError(f"{ws.pair_path}: no view has source views; check pair.txt (rerun `gomvs sfm`)")
     opts = options_of(conf, method)
-    stage = ws.begin("depth", opts, {"sfm": sfm_key, "normals": ws.key("normals")}, force)
+    stage = ws.begin("depth", opts, {"sfm": sfm_key, "normals": ws.key("normals")}, force,
+                     views=[p.view for p in plans], partial=conf.views is not None)
     if stage is None:
         log.summary("depth", f"{len(plans)} views up to date (cache hit)", timer.elapsed, str(ws.path("depth")))
         return ws.hit("depth")
@@ -394,9 +399,10 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
             for s, r in zip(samples, results):
                 write_result(stage, s, r)
             del samples, results
-    result = stage.commit({"views": [p.view for p in plans], "skipped_views": lonely,
+    result = stage.commit({"skipped_views": lonely,
                              "views_without_normals": no_normal, "device": str(device), "method": method,
                              "fusion_conf_thresh": fusion_conf_thresh(conf, method)})
-    log.summary("depth", f"{len(todo)} views computed, {stage.resumed} resumed ({method})", timer.elapsed,
+    kept = f", {stage.kept} kept" if stage.kept else ""
+    log.summary("depth", f"{len(todo)} views computed, {stage.resumed} resumed{kept} ({method})", timer.elapsed,
                 str(ws.path("depth")))
     return result

@@ -32,7 +32,7 @@ import torch
 from .. import log
 from ..errors import GomvsError
 from ..preview import cloud_png
-from ..workspace import StageResult, Workspace
+from ..workspace import StageResult, Workspace, exclusive
 from . import filters as ff
 from .views import (
     ArraySource,
@@ -339,6 +339,7 @@ def _empty_advice(conf: FuseConf, stats: dict) -> str:
     return f"no pixel passed the geometric filter ({conf.method}): lower --min-views (now {conf.min_views}) or {geo}"
 
 
+@exclusive
 def run(ws: Workspace, conf: FuseConf | None = None, force: bool = False) -> StageResult:
     """The fuse stage: WS/depth (+ confidence, cams, images, pair.txt, normals) -> WS/fused.ply.
 

@@ -32,7 +32,7 @@ import torch
 
 from .. import io, log, preview
 from ..errors import GomvsError
-from ..workspace import StageResult, Workspace
+from ..workspace import StageResult, Workspace, exclusive
 from .from_depth import normals_from_depth
 from .tiling import TilingConf, predict_tiled
 
@@ -214,6 +214,7 @@ def _run_files(ws: Workspace, conf: NormalsConf, run, views: list[int]) -> dict:
 # ----------------------------------------------------------------------------- the stage
 
 
+@exclusive
 def run(ws: Workspace, conf: NormalsConf, force: bool = False) -> StageResult:
     """Compute (or record the source of) normals for the workspace's views: ran (and the manifest) or cached."""
     timer = log.Timer()
@@ -228,8 +229,11 @@ def run(ws: Workspace, conf: NormalsConf, force: bool = False) -> StageResult:
     if source == "mono" and conf.weights is None:
         raise GomvsError(f"--from mono needs --weights CKPT for the {conf.model} model")
 
-    options: dict = {"source": source, "views": views}
+    # The key covers every view (a view's map does not depend on which others were asked for), so a
+    # `--views` run is checked and merged view by view (Workspace.begin's per-view manifest).
+    options: dict = {"source": source, "views": all_views}
     upstream: dict = {"sfm": ws.key("sfm")}
+    produce = views  # the views that get a map
     depth_files: dict[int, Path] = {}
     if source == "mono":
         if not Path(conf.weights).is_file():
@@ -243,7 +247,8 @@ def run(ws: Workspace, conf: NormalsConf, force: bool = False) -> StageResult:
                        overlap=conf.overlap, scale=conf.scale, align_global=conf.align_global,
                        precision=conf.precision, extra=conf.extra)
     elif source == "depth":
-        depth_files = _depth_files(ws, conf, views)
+        depth_files = _depth_files(ws, conf, all_views)
+        produce = [v for v in views if v in depth_files]
         if not depth_files:
             log.warn(f"no depth maps in {ws.path(conf.depth_dir)}: recording that normals come from the "
                      "coarse depth during `gomvs depth`")
@@ -258,23 +263,32 @@ def run(ws: Workspace, conf: NormalsConf, force: bool = False) -> StageResult:
         if folder is None or not folder.is_dir():
             raise GomvsError(f"--normals-dir {folder}: not a folder; give the folder with XXXXXXXX.npy or "
                              "NNNNNN_normal.npy maps")
-        files = sorted(p for v in views if (p := io.find_normal_file(folder, v)) is not None)
+        found = {v: p for v in all_views if (p := io.find_normal_file(folder, v)) is not None}
+        files = sorted(found.values())
+        produce = [v for v in views if v in found]
         options.update(normals_dir=str(folder.resolve()), files=_folder_fingerprint(files))
 
-    stage_run = ws.begin("normals", options, upstream, force)
+    per_view = source != "coarse"
+    stage_run = ws.begin("normals", options, upstream, force, views=produce if per_view else None,
+                         partial=per_view and conf.views is not None)
     if stage_run is None:
         log.summary("normals", f"cached ({source})", timer.elapsed, str(ws.path("normals")))
         return ws.hit("normals")
-    todo = [] if source == "coarse" else stage_run.pending(views, _files)
+    todo = stage_run.pending(produce, _files) if per_view else []
     if source == "mono":
         info = _run_mono(ws, conf, stage_run, todo) if todo else {"model": conf.model}
     elif source == "depth":
         info = _run_depth(ws, conf, stage_run, todo, depth_files)
+        info["views_without_depth"] = [v for v in views if v not in depth_files]
+        if info["views_without_depth"] and not todo:
+            log.warn(f"{len(info['views_without_depth'])} views have no depth map in {ws.path(conf.depth_dir)}; "
+                     "they get no normal map")
     elif source == "files":
         info = _run_files(ws, conf, stage_run, todo)
+        info["views_without_file"] = [v for v in views if v not in produce]
     else:
         info = {"note": "no maps written: gomvs depth derives normals from its coarse-stage depth"}
-    written = len(list((stage_run.dir / "normals").glob("*.npy")))
+    written = len(stage_run.held_after()) if per_view else 0
     result = stage_run.commit({"source": source, "maps": written, **info})
     what = f"{written} normal maps ({source})" if source != "coarse" else "deferred to the coarse depth (coarse)"
     log.summary("normals", what, timer.elapsed, str(ws.path("normals")))

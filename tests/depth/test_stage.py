@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from helpers import forget_file_records
 
 from gomvs_cli.main import cli
 from pipelines.depth import stage as depth_stage
@@ -106,6 +107,7 @@ def test_nan_cam_fails_before_any_work(shared_dir, tmp_path):
     k = lines.index("intrinsic") + 1
     lines[k] = "nan " + " ".join(lines[k].split()[1:])
     p.write_text("\n".join(lines) + "\n")
+    forget_file_records(ws.root, "sfm")  # the cam reader's own check, not the manifest's records
     r = invoke("-w", ws.root, "--weights", g / "gomvs_random.ckpt", "--views", "0", "--device", "cpu")
     assert r.exit_code == 1 and r.output.count("\n") == 1
     assert "00000002_cam.txt" in r.output and "NaN" in r.output
@@ -118,6 +120,7 @@ def test_image_size_not_matching_K(shared_dir, tmp_path):
     # A 4x smaller image next to the full-resolution K: principal point far outside.
     img = np.zeros((64, 80, 3), np.uint8)
     write_image(ws.image_path(1), img)
+    forget_file_records(ws.root, "sfm")  # the size check's own message, not the manifest's records
     with pytest.raises(GomvsError, match="principal point"):
         depth_stage.run(ws, depth_stage.DepthConf(weights=str(g / "gomvs_random.ckpt"), views=[0], device="cpu"))
     assert not ws.path("depth").exists()

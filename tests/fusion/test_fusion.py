@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import forget_file_records
 
 from pipelines import fusion, log
 from pipelines.errors import GomvsError
@@ -225,6 +226,7 @@ def test_stage_writes_cloud_manifest_preview(workspace, scene):
 def test_missing_depth_map_is_skipped_with_a_warning(workspace, monkeypatch):
     warnings = []
     monkeypatch.setattr(log, "warn", warnings.append)
+    forget_file_records(workspace, "depth")  # the reader's tolerance, not the manifest's records
     (workspace / "depth" / f"{view_name(3)}.pfm").unlink()
     fusion.run(Workspace(workspace), fusion.make_conf("default", **NOISE_CONFS["standard"]))
     assert any("no depth map" in w and "3" in w for w in warnings)
@@ -243,6 +245,8 @@ def test_everything_filtered_is_an_error_not_an_empty_file(workspace):
 
 def test_bad_confidence_and_cam_files(workspace):
     ws = Workspace(workspace)
+    forget_file_records(workspace, "depth")  # the readers' own checks, not the manifest's records
+    forget_file_records(workspace, "sfm")
     write_pfm(workspace / "confidence" / f"{view_name(2)}.pfm", np.ones((10, 10), np.float32))
     with pytest.raises(GomvsError, match="confidence is 10x10"):
         fusion.run(ws, fusion.FuseConf())
