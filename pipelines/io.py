@@ -151,16 +151,22 @@ def read_cam(path: Path) -> Camera:
     return cam
 
 
+def _num(v: float) -> str:
+    """Shortest text that reads back as the same float64 (repr): a cam file written from a read one
+    keeps its numbers exactly (the depth list is built from them, so an ulp matters)."""
+    return repr(float(v))
+
+
 def format_cam(cam: Camera) -> str:
     lines = ["extrinsic"]
-    lines += [" ".join(f"{v:.10g}" for v in row) for row in cam.extrinsic]
+    lines += [" ".join(_num(v) for v in row) for row in cam.extrinsic]
     lines += ["", "intrinsic"]
-    lines += [" ".join(f"{v:.10g}" for v in row) for row in cam.K]
-    depth = [f"{cam.depth_min:.10g}", f"{cam.depth_interval:.10g}"]
+    lines += [" ".join(_num(v) for v in row) for row in cam.K]
+    depth = [_num(cam.depth_min), _num(cam.depth_interval)]
     if cam.depth_num is not None or cam.depth_max is not None:
         n = cam.depth_num if cam.depth_num is not None else 192
         dmax = cam.depth_max if cam.depth_max is not None else cam.depth_min + cam.depth_interval * n
-        depth += [str(int(n)), f"{dmax:.10g}"]
+        depth += [str(int(n)), _num(dmax)]
     lines += ["", " ".join(depth), ""]
     return "\n".join(lines)
 
@@ -260,11 +266,13 @@ def write_pfm(path: Path, image: np.ndarray) -> None:
 
 
 # ----------------------------------------------------------------------------------------- normals
-def read_normal(path: Path) -> np.ndarray:
-    """Read a GoMVS normal map: ``.npy`` [3, H, W] holding (n + 1) / 2; returns unit n, float32 [3, H, W].
+def read_normal(path: Path, unit: bool = True) -> np.ndarray:
+    """Read a GoMVS normal map: ``.npy`` [3, H, W] holding (n + 1) / 2; returns n, float32 [3, H, W].
 
-    Also accepts [H, W, 3] arrays. Pixels whose stored vector is (near) zero after decoding are
-    returned as zero (invalid).
+    Also accepts [H, W, 3] arrays. Decoded as the release's loader does, ``(npy - 0.5) * 2`` in the
+    file's own float type (so a float64 map gives n exactly), then float32. ``unit`` renormalises
+    and returns (near) zero vectors as zero (invalid); ``unit=False`` is the release's decode as it
+    is (the network path: GCP's depth ratio does not depend on |n|, but its rounding does).
     """
     path = Path(path)
     try:
@@ -275,7 +283,11 @@ def read_normal(path: Path) -> np.ndarray:
         arr = arr.transpose(2, 0, 1)
     if arr.ndim != 3 or arr.shape[0] != 3:
         raise GomvsError(f"{path}: normal map must be [3,H,W] (or [H,W,3]), got shape {arr.shape}")
-    n = (arr.astype(np.float32) - 0.5) * 2.0
+    if arr.dtype.kind != "f":
+        arr = arr.astype(np.float32)
+    n = ((arr - 0.5) * 2.0).astype(np.float32)
+    if not unit:
+        return np.ascontiguousarray(n)
     norm = np.linalg.norm(n, axis=0, keepdims=True)
     valid = norm > 0.3
     return np.where(valid, n / np.maximum(norm, 1e-8), 0.0).astype(np.float32)

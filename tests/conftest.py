@@ -23,3 +23,25 @@ def shared_dir() -> Path:
 @pytest.fixture(scope="session")
 def repo_dir() -> Path:
     return REPO
+
+
+@pytest.fixture(scope="session")
+def golden_inprocess(shared_dir):
+    """Our network fed the golden inputs directly (fp32, CPU): (outputs, golden outputs.npz, args).
+
+    Session-scoped: the network conformance test and the CLI conformance test both compare with it,
+    and one forward pass at 320x256 costs tens of seconds on a loaded 2-core machine."""
+    import numpy as np
+    import torch
+
+    from pipelines.depth.gomvs_net import load_gomvs
+
+    g = shared_dir / "reference" / "golden"
+    inp, out = np.load(g / "inputs.npz"), np.load(g / "outputs.npz")
+    proj = {f"stage{s}": torch.from_numpy(inp[f"proj_stage{s}"])[None] for s in (1, 2, 3)}
+    args = (torch.from_numpy(inp["imgs"])[None], proj, torch.from_numpy(inp["depth_values"])[None],
+            torch.from_numpy(inp["normal"])[None])
+    model = load_gomvs(g / "gomvs_random.ckpt")  # strict=True inside
+    with torch.inference_mode():
+        res = model(*args)
+    return res, out, args

@@ -235,8 +235,9 @@ def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> StageResul
         s = _k_scale(cams[i].K, w, h)
         cam = cams[i].scaled(s) if s != 1.0 else cams[i]
         scaled += s != 1.0
-        dmin, dmax = cam.depth_range()
-        write_cam(run.out("cams", f"{view_name(i)}_cam.txt"), Camera(cam.extrinsic, cam.K, **depth_line(dmin, dmax)))
+        # The cam's numbers as written (write_cam round-trips float64): the depth stage builds the
+        # hypothesis list from line 11 as the release's loader does, so rewriting it would move it.
+        write_cam(run.out("cams", f"{view_name(i)}_cam.txt"), cam)
         cams[i] = cam
     if scaled:
         log.warn(f"{scaled} cam file(s) had K at another resolution than their image; rescaled to the image")

@@ -171,18 +171,25 @@ def check_camera_fits(cam: Camera, size: tuple[int, int], cam_path: Path, img_pa
 
 
 def depth_values(cam: Camera, interval_scale: float) -> np.ndarray:
-    """The official 192-value initial list: arange(min, min + 191.5*interval, interval) (float32).
+    """The official 192-value initial list, as the release's test loader (general_eval) builds it.
 
-    With depth_num on line 11 the interval is (num * interval) / 192 (general_eval); with an explicit
-    depth_max (4 fields) the span is max - min. Then times interval_scale.
+    From line 11's own numbers: with a depth_num (3rd field) the interval becomes num * interval / 192
+    (a 4th field, depth_max, is ignored there, as the release ignores it, unless it disagrees with
+    min + num * interval: then it is the span, as the BlendedMVS loader reads it); times
+    interval_scale; then ``np.arange(min, interval * 191.5 + min, interval, dtype=float32)``. The
+    float32 arange matters: numpy fills it in float32 from its first step, which is not the float64
+    list rounded (the last value, which sets the range, can differ by an ulp and flip a WTA tie).
     """
     dmin, dint = float(cam.depth_min), float(cam.depth_interval)
-    if cam.depth_max is not None:
+    if cam.depth_num is not None:
+        dmax = dmin + int(cam.depth_num) * dint
+        if cam.depth_max is not None and abs(float(cam.depth_max) - dmax) > 1e-4 * abs(dmax - dmin):
+            dmax = float(cam.depth_max)
+        dint = (dmax - dmin) / LIST_LEN
+    elif cam.depth_max is not None:
         dint = (float(cam.depth_max) - dmin) / LIST_LEN
-    elif cam.depth_num is not None:
-        dint = (cam.depth_num * dint) / LIST_LEN
     dint *= interval_scale
-    return np.arange(dmin, dint * (LIST_LEN - 0.5) + dmin, dint, dtype=np.float64).astype(np.float32)
+    return np.arange(dmin, dint * (LIST_LEN - 0.5) + dmin, dint, dtype=np.float32)
 
 
 def network_size(w: int, h: int, max_size: tuple[int, int]) -> tuple[int, int]:
@@ -287,7 +294,7 @@ def prepare_sample(ws: Workspace, plan: ViewPlan, conf: DepthConf, device: torch
     normal = None
     npath = find_normal_file(ws.path("normals"), plan.view)
     if npath is not None:
-        n = read_normal(npath)  # [3,Hn,Wn] unit
+        n = read_normal(npath, unit=False)  # [3,Hn,Wn] as the release's loader decodes it: not renormalised
         if n.shape[1:] != (h, w):
             n = torch.nn.functional.interpolate(torch.from_numpy(n)[None], size=(h, w), mode="bilinear",
                                                 align_corners=False)[0].numpy()

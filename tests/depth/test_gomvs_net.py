@@ -12,26 +12,13 @@ from pipelines.depth.gomvs_net.checkpoint import check_state_dict
 from pipelines.errors import GomvsError
 
 
-def _golden(shared_dir):
-    g = shared_dir / "reference" / "golden"
-    inp, out = np.load(g / "inputs.npz"), np.load(g / "outputs.npz")
-    proj = {f"stage{s}": torch.from_numpy(inp[f"proj_stage{s}"])[None] for s in (1, 2, 3)}
-    args = (torch.from_numpy(inp["imgs"])[None], proj, torch.from_numpy(inp["depth_values"])[None],
-            torch.from_numpy(inp["normal"])[None])
-    return g, args, out
-
-
 def _same_depth(a, b):
     return np.abs(a - b) <= 1e-4 * np.abs(b)
 
 
 @pytest.fixture(scope="module")
-def golden_run(shared_dir):
-    g, args, out = _golden(shared_dir)
-    model = load_gomvs(g / "gomvs_random.ckpt")  # strict=True inside
-    with torch.inference_mode():
-        res = model(*args)
-    return res, out, args
+def golden_run(golden_inprocess):
+    return golden_inprocess  # tests/conftest.py: shared with the CLI conformance test
 
 
 def test_golden_conformance(golden_run):

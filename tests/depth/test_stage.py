@@ -45,20 +45,41 @@ def invoke(*args):
     return CliRunner().invoke(cli, ["depth", *map(str, args)], catch_exceptions=False)
 
 
-def test_cli_reproduces_golden_stage3_depth(shared_dir, tmp_path):
+def test_cli_reproduces_golden_stage3_depth(shared_dir, tmp_path, golden_inprocess):
+    """`gomvs import` + `gomvs depth --weights` on the golden scene = the official model, bit for bit.
+
+    The scene is what a user of the release has (PNG images, cam text, pair.txt, a normal .npy);
+    the release's loader restated (tests/golden_scene.py) reads exactly the golden inputs from it,
+    so the in-process run on those inputs is the reference, and every pixel must equal it."""
+    from golden_scene import official_inputs, write_normal_npy, write_scene
+
     g, inp, out = golden(shared_dir)
-    ws = build_workspace(tmp_path / "ws", inp)
+    scene = write_scene(tmp_path / "scene", inp)
+    write_normal_npy(tmp_path / "normal.npy", inp["normal"])
+    loaded = official_inputs(scene, tmp_path / "normal.npy", [0, 1, 2])
+    for k in ("imgs", "depth_values", "normal"):
+        assert np.array_equal(loaded[k], inp[k]), k
+    assert np.array_equal(loaded["intrinsics"], inp["proj_stage3"][:, 1, :3, :3])
+    ws = Workspace(tmp_path / "ws")
+    r = CliRunner().invoke(cli, ["import", str(scene), "-w", str(ws.root)], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    # The imported cams keep the scene's numbers as written: the depth line is not rewritten.
+    for v in range(3):
+        assert ws.cam_path(v).read_text().split("\n\n")[-1].split() == \
+            (scene / "cams" / f"{v:08d}_cam.txt").read_text().split("\n\n")[-1].split()
+    (ws.path("normals")).mkdir()
+    (tmp_path / "normal.npy").rename(ws.path("normals", "00000000.npy"))
     r = invoke("-w", ws.root, "--weights", g / "gomvs_random.ckpt", "--views", "0", "--num-views", 3,
                "--precision", "fp32", "--device", "cpu")
     assert r.exit_code == 0, r.output
     d = read_pfm(ws.path("depth", "00000000.pfm"))
+    res = golden_inprocess[0]
+    assert np.array_equal(d, res["depth"][0].numpy())  # 100 % of pixels, every bit
     ref = out["stage3.depth"]
-    assert d.shape == ref.shape
-    same = np.abs(d - ref) <= 1e-4 * np.abs(ref)
-    assert same.mean() >= 0.995, same.mean()
+    assert (np.abs(d - ref) <= 1e-4 * np.abs(ref)).mean() >= 0.9999
     # Confidence = conf3 * resize(conf1) * resize(conf2) (official test.py); stage 3 saved as _3.
     c3 = read_pfm(ws.path("confidence", "00000000_3.pfm"))
-    np.testing.assert_allclose(c3[same], out["stage3.photometric_confidence"][same], atol=1e-4)
+    assert np.array_equal(c3, res["stage3"]["photometric_confidence"][0].numpy())
     c = read_pfm(ws.path("confidence", "00000000.pfm"))
     prod = c3 * read_pfm(ws.path("confidence", "00000000_1.pfm")) * read_pfm(ws.path("confidence", "00000000_2.pfm"))
     np.testing.assert_allclose(c, prod, atol=1e-6)
