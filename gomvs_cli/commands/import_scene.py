@@ -26,8 +26,11 @@ from .common import force_option, open_workspace, verify_option, workspace_optio
 @click.option("--recompute-pairs", is_flag=True,
               help="MVSNet layout: compute pair.txt from the cameras even when the scene ships one.")
 @click.option("--threads", type=int, default=-1, show_default=True, help="Threads for undistortion (-1: all cores).")
+@click.option("--allow-missing", is_flag=True,
+              help="Depth maps missing for some views: import the others (fusion then uses those) instead of failing.")
+@click.option("--no-depth", is_flag=True, help="Ignore depth maps found in SCENE; import the cameras only.")
 def command(scene: Path, workspace: Path, force: bool, max_size: int, num_src: int, recompute_pairs: bool,
-            threads: int) -> None:
+            threads: int, allow_missing: bool, no_depth: bool) -> None:
     """Import SCENE, a scene that already has cameras, into the workspace (same layout as `gomvs sfm`).
 
     \b
@@ -37,11 +40,19 @@ def command(scene: Path, workspace: Path, force: bool, max_size: int, num_src: i
         another resolution than the images;
       - a COLMAP sparse model (cameras, images, points3D as .txt or .bin) with its images, e.g. an
         ETH3D scene; non-PINHOLE cameras are undistorted.
+
+    \b
+    Depth maps made by other tools are taken in as the depth stage, so `gomvs fuse` runs on them:
+      - depth_est/XXXXXXXX.pfm (+ confidence/XXXXXXXX.pfm, confidence/XXXXXXXX_1|_2|_3.pfm) beside
+        cams/, as the GoMVS / CasMVSNet / GeoMVSNet test scripts write them;
+      - stereo/depth_maps/NAME.geometric.bin (or .photometric.bin) of a COLMAP dense workspace.
+    Maps at another resolution than the images are fine (the cameras are scaled).
     """
     from pipelines.cameras import import_scene
 
     if num_src < 1:
         raise GomvsError(f"--num-src {num_src}: need at least 1 source view")
     conf = ImportConf(scene=scene, selection=replace(SelectionConf(), num_src=num_src), max_size=max_size,
-                      recompute_pairs=recompute_pairs, num_threads=threads)
+                      recompute_pairs=recompute_pairs, num_threads=threads, depth=not no_depth,
+                      allow_missing=allow_missing)
     import_scene.run(open_workspace(workspace), conf, force=force)

@@ -11,6 +11,9 @@ Two kinds of input:
   ranges as ``gomvs sfm`` (:mod:`pipelines.cameras.view_selection`).
 
 The workspace stage is "sfm" (its outputs are what sfm writes), with ``source: import`` recorded.
+Depth maps made by other tools beside the cameras (the MVSNet family's ``depth_est/``, COLMAP's
+``stereo/depth_maps/``) are then recorded as the depth stage (:mod:`.import_depth`); every depth map
+is checked before the cameras are committed, so bad maps leave the workspace as it was.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from ..io import (
     write_pair,
 )
 from ..workspace import StageResult, exclusive
+from . import import_depth
 from .view_selection import (
     DEPTH_NUM,
     SelectionConf,
@@ -66,6 +70,10 @@ class ImportConf:
     """MVSNet layout: recompute pair.txt from the cameras even when the scene has one."""
     num_threads: int = -1
     """Threads for COLMAP's undistortion (not part of the cache key)."""
+    depth: bool = True
+    """Take in depth maps found beside the cameras as the depth stage (key: the depth stage's)."""
+    allow_missing: bool = False
+    """Depth maps missing for some views: import (and later fuse) the others instead of failing."""
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -206,14 +214,39 @@ def _mvsnet_views(layout: dict) -> tuple[dict[int, Path], dict[int, Path]]:
     return cams, imgs
 
 
-def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> StageResult:
+def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> tuple[StageResult, tuple | None]:
     cams_p, imgs_p = _mvsnet_views(layout)
     ids = sorted(cams_p)
     cams = {i: read_cam(cams_p[i]) for i in ids}  # malformed files raise one line here
+    found = import_depth.find_mvsnet_maps(layout["cams"].parent, ids) if conf.depth else None
+    plan, map_ranges = None, {}
+    if found is not None:  # every map checked before anything is written
+        missing, map_ranges = import_depth.check_all(found, ids, lambda v: image_size(imgs_p[v]), conf.allow_missing)
+        plan = found, missing
+    derived, empty = [], []
     for i, c in cams.items():
         if not (c.depth_range()[1] > c.depth_range()[0] > 0):
-            raise GomvsError(f"{cams_p[i]}: the depth line gives no valid range ({c.depth_min} {c.depth_interval}); "
-                             "expected 'depth_min depth_interval [depth_num depth_max]' with depth_min > 0")
+            # The release's test output writes '0 0 0 0' here: its depth maps give the range.
+            rng = map_ranges.get(i)
+            if rng is None and not found:
+                raise GomvsError(f"{cams_p[i]}: the depth line gives no valid range ({c.depth_min} "
+                                 f"{c.depth_interval}); expected 'depth_min depth_interval [depth_num depth_max]' "
+                                 "with depth_min > 0")
+            if rng is None:
+                empty.append(i)
+                continue
+            cams[i] = Camera(c.extrinsic, c.K, **depth_line(*rng))
+            derived.append(i)
+    if derived:  # expected for the release's output, so not a warning
+        log.logger.info(f"{len(derived)} cam file(s) have no depth range (e.g. {cams_p[derived[0]].name}); "
+                        "taken from their depth maps")
+    if empty:  # no range and no (usable) map: the widest range of the others, as for unseen COLMAP views
+        ok = [cams[i].depth_range() for i in ids if i not in empty]
+        if not ok:
+            raise GomvsError(f"{layout['cams']}: no cam file has a depth range and no depth map gives one")
+        wide = (min(r[0] for r in ok), max(r[1] for r in ok))
+        for i in empty:
+            cams[i] = Camera(cams[i].extrinsic, cams[i].K, **depth_line(*wide))
     pairs = None
     if layout["pair"] is not None and not conf.recompute_pairs:
         pairs = read_pair(layout["pair"])
@@ -223,11 +256,13 @@ def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> StageResul
                 raise GomvsError(f"{layout['pair']}: view {bad[0]} has no cam file in {layout['cams']}; "
                                  "the pair file does not belong to this scene")
     files = [cams_p[i] for i in ids] + [imgs_p[i] for i in ids] + ([layout["pair"]] if layout["pair"] else [])
+    if derived:
+        files += [found.depth[i] for i in derived]
     options = {"source": "import", "layout": "mvsnet", **_key_options(conf),
                "inputs": fingerprint(files, layout["cams"].parent)}
     run = ws.begin("sfm", options, {}, force)
     if run is None:
-        return ws.hit("sfm")
+        return ws.hit("sfm"), plan
     sizes, scaled = {}, 0
     for i in log.track(ids, "importing views"):
         dst = copy_image(imgs_p[i], run.out("images", view_name(i)))
@@ -252,7 +287,7 @@ def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> StageResul
     write_pair(run.out("pair.txt"), pairs)
     run.out("sfm", "names.json").write_text(json.dumps({view_name(i): imgs_p[i].name for i in ids}, indent=1) + "\n")
     return run.commit({"views": len(ids), "rescaled_K": scaled, "pairs_from": "file" if layout["pair"] and not
-                       conf.recompute_pairs else "frusta"})
+                       conf.recompute_pairs else "frusta", "depth_lines_from_maps": derived}), plan
 
 
 # ----------------------------------------------------------------------------------------- COLMAP model
@@ -278,7 +313,8 @@ def find_image_root(scene: Path, model: Path, names: list[str]) -> Path | None:
     return None
 
 
-def import_colmap(ws, scene: Path, model: Path, conf: ImportConf, force: bool, verbose: bool = False) -> StageResult:
+def import_colmap(ws, scene: Path, model: Path, conf: ImportConf, force: bool, verbose: bool = False
+                  ) -> tuple[StageResult, tuple | None]:
     import pycolmap
 
     try:
@@ -297,11 +333,24 @@ def import_colmap(ws, scene: Path, model: Path, conf: ImportConf, force: bool, v
     files = [model / f for f in (f"{n}{e}" for n in MODEL_FILES for e in (".txt", ".bin")) if (model / f).exists()]
     options = {"source": "import", "layout": "colmap", **_key_options(conf),
                "inputs": fingerprint(files + [root / n for n in names], scene)}
-    run = ws.begin("sfm", options, {}, force)
-    if run is None:
-        return ws.hit("sfm")
     models = {c.model_name for c in rec.cameras.values()}
     undistort = not all(pinhole_like(c) for c in rec.cameras.values()) or conf.max_size > 0
+    stereo = import_depth.colmap_stereo_dir(scene, model) if conf.depth else None
+    plan = None
+    if stereo is not None:
+        if not all(pinhole_like(c) for c in rec.cameras.values()):
+            raise GomvsError(f"{stereo}: COLMAP depth maps belong to undistorted images, but the model {model} is "
+                             f"{', '.join(sorted(models))} (distorted); import the dense workspace's own sparse/ model")
+        found = import_depth.find_colmap_maps(stereo, names)
+        by_name = {rec.image(i).name: rec.cameras[rec.image(i).camera_id] for i in rec.reg_image_ids()}
+        # Checked against the model's image sizes, before anything is written.
+        missing, _ = import_depth.check_all(found, list(range(len(names))),
+                                            lambda v: (by_name[names[v]].width, by_name[names[v]].height),
+                                            conf.allow_missing)
+        plan = found, missing
+    run = ws.begin("sfm", options, {}, force)
+    if run is None:
+        return ws.hit("sfm"), plan
     image_dir = root
     if undistort:
         from .colmap_worker import run_isolated
@@ -318,13 +367,13 @@ def import_colmap(ws, scene: Path, model: Path, conf: ImportConf, force: bool, v
     rec.write(str(sparse))
     if undistort:
         shutil.rmtree(run.out("sfm", "undistorted"))
-    return run.commit({**info, "undistorted": undistort})
+    return run.commit({**info, "undistorted": undistort}), plan
 
 
 def _key_options(conf: ImportConf) -> dict:
     d = asdict(conf)
-    d.pop("num_threads")
-    d.pop("scene")
+    for k in ("num_threads", "scene", "depth", "allow_missing"):
+        d.pop(k)
     return d
 
 
@@ -344,14 +393,22 @@ def run(ws, conf: ImportConf, force: bool = False) -> StageResult:
     layout = find_mvsnet(scene)
     model = None if layout else find_model(scene)
     if layout:
-        result = import_mvsnet(ws, layout, conf, force)
+        result, plan = import_mvsnet(ws, layout, conf, force)
     elif model is not None:
-        result = import_colmap(ws, scene, model, conf, force, verbose)
+        result, plan = import_colmap(ws, scene, model, conf, force, verbose)
     else:
+        stereo = import_depth.colmap_stereo_dir(scene, None)
+        if stereo is not None:
+            raise GomvsError(f"{stereo}: COLMAP depth maps without their model: no sparse model (cameras, images, "
+                             f"points3D .txt/.bin) in {scene}; import the dense workspace folder that holds "
+                             "sparse/, images/ and stereo/")
         raise GomvsError(f"{scene}: neither an MVSNet-layout scene (images/ + cams/ + pair.txt) nor a COLMAP model "
                          "(cameras, images, points3D .txt/.bin); see `gomvs import --help`")
-    if not result.ran:
-        log.summary("import", "cache hit, nothing to do", timer.elapsed, str(ws.root))
-    else:
-        log.summary("import", f"{result.manifest['views']} views", timer.elapsed, str(ws.root))
+    what = "cache hit, nothing to do" if not result.ran else f"{result.manifest['views']} views"
+    if plan is not None:
+        found, missing = plan
+        depth = import_depth.run(ws, found, missing, force)
+        what += f"; depth maps of {len(found.depth)} views ({found.layout}" + \
+            (f" {found.kind}" if found.kind else "") + (", cached)" if not depth.ran else ")")
+    log.summary("import", what, timer.elapsed, str(ws.root))
     return result

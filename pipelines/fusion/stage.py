@@ -348,7 +348,8 @@ def run(ws: Workspace, conf: FuseConf | None = None, force: bool = False) -> Sta
     timer = log.Timer()
     ws.require_scene()
     upstream = {"sfm": ws.require_key("sfm", f"run `gomvs sfm IMAGES -w {ws.root}` or `gomvs import` first"),
-                "depth": ws.require_key("depth", f"run `gomvs depth -w {ws.root}` first")}
+                "depth": ws.require_key("depth", f"run `gomvs depth -w {ws.root}` first (or `gomvs import SCENE -w "
+                                                 f"{ws.root}` of a scene with depth maps made elsewhere)")}
     if conf.normals == "auto":
         upstream["normals"] = ws.key("normals")
     if conf.conf_thresh is None and conf.stage_conf_thresh is None:

@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from helpers import ws_digest
+from helpers import write_colmap_model, ws_digest
 
 from gomvs_cli.main import cli
-from pipelines.io import read_cam, read_pair, read_pfm, read_ply
+from pipelines.io import read_cam, read_pair, read_pfm
 from pipelines.workspace import Workspace
 
 
@@ -115,48 +115,6 @@ def test_dtu_scan24(shared_dir, tmp_path):
 
 
 # ----------------------------------------------------------------------------------------- COLMAP model
-def write_colmap_model(scene: Path, out: Path, model: str = "PINHOLE", binary: bool = False, n_points: int = 3000):
-    """An ETH3D-like scene from the GT: images/<name>.png + sparse/ (cameras, images, points3D)."""
-    import pycolmap
-
-    names = sorted(p.stem for p in (scene / "images").glob("*.png"))
-    cams = [read_cam(scene / "cams" / f"{n}_cam.txt") for n in names]
-    depths = [read_pfm(scene / "gt" / "depth" / f"{n}.pfm") for n in names]
-    (out / "images").mkdir(parents=True)
-    for n in names:
-        shutil.copy(scene / "images" / f"{n}.png", out / "images" / f"view_{n[-3:]}.png")
-    h, w = depths[0].shape
-    rec = pycolmap.Reconstruction()
-    K = cams[0].K
-    cam = pycolmap.Camera.create_from_model_name(1, model, K[0, 0], w, h)
-    # COLMAP puts pixel centres at +0.5.
-    pinhole = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
-    cam.params = pinhole if model == "PINHOLE" else pinhole + [0.0] * (len(cam.params) - 4)
-    rec.add_camera_with_trivial_rig(cam)
-    xyz = read_ply(scene / "gt" / "points.ply")["xyz"]
-    xyz = xyz[np.random.default_rng(0).choice(len(xyz), n_points, replace=False)]
-    obs = []  # per view: (point index, xy)
-    for c, d in zip(cams, depths):
-        pc = xyz @ c.R.T + c.t
-        uv = pc @ c.K.T
-        uv = uv[:, :2] / uv[:, 2:3]
-        px = np.round(uv).astype(int)
-        ok = (pc[:, 2] > 0) & (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
-        idx = np.flatnonzero(ok)
-        seen = np.abs(d[px[idx, 1], px[idx, 0]] - pc[idx, 2]) < 0.01 * pc[idx, 2]
-        obs.append((idx[seen], uv[idx[seen]] + 0.5))
-    for i, (n, c) in enumerate(zip(names, cams)):
-        im = pycolmap.Image(name=f"view_{n[-3:]}.png", keypoints=obs[i][1], camera_id=1, image_id=i + 1)
-        rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(c.extrinsic[:3]))
-    for p in range(len(xyz)):
-        els = [pycolmap.TrackElement(i + 1, int(np.flatnonzero(o == p)[0])) for i, (o, _) in enumerate(obs) if p in o]
-        if len(els) >= 2:
-            rec.add_point3D(xyz[p], pycolmap.Track(els))
-    (out / "sparse").mkdir()
-    (rec.write_binary if binary else rec.write_text)(str(out / "sparse"))
-    return out
-
-
 @pytest.mark.parametrize("model,binary", [("PINHOLE", False), ("OPENCV", True)])
 def test_colmap_model_import(scene, tmp_path, model, binary):
     src = write_colmap_model(scene, tmp_path / "eth3d_like", model, binary)
