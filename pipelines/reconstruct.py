@@ -47,7 +47,9 @@ def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False)
     if has_cameras(images):
         # A scene that already has cameras (MVSNet layout or a COLMAP model) enters by import.
         log.logger.info(f"{images} already has cameras: importing them instead of running SfM")
-        cameras = lambda: import_scene.run(ws, import_scene.ImportConf(scene=images), force=force)  # noqa: E731
+        # Its own depth maps, if any, are not taken in: the chain computes depth itself.
+        cameras = lambda: import_scene.run(ws, import_scene.ImportConf(scene=images, depth=False),  # noqa: E731
+                                           force=force)
     else:
         cameras = lambda: sfm.run(ws, replace(conf.sfm, images=images), force=force)  # noqa: E731
     steps = (

@@ -26,6 +26,23 @@ def test_cam_roundtrip(tmp_path):
     np.testing.assert_allclose(cam.R @ cam.center + cam.t, 0, atol=1e-12)
 
 
+def test_cam_write_read_keeps_every_float64(tmp_path):
+    # The depth stage builds its hypotheses from line 11 as the release does, so a cam written from a
+    # read one (gomvs import) must hold exactly the same numbers; 10 significant digits did not.
+    rng = np.random.default_rng(4)
+    cam = _cam()
+    cam.K = cam.K + np.triu(rng.uniform(0, 1e-3, (3, 3)), 1) * [[1, 0, 1], [0, 1, 1], [0, 0, 0]]
+    cam.depth_min, cam.depth_interval, cam.depth_num, cam.depth_max = 2.0947470664978027, 0.023118019104003906, None, None
+    io.write_cam(tmp_path / "c.txt", cam)
+    back = io.read_cam(tmp_path / "c.txt")
+    np.testing.assert_array_equal(back.extrinsic, cam.extrinsic)
+    np.testing.assert_array_equal(back.K, cam.K)
+    assert (back.depth_min, back.depth_interval) == (cam.depth_min, cam.depth_interval)
+    assert back.depth_num is None and back.depth_max is None  # a 2-field line stays 2 fields
+    io.write_cam(tmp_path / "d.txt", back)
+    assert (tmp_path / "d.txt").read_text() == (tmp_path / "c.txt").read_text()
+
+
 @pytest.mark.parametrize("text,msg", [
     ("extrinsic\n1 0 0\n", "extrinsic"),
     ("garbage", "missing"),

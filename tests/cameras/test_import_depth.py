@@ -9,14 +9,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from helpers import write_colmap_model, ws_digest
+from depth_layouts import (
+    SIGMA,
+    colmap_dense,
+    completeness,
+    footprint,
+    mesh_distance,
+    release_output,
+    scale_of,
+)
+from helpers import ws_digest
 
 from gomvs_cli.main import cli
 from pipelines.colmap_array import read_colmap_array, write_colmap_array
 from pipelines.io import read_cam, read_pfm, read_ply, write_pfm
 from pipelines.workspace import Workspace
-
-SIGMA = 0.003  # relative depth noise of the "other tool"
 
 
 @pytest.fixture(scope="module")
@@ -36,66 +43,6 @@ def one_error_line(result) -> str:
     lines = [ln for ln in result.output.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: "), result.output
     return lines[0]
-
-
-def noisy(gt: np.ndarray, rng, outliers: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
-    """GT depth with relative Gaussian noise and a share of gross outliers, and a confidence that
-    is low (below the release's 0.03) exactly on the outliers."""
-    d = gt * (1 + SIGMA * rng.standard_normal(gt.shape))
-    bad = (rng.random(gt.shape) < outliers) & (gt > 0)
-    d[bad] *= rng.uniform(0.7, 1.3, int(bad.sum()))
-    conf = np.where(bad, 0.01, rng.uniform(0.6, 1.0, gt.shape))
-    return d.astype(np.float32), np.where(gt > 0, conf, 0).astype(np.float32)
-
-
-def release_output(scene: Path, out: Path, step: int = 1, seed: int = 0) -> Path:
-    """A scan folder as the GoMVS release's test script leaves it (reference/gomvs.md 3.3): images/, cams/
-    (line 11 written as '0.0 0.0 0.0 0.0'), pair.txt, depth_est/ and confidence/ with the _1/_2/_3
-    stage files; depth maps every ``step``-th pixel (half resolution with 2: exact under K scaling)."""
-    rng = np.random.default_rng(seed)
-    shutil.copytree(scene / "images", out / "images")
-    shutil.copy(scene / "pair.txt", out / "pair.txt")
-    (out / "cams").mkdir()
-    for p in sorted((scene / "cams").glob("*_cam.txt")):
-        lines = p.read_text().strip().splitlines()
-        (out / "cams" / p.name).write_text("\n".join(lines[:-1] + ["0.0 0.0 0.0 0.0"]) + "\n")
-        v = p.name[:8]
-        gt = read_pfm(scene / "gt" / "depth" / f"{v}.pfm")[::step, ::step]
-        d, c = noisy(gt, rng)
-        write_pfm(out / "depth_est" / f"{v}.pfm", d)
-        write_pfm(out / "confidence" / f"{v}.pfm", c)
-        for k in (1, 2, 3):
-            write_pfm(out / "confidence" / f"{v}_{k}.pfm", np.cbrt(c))
-    return out
-
-
-def mesh_distance(scene: Path, xyz: np.ndarray) -> np.ndarray:
-    import open3d as o3d
-
-    m = read_ply(scene / "gt" / "mesh.ply")
-    rs = o3d.t.geometry.RaycastingScene()
-    rs.add_triangles(o3d.core.Tensor(m["xyz"].astype(np.float32)), o3d.core.Tensor(m["faces"].astype(np.uint32)))
-    return rs.compute_distance(o3d.core.Tensor(xyz.astype(np.float32))).numpy()
-
-
-def completeness(scene: Path, xyz: np.ndarray, tol: float) -> float:
-    """Share of the GT surface seen by >= 2 views that has a fused point within ``tol``."""
-    from scipy.spatial import cKDTree
-
-    gt = read_ply(scene / "gt" / "points.ply")
-    pts = gt["xyz"][gt["n_views"] >= 2]
-    return float(np.mean(cKDTree(xyz).query(pts)[0] < tol))
-
-
-def footprint(scene: Path, step: int) -> float:
-    """Spacing of a depth map's samples on the surface at the median depth (completeness is bound by it)."""
-    return step * scale_of(scene) / read_cam(scene / "cams" / "00000000_cam.txt").K[0, 0]
-
-
-def scale_of(scene: Path) -> float:
-    """Median GT depth: the noise is SIGMA times this."""
-    d = np.concatenate([read_pfm(p).ravel() for p in sorted((scene / "gt" / "depth").glob("*.pfm"))])
-    return float(np.median(d[d > 0]))
 
 
 # ----------------------------------------------------------------------------------------- release layout
@@ -180,17 +127,6 @@ def test_colmap_array_round_trip_and_pycolmap_agree(tmp_path):
     (tmp_path / "t.bin").write_bytes((tmp_path / "a.geometric.bin").read_bytes()[:-8])
     with pytest.raises(Exception, match="truncated"):
         read_colmap_array(tmp_path / "t.bin")
-
-
-def colmap_dense(scene: Path, out: Path, seed: int = 0) -> Path:
-    """A COLMAP dense workspace: images/, sparse/ (PINHOLE) and stereo/depth_maps/NAME.geometric.bin
-    (noisy GT, full resolution, no confidence: COLMAP writes none)."""
-    write_colmap_model(scene, out, "PINHOLE", binary=True)
-    rng = np.random.default_rng(seed)
-    for p in sorted((scene / "gt" / "depth").glob("*.pfm")):
-        d, _ = noisy(read_pfm(p), rng, outliers=0.0)
-        write_colmap_array(out / "stereo" / "depth_maps" / f"view_{p.stem[-3:]}.png.geometric.bin", d)
-    return out
 
 
 def test_colmap_dense_workspace_fuses_to_gt(scene, tmp_path):

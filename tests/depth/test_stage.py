@@ -11,7 +11,7 @@ from helpers import forget_file_records
 from gomvs_cli.main import cli
 from pipelines.depth import stage as depth_stage
 from pipelines.errors import GomvsError
-from pipelines.io import Camera, read_pfm, write_cam, write_image, write_normal, write_pair
+from pipelines.io import Camera, read_cam, read_pfm, write_cam, write_image, write_normal, write_pair
 from pipelines.workspace import Workspace
 
 
@@ -89,6 +89,30 @@ def test_cli_reproduces_golden_stage3_depth(shared_dir, tmp_path, golden_inproce
     assert invoke("-w", ws.root, "--weights", g / "gomvs_random.ckpt", "--views", "0", "--num-views", 3,
                   "--device", "cpu").exit_code == 0
     assert ws.path("depth", "00000000.pfm").stat().st_mtime_ns == before
+
+
+@pytest.mark.parametrize("fields", [2, 3, 4])
+def test_depth_values_are_the_release_loaders(tmp_path, fields):
+    """depth_values() = general_eval's float32 arange from line 11's own numbers (the float64 list
+    rounded differs in the last value for ~97 % of random ranges, which moves the cascade's range)."""
+    from golden_scene import official_cam
+
+    rng = np.random.default_rng(fields)
+    differ = 0
+    for k in range(40):
+        dmin, dint = float(rng.uniform(0.1, 1000)), float(rng.uniform(1e-3, 10))
+        num = int(rng.choice([128, 192, 256]))
+        cam = Camera(np.eye(4), np.diag([100.0, 100.0, 1.0]), dmin, dint,
+                     num if fields >= 3 else None, dmin + num * dint if fields == 4 else None)
+        write_cam(tmp_path / f"{k}.txt", cam)
+        scale = 1.06 if k % 2 else 1.0
+        expect = official_cam(tmp_path / f"{k}.txt", interval_scale=scale)[2]
+        got = depth_stage.depth_values(read_cam(tmp_path / f"{k}.txt"), scale)
+        assert got.dtype == np.float32 and np.array_equal(got, expect), (k, dmin, dint)
+        eff = (dint if fields == 2 else (dmin + num * dint - dmin) / 192) * scale
+        rounded = np.arange(dmin, eff * 191.5 + dmin, eff, dtype=np.float64).astype(np.float32)
+        differ += not np.array_equal(rounded, expect)
+    assert differ > 0  # the test can tell the two constructions apart
 
 
 def _small_ws(tmp_path, inp, **kw):
