@@ -188,7 +188,7 @@ def depth_range(d: np.ndarray) -> tuple[float, float] | None:
 def run(ws: Workspace, found: Found, missing: list[int], force: bool = False) -> StageResult:
     """Record ``found`` as the depth stage of ``ws`` (after its sfm stage): WS/depth/XXXXXXXX.pfm and
     WS/confidence/ (+ previews), manifest with the source. Cached when maps and cameras are unchanged."""
-    from ..cameras.import_scene import fingerprint  # the same content hash as the cameras' key
+    from .import_scene import fingerprint  # the cameras' content hash (module level would be circular)
 
     sfm_key = ws.require_key("sfm", f"import the scene's cameras first (`gomvs import SCENE -w {ws.root}`)")
     files = found.files()
