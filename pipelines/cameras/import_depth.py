@@ -194,11 +194,14 @@ def run(ws: Workspace, found: Found, missing: list[int], force: bool = False) ->
     files = found.files()
     options = {"source": "import", "layout": found.layout, "kind": found.kind, "allow_missing": bool(missing),
                "inputs": fingerprint(files, _common_root(files))}
-    run = ws.begin("depth", options, {"sfm": sfm_key}, force)
+    views = sorted(found.depth)
+    # Per view, as `gomvs depth` records it: a later `gomvs depth --views` merges into these maps.
+    run = ws.begin("depth", options, {"sfm": sfm_key}, force, views=views)
     if run is None:
         return ws.hit("depth")
-    views, size = sorted(found.depth), None
-    for v in log.track(views, f"importing {found.layout} depth maps"):
+    size = None
+    todo = run.pending(views, lambda v: [f"depth/{view_name(v)}.pfm"])
+    for v in log.track(todo, f"importing {found.layout} depth maps"):
         name = view_name(v)
         d = read_depth(found.depth[v])
         size = size or [d.shape[1], d.shape[0]]
@@ -209,12 +212,11 @@ def run(ws: Workspace, found: Found, missing: list[int], force: bool = False) ->
             c = np.clip(np.nan_to_num(read_pfm(src), nan=0.0), 0.0, 1.0)
             write_pfm(run.out("confidence", f"{dst}.pfm"), c)
             preview.confidence_png(run.out("confidence", f"{dst}.png"), c)
-        write_pfm(run.out("depth", f"{name}.pfm"), d)
-    return run.commit({"views": views, "skipped_views": missing, "method": f"import ({found.layout})",
+        write_pfm(run.out("depth", f"{name}.pfm"), d)  # last: its presence marks the view done
+    return run.commit({"skipped_views": missing, "method": f"import ({found.layout})",
                        "source": {"layout": found.layout, "folder": str(found.root), "kind": found.kind,
                                   "confidence": len(found.conf), "stage_confidences": len(found.stages)},
-                       "depth_size": size,
-                       "fusion_conf_thresh": IMPORT_FUSION_CONF})
+                       "depth_size": size, "fusion_conf_thresh": IMPORT_FUSION_CONF})
 
 
 def _common_root(files: list[Path]) -> Path:
