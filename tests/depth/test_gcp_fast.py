@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pipelines.depth.gomvs_net import gcp, gcp_fast
+from pipelines.depth.gomvs_net import gcp, gcp_fast, native
 from pipelines.depth.gomvs_net.layers import GcpOptions, GoConv3D, GoUpConv3D
 
 
@@ -102,3 +102,56 @@ def test_fast_conv_gradients_equal_reference(stride):
         grads.append((xv.grad, wv.grad))
     torch.testing.assert_close(grads[1][0], grads[0][0], atol=1e-5, rtol=0)
     torch.testing.assert_close(grads[1][1], grads[0][1], atol=1e-5, rtol=1e-5)
+
+
+needs_native = pytest.mark.skipif(native.lib() is None, reason="no C compiler: the torch path runs instead")
+
+
+@needs_native
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("inverse", [False, True])
+@pytest.mark.parametrize("max_elems", [None, 3000])
+def test_native_conv_equals_reference(stride, inverse, max_elems):
+    """The C gather + epilogue (native/gcp_kernels.c), one band and bands of one row, several workers."""
+    x, hyp, n, K = _inputs(inverse=inverse)
+    weight = _weight(5, x.shape[1])
+    want = F.conv3d(gcp.gcp_sample_reference(x, hyp, n, K, stride, inverse), weight, padding=(1, 0, 0))
+    with torch.inference_mode():
+        got = gcp_fast.to_logical(gcp_fast.gcp_conv_native(x, hyp, n, K, weight, stride, inverse, max_elems))
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+
+
+@needs_native
+def test_native_epilogue_bn_relu_shuffle_skip_and_bf16():
+    """BN affine + ReLU + pixel shuffle + skip addition fused in the epilogue equal the torch ops;
+    a bf16 layer (bf16 GEMM, float32 gather) stays within bf16 rounding of the float32 result."""
+    x, hyp, n, K = _inputs(b=1, c=4)
+    weight = _weight(12, 4)
+    g = torch.Generator().manual_seed(5)
+    scale, shift = torch.rand(12, generator=g) + 0.5, torch.randn(12, generator=g)
+    with torch.inference_mode():
+        y = gcp_fast.gcp_conv_fast(x, hyp, n, K, weight, scale=scale, shift=shift, relu=True)
+        want = gcp_fast.pixel_shuffle_pixel_major(y)
+        res = torch.randn(want.shape, generator=g)
+        got = gcp_fast.gcp_conv_native(x, hyp, n, K, weight, scale=scale, shift=shift, relu=True, shuffle=True, res=res)
+        torch.testing.assert_close(got, want + res, atol=1e-5, rtol=0)
+        assert (want == 0).float().mean() > 0.2  # the ReLU clipped something
+        low = gcp_fast.gcp_conv_native(x, hyp, n, K, weight.bfloat16(), scale=scale, shift=shift, relu=True)
+    assert low.dtype == torch.bfloat16
+    torch.testing.assert_close(low.float(), y, atol=0.05 * y.abs().max().item(), rtol=0)
+
+
+def test_model_without_native_kernels_takes_the_torch_path(monkeypatch):
+    """No compiler (or GOMVS_NATIVE=0): the banded layers fall back to the torch path, same result."""
+    torch.manual_seed(3)
+    x, hyp, n, K = _inputs(b=1, c=4, h=10, w=12)
+    layer = GoConv3D(4, 6).eval()
+    with torch.inference_mode():
+        layer.opts = GcpOptions(impl="reference", max_elems=None)
+        want = layer(x, hyp, n, K)
+        monkeypatch.setattr(native, "_lib", None)
+        monkeypatch.setattr(native, "_tried", True)
+        assert not gcp_fast.native_applies(x, layer.conv3d.weight)
+        layer.opts = GcpOptions(impl="banded", max_elems=2000)
+        got = layer(x, hyp, n, K)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=0)

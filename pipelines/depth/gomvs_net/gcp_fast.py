@@ -21,9 +21,14 @@ Rounding differs from the conv3d path only by summation order (~1e-6 relative in
 
 from __future__ import annotations
 
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
 import torch
 from torch import Tensor
 
+from . import native, profile
 from .gcp import K2, _out_size, depth_ratio, index_taps_, neighbour_coords
 
 # Band budget for the gathered tensor (elements): small enough to stay in L2/L3 cache.
@@ -118,6 +123,122 @@ def _band(x: Tensor, pairs: Tensor, dpad: int, geo: tuple[Tensor, Tensor, Tensor
     out[:, 1:] += y[:, :-1, 0]
     out[:, :-1] += y[:, 1:, 2]
     return out.view(b, nr, nc, d, co)
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def run_tasks(tasks: list, work) -> None:
+    """Run ``work(next_task)`` on one worker per torch thread, each pulling tasks until none are left.
+
+    Why not torch's own threading: a band is a gather, a GEMM and an epilogue, three parallel regions
+    whose barriers stall whenever another process holds one of the cores. Here each worker runs whole
+    bands single-threaded (the C kernels and torch.mm release the GIL), so a worker that is descheduled
+    just takes fewer bands: the threads stay busy on a shared machine.
+    """
+    global _POOL
+    n = min(torch.get_num_threads(), len(tasks))
+    lock = threading.Lock()
+    it = iter(tasks)
+
+    def next_task():
+        with lock:
+            return next(it, None)
+
+    if n <= 1:
+        work(next_task)
+        return
+    if _POOL is None or _POOL._max_workers < n:
+        _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="gomvs-gcp")
+    inference = torch.is_inference_mode_enabled()
+
+    def worker():
+        torch.set_num_threads(1)  # per worker thread: its GEMMs run single-threaded
+        with torch.inference_mode(inference), torch.no_grad():
+            work(next_task)
+
+    for f in [_POOL.submit(worker) for _ in range(n)]:
+        f.result()
+
+
+def _ptr(t: Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+def native_applies(x: Tensor, weight: Tensor) -> bool:
+    """The C kernels run it: CPU, no autograd, float32/bf16, channel counts within the kernels' rows."""
+    return (x.device.type == "cpu" and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
+            and weight.dtype in (torch.float32, torch.bfloat16) and x.shape[1] <= native.MAX_C
+            and weight.shape[0] <= native.MAX_CO and native.lib() is not None)
+
+
+def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: Tensor, stride: int = 1,
+                    inverse: bool = False, max_elems: int | None = None, scale: Tensor | None = None,
+                    shift: Tensor | None = None, relu: bool = False, shuffle: bool = False,
+                    res: Tensor | None = None) -> Tensor:
+    """:func:`gcp_conv_fast` with the gather and the epilogue in C (native/gcp_kernels.c), per band:
+    gather [M, 9C] -> GEMM [M, 3 C_out] (torch) -> depth taps, BN affine, ReLU, pixel shuffle
+    (``shuffle``: physical output [B,2h',2w',D,C_out/4]) and skip addition (``res``, physical like the
+    output) straight into the output. Physical [B,h',w',D,C_out] (or shuffled) in weight's dtype.
+    """
+    lib = native.lib()
+    b, c, d, h, w = x.shape
+    ho, wo = _out_size(h, stride), _out_size(w, stride)
+    dt = weight.dtype
+    bf = int(dt == torch.bfloat16)
+    # [B,h,w,D,C]; a no-op for our own outputs. A bf16 volume is read as it is by a float32 layer
+    # (the gather interpolates in float32 either way).
+    xm = to_pixel_major(x)
+    xm = (xm if xm.dtype in (torch.float32, torch.bfloat16) else xm.to(dt)).contiguous()
+    xbf = int(xm.dtype == torch.bfloat16)
+    centre, ratio, h0, h1 = layer_geometry(hyp, normal, K, stride)
+    wm = gemm_weight(weight)
+    co = wm.shape[1] // 3
+    shape = (b, 2 * ho, 2 * wo, d, co // 4) if shuffle else (b, ho, wo, d, co)
+    out = torch.empty(shape, dtype=dt)
+    if res is not None:
+        res = res.to(dt).contiguous()
+        assert res.shape == out.shape, (res.shape, out.shape)
+    sc = None if scale is None else scale.float().contiguous()
+    sh = None if shift is None else shift.float().contiguous()
+    budget = FAST_ELEMS if max_elems is None else min(FAST_ELEMS, max_elems)
+    band = max(1, min(ho, budget // max(wo * d * K2 * c, 1)))
+    geo = [[t[i].contiguous() for t in (centre, ratio, h0, h1)] for i in range(b)]
+    tasks = [(i, r0, min(ho, r0 + band)) for i in range(b) for r0 in range(0, ho, band)]
+
+    prof = profile.enabled()
+    spent = []  # per band: worker seconds in gather, GEMM, epilogue (profiling only)
+
+    def work(next_task) -> None:
+        g = torch.empty(band * wo * d, K2 * c, dtype=dt)
+        y = torch.empty(band * wo * d, 3 * co, dtype=dt)
+        clock = time.perf_counter if prof else (lambda: 0.0)
+        for i, r0, r1 in iter(next_task, None):
+            m = (r1 - r0) * wo * d
+            t0 = clock()
+            lib.gcp_gather(xm[i].data_ptr(), xbf, h, w, d, c, *(t.data_ptr() for t in geo[i]), wo, stride,
+                           int(inverse), r0, r1, g.data_ptr(), bf, 1)
+            t1 = clock()
+            torch.mm(g[:m], wm, out=y[:m])
+            t2 = clock()
+            lib.gcp_epilogue(y.data_ptr(), bf, wo, d, co, r0, r1, _ptr(sc), _ptr(sh), int(relu), int(shuffle),
+                             None if res is None else res[i].data_ptr(), out[i].data_ptr(), bf, 1)
+            t3 = clock()
+            if prof:
+                spent.append((t1 - t0, t2 - t1, t3 - t2))  # list.append is atomic across threads
+
+    t = time.perf_counter()
+    run_tasks(tasks, work)
+    if prof:  # the band phase's wall time, split in proportion to the workers' time in each step
+        wall = time.perf_counter() - t
+        parts = [sum(x[k] for x in spent) for k in range(3)]
+        tot = max(sum(parts), 1e-12)
+        mtot, esz = b * ho * wo * d, xm.element_size()
+        profile.add("gathers", wall * parts[0] / tot, nbytes=3.0 * mtot * K2 * c * esz)
+        profile.add("convs", wall * parts[1] / tot, flops=2.0 * mtot * K2 * c * 3 * co)
+        # The U-Net's section holds all of it: leave it the epilogue's share only.
+        profile.add("regularisation", wall * parts[2] / tot - wall, nbytes=mtot * 4 * co * out.element_size())
+    return out
 
 
 def gcp_conv_fast(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: Tensor, stride: int = 1,

@@ -13,7 +13,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from . import gcp, gcp_fast
+from . import gcp, gcp_fast, profile
 
 
 @dataclass
@@ -121,8 +121,12 @@ class GoConv3D(nn.Module):
                                                               o.inverse, o.max_elems))
         x = x.to(self.conv3d.weight.dtype)  # a layer may run in another precision than its input
         if o.impl == "reference":
-            g = gcp.gcp_sample_reference(x, hyp, normal, K, self.stride, o.inverse)
-            return self.conv3d(g)
+            with profile.section("gathers", nbytes=3.0 * x.element_size() * x.shape[1] * gcp.K2 * x.shape[2]
+                                 * (x.shape[3] // self.stride) * (x.shape[4] // self.stride), within="regularisation"):
+                g = gcp.gcp_sample_reference(x, hyp, normal, K, self.stride, o.inverse)
+            w = self.conv3d.weight
+            with profile.section("convs", flops=2.0 * g.numel() * 3 * w.shape[0], within="regularisation"):
+                return self.conv3d(g)
         return gcp.gcp_conv(x, hyp, normal, K, self.conv3d.weight, self.stride, o.inverse,
                             max_elems=o.max_elems, channels_last=True)
 
@@ -135,15 +139,24 @@ class GoConv3D(nn.Module):
         shift = bn.bias.float() - bn.running_mean.float() * scale
         return scale.repeat_interleave(repeat), shift.repeat_interleave(repeat)
 
-    def fast_forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, repeat: int = 1) -> Tensor | None:
-        """The "banded" path in eval mode with BN + ReLU fused into each band: physical
-        [B,h',w',D,C_out*repeat]; None where it does not apply (training, other impls)."""
+    def fast_forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, repeat: int = 1,
+                     shuffle: bool = False, res: Tensor | None = None) -> Tensor | None:
+        """The "banded" path in eval mode with BN + ReLU (+ pixel shuffle, + skip ``res``, logical
+        [B,C,D,H,W]) fused into each band: physical [B,h',w',D,C_out*repeat] (shuffled: [B,2h',2w',D,C_out]);
+        None where it does not apply (training, other impls)."""
         scale, shift = self.bn_affine(repeat)
         if self.opts.impl != "banded" or (self.bn is not None and scale is None):
             return None
+        w, o = self.conv3d.weight, self.opts
+        res_pm = None if res is None else gcp_fast.to_pixel_major(res)
         # ReLU commutes with the pixel shuffle, so the up-conv can fuse it too.
-        return gcp_fast.gcp_conv_fast(x, hyp, normal, K, self.conv3d.weight, self.stride, self.opts.inverse,
-                                      self.opts.max_elems, scale, shift, self.relu)
+        if gcp_fast.native_applies(x, w):
+            return gcp_fast.gcp_conv_native(x, hyp, normal, K, w, self.stride, o.inverse, o.max_elems, scale, shift,
+                                            self.relu, shuffle, res_pm)
+        y = gcp_fast.gcp_conv_fast(x, hyp, normal, K, w, self.stride, o.inverse, o.max_elems, scale, shift, self.relu)
+        if shuffle:
+            y = gcp_fast.pixel_shuffle_pixel_major(y)
+        return y if res_pm is None else y + res_pm.to(y.dtype)
 
     def post(self, y: Tensor) -> Tensor:
         if self.bn is not None:
@@ -171,18 +184,21 @@ class GoUpConv3D(GoConv3D):
     def __init__(self, cin: int, cout: int):
         super().__init__(cin, cout, stride=1, out_mult=4)
 
-    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
+    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, res: Tensor | None = None) -> Tensor:
+        """Up-conv of x, then ``+ res`` (the U-Net's skip connection, after the ReLU) if given."""
         # BN after the shuffle = BN of pre-shuffle channels (c, r_y, r_x) with channel c's statistics.
-        y = self.fast_forward(x, hyp, normal, K, repeat=4)
-        if y is not None:  # shuffle in the pixel-major layout, so the output stays in it
-            return gcp_fast.to_logical(gcp_fast.pixel_shuffle_pixel_major(y))
+        y = self.fast_forward(x, hyp, normal, K, repeat=4, shuffle=True, res=res)
+        if y is not None:  # shuffled in the pixel-major layout, so the output stays in it
+            return gcp_fast.to_logical(y)
         if self.opts.impl == "banded":  # training: BN needs batch statistics after the shuffle
             y = gcp_fast.to_pixel_major(self.aggregate(x, hyp, normal, K))
-            return self.post(gcp_fast.to_logical(gcp_fast.pixel_shuffle_pixel_major(y)))
-        y = pixel_shuffle_3d(self.aggregate(x, hyp, normal, K))
-        if self.opts.channels_last:
-            y = y.contiguous(memory_format=torch.channels_last_3d)
-        return self.post(y)
+            y = self.post(gcp_fast.to_logical(gcp_fast.pixel_shuffle_pixel_major(y)))
+        else:
+            y = pixel_shuffle_3d(self.aggregate(x, hyp, normal, K))
+            if self.opts.channels_last:
+                y = y.contiguous(memory_format=torch.channels_last_3d)
+            y = self.post(y)
+        return y if res is None else res + y
 
 
 def geometry_pyramid(hyp: Tensor, normal: Tensor, K: Tensor, levels: int = 4) -> list[tuple[Tensor, Tensor, Tensor]]:
@@ -223,10 +239,10 @@ class GCACostRegNet(nn.Module):
         c2 = self.conv2(self.conv1(c0, *g[0]), *g[1])
         c4 = self.conv4(self.conv3(c2, *g[1]), *g[2])
         x = self.conv6(self.conv5(c4, *g[2]), *g[3])
-        x = c4 + self.conv7(x, *g[3])
+        x = self.conv7(x, *g[3], res=c4)
         del c4
-        x = c2 + self.conv9(x, *g[2])
+        x = self.conv9(x, *g[2], res=c2)
         del c2
-        x = c0 + self.conv11(x, *g[1])
+        x = self.conv11(x, *g[1], res=c0)
         del c0
         return self.prob(x, *g[0])

@@ -16,7 +16,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from . import gcp
+from . import gcp, profile
 from .layers import FeatureNet, GCACostRegNet, GcpOptions, GoConv3D, PixelwiseNet
 
 STAGE_SCALES = (4, 2, 1)  # stage s works at 1/scale of the input
@@ -182,7 +182,30 @@ class GoMVS(nn.Module):
             if gca_dtype is None:
                 gca_dtype = torch.float32 if dtype == torch.bfloat16 else dtype
             self.cost_regularization.to(gca_dtype)
+            for reg in self.cost_regularization:
+                reg.prob.to(torch.float32 if gca_dtype == torch.bfloat16 else gca_dtype)
         return self
+
+    def _matching_cost(self, feats: list[Tensor], proj: Tensor, hyp: Tensor,
+                       view_weights: list[Tensor] | None) -> tuple[Tensor, list[Tensor]]:
+        """Weighted mean of the source views' similarities (gomvs.md 1.4, 1.5): cost [B,1,D,h,w] in the
+        compute dtype, and the per-view weights [B,1,h,w] (computed here when ``view_weights`` is None,
+        i.e. at stage 1, else the given ones)."""
+        ref = feats[0].float()
+        cost = wsum = None
+        new_weights = []
+        for i in range(1, len(feats)):
+            sim = homo_warp_similarity(feats[i].float(), ref, proj[:, i], proj[:, 0], hyp,
+                                       self.warp_max_elems).to(self.compute_dtype)
+            if view_weights is None:
+                wgt = self.DepthNet.pixel_wise_net(sim).detach()  # [B,1,h,w]
+                new_weights.append(wgt)
+            else:
+                wgt = view_weights[i - 1]
+            cost = sim * wgt[:, :, None] if cost is None else cost + sim * wgt[:, :, None]
+            wsum = wgt[:, :, None] if wsum is None else wsum + wgt[:, :, None]
+            del sim
+        return cost / (wsum + 1e-5), new_weights if view_weights is None else view_weights
 
     def forward(self, imgs: Tensor, proj_matrices: dict[str, Tensor], depth_values: Tensor,
                 normal: Tensor | None = None,
@@ -212,52 +235,47 @@ class GoMVS(nn.Module):
         # Official: interval computed in double from the list's ends; divisor = the list length.
         interval = (dmax.double() - dmin.double()) / dv.shape[1]
         inv_interval = (1.0 / dmin.double() - 1.0 / dmax.double()) / dv.shape[1]
-        feats = [self.feature(imgs[:, i].to(dt)) for i in range(v)]
+        with profile.conv_flops(self.feature, "feature"):
+            feats = [self.feature(imgs[:, i].to(dt)) for i in range(v)]
         outputs: dict = {}
         depth = view_weights = None
         for s in range(3):
             key = f"stage{s + 1}"
             scale = STAGE_SCALES[s]
             h, w = H // scale, W // scale
-            if s == 0:
-                hyp = first_stage_hypotheses(dmin, dmax, self.ndepths[0], (h, w), self.inverse_depth)
-            else:
-                hyp = next_stage_hypotheses(depth.detach().float(), self.ndepths[s], self.ratios[s], interval,
-                                            (H, W), scale, self.inverse_depth, inv_interval,
-                                            self.warp_max_elems)
-            proj = proj_matrices[key].to(torch.float32)
-            K = proj[:, 0, 1, :3, :3]
-            if normal is not None:
-                n_s = F.interpolate(normal.to(torch.float32), size=(h, w), mode="bilinear", align_corners=False)
-            elif s == 0 or normal_fn is None:
-                n_s = fronto_parallel_normals(b, h, w, imgs.device)
-            else:
-                n_s = normal_fn(F.interpolate(depth[:, None], size=(h, w), mode="nearest")[:, 0], K).float()
-            ref = feats[0][key].float()
-            cost = wsum = None
-            new_weights = []
-            for i in range(1, v):
-                sim = homo_warp_similarity(feats[i][key].float(), ref, proj[:, i], proj[:, 0], hyp,
-                                           self.warp_max_elems).to(dt)
+            d_s = self.ndepths[s]
+            # Bytes: the full-resolution grid (written, read) and the stage's hypothesis volume.
+            with profile.section("upsampling", nbytes=4.0 * b * d_s * (2 * H * W + h * w) * (s > 0)):
                 if s == 0:
-                    wgt = self.DepthNet.pixel_wise_net(sim).detach()  # [B,1,h,w]
-                    new_weights.append(wgt)
+                    hyp = first_stage_hypotheses(dmin, dmax, d_s, (h, w), self.inverse_depth)
                 else:
-                    wgt = view_weights[i - 1]
-                cost = sim * wgt[:, :, None] if cost is None else cost + sim * wgt[:, :, None]
-                wsum = wgt[:, :, None] if wsum is None else wsum + wgt[:, :, None]
-                del sim
-            if s == 0:
-                view_weights = new_weights
-            cost = cost / (wsum + 1e-5)
-            logits = self.cost_regularization[s](cost, hyp, n_s, K).squeeze(1).float()
-            del cost
-            prob = torch.exp(F.log_softmax(logits, dim=1))
-            depth, conf = winner_take_all(prob, hyp)
+                    hyp = next_stage_hypotheses(depth.detach().float(), d_s, self.ratios[s], interval,
+                                                (H, W), scale, self.inverse_depth, inv_interval,
+                                                self.warp_max_elems)
+                proj = proj_matrices[key].to(torch.float32)
+                K = proj[:, 0, 1, :3, :3]
+                if normal is not None:
+                    n_s = F.interpolate(normal.to(torch.float32), size=(h, w), mode="bilinear", align_corners=False)
+                elif s == 0 or normal_fn is None:
+                    n_s = fronto_parallel_normals(b, h, w, imgs.device)
+                else:
+                    n_s = normal_fn(F.interpolate(depth[:, None], size=(h, w), mode="nearest")[:, 0], K).float()
+            c_s = feats[0][key].shape[1]
+            # Bytes per sample and source view: 4 corners and the reference read, the warped value
+            # written and read back, the similarity written (float32).
+            with profile.section("warping", nbytes=4.0 * b * (v - 1) * d_s * h * w * (6 * c_s + 1)):
+                cost, view_weights = self._matching_cost([f[key] for f in feats], proj, hyp,
+                                                         None if s == 0 else view_weights)
+            with profile.section("regularisation"):  # less the gathers and convs it contains (bench)
+                logits = self.cost_regularization[s](cost, hyp, n_s, K).squeeze(1).float()
+                del cost
+                prob = torch.exp(F.log_softmax(logits, dim=1))
+                depth, conf = winner_take_all(prob, hyp)
             outputs[key] = {"depth": depth, "photometric_confidence": conf, "prob_volume": prob,
                             "depth_values": hyp}
             if s < 2:
-                view_weights = [F.interpolate(wv, scale_factor=2.0, mode="nearest") for wv in view_weights]
+                with profile.section("upsampling"):
+                    view_weights = [F.interpolate(wv, scale_factor=2.0, mode="nearest") for wv in view_weights]
         outputs["depth"] = outputs["stage3"]["depth"]
         outputs["photometric_confidence"] = outputs["stage3"]["photometric_confidence"]
         return outputs

@@ -1,0 +1,86 @@
+"""Per-part timing of the GoMVS forward (benchmarks/bench_gomvs.py prints it), off unless started.
+
+Parts: ``feature`` (FPN), ``warping`` (homography warping + similarity + view weights),
+``gathers`` (GCP index + depth interpolation), ``convs`` (the aggregation GEMMs / 3-D convolutions),
+``regularisation`` (the rest of the GCA U-Nets: geometry, epilogues, skips, softmax, WTA) and
+``upsampling`` (next-stage hypotheses, normals and view weights resized). Each part accumulates
+wall seconds plus the work done (FLOPs or bytes moved), so a rate can be printed beside it.
+Within a GoConv3D the bands run on several workers; the layer's wall time is split between
+gathers, GEMMs and epilogue in proportion to the workers' time in each.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+
+PARTS = ("feature", "warping", "gathers", "convs", "regularisation", "upsampling")
+
+_acc: dict[str, list[float]] | None = None  # part -> [seconds, flops, bytes]; None = off
+
+
+def start() -> None:
+    global _acc
+    _acc = {p: [0.0, 0.0, 0.0] for p in PARTS}
+
+
+def stop() -> dict[str, dict[str, float]]:
+    """Stop and return {part: {"seconds", "flops", "bytes"}}."""
+    global _acc
+    acc, _acc = _acc or {}, None
+    return {p: {"seconds": v[0], "flops": v[1], "bytes": v[2]} for p, v in acc.items()}
+
+
+def enabled() -> bool:
+    return _acc is not None
+
+
+def add(part: str, seconds: float, flops: float = 0.0, nbytes: float = 0.0) -> None:
+    if _acc is not None:
+        v = _acc[part]
+        v[0] += seconds
+        v[1] += flops
+        v[2] += nbytes
+
+
+@contextmanager
+def section(part: str, flops: float = 0.0, nbytes: float = 0.0, within: str | None = None):
+    """Time the block as ``part`` (nothing when profiling is off); ``within``: a part whose section
+    encloses this one, so its time is taken out of that part."""
+    if _acc is None:
+        yield
+        return
+    t = time.perf_counter()
+    try:
+        yield
+    finally:
+        dt = time.perf_counter() - t
+        add(part, dt, flops, nbytes)
+        if within:
+            add(within, -dt)
+
+
+@contextmanager
+def conv_flops(module, part: str):
+    """Time ``module``'s forward as ``part`` and credit it the FLOPs of its Conv2d/Conv3d layers."""
+    if _acc is None:
+        yield
+        return
+    import torch.nn as nn
+
+    flops = [0.0]
+
+    def hook(m, inp, out):
+        k = 1
+        for s in m.kernel_size:
+            k *= s
+        flops[0] += 2.0 * out.numel() * (m.in_channels // m.groups) * k
+
+    hooks = [m.register_forward_hook(hook) for m in module.modules() if isinstance(m, (nn.Conv2d, nn.Conv3d))]
+    t = time.perf_counter()
+    try:
+        yield
+    finally:
+        for h in hooks:
+            h.remove()
+        add(part, time.perf_counter() - t, flops[0])
