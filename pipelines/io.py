@@ -32,13 +32,19 @@ def view_name(view_id: int) -> str:
 
 # ----------------------------------------------------------------------------------------- atomic
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write through a temp file in the same folder and rename, so readers never see half a file."""
+    """Write through a temp file in the same folder and rename, so readers never see half a file.
+
+    The data is fsynced before the rename: on shared storage (NFS) another node that sees the new
+    name must also see all of its bytes, and after a crash a name never points at a hole.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -52,6 +58,11 @@ def atomic_save(path: Path, writer) -> None:
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
     try:
         writer(tmp)
+        fd = os.open(tmp, os.O_RDONLY)  # durable before it gets its name (see atomic_write_bytes)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -249,6 +260,23 @@ def read_pfm(path: Path) -> np.ndarray:
     shape = (h, w, 3) if ch == 3 else (h, w)
     # PFM stores rows bottom-to-top.
     return np.ascontiguousarray(np.flipud(data.reshape(shape))).astype(np.float32)
+
+
+def pfm_is_complete(path: Path) -> bool:
+    """True when ``path`` is a PFM whose size matches its header (cheap: reads the header only)."""
+    try:
+        with open(path, "rb") as f:
+            header = f.readline().strip()
+            dims = f.readline()
+            while dims.startswith(b"#"):
+                dims = f.readline()
+            w, h = (int(v) for v in dims.split())
+            f.readline()  # scale
+            body = os.fstat(f.fileno()).st_size - f.tell()
+    except (OSError, ValueError):
+        return False
+    ch = {b"Pf": 1, b"PF": 3}.get(header)
+    return ch is not None and body == w * h * ch * 4
 
 
 def write_pfm(path: Path, image: np.ndarray) -> None:

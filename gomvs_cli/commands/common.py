@@ -8,6 +8,7 @@ import click
 
 from pipelines.errors import GomvsError, NotBuiltError
 from pipelines.io import parse_id_list
+from pipelines.parallel import ParallelConf, parse_workers
 from pipelines.workspace import Workspace
 
 workspace_option = click.option(
@@ -46,3 +47,23 @@ def parse_views(spec: str | None) -> list[int] | None:
 
 def not_built(command: str, issue: int) -> None:
     raise NotBuiltError(f"`gomvs {command}` is not built yet (tracked in issue #{issue}); nothing was written")
+
+
+def parallel_options(f):
+    """--workers / --threads / --ray for the per-view stages (normals, depth, reconstruct)."""
+    f = click.option("--ray", "ray_address", default=None, metavar="auto|HOST:PORT",
+                     help="Run each view as a task on a Ray cluster: auto = RAY_ADDRESS, else the cluster "
+                          "`ray start` made here. The workspace must be on storage every node mounts at the "
+                          "same path. Needs the ray extra: pip install -e \".[ray]\".")(f)
+    f = click.option("--threads", type=int, default=0, show_default=True,
+                     help="torch threads per worker (0 = the cores divided among the workers).")(f)
+    f = click.option("--workers", default="1", show_default=True, metavar="N|auto",
+                     help="Local worker processes computing views in parallel (auto = one per core at "
+                          "--threads each). Results are the same as with 1.")(f)
+    return f
+
+
+def parallel_conf(workers: str, threads: int, ray_address: str | None) -> ParallelConf:
+    if ray_address is not None and not ray_address.strip():
+        raise GomvsError("--ray: give auto or the cluster's HOST:PORT")
+    return ParallelConf(workers=parse_workers(workers), threads=threads, ray=ray_address)

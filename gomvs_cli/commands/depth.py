@@ -8,7 +8,15 @@ import click
 
 from pipelines.errors import GomvsError
 
-from .common import force_option, open_workspace, parse_views, verify_option, workspace_option
+from .common import (
+    force_option,
+    open_workspace,
+    parallel_conf,
+    parallel_options,
+    parse_views,
+    verify_option,
+    workspace_option,
+)
 
 
 def _numbers(spec: str, kind, what: str) -> tuple:
@@ -56,10 +64,11 @@ def _size(spec: str) -> tuple[int, int]:
               help="Hypotheses uniform in inverse depth (GCP index computed in 1/d).")
 @click.option("--max-elems", type=int, default=64 * 1024 * 1024, show_default=True,
               help="Memory budget per GCP/warping chunk, in tensor elements (0 = unbounded).")
+@parallel_options
 @force_option
 @verify_option
 def command(workspace, weights, method, views, num_views, max_size, precision, device, batch_size, ndepths,
-            interval_ratios, interval_scale, inverse_depth, max_elems, force) -> None:
+            interval_ratios, interval_scale, inverse_depth, max_elems, workers, threads, ray_address, force) -> None:
     """Depth and confidence per view: WS/depth/XXXXXXXX.pfm, WS/confidence/XXXXXXXX.pfm (+ PNG previews)."""
     from pipelines import depth
 
@@ -67,5 +76,6 @@ def command(workspace, weights, method, views, num_views, max_size, precision, d
         method=method, weights=str(weights) if weights else None, views=parse_views(views), num_views=num_views,
         max_size=_size(max_size), precision=precision, device=device, batch_size=batch_size,
         ndepths=_numbers(ndepths, int, "ndepths"), interval_ratios=_numbers(interval_ratios, float, "interval-ratios"),
-        interval_scale=interval_scale, inverse_depth=inverse_depth, max_elems=max_elems)
+        interval_scale=interval_scale, inverse_depth=inverse_depth, max_elems=max_elems,
+        parallel=parallel_conf(workers, threads, ray_address))
     depth.run(open_workspace(workspace), conf, force=force)

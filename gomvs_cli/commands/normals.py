@@ -10,7 +10,15 @@ import click
 from pipelines.normals.models import MODELS
 from pipelines.normals.stage import NormalsConf
 
-from .common import force_option, open_workspace, parse_views, verify_option, workspace_option
+from .common import (
+    force_option,
+    open_workspace,
+    parallel_conf,
+    parallel_options,
+    parse_views,
+    verify_option,
+    workspace_option,
+)
 
 _D = NormalsConf()
 
@@ -51,9 +59,11 @@ _D = NormalsConf()
 @click.option("--device", default=_D.device, show_default=True, help="auto, cpu, cuda or cuda:N.")
 @click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default=_D.precision, show_default=True,
               help="Model arithmetic; bf16/fp16 are faster on GPUs that support them.")
+@parallel_options
 def command(workspace: Path, force: bool, source: str, model: str, weights: Path | None, trust_checkpoint: bool,
             tile_size: int, overlap: int, batch_size: int, scale: float, no_global_align: bool, depth_dir: str,
-            max_depth_jump: float | None, normals_dir: Path | None, views: str | None, device: str, precision: str) -> None:
+            max_depth_jump: float | None, normals_dir: Path | None, views: str | None, device: str, precision: str,
+            workers: str, threads: int, ray_address: str | None) -> None:
     """Per-view surface normals into WS/normals (XXXXXXXX.npy in the GoMVS format + .png previews).
 
     Without --weights the default records that `gomvs depth` derives normals from its coarse stage.
@@ -65,5 +75,6 @@ def command(workspace: Path, force: bool, source: str, model: str, weights: Path
                    tile_size=tile_size, overlap=overlap, batch_size=batch_size, scale=scale,
                    align_global=not no_global_align, depth_dir=depth_dir,
                    max_depth_jump=max_depth_jump if max_depth_jump else None, normals_dir=normals_dir,
-                   views=parse_views(views), device=device, precision=precision)
+                   views=parse_views(views), device=device, precision=precision,
+                   parallel=parallel_conf(workers, threads, ray_address))
     stage.run(open_workspace(workspace), conf, force=force)

@@ -7,7 +7,14 @@ from pathlib import Path
 
 import click
 
-from .common import force_option, open_workspace, verify_option, workspace_option
+from .common import (
+    force_option,
+    open_workspace,
+    parallel_conf,
+    parallel_options,
+    verify_option,
+    workspace_option,
+)
 from .depth import _size
 from .sfm import parse_intrinsics
 
@@ -33,10 +40,11 @@ from .sfm import parse_intrinsics
 @click.option("--device", default="auto", show_default=True, help="auto (CUDA when present), cpu or cuda.")
 @click.option("--fuse-preset", type=click.Choice(["default", "dtu", "tnt", "eth3d"]), default="default",
               show_default=True, help="Fusion thresholds (see `gomvs fuse --help`).")
+@parallel_options
 @force_option
 @verify_option
 def command(images, workspace, weights, normal_weights, intrinsics, matcher, max_size, num_views, precision, device,
-            fuse_preset, force) -> None:
+            fuse_preset, workers, threads, ray_address, force) -> None:
     """Photos in IMAGES -> WS/fused.ply: sfm, normals, depth, fuse.
 
     Every stage caches its results in WS; a rerun with changed options redoes only the stages
@@ -47,11 +55,12 @@ def command(images, workspace, weights, normal_weights, intrinsics, matcher, max
     from pipelines.cameras import sfm
     from pipelines.normals.stage import NormalsConf
 
+    par = parallel_conf(workers, threads, ray_address)  # normals and depth fan out the same way
     conf = reconstruct.ReconstructConf(
         sfm=replace(sfm.SfmConf(), intrinsics=parse_intrinsics(intrinsics), matcher=matcher),
-        normals=NormalsConf(source="mono" if normal_weights else "auto", weights=normal_weights),
+        normals=NormalsConf(source="mono" if normal_weights else "auto", weights=normal_weights, parallel=par),
         depth=depth.DepthConf(weights=str(weights) if weights else None, num_views=num_views,
-                              max_size=_size(max_size), precision=precision, device=device),
+                              max_size=_size(max_size), precision=precision, device=device, parallel=par),
         fuse=fusion.make_conf(fuse_preset, device="cuda" if device.startswith("cuda") else "auto"),
     )
     reconstruct.run(open_workspace(workspace), images, conf, force=force)

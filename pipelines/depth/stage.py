@@ -29,16 +29,16 @@ from __future__ import annotations
 
 import hashlib
 import struct
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from .. import log, preview
+from .. import log, parallel, preview
 from ..errors import GomvsError
-from ..io import Camera, find_normal_file, read_image, read_normal, view_name, write_pfm
+from ..io import Camera, find_normal_file, pfm_is_complete, read_image, read_normal, view_name, write_pfm
 from ..workspace import StageResult, Workspace, exclusive
 
 METHODS = ("auto", "gomvs", "classic")
@@ -79,6 +79,8 @@ class DepthConf:
     """Memory budget per chunk of the GCP gather / warping, in tensor elements (0 = unbounded)."""
     method_options: dict = field(default_factory=dict)
     """Free-form options of the chosen backend (e.g. the classic method's knobs)."""
+    parallel: parallel.ParallelConf = field(default_factory=parallel.ParallelConf)
+    """Where the views are computed: in this process, local workers or a Ray cluster (not in the key)."""
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -340,11 +342,80 @@ def write_result(run, sample: dict, result: dict) -> None:
     write_pfm(run.out("depth", f"{name}.pfm"), depth)
 
 
+# ------------------------------------------------------------------------------------ the per-view job
+@dataclass
+class DepthJob:
+    """One batch of reference views -> their files in staging, wherever it runs (parallel.py).
+
+    Picklable: it carries paths and options; the backend (a loaded checkpoint) is built on first
+    use in the process that runs it and kept there for the next batch.
+    """
+
+    root: str
+    staging: str
+    conf: DepthConf
+    method: str
+    device: str
+    """cpu | cuda[:N] | auto (Ray: the task's node decides; a GPU task sees its GPU as cuda)."""
+    threads: int | None = None
+    """torch threads of this worker; the training-free method follows it unless its options fix one."""
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
+
+    def backend(self, device: torch.device):
+        if getattr(self, "_predict", None) is None:
+            conf = self.conf
+            if self.method == "classic" and self.threads and "threads" not in conf.method_options:
+                conf = replace(conf, method_options={**conf.method_options, "threads": self.threads})
+            self._predict = make_backend(conf, self.method, device)
+        return self._predict
+
+    def __call__(self, batch: list[ViewPlan]) -> list[int]:
+        spec = self.device
+        if spec == "auto":
+            spec = "cuda" if torch.cuda.is_available() else "cpu"
+        device = torch.device(spec)
+        predict = self.backend(device)
+        ws, out = Workspace(self.root), parallel.StagingDir(self.staging)
+        batched = getattr(predict, "predict_batch", None) if len(batch) > 1 else None
+        samples = [prepare_sample(ws, p, self.conf, device) for p in batch]
+        results = batched(samples) if batched else [predict(s) for s in samples]
+        for s, r in zip(samples, results):
+            write_result(out, s, r)
+        return [p.view for p in batch]
+
+
+def job_device(conf: DepthConf, plan: parallel.Plan, device: torch.device) -> str:
+    """The device a job asks for: the driver's choice locally; on Ray "auto" is left to each node."""
+    if plan.backend == "ray":
+        return "auto" if conf.device == "auto" else device.type
+    return str(device)
+
+
+def wants_gpu(conf: DepthConf, plan: parallel.Plan, device: torch.device) -> bool | None:
+    if plan.backend == "ray" and conf.device == "auto":
+        return None  # a GPU per task when the cluster has GPUs
+    return device.type == "cuda"
+
+
+def check_complete(staging: Path, views: list[int]) -> None:
+    """Every view's PFMs are whole where the driver reads them (a node's write on shared storage
+    that did not arrive is recomputed by the rerun, never committed)."""
+    bad = [v for v in views if not all(pfm_is_complete(Path(staging) / f) for f in _files(v))]
+    for v in bad:
+        for f in _files(v):
+            (Path(staging) / f).unlink(missing_ok=True)
+    if bad:
+        raise GomvsError(f"{staging}: the depth of {len(bad)} view(s) (e.g. {view_name(bad[0])}) did not arrive "
+                         "complete; is the workspace on storage every node shares? rerun to compute them")
+
+
 # ------------------------------------------------------------------------------------ stage
 def options_of(conf: DepthConf, method: str) -> dict:
     """The options that define the results (device, batch size and memory budget do not)."""
     opts = asdict(conf)
-    for k in ("device", "batch_size", "max_elems"):
+    for k in ("device", "batch_size", "max_elems", "parallel"):
         opts.pop(k)
     # Views are not part of the key: a view's maps do not depend on which others were asked for, so a
     # `--views` run is checked and merged view by view (Workspace.begin's per-view manifest).
@@ -376,7 +447,9 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
     ws.require_scene()
     sfm_key = ws.require_key("sfm", f"run `gomvs sfm IMAGES -w {ws.root}` or `gomvs import SCENE -w {ws.root}` first")
     method = resolve_method(conf)
-    device = resolve_device(conf.device)
+    # On Ray the GPUs are the cluster's: the driver need not have one.
+    remote_cuda = conf.parallel.ray is not None and conf.device.startswith("cuda")
+    device = torch.device("cuda") if remote_cuda else resolve_device(conf.device)
     plans, lonely = plan_views(ws, conf)
     if not plans:
         raise GomvsError(f"{ws.pair_path}: no view has source views; check pair.txt (rerun `gomvs sfm`)")
@@ -388,7 +461,13 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
         return ws.hit("depth")
     todo_ids = set(stage.pending([p.view for p in plans], _files))
     todo = [p for p in plans if p.view in todo_ids]
-    predict = make_backend(conf, method, device) if todo else None  # a bad checkpoint fails here, first
+    infos: list[dict] = []
+    if todo:
+        batches = [todo[i:i + conf.batch_size] for i in range(0, len(todo), conf.batch_size)]
+        plan = parallel.resolve(conf.parallel, len(batches))
+        job = DepthJob(str(ws.root), str(stage.dir), conf, method, job_device(conf, plan, device), plan.threads)
+        # A bad checkpoint fails here, in the driver, before any worker starts (serial runs keep it).
+        job.backend(device if plan.backend != "ray" else torch.device("cpu"))
     no_normal = [p.view for p in todo if find_normal_file(ws.path("normals"), p.view) is None]
     deferred = (ws.manifest("normals") or {}).get("options", {}).get("source") == "coarse"
     if no_normal:
@@ -398,17 +477,15 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
             f"{ws.path('normals')}; using normals from the coarser stage's depth"
             + ("" if deferred else " (run `gomvs normals` for monocular normals)"))
     if todo:
-        batched = getattr(predict, "predict_batch", None) if conf.batch_size > 1 else None
-        batches = [todo[i:i + conf.batch_size] for i in range(0, len(todo), conf.batch_size)]
-        for batch in log.track(batches, f"depth ({method}, {device.type}, {conf.precision})"):
-            samples = [prepare_sample(ws, p, conf, device) for p in batch]
-            results = batched(samples) if batched else [predict(s) for s in samples]
-            for s, r in zip(samples, results):
-                write_result(stage, s, r)
-            del samples, results
+        label = f"depth ({method}, {device.type}, {conf.precision}, {plan.describe()})"
+        runs = parallel.map_unordered(job, batches, conf.parallel, stage.dir, gpu=wants_gpu(conf, plan, device))
+        for _, _, info in log.track(runs, label, total=len(batches)):
+            infos.append(info)
+        check_complete(stage.dir, [p.view for p in todo])
     result = stage.commit({"skipped_views": lonely,
                              "views_without_normals": no_normal, "device": str(device), "method": method,
-                             "fusion_conf_thresh": fusion_conf_thresh(conf, method)})
+                             "fusion_conf_thresh": fusion_conf_thresh(conf, method),
+                             "workers": parallel.summarize(infos)})
     kept = f", {stage.kept} kept" if stage.kept else ""
     log.summary("depth", f"{len(todo)} views computed, {stage.resumed} resumed{kept} ({method})", timer.elapsed,
                 str(ws.path("depth")))

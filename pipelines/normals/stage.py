@@ -30,7 +30,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from .. import io, log, preview
+from .. import io, log, parallel, preview
 from ..errors import GomvsError
 from ..workspace import StageResult, Workspace, exclusive
 from .from_depth import normals_from_depth
@@ -75,6 +75,8 @@ class NormalsConf:
     """Model arithmetic (bf16/fp16 where the device supports them)."""
     extra: dict = field(default_factory=dict)
     """Reserved for model-specific options (recorded in the key)."""
+    parallel: parallel.ParallelConf = field(default_factory=parallel.ParallelConf)
+    """Where the views are computed: in this process, local workers or a Ray cluster (not in the key)."""
 
 
 def resolve_source(conf: NormalsConf) -> str:
@@ -150,22 +152,98 @@ def _write(run, view: int, normal: np.ndarray) -> None:
 # ----------------------------------------------------------------------------- per-source work
 
 
-def _run_mono(ws: Workspace, conf: NormalsConf, run, views: list[int]) -> dict:
-    from .models import load_model
+@dataclass
+class NormalsJob:
+    """One view's normal map into staging, wherever it runs (pipelines/parallel.py). The monocular
+    model is loaded on first use in the process that runs the job and kept for its next views."""
 
-    device = _device(conf.device)
-    with log.status(f"loading the {conf.model} normal model"):
-        model = load_model(conf.model, conf.weights, device, conf.precision, conf.trust_checkpoint)
-    if conf.tile_size % model.size_multiple:
-        raise GomvsError(f"--tile-size {conf.tile_size}: the {model.name} model needs a multiple of "
-                         f"{model.size_multiple} (trained at {model.tile_size})")
-    tiling = TilingConf(conf.tile_size, conf.overlap, conf.batch_size, conf.scale, conf.align_global)
-    for v in log.track(views, "normals (mono)"):
-        img = io.read_image(ws.image_path(v))
-        x = torch.from_numpy(img).permute(2, 0, 1).float().div(255)
-        n = predict_tiled(x, model.predict, tiling).cpu().numpy()
-        _write(run, v, _oriented(n, ws.camera(v).K))
-    return {"model": model.name}
+    root: str
+    staging: str
+    conf: NormalsConf
+    source: str  # "mono" | "depth"
+    depth_files: dict[int, str]
+    device: str  # cpu | cuda[:N] | auto (Ray: the task's node decides)
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
+
+    def model(self):
+        if getattr(self, "_model", None) is None:
+            from .models import load_model
+
+            conf = self.conf
+            device = _device("cuda" if self.device == "auto" and torch.cuda.is_available() else
+                             "cpu" if self.device == "auto" else self.device)
+            model = load_model(conf.model, conf.weights, device, conf.precision, conf.trust_checkpoint)
+            if conf.tile_size % model.size_multiple:
+                raise GomvsError(f"--tile-size {conf.tile_size}: the {model.name} model needs a multiple of "
+                                 f"{model.size_multiple} (trained at {model.tile_size})")
+            self._model = model
+        return self._model
+
+    def __call__(self, v: int) -> int:
+        ws, out, conf = Workspace(self.root), parallel.StagingDir(self.staging), self.conf
+        if self.source == "mono":
+            model = self.model()
+            tiling = TilingConf(conf.tile_size, conf.overlap, conf.batch_size, conf.scale, conf.align_global)
+            img = io.read_image(ws.image_path(v))
+            x = torch.from_numpy(img).permute(2, 0, 1).float().div(255)
+            n = predict_tiled(x, model.predict, tiling).cpu().numpy()
+            _write(out, v, _oriented(n, ws.camera(v).K))
+            return v
+        path = Path(self.depth_files[v])
+        depth = io.read_pfm(path)
+        if depth.ndim != 2:
+            raise GomvsError(f"{path}: a depth map must have one channel")
+        h_img, w_img = _image_size(ws, v)
+        cam = ws.camera(v).scaled(depth.shape[1] / w_img, depth.shape[0] / h_img)
+        n = normals_from_depth(torch.from_numpy(depth)[None], torch.from_numpy(cam.K).float()[None],
+                               max_depth_jump=conf.max_depth_jump)[0].numpy()
+        _write(out, v, n)
+        return v
+
+
+def _fan_out(ws: Workspace, conf: NormalsConf, run, views: list[int], source: str,
+             depth_files: dict[int, Path]) -> dict:
+    """Every view through a NormalsJob on the configured back-end; per-worker figures for the manifest."""
+    plan = parallel.resolve(conf.parallel, len(views))
+    on_ray_auto = plan.backend == "ray" and conf.device == "auto"
+    if on_ray_auto:
+        device, gpu = "auto", None
+    elif plan.backend == "ray" and conf.device.startswith("cuda"):
+        device, gpu = "cuda", True  # the cluster's GPUs, not the driver's
+    else:
+        dev = _device(conf.device)
+        device, gpu = str(dev), dev.type == "cuda"
+    if source == "depth":
+        device, gpu = "cpu", False  # the closed form is cheap CPU work
+    job = NormalsJob(str(ws.root), str(run.dir), conf, source, {v: str(p) for v, p in depth_files.items()}, device)
+    infos = []
+    runs = parallel.map_unordered(job, views, conf.parallel, run.dir, gpu=gpu)
+    for _, _, info in log.track(runs, f"normals ({source}, {plan.describe()})", total=len(views)):
+        infos.append(info)
+    bad = [v for v in views if not _complete(run.dir, v)]
+    if bad:
+        for v in bad:
+            for f in _files(v):
+                (run.dir / f).unlink(missing_ok=True)
+        raise GomvsError(f"{run.dir}: the normals of {len(bad)} view(s) (e.g. {io.view_name(bad[0])}) did not "
+                         "arrive complete; is the workspace on storage every node shares? rerun to compute them")
+    return {"workers": parallel.summarize(infos)}
+
+
+def _complete(staging: Path, v: int) -> bool:
+    """The view's .npy loads its header and has the bytes it announces (written by any node)."""
+    path = staging / f"normals/{io.view_name(v)}.npy"
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+        return arr.ndim == 3 and (staging / f"normals/{io.view_name(v)}.png").exists()
+    except (OSError, ValueError):
+        return False
+
+
+def _run_mono(ws: Workspace, conf: NormalsConf, run, views: list[int]) -> dict:
+    return {"model": conf.model, **_fan_out(ws, conf, run, views, "mono", {})}
 
 
 def _depth_files(ws: Workspace, conf: NormalsConf, views: list[int]) -> dict[int, Path]:
@@ -179,16 +257,8 @@ def _run_depth(ws: Workspace, conf: NormalsConf, run, views: list[int], depth_fi
     if missing:
         log.warn(f"{len(missing)} views have no depth map in {ws.path(conf.depth_dir)} (e.g. view {missing[0]}); "
                  "they get no normal map")
-    for v in log.track([v for v in views if v in depth_files], "normals (depth)"):
-        depth = io.read_pfm(depth_files[v])
-        if depth.ndim != 2:
-            raise GomvsError(f"{depth_files[v]}: a depth map must have one channel")
-        h_img, w_img = _image_size(ws, v)
-        cam = ws.camera(v).scaled(depth.shape[1] / w_img, depth.shape[0] / h_img)
-        n = normals_from_depth(torch.from_numpy(depth)[None], torch.from_numpy(cam.K).float()[None],
-                               max_depth_jump=conf.max_depth_jump)[0].numpy()
-        _write(run, v, n)
-    return {"views_without_depth": missing}
+    info = _fan_out(ws, conf, run, [v for v in views if v in depth_files], "depth", depth_files)
+    return {"views_without_depth": missing, **info}
 
 
 def _run_files(ws: Workspace, conf: NormalsConf, run, views: list[int]) -> dict:
