@@ -97,6 +97,15 @@ def parse_workers(spec: str | int) -> int | str:
     raise GomvsError(f"--workers '{spec}': expected a number of worker processes or auto")
 
 
+def validate(conf: ParallelConf) -> None:
+    """Bad options, or --ray without Ray installed: one line before a stage does any work."""
+    if conf.threads < 0:
+        raise GomvsError(f"--threads {conf.threads}: must be >= 1 (or 0 = auto)")
+    parse_workers(conf.workers)
+    if conf.ray is not None:
+        import_ray()
+
+
 def resolve(conf: ParallelConf, n_items: int | None = None) -> Plan:
     """Pick the back-end and sizes; never more workers than items."""
     if conf.threads < 0:
@@ -236,18 +245,23 @@ def _serial(task: Task, items: list) -> Iterator[tuple[Any, Any, dict]]:
 _WORKER: dict[str, Any] = {}
 
 
-def _watch_parent(parent: int) -> None:
-    """A worker whose driver was killed (SIGKILL: no clean shutdown) exits instead of lingering."""
-    while True:
-        time.sleep(0.5)
-        if os.getppid() != parent:
-            os._exit(1)
+def _watch_driver() -> None:
+    """A worker whose driver was killed (SIGKILL: no clean shutdown) exits instead of lingering.
+
+    The pool's queues never see EOF (every worker holds both ends) and a forkserver child's parent
+    is the fork server, which itself lives as long as any worker; but the pipe multiprocessing keeps
+    from the driver to each child closes when the driver dies, whoever reaps it.
+    """
+    driver = mp.parent_process()
+    if driver is not None:
+        driver.join()
+        os._exit(1)
 
 
 def _worker_init(task: Task) -> None:
     # Ctrl-C reaches the whole process group: the driver alone handles it (and stops the pool).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
+    threading.Thread(target=_watch_driver, daemon=True).start()
     task.setup()
     _WORKER["task"] = task
 
@@ -315,7 +329,11 @@ def _ray_entry(token: str, holder: list, item: Any) -> tuple[Any, dict]:
         task = ray.get(holder[0])
         task.setup()
         _RAY_TASKS[token] = task
-    return task(item)
+    result, info = task(item)
+    import ray
+
+    info["node"] = ray.get_runtime_context().get_node_id()[:12]
+    return result, info
 
 
 def import_ray():
@@ -370,6 +388,8 @@ def summarize(infos: list[dict]) -> dict:
     workers: dict[str, dict] = {}
     for info in infos:
         w = workers.setdefault(f"{info['host']}:{info['pid']}", {"items": 0, "seconds": 0.0, "peak_rss_mb": 0.0})
+        if "node" in info:
+            w["node"] = info["node"]
         w["items"] += 1
         w["seconds"] = round(w["seconds"] + info["seconds"], 3)
         w["peak_rss_mb"] = round(max(w["peak_rss_mb"], info["peak_rss_mb"]), 1)

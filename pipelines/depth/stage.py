@@ -437,6 +437,7 @@ def validate(conf: DepthConf) -> None:
         raise GomvsError("--ndepths / --interval-ratios need three values each (ndepths >= 2)")
     if min(conf.max_size) < BASE:
         raise GomvsError(f"--max-size must be at least {BASE}x{BASE}")
+    parallel.validate(conf.parallel)
 
 
 @exclusive

@@ -122,6 +122,7 @@ def _check(conf: NormalsConf) -> None:
         raise GomvsError(f"--scale {conf.scale}: must be positive")
     if conf.max_depth_jump is not None and not conf.max_depth_jump > 0:
         raise GomvsError(f"--max-depth-jump {conf.max_depth_jump}: must be positive")
+    parallel.validate(conf.parallel)
 
 
 def _folder_fingerprint(files: list[Path]) -> str:
