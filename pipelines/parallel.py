@@ -162,10 +162,10 @@ class Task:
         check_token(self.token_path, self.token, self.version)
 
     def __call__(self, item: Any) -> tuple[Any, dict]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = self.job(item)
         return result, {"host": socket.gethostname(), "pid": os.getpid(), "seconds": time.perf_counter() - t0,
-                        "peak_rss_mb": peak_rss_mb()}
+                        "cpu_seconds": time.process_time() - c0, "peak_rss_mb": peak_rss_mb()}
 
 
 def peak_rss_mb() -> float:
@@ -384,13 +384,15 @@ def _ray(task: Task, items: list, address: str, threads: int, gpu: bool | None
 
 
 def summarize(infos: list[dict]) -> dict:
-    """Per-worker figures for the manifest: items, seconds and peak memory per (host, pid)."""
+    """Per-worker figures for the manifest: items, wall and CPU seconds, peak memory per (host, pid)."""
     workers: dict[str, dict] = {}
     for info in infos:
-        w = workers.setdefault(f"{info['host']}:{info['pid']}", {"items": 0, "seconds": 0.0, "peak_rss_mb": 0.0})
+        w = workers.setdefault(f"{info['host']}:{info['pid']}",
+                               {"items": 0, "seconds": 0.0, "cpu_seconds": 0.0, "peak_rss_mb": 0.0})
         if "node" in info:
             w["node"] = info["node"]
         w["items"] += 1
         w["seconds"] = round(w["seconds"] + info["seconds"], 3)
+        w["cpu_seconds"] = round(w["cpu_seconds"] + info.get("cpu_seconds", 0.0), 3)
         w["peak_rss_mb"] = round(max(w["peak_rss_mb"], info["peak_rss_mb"]), 1)
     return workers

@@ -129,6 +129,22 @@ def test_normals_from_depth_on_workers_match_serial(scene, tmp_path):
     assert len(ws.manifest("normals")["workers"]) == 2
 
 
+def test_gomvs_network_on_workers_matches_serial_within_fp_tolerance(scene, tmp_path, shared_dir):
+    """The network path (a checkpoint loaded once per worker) gives the serial maps up to float noise."""
+    from pipelines.io import read_pfm
+
+    ckpt = shared_dir / "reference" / "golden" / "gomvs_random.ckpt"
+    conf = depth_stage.DepthConf(weights=str(ckpt), views=[0, 1, 2, 3], num_views=3, device="cpu")
+    a, b = fresh(scene, tmp_path / "a"), fresh(scene, tmp_path / "b")
+    depth_stage.run(a, conf)
+    depth_stage.run(b, depth_stage.DepthConf(**{**conf.__dict__, "parallel": ParallelConf(workers=2)}))
+    assert len(b.manifest("depth")["workers"]) == 2
+    for v in conf.views:
+        for d in ("depth", "confidence"):
+            x, y = (read_pfm(w.path(d, f"{v:08d}.pfm")) for w in (a, b))
+            np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-5)
+
+
 def _cli(ws: Path, repo: Path, *extra: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(repo)}
     return subprocess.Popen([sys.executable, "-m", "gomvs_cli.main", "-q", "depth", "-w", str(ws), *extra],

@@ -1,0 +1,113 @@
+"""Depth-stage throughput: in-process vs local worker processes vs a two-node local Ray cluster.
+
+    python benchmarks/bench_scale.py                        # 16 views 640x480, 2 repeats
+    python benchmarks/bench_scale.py --views 24 --repeats 3 --no-ray
+
+One synthetic scene (training-free method). Each repeat runs, in turn: ``--workers 1`` (in this
+process), ``--workers N`` (local processes) and ``--ray`` on a local cluster of two nodes with one
+CPU each (``ray.cluster_utils.Cluster``, started once, outside the timings), every run from an
+empty depth stage. Prints the median wall time of each, views/s, the ratios the issue asks for,
+CPU seconds per view (the work itself, which a busy machine does not inflate the way it does
+wall time), peak RSS per worker (from the manifest; for workers 1 it is this process), whether every run's files equal the serial run's bit for
+bit, and the load average before and after (the machine is shared: compare within one run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("GOMP_SPINCOUNT", "10000")  # as the CLI sets it
+
+from pipelines import log  # noqa: E402
+from pipelines.cameras import import_scene  # noqa: E402
+from pipelines.depth import stage as depth_stage  # noqa: E402
+from pipelines.normals import stage as normals_stage  # noqa: E402
+from pipelines.parallel import ParallelConf  # noqa: E402
+from pipelines.synth import render_scene  # noqa: E402
+from pipelines.workspace import Workspace  # noqa: E402
+
+
+def files(ws: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(ws)): p.read_bytes() for d in ("depth", "confidence") for p in (ws / d).glob("*.pfm")}
+
+
+def timed(base: Path, work: Path, par: ParallelConf) -> tuple[float, dict, dict]:
+    shutil.rmtree(work, ignore_errors=True)
+    shutil.copytree(base, work)
+    ws = Workspace(work)
+    t0 = time.perf_counter()
+    depth_stage.run(ws, depth_stage.DepthConf(parallel=par))
+    return time.perf_counter() - t0, ws.manifest("depth")["workers"], files(work)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--views", type=int, default=16)
+    ap.add_argument("--size", type=int, nargs=2, default=[640, 480])
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--no-ray", action="store_true")
+    args = ap.parse_args()
+    log.setup(quiet=True)
+    load0 = os.getloadavg()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        scene = render_scene(tmp / "scene", kind="object", views=args.views, size=tuple(args.size), seed=2,
+                             points=2000)
+        base = Workspace(tmp / "base")
+        import_scene.run(base, import_scene.ImportConf(scene=scene))
+        normals_stage.run(base, normals_stage.NormalsConf())
+        cluster = None
+        if not args.no_ray:
+            from ray.cluster_utils import Cluster
+
+            cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+            cluster.add_node(num_cpus=1)
+            cluster.wait_for_nodes()
+        runs = {"workers 1": ParallelConf(workers=1), f"workers {args.workers}": ParallelConf(workers=args.workers)}
+        if cluster is not None:
+            runs["ray 2 nodes x 1 cpu"] = ParallelConf(ray=cluster.address)
+        times: dict[str, list[float]] = {k: [] for k in runs}
+        mem: dict[str, list[float]] = {k: [] for k in runs}
+        cpu: dict[str, list[float]] = {k: [] for k in runs}
+        ref, same = None, {k: True for k in runs}
+        try:
+            for rep in range(args.repeats):
+                for name, par in runs.items():
+                    t, workers, out = timed(base.root, tmp / "ws", par)
+                    times[name].append(t)
+                    mem[name] += [w["peak_rss_mb"] for w in workers.values()]
+                    cpu[name].append(sum(w["cpu_seconds"] for w in workers.values()) / args.views)
+                    ref = ref if ref is not None else out
+                    same[name] &= out == ref
+                    print(f"repeat {rep + 1}: {name}: {t:.1f} s ({args.views / t:.3f} views/s), "
+                          f"load {os.getloadavg()[0]:.1f}", flush=True)
+        finally:
+            if cluster is not None:
+                cluster.shutdown()
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print(f"\n{args.views} views {args.size[0]}x{args.size[1]}, training-free method, {args.repeats} repeats, "
+          f"{os.cpu_count()} cores; load average before {load0[0]:.1f}/{load0[1]:.1f}, after "
+          f"{os.getloadavg()[0]:.1f}/{os.getloadavg()[1]:.1f}")
+    print("run | median s | views/s | CPU s per view | peak RSS per worker MB | same files as serial")
+    print("--- | --- | --- | --- | --- | ---")
+    for k in runs:
+        print(f"{k} | {med[k]:.1f} | {args.views / med[k]:.3f} | {statistics.median(cpu[k]):.2f} | "
+              f"{max(mem[k]):.0f} | {same[k]}")
+    one, many = med["workers 1"], med[f"workers {args.workers}"]
+    print(f"throughput workers {args.workers} / workers 1: {one / many:.2f}x (target >= 1.8x)")
+    if cluster is not None:
+        r = med["ray 2 nodes x 1 cpu"]
+        print(f"ray overhead vs workers {args.workers}: {100 * (r / many - 1):+.1f} % (target <= 10 %)")
+
+
+if __name__ == "__main__":
+    main()
