@@ -7,6 +7,10 @@ in any order, where ``info`` says which process on which host ran it, how long i
 process's peak memory. The driver (the stage's ``run``) alone opens the stage, holds the workspace
 lock, checks the outputs and commits; workers only ever write files into staging.
 
+A method with several passes (e.g. a second pass that reads the neighbours' first-pass depth) calls
+``map_unordered`` once per pass: a pass's generator is exhausted only when every item of it is
+written, which is the barrier the next pass needs.
+
 Back-ends (:class:`ParallelConf`):
 - ``serial`` (``workers=1``, no ``ray``): in this process, the stage's old behaviour.
 - ``processes`` (``workers=N`` or ``"auto"``): a ``concurrent.futures`` pool started with
