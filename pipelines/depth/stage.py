@@ -278,7 +278,8 @@ def prepare_sample(ws: Workspace, plan: ViewPlan, conf: DepthConf, device: torch
     Keys: ``imgs`` [V,3,H,W] float32 RGB/255 (reference first, padded to a multiple of 32);
     ``extrinsics`` [V,4,4]; ``intrinsics`` [V,3,3] at (H, W); ``depth_values`` [192] (official list);
     ``depth_range`` (dmin, dmax); ``depth_interval`` (dmax - dmin) / 192; ``normal`` [3,H,W] unit
-    camera-frame normals or None; ``view_id``; ``valid_hw`` (h, w) of the real pixels (top-left).
+    camera-frame normals or None; ``normal_native`` the same map at its file's resolution [3,Hn,Wn]
+    when that differs and no padding is needed (else None); ``view_id``; ``valid_hw`` (h, w) of the real pixels (top-left).
     """
     ref_w, ref_h = plan.sizes[plan.view]
     w, h = network_size(ref_w, ref_h, conf.max_size)
@@ -293,10 +294,14 @@ def prepare_sample(ws: Workspace, plan: ViewPlan, conf: DepthConf, device: torch
         imgs.append(_pad_to(img, ph, pw))
         exts.append(cam.extrinsic)
         Ks.append(cam.K)
-    normal = None
+    normal = native = None
     npath = find_normal_file(ws.path("normals"), plan.view)
     if npath is not None:
         n = read_normal(npath, unit=False)  # [3,Hn,Wn] as the release's loader decodes it: not renormalised
+        if (ph, pw) == (h, w) and n.shape[1:] != (h, w):
+            # The map at its own resolution too: the network then resizes it to each stage in one
+            # bilinear step, as the release's test loader does (resizing twice rounds differently).
+            native = torch.from_numpy(n)
         if n.shape[1:] != (h, w):
             n = torch.nn.functional.interpolate(torch.from_numpy(n)[None], size=(h, w), mode="bilinear",
                                                 align_corners=False)[0].numpy()
@@ -311,6 +316,7 @@ def prepare_sample(ws: Workspace, plan: ViewPlan, conf: DepthConf, device: torch
         "depth_range": (float(dv[0]), float(dv[-1])),
         "depth_interval": float(dv[-1] - dv[0]) / LIST_LEN,
         "normal": None if normal is None else normal.float().to(device),
+        "normal_native": None if native is None else native.float().to(device),
         "view_id": plan.view,
         "valid_hw": (h, w),
     }

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -113,6 +115,41 @@ def test_depth_values_are_the_release_loaders(tmp_path, fields):
         rounded = np.arange(dmin, eff * 191.5 + dmin, eff, dtype=np.float64).astype(np.float32)
         differ += not np.array_equal(rounded, expect)
     assert differ > 0  # the test can tell the two constructions apart
+
+
+def test_normal_map_at_another_resolution_reaches_the_network_as_stored(shared_dir, tmp_path):
+    """The release's loader resizes the normal map from its file's resolution straight to each stage
+    (bilinear, once): the sample carries it at that resolution and the backend hands that to the model."""
+    import torch.nn.functional as F
+    from golden_scene import write_normal_npy
+
+    from pipelines.depth.gomvs_net import backend as gomvs_backend
+
+    g, inp, _ = golden(shared_dir)
+    ws = build_workspace(tmp_path / "ws", inp, with_normal=False)
+    big = F.interpolate(torch.from_numpy(inp["normal"])[None], size=(512, 640), mode="bilinear",
+                        align_corners=False)[0].numpy()
+    write_normal_npy(ws.path("normals", "00000000.npy"), big)
+    conf = depth_stage.DepthConf(weights=str(g / "gomvs_random.ckpt"), views=[0], num_views=3, device="cpu")
+    plan = depth_stage.plan_views(ws, conf)[0][0]
+    sample = depth_stage.prepare_sample(ws, plan, conf, torch.device("cpu"))
+    assert np.array_equal(sample["normal_native"].numpy(), big)  # exact: float64 (n + 1) / 2 on disk
+    assert tuple(sample["normal"].shape) == (3, 256, 320)
+    seen = []
+    be = gomvs_backend.GomvsBackend(conf, torch.device("cpu"))
+
+    def fake_model(imgs, proj, dv, normal, normal_fn=None):
+        seen.append(normal)
+        z = torch.zeros(1, 256, 320)
+        return {"depth": z, **{f"stage{k}": {"photometric_confidence": z} for k in (1, 2, 3)}}
+
+    be.model = fake_model
+    be(sample)
+    assert seen[0].shape == (1, 3, 512, 640) and torch.equal(seen[0][0], sample["normal_native"])
+    # Padded to a multiple of 32 (77 rows): the map is resized to the image and padded with it instead.
+    small = replace(conf, max_size=(96, 77))
+    s2 = depth_stage.prepare_sample(ws, plan, small, torch.device("cpu"))
+    assert s2["normal_native"] is None and tuple(s2["normal"].shape) == (3, 96, 96)
 
 
 def _small_ws(tmp_path, inp, **kw):

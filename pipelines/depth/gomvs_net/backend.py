@@ -58,7 +58,9 @@ class GomvsBackend:
 
     def predict_batch(self, samples: list[dict]) -> list[dict]:
         shapes = {tuple(s["imgs"].shape) for s in samples}
-        with_normal = {s["normal"] is None for s in samples}
+        # The release's loader resizes the normal map from its own resolution straight to each stage.
+        normals = [s.get("normal_native") if s.get("normal_native") is not None else s["normal"] for s in samples]
+        with_normal = {None if n is None else tuple(n.shape) for n in normals}
         if len(shapes) > 1 or len(with_normal) > 1:  # stackable groups only
             return [r for s in samples for r in self.predict_batch([s])]
         imgs = torch.stack([s["imgs"] for s in samples]).to(self.device)
@@ -66,8 +68,8 @@ class GomvsBackend:
         intr = torch.stack([s["intrinsics"] for s in samples]).to(self.device)
         dv = torch.stack([torch.as_tensor(s["depth_values"], dtype=torch.float32) for s in samples]).to(self.device)
         normal = None
-        if samples[0]["normal"] is not None:
-            normal = torch.stack([s["normal"] for s in samples]).to(self.device)
+        if normals[0] is not None:
+            normal = torch.stack(normals).to(self.device)
         with torch.inference_mode():
             out = self.model(imgs, stage_projections(ext, intr), dv, normal, normal_fn=self.normal_fn)
         results = []
