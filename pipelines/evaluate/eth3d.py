@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from .. import io, log
 from ..errors import GomvsError
+from . import eth3d_float as f32
 from .points import cell_ids, spatial_order
 
 SHIFTS = (0.0, 0.5)
@@ -40,8 +42,24 @@ def find_mlp(root: Path) -> Path:
                      "(the scene's dslr_scan_eval folder from the ETH3D download)")
 
 
+def parse_float32(text: str) -> np.float32:
+    """A decimal number read straight into a float, as ``std::istream >> float`` does (the nearest
+    float32, ties to even), not through a double first, which can round twice."""
+    d = float(text)
+    f = np.float32(d)
+    if not np.isfinite(f) or float(f) == d:
+        return f
+    exact = Fraction(text.strip())
+    cands = [np.nextafter(f, np.float32(-np.inf)), f, np.nextafter(f, np.float32(np.inf))]
+    err = [abs(Fraction(float(c)) - exact) for c in cands]
+    best = min(err)
+    ties = [c for c, e in zip(cands, err) if e == best]
+    return min(ties, key=lambda c: int(np.array(c).view(np.uint32)) & 1)  # even mantissa on a tie
+
+
 def parse_mlp(path: Path) -> list[tuple[Path, np.ndarray]]:
-    """[(scan ply, global_T_mesh 4x4)] of the first <MeshGroup>, as the official tool reads it."""
+    """[(scan ply, global_T_mesh 4x4 float32)] of the first <MeshGroup>, as the official tool reads
+    it: into an Eigen::Matrix4f, so every later step starts from the float matrix."""
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as e:
@@ -56,7 +74,7 @@ def parse_mlp(path: Path) -> list[tuple[Path, np.ndarray]]:
         ply = Path(name) if name.startswith("/") else path.parent / name
         mat = m.find("MLMatrix44")
         try:
-            T = np.array([float(x) for x in (mat.text or "").split()]).reshape(4, 4)
+            T = np.array([parse_float32(x) for x in (mat.text or "").split()], np.float32).reshape(4, 4)
         except (AttributeError, ValueError):
             raise GomvsError(f"{path}: the matrix of {name} is not 16 numbers") from None
         if not np.allclose(T[3], [0, 0, 0, 1]):
@@ -75,20 +93,28 @@ def double_coordinates(path: Path) -> bool:
 
 
 # ------------------------------------------------------------------------------------------ scoring
-def _beam_hits(p_s: np.ndarray, qdir: np.ndarray, qnorm: np.ndarray, qtree: cKDTree, q: np.ndarray,
-               r0: float, tan_div: float, chunk: int = 250_000) -> tuple[np.ndarray, np.ndarray]:
-    """For points p_s [N,3] in one scanner's frame: (min |q - p_s|^2 over relevant q, any relevant q
-    with q^.p_s < |q|). Candidates: a KD-tree over the unit ray directions q^, searched with the
-    chord matching the beam's half-angle at p's range, then the exact beam test."""
+def _beam_hits(p_s: np.ndarray, scan: dict, r0: float, tan_div: np.float32,
+               chunk: int = 250_000) -> tuple[np.ndarray, np.ndarray]:
+    """For points p_s [N,3] float32 in one scanner's frame: (min |q - p_s|^2 over relevant scan
+    points q, float32, inf if none; any relevant q with q^.p_s < |q|).
+
+    Relevance is ClassifyPoint's test in float32: q in p's grid box (:func:`eth3d_float.grid_box`),
+    q^.p >= 0 and |p - (q^.p) q^|^2 <= beam^2. Candidates come from a KD-tree over the unit ray
+    directions, searched with the chord of the beam's half-angle at p's range plus a margin far
+    above float32 rounding, so the float tests alone decide."""
     n = len(p_s)
-    d2min = np.full(n, np.inf)
+    d2min = np.full(n, np.inf, np.float32)
     front = np.zeros(n, bool)
-    r = np.linalg.norm(p_s, axis=1)
+    r = np.sqrt(f32.sqnorm3(p_s))
     ok = r > 1e-9  # a point on the scanner itself has no direction: unobserved
-    beam = r0 + r * tan_div
-    sin_t = np.minimum(1.0, beam / np.where(ok, r, 1.0))
-    chord = 2 * np.sin(np.arcsin(sin_t) / 2) * (1 + 1e-6) + 1e-12
-    pdir = p_s / np.where(ok, r, 1.0)[:, None]
+    beam = f32.beam_radius(r, r0, tan_div)
+    beam2 = beam * beam
+    box = f32.grid_box(p_s, beam)
+    r64 = r.astype(np.float64)
+    sin_t = np.minimum(1.0, beam.astype(np.float64) / np.where(ok, r64, 1.0))
+    chord = 2 * np.sin(np.arcsin(sin_t) / 2) * (1 + 1e-4) + 1e-9
+    pdir = p_s.astype(np.float64) / np.where(ok, r64, 1.0)[:, None]
+    q, qdir, qn = scan["q"], scan["qdir"], scan["qn"]
     # group by search radius (powers of sqrt 2) so each group runs one fixed-radius pair search
     group = np.where(ok, np.floor(np.log2(chord) * 2), np.inf)
     for g in np.unique(group[ok]):
@@ -96,79 +122,95 @@ def _beam_hits(p_s: np.ndarray, qdir: np.ndarray, qnorm: np.ndarray, qtree: cKDT
         rad = float(chord[idx].max())
         for a in range(0, len(idx), chunk):
             sub = idx[a:a + chunk]
-            pairs = cKDTree(pdir[sub]).sparse_distance_matrix(qtree, rad, output_type="ndarray")
+            pairs = cKDTree(pdir[sub]).sparse_distance_matrix(scan["tree"], rad, output_type="ndarray")
             i, j = sub[pairs["i"]], pairs["j"]
             del pairs
-            dot = np.einsum("ij,ij->i", qdir[j], p_s[i])
-            perp = p_s[i] - dot[:, None] * qdir[j]
-            rel = (dot >= 0) & (np.einsum("ij,ij->i", perp, perp) <= beam[i] ** 2)
+            p, u = p_s[i], qdir[j]
+            dot = f32.dot3(u, p)
+            perp = p - dot[:, None] * u
+            rel = (dot >= 0) & (f32.sqnorm3(perp) <= beam2[i])
+            rel &= f32.in_box(scan["cell_az"][j], scan["cell_inc"][j], box, i)
             i, j, dot = i[rel], j[rel], dot[rel]
-            diff = q[j] - p_s[i]
-            np.minimum.at(d2min, i, np.einsum("ij,ij->i", diff, diff))
-            front[i[dot < qnorm[j]]] = True
+            np.minimum.at(d2min, i, f32.sqnorm3(q[j] - p_s[i]))
+            front[i[dot < qn[j]]] = True
     return d2min, front
 
 
+def prepare_scan(q: np.ndarray) -> dict:
+    """A scan's points in its own frame as ComputeAccuracy keeps them: float32 points, their norms,
+    directions (q / |q|, Eigen's normalized()), grid cells; plus a KD-tree over the directions."""
+    q = np.asarray(q, np.float32)
+    qn = np.sqrt(f32.sqnorm3(q))
+    keep = qn > 0
+    q, qn = q[keep], qn[keep]
+    qdir = q / qn[:, None]
+    _, az, inc = f32.spherical(q)
+    cell_az, cell_inc = f32.grid_cells(az, inc)
+    return {"q": q, "qn": qn, "qdir": qdir, "cell_az": cell_az, "cell_inc": cell_inc,
+            "tree": cKDTree(qdir.astype(np.float64))}
+
+
 def _cell_mean(ids: list[np.ndarray], num: np.ndarray, den: np.ndarray) -> tuple[float, int]:
-    """Sum over cells (both grids) of num/den for cells with den > 0, and their count."""
+    """Sum over cells (both grids) of num/den for cells with den > 0, and their count. The ratio is
+    a float division (``accurate_count / (1.0f * valid_point_count)``), the sum a double."""
     total, cells = 0.0, 0
     for c in ids:
         n_ = np.bincount(c, num)
         d_ = np.bincount(c, den)
         v = d_ > 0
-        total += float((n_[v] / d_[v]).sum())
+        total += float((n_[v].astype(np.float32) / d_[v].astype(np.float32)).astype(np.float64).sum())
         cells += int(v.sum())
     return total, cells
 
 
 def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolerances, voxel: float = 0.01,
              r0: float = 0.001125, div_deg: float = 0.011, curve_points: int = 40) -> dict:
-    """rec [N,3] global frame; scans: [(points in scanner frame [M,3], global_T_mesh)]. Returns scores,
-    per-point flags and a dense tolerance curve."""
+    """rec [N,3] global frame; scans: [(points in scanner frame [M,3], global_T_mesh 4x4)]. Returns
+    scores, per-point flags and a dense tolerance curve. Everything the official program does in
+    float (positions, transforms, squared distances and tolerances, cells) is done in float32."""
     tols = np.array(sorted(tolerances), np.float64)
-    rec = np.asarray(rec, np.float32).astype(np.float64)
+    tols2 = np.float32(tols) * np.float32(tols)  # float tolerances squared in float
+    rec = np.asarray(rec, np.float32)
     grid_t = np.unique(np.concatenate([tols, np.geomspace(tols[0] / 5, tols[-1], curve_points)]))
-    # completeness: GT points in the global frame, nearest reconstruction point within max(t)
-    gt = np.concatenate([(s @ T[:3, :3].T + T[:3, 3]) for s, T in scans]).astype(np.float32).astype(np.float64)
+    # completeness: GT points in the global frame (PCL's float transform), nearest reconstruction point
+    gt = np.concatenate([f32.scan_to_global(s, T) for s, T in scans]) if scans else np.zeros((0, 3), np.float32)
     gt = gt[spatial_order(gt, 0.1)]
+    d2_gt = np.full(len(gt), np.inf, np.float32)
     if len(rec):
-        d_gt, _ = cKDTree(rec).query(gt, k=1, distance_upper_bound=np.nextafter(tols[-1], np.inf), workers=-1)
-    else:
-        d_gt = np.full(len(gt), np.inf)
-    d2_gt = d_gt**2
+        d, j = cKDTree(rec).query(gt, k=1, distance_upper_bound=tols[-1] * (1 + 1e-5), workers=-1)
+        hit = np.isfinite(d)
+        diff = gt[hit] - rec[j[hit]]
+        # FLANN's L2_Simple: ((dx^2 + dy^2) + dz^2) in float
+        d2_gt[hit] = (diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1]) + diff[:, 2] * diff[:, 2]
+        d2_gt[d2_gt > tols2[-1]] = np.inf
     gt_ids = [cell_ids(gt, voxel, s) for s in SHIFTS]
     n_gt_cells = sum(int(c.max()) + 1 for c in gt_ids) if len(gt) else 0
     # accuracy: laser-beam visibility against every scan
-    d2min = np.full(len(rec), np.inf)
+    d2min = np.full(len(rec), np.inf, np.float32)
     front = np.zeros(len(rec), bool)
-    tan_div = np.tan(np.deg2rad(div_deg))
+    tan_div = f32.tan_divergence(div_deg)
     for s, T in scans:
-        R, t = T[:3, :3], T[:3, 3]
-        q = np.asarray(s, np.float64)
-        qn = np.linalg.norm(q, axis=1)
-        keep = qn > 0
-        q, qn = q[keep], qn[keep]
-        qdir = q / qn[:, None]
-        p_s = (rec - t) @ R  # R^T (p - t) for row vectors
-        d2, fr = _beam_hits(p_s, qdir, qn, cKDTree(qdir), q, r0, tan_div)
+        d2, fr = _beam_hits(f32.global_to_scan(rec, T), prepare_scan(s), r0, tan_div)
         d2min = np.minimum(d2min, d2)
         front |= fr
     rec_ids = [cell_ids(rec, voxel, s) for s in SHIFTS]
 
-    def scores_at(t):
-        complete = d2_gt <= t * t
+    def scores_at(t, t2):
+        complete = d2_gt <= t2
         c_sum = sum(float((np.bincount(c, complete) / np.bincount(c)).sum()) for c in gt_ids)
-        comp = c_sum / n_gt_cells if n_gt_cells else 0.0
-        accurate = d2min <= t * t
+        comp = float(np.float32(c_sum / n_gt_cells)) if n_gt_cells else 0.0
+        accurate = d2min <= t2
         a_sum, a_cells = _cell_mean(rec_ids, accurate.astype(float), (accurate | front).astype(float))
-        acc = a_sum / a_cells if a_cells else 0.0
-        f1 = 2 * acc * comp / (acc + comp) if acc + comp > 0 else 0.0
+        acc = float(np.float32(a_sum / a_cells)) if a_cells else 0.0
+        a32, c32 = np.float32(acc), np.float32(comp)
+        f1 = float(np.float32(2) * (a32 * c32) / (a32 + c32)) if acc > 0 or comp > 0 else 0.0
         return acc, comp, f1
 
-    table = np.array([scores_at(t) for t in tols]) if len(rec) else np.zeros((len(tols), 3))
-    curve = np.array([scores_at(t) for t in grid_t]) if len(rec) else np.zeros((len(grid_t), 3))
-    return {"tolerances": tols, "table": table, "curve_t": grid_t, "curve": curve, "gt": gt, "d2_gt": d2_gt,
-            "d2_rec": d2min, "front": front, "n_gt_cells": n_gt_cells}
+    grid_t2 = np.float32(grid_t) * np.float32(grid_t)
+    table = np.array([scores_at(t, t2) for t, t2 in zip(tols, tols2)]) if len(rec) else np.zeros((len(tols), 3))
+    curve = np.array([scores_at(t, t2) for t, t2 in zip(grid_t, grid_t2)]) if len(rec) else np.zeros((len(grid_t), 3))
+    return {"tolerances": tols, "tolerances_squared": tols2, "table": table, "curve_t": grid_t, "curve": curve,
+            "gt": gt, "d2_gt": d2_gt, "d2_rec": d2min, "front": front, "n_gt_cells": n_gt_cells}
 
 
 def evaluate_file(cloud: Path, conf) -> dict:
@@ -206,9 +248,9 @@ def evaluate_file(cloud: Path, conf) -> dict:
               "series": {"accuracy": res["curve"][:, 0].tolist(), "completeness": res["curve"][:, 1].tolist(),
                          "F1": res["curve"][:, 2].tolist()}}]
     vis = []
-    for t in res["tolerances"]:
-        comp_rgb = np.where((res["d2_gt"] <= t * t)[:, None], GREEN, RED).astype(np.uint8)
-        acc = res["d2_rec"] <= t * t
+    for t, t2 in zip(res["tolerances"], res["tolerances_squared"]):
+        comp_rgb = np.where((res["d2_gt"] <= t2)[:, None], GREEN, RED).astype(np.uint8)
+        acc = res["d2_rec"] <= t2
         acc_rgb = np.where(acc[:, None], GREEN, np.where(res["front"][:, None], RED, BLUE)).astype(np.uint8)
         vis += [{"file": f"completeness.tolerance_{t:g}.ply", "xyz": res["gt"], "rgb": comp_rgb},
                 {"file": f"accuracy.tolerance_{t:g}.ply", "xyz": rec, "rgb": acc_rgb}]

@@ -179,10 +179,25 @@ def reduce_points(pts: np.ndarray, dst: float = 0.2, seed: int | None = 0,
 
 
 # ------------------------------------------------------------------------------------------ cells
-def cell_ids(points: np.ndarray, voxel: float, shift: float) -> np.ndarray:
-    """Dense ids of the voxel cells floor(p / voxel + shift), computed in float32 as ETH3D does."""
+def voxel_inverse(voxel: float) -> np.float32:
+    """ETH3D's ``voxel_size_inv = 1.0 / voxel_size``: the float voxel size, divided in double, stored
+    as float (1/0.01 gives exactly 100)."""
+    return np.float32(1.0 / float(np.float32(voxel)))
+
+
+def cell_coords(points: np.ndarray, voxel: float, shift: float) -> np.ndarray:
+    """ETH3D's CalcCellCoordinates [N,3] int64: ``floor(p * float(1/voxel) + shift)``, every step in
+    float32. Multiplying by the rounded inverse is not dividing by the voxel size: a point lying on
+    a voxel plane (x = 0.07) lands in the cell below (0.07f * 100 = 6.9999995) or above depending on
+    its float value, and the official program decides that with exactly these float operations."""
     p = np.asarray(points, np.float32)
-    c = np.floor(p / np.float32(voxel) + np.float32(shift)).astype(np.int64)
+    v = p * voxel_inverse(voxel) + np.float32(shift)  # two float32 roundings, as the C++ does
+    return np.floor(v).astype(np.int64)
+
+
+def cell_ids(points: np.ndarray, voxel: float, shift: float) -> np.ndarray:
+    """Dense ids [N] of the ETH3D voxel cells of :func:`cell_coords`."""
+    c = cell_coords(points, voxel, shift)
     if len(c) == 0:
         return np.zeros(0, np.int64)
     c -= c.min(0)

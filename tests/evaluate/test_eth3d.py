@@ -71,48 +71,120 @@ def along_ray(q, delta):
 
 
 # ------------------------------------------------------------------------------ brute-force reference
+# The official program works in float32 (Eigen::Matrix4f, pcl::PointXYZ; SSE without FMA): every
+# decision below (a cell, a relevant ray, d^2 <= t^2) is taken with float32 operations in the
+# official order, written out scalar-column by scalar-column. Candidate pairs are found by brute
+# force in float64 with a wide margin; only the float32 tests decide.
+f4 = np.float32
+
+
 def _sqdist(a, b):
     return np.maximum((a**2).sum(1)[:, None] + (b**2).sum(1)[None] - 2 * a @ b.T, 0)
 
 
-def eth3d_reference(rec, scans, tols, voxel=0.01, r0=0.001125, div=0.011):
-    rec = rec.astype(np.float32).astype(np.float64)
-    gt = np.concatenate([glob(q, T) for q, T in scans]).astype(np.float32).astype(np.float64)
-    d2_gt = np.concatenate([_sqdist(g, rec).min(1) for g in np.array_split(gt, len(gt) // 512 + 1)])
-    d2 = np.full(len(rec), np.inf)
-    front = np.zeros(len(rec), bool)
-    for q, T in scans:
-        q = q[np.linalg.norm(q, axis=1) > 0]
-        qn = np.linalg.norm(q, axis=1)
-        qh = q / qn[:, None]
-        ps = (T[:3, :3].T @ (rec - T[:3, 3]).T).T
-        for a in range(0, len(ps), 256):
-            p = ps[a:a + 256]
-            dot = p @ qh.T
-            perp2 = (p**2).sum(1)[:, None] - dot**2
-            beam = r0 + np.linalg.norm(p, axis=1) * np.tan(np.deg2rad(div))
-            rel = (dot >= 0) & (perp2 <= beam[:, None] ** 2)
-            dist2 = _sqdist(p, q)
-            d2[a:a + 256] = np.minimum(d2[a:a + 256], np.where(rel, dist2, np.inf).min(1))
-            front[a:a + 256] |= (rel & (dot < qn[None])).any(1)
+def pcl_transform(q, T):
+    """pcl::transformPointCloud's SSE kernel: x*c0 + (y*c1 + (z*c2 + c3)), float32."""
+    q, T = q.astype(f4), T.astype(f4)
+    out = np.empty_like(q)
+    for i in range(3):
+        out[:, i] = q[:, 0] * T[i, 0] + (q[:, 1] * T[i, 1] + (q[:, 2] * T[i, 2] + T[i, 3]))
+    return out
 
-    def cells(pts, shift):
-        c = np.floor(pts.astype(np.float32) / np.float32(voxel) + np.float32(shift)).astype(int)
-        return [(shift, *x) for x in map(tuple, c)]
+
+def eigen_sum(a, b, c):
+    return a + (b + c)  # Eigen's unrolled reduction of 3 terms
+
+
+def eigen_to_scan(p, T):
+    R, t = T[:3, :3].astype(f4), T[:3, 3].astype(f4)
+    out = np.empty_like(p)
+    for i in range(3):  # (R^T p)_i + (R^T (-t))_i
+        ti = eigen_sum(R[0, i] * -t[0], R[1, i] * -t[1], R[2, i] * -t[2])
+        out[:, i] = eigen_sum(R[0, i] * p[:, 0], R[1, i] * p[:, 1], R[2, i] * p[:, 2]) + ti
+    return out
+
+
+def sq(v):
+    return eigen_sum(v[:, 0] * v[:, 0], v[:, 1] * v[:, 1], v[:, 2] * v[:, 2])
+
+
+def official_cell(pts, voxel, shift):
+    inv = f4(1.0 / float(f4(voxel)))
+    return np.floor(pts.astype(f4) * inv + f4(shift)).astype(int)
+
+
+def _azimuth_cell(a):
+    f = a / f4(2 * np.pi / 2048)
+    return np.trunc(f).astype(int) - (f < 0)
+
+
+def _inclination_cell(c):
+    i = np.trunc(c / f4(np.pi / 1024)).astype(int)
+    return np.clip(i - (i < 0), 0, 1023)
+
+
+def _angles(v, r):
+    az = np.arctan2(v[:, 1].astype(float), v[:, 0].astype(float)).astype(f4)
+    inc = np.arccos(np.clip((v[:, 2] / r).astype(float), -1, 1)).astype(f4)
+    return az, inc
+
+
+def eth3d_reference(rec, scans, tols, voxel=0.01, r0=0.001125, div=0.011):
+    rec = rec.astype(f4)
+    tol2 = f4(np.asarray(tols)) * f4(np.asarray(tols))
+    gt = np.concatenate([pcl_transform(q, T) for q, T in scans])
+    # nearest reconstruction point by exhaustive search, its squared distance as FLANN sums it
+    near = np.concatenate([_sqdist(g, rec.astype(float)).argmin(1) for g in np.array_split(gt.astype(float), len(gt) // 512 + 1)])
+    dv = gt - rec[near]
+    d2_gt = (dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1]) + dv[:, 2] * dv[:, 2]
+    d2 = np.full(len(rec), np.inf, f4)
+    front = np.zeros(len(rec), bool)
+    tan_div = f4(np.tan(float(f4(np.pi / 180) * f4(div))))
+    for q, T in scans:
+        q = q.astype(f4)
+        qn = np.sqrt(sq(q))
+        q, qn = q[qn > 0], qn[qn > 0]
+        qh = q / qn[:, None]
+        qh64 = q / np.linalg.norm(q.astype(float), axis=1)[:, None]
+        q_az, q_inc = _angles(q, qn)
+        q_ca, q_ci = np.mod(_azimuth_cell(q_az), 2048), _inclination_cell(q_inc)
+        ps = eigen_to_scan(rec, T)
+        rs = np.sqrt(sq(ps))
+        beam = f4(r0) + rs * tan_div
+        p_az, p_inc = _angles(ps, rs)
+        rh = np.sqrt(ps[:, 0] * ps[:, 0] + ps[:, 1] * ps[:, 1])
+        vert = np.where(beam >= rs, f4(np.pi), np.arcsin(np.minimum(beam / rs, 1).astype(float)).astype(f4))
+        hor = np.where((beam >= rs) | (beam >= rh), f4(np.pi), np.arcsin(np.minimum(beam / rh, 1).astype(float)).astype(f4))
+        a_lo, a_hi = _azimuth_cell(p_az - hor), _azimuth_cell(p_az + hor)
+        i_lo, i_hi = _inclination_cell(p_inc - vert), _inclination_cell(p_inc + vert)
+        for a in range(0, len(ps), 256):
+            p = ps[a:a + 256].astype(float)
+            dot64 = p @ qh64.T  # float64 directions: |p|^2 - dot^2 cancels, float32 ones would not do
+            perp64 = (p**2).sum(1)[:, None] - dot64**2
+            cand = np.argwhere(perp64 <= (beam[a:a + 256, None].astype(float) * 1.01) ** 2 + 1e-12)
+            i, j = cand[:, 0] + a, cand[:, 1]
+            pi_, u = ps[i], qh[j]
+            dot = eigen_sum(u[:, 0] * pi_[:, 0], u[:, 1] * pi_[:, 1], u[:, 2] * pi_[:, 2])
+            rel = (dot >= 0) & (sq(pi_ - dot[:, None] * u) <= beam[i] * beam[i])
+            width = a_hi[i] - a_lo[i]
+            rel &= (q_ci[j] >= i_lo[i]) & (q_ci[j] <= i_hi[i]) & ((width >= 2047) | (np.mod(q_ca[j] - a_lo[i], 2048) <= width))
+            i, j, dot = i[rel], j[rel], dot[rel]
+            np.minimum.at(d2, i, sq(q[j] - ps[i]))
+            front[i[dot < qn[j]]] = True
 
     out = []
-    gt_cells = {s: cells(gt, s) for s in (0.0, 0.5)}
-    rec_cells = {s: cells(rec, s) for s in (0.0, 0.5)}
-    for t in tols:
+    gt_cells = {s: [(s, *c) for c in map(tuple, official_cell(gt, voxel, s))] for s in (0.0, 0.5)}
+    rec_cells = {s: [(s, *c) for c in map(tuple, official_cell(rec, voxel, s))] for s in (0.0, 0.5)}
+    for t2 in tol2:
         comp_cells = defaultdict(lambda: [0, 0])
         for s in (0.0, 0.5):
-            for key, ok in zip(gt_cells[s], d2_gt <= t * t):
+            for key, ok in zip(gt_cells[s], d2_gt <= t2):
                 comp_cells[key][0] += ok
                 comp_cells[key][1] += 1
         comp = np.mean([a / b for a, b in comp_cells.values()])
         acc_cells = defaultdict(lambda: [0, 0])
         for s in (0.0, 0.5):
-            for key, ok, fr in zip(rec_cells[s], d2 <= t * t, front):
+            for key, ok, fr in zip(rec_cells[s], d2 <= t2, front):
                 if ok or fr:
                     acc_cells[key][0] += ok
                     acc_cells[key][1] += 1
@@ -157,7 +229,7 @@ def test_moved_toward_scanner_is_inaccurate_below_3cm(scene, tmp_path):
     want = np.array([0, 0, 1, 1, 1, 1.0])
     np.testing.assert_allclose(got[:, 0], want, atol=1e-12)  # accuracy
     np.testing.assert_allclose(got[:, 1], want, atol=1e-12)  # completeness
-    np.testing.assert_allclose(got, eth3d_reference(rec, scene["scans"][:1], TOLS), atol=1e-4)
+    np.testing.assert_allclose(got, eth3d_reference(rec, scene["scans"][:1], TOLS), atol=1e-6)
 
 
 def test_points_behind_surface_are_unobserved(scene, tmp_path):
@@ -167,7 +239,7 @@ def test_points_behind_surface_are_unobserved(scene, tmp_path):
     got, _, _ = run_eval(rec, scene["scene"], tmp_path, extra=OPTS)
     np.testing.assert_allclose(got[:, 0], 1.0, atol=1e-12)  # occluded points do not hurt accuracy
     assert got[0, 1] < 0.6 and got[1, 1] < 0.6 and np.allclose(got[2:, 1], 1.0)
-    np.testing.assert_allclose(got, eth3d_reference(rec, scene["scans"][:1], TOLS), atol=1e-4)
+    np.testing.assert_allclose(got, eth3d_reference(rec, scene["scans"][:1], TOLS), atol=1e-6)
 
 
 def test_free_space_outliers_cost_accuracy_behind_scanner_costs_nothing(scene, tmp_path):
@@ -205,7 +277,7 @@ def test_noisy_mixture_matches_brute_force(scene, tmp_path):
     rec = np.concatenate(parts + [box])
     got, res, _ = run_eval(rec, scene["two"], tmp_path, "h", OPTS, double=True)
     ref = eth3d_reference(rec, scene["scans"], TOLS)
-    np.testing.assert_allclose(got, ref, atol=1e-4)
+    np.testing.assert_allclose(got, ref, atol=1e-6)
     assert 0.3 < got[0, 0] < 0.95 and got[-1, 0] > got[0, 0]  # a real mixture: not all 0 or 1
     assert any("double" in n for n in res["notes"])  # read correctly, and the official pitfall is flagged
 
@@ -218,3 +290,94 @@ def test_bad_ground_truth_is_one_line(scene, tmp_path):
     _mlp(tmp_path / "bad.mlp", ["missing.ply"], [np.eye(4)])
     r = CliRunner().invoke(cli, ["eval", str(tmp_path / "r.ply"), "--eth3d", str(tmp_path / "bad.mlp")])
     assert r.exit_code == 1 and "missing.ply" in r.output and "Traceback" not in r.output
+
+
+# ------------------------------------------------------------------------------ float32 rules
+def _room_scan(t, R=np.eye(3), step=0.01):
+    """The corner of a 4 x 3 m room seen from a scanner at t: floor z = 0, walls x = 4.00 and
+    y = 3.00, every GT point on voxel planes (coordinates are multiples of 1 cm; the corner only,
+    0.6 x 0.6 x 0.3 m, to keep the brute force small). Returns scanner-frame float32 points, as a scan
+    PLY stores them, and global_T_mesh."""
+    xs, ys, zs = np.arange(3.4, 4.0, step), np.arange(2.4, 3.0, step), np.arange(step, 0.3, step)
+    floor = np.stack(np.meshgrid(xs, ys, [0.0]), -1).reshape(-1, 3)
+    wall_x = np.stack(np.meshgrid([4.0], ys, zs), -1).reshape(-1, 3)
+    wall_y = np.stack(np.meshgrid(xs, [3.0], zs), -1).reshape(-1, 3)
+    g = np.round(np.concatenate([floor, wall_x, wall_y]), 2)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return ((g - t) @ R).astype(np.float32), T  # R^T (g - t)
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eth3d_room")
+    rot90 = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    scans = [_room_scan(np.array([3.67, 2.71, 1.2])), _room_scan(np.array([3.53, 2.57, 1.2]), rot90)]
+    for k, (q, _) in enumerate(scans):
+        io.write_ply(root / f"scan{k + 1}.ply", q)
+    _mlp(root / "scan_alignment.mlp", ["scan1.ply", "scan2.ply"], [T for _, T in scans])
+    return root, scans
+
+
+def test_cells_and_transforms_follow_the_official_float32_rules(room):
+    from pipelines.evaluate import eth3d, points
+
+    root, scans = room
+    entries = eth3d.parse_mlp(root / "scan_alignment.mlp")
+    assert all(T.dtype == np.float32 for _, T in entries)  # Eigen::Matrix4f
+    res = eth3d.evaluate(np.zeros((0, 3)), [(io.read_ply(p)["xyz"], T) for p, T in entries], TOLS)
+    want = np.concatenate([pcl_transform(q, T) for q, T in scans])
+    by_row = lambda a: a[np.lexsort(a.T[::-1])]  # noqa: E731 (gomvs reorders the points)
+    assert np.array_equal(by_row(res["gt"]), by_row(want))  # bit for bit
+    # a transform in float64 rounded once differs on some points (so the check above has teeth)
+    g64 = np.concatenate([q.astype(float) @ T[:3, :3].T + T[:3, 3] for q, T in scans]).astype(np.float32)
+    assert (g64 != want).any(axis=1).sum() > 100
+    # the cell: floor(p * float(1/voxel) + shift) in float32, not p / voxel
+    for shift in (0.0, 0.5):
+        official = official_cell(want, 0.01, shift)
+        assert np.array_equal(points.cell_coords(want, 0.01, shift), official)
+    divided = np.floor(want / np.float32(0.01)).astype(int)
+    assert (divided != official_cell(want, 0.01, 0.0)).any(axis=1).sum() > 100
+
+
+def test_axis_aligned_ground_truth_matches_the_official_rules(room, tmp_path):
+    """The issue's case: surfaces exactly on voxel planes, where float64 cells gave completeness
+    0.2153 / 0.6370 / ... against the official 0.1986 / 0.6180 / ... ."""
+    root, scans = room
+    rng = np.random.default_rng(3)
+    gt = np.concatenate([pcl_transform(q, T) for q, T in scans]).astype(float)
+    part = gt[rng.random(len(gt)) < 0.35]
+    rec = np.concatenate([part + rng.normal(0, 0.012, part.shape), rng.uniform([3.4, 2.4, 0], [4, 3, 0.3], (300, 3))])
+    got, _, _ = run_eval(rec, root / "scan_alignment.mlp", tmp_path, "room", OPTS)
+    ref = eth3d_reference(rec, scans, TOLS)
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+    assert 0.3 < got[0, 1] < 0.9 and 0.2 < got[0, 0] < 0.95  # partial at 1 cm: neither 0 nor 1
+
+    # the same scene scored with float64 transforms and divided cells moves completeness visibly
+    from collections import Counter
+    g64 = np.concatenate([q.astype(float) @ T[:3, :3].T + T[:3, 3] for q, T in scans]).astype(np.float32)
+    near = np.concatenate([_sqdist(g, rec).min(1) for g in np.array_split(g64.astype(float), 40)])
+    comp64 = []
+    for t in TOLS[:2]:
+        cells = Counter()
+        done = Counter()
+        for s in (0.0, 0.5):
+            for c, ok in zip(map(tuple, np.floor(g64 / np.float32(0.01) + np.float32(s)).astype(int)), near <= t * t):
+                cells[(s, *c)] += 1
+                done[(s, *c)] += ok
+        comp64.append(np.mean([done[k] / cells[k] for k in cells]))
+    assert max(abs(c - g) for c, g in zip(comp64, got[:2, 1])) > 1e-4  # 100x the tolerance above
+
+
+def test_mlp_numbers_are_read_straight_to_float32():
+    from decimal import Decimal
+
+    from pipelines.evaluate.eth3d import parse_float32
+
+    lo = np.float32(1.0)
+    hi = np.nextafter(lo, np.float32(2))
+    mid = (Decimal(float(lo)) + Decimal(float(hi))) / 2
+    text = str(mid + Decimal("1e-20"))  # just above a float32 midpoint, below double resolution
+    assert np.float32(float(text)) == lo  # through a double: rounds twice, to the even neighbour
+    assert parse_float32(text) == hi  # straight to float, as std::istream >> float
+    assert parse_float32("0.1") == np.float32(0.1) and parse_float32("-1.2") == np.float32(-1.2)
