@@ -70,16 +70,47 @@ def rows(rep: dict) -> tuple[list[str], list[list[str]]]:
     return heads, out
 
 
+def _rich_table(heads: list[str], body: list[list[str]], sections: bool = True) -> Table:
+    from rich import box
+
+    table = Table(box=box.SIMPLE_HEAD, pad_edge=False)
+    for i, h in enumerate(heads):
+        table.add_column(h, justify="left" if i == 0 else "right", no_wrap=True)
+    for r in body:
+        table.add_row(*r, end_section=sections and r[0] == "mean")
+    return table
+
+
+def _width(table: Table) -> int:
+    """Columns the table takes when nothing is squeezed."""
+    from io import StringIO
+
+    wide = Console(width=100_000, file=StringIO(), color_system=None)
+    wide.print(table)
+    return max((len(line.rstrip()) for line in wide.file.getvalue().splitlines()), default=0)
+
+
 def print_table(rep: dict, console: Console | None = None) -> None:
-    """The rich table on stdout (so `gomvs eval ... > scores.txt` keeps it)."""
+    """The scores on stdout (so `gomvs eval ... > scores.txt` keeps them), never cut: one row per
+    result if that fits the terminal, else one column per result (metrics as rows), else the
+    results stacked as "heading  value" blocks. 80 columns always get every digit."""
     console = console or Console()
     heads, body = rows(rep)
-    table = Table(title=f"gomvs eval: {TITLES[rep['benchmark']]}", title_justify="left")
-    for i, h in enumerate(heads):
-        table.add_column(h, justify="left" if i == 0 else "right")
-    for r in body:
-        table.add_row(*r, end_section=r[0] == "mean")
-    console.print(table)
+    title = f"gomvs eval: {TITLES[rep['benchmark']]}"
+    table = _rich_table(heads, body)
+    if _width(table) > console.width:
+        flipped = _rich_table([heads[0]] + [r[0] for r in body],
+                              [[h] + [r[i] for r in body] for i, h in enumerate(heads) if i], sections=False)
+        table = flipped if _width(flipped) <= console.width else None
+    console.print(title, highlight=False, crop=False, soft_wrap=True)
+    if table is not None:
+        console.print(table, crop=False)
+    else:
+        key_w = max(len(h) for h in heads)
+        for r in body:
+            console.print("", crop=False)
+            for h, v in zip(heads, r):
+                console.print(f"  {h:<{key_w}}  {v}", highlight=False, crop=False, soft_wrap=True)
     console.file.flush()  # before the summary line on stderr
 
 
