@@ -1,11 +1,15 @@
-"""Time `gomvs eval --dtu` on a 2 M-point cloud; prints wall time and peak memory.
+"""Time `gomvs eval --dtu` and `gomvs eval --eth3d` on 2 M-point clouds; prints wall and CPU time,
+the scoring time inside the process, and peak memory.
 
-Writes its own synthetic DTU ground truth in the official formats (ObsMask/ObsMask1_10.mat,
+DTU: its own synthetic ground truth in the official formats (ObsMask/ObsMask1_10.mat,
 ObsMask/Plane1.mat, Points/stl/stl001_total.ply: a 25 mm dome on a floor, stl at 0.2 mm) and a
 reconstruction of N random surface points (dome with a missing cap, floor beyond the mask, 0.05 mm
-noise, outliers), then runs the real command in a fresh process and reads its peak RSS.
+noise, outliers). ETH3D: a 8 x 6 m room seen by two laser scans (scanner frames + scan_alignment.mlp,
+1.2 M GT points) and N reconstruction points (noisy surface samples, free-space and occluded clutter).
+Each run is the real command in a fresh process. ``--code DIR`` (repeatable) runs the command with
+another checkout's code on the same data, so a before/after comparison is one invocation:
 
-    python benchmarks/bench_eval.py [--points 2000000] [--keep DIR]
+    python benchmarks/bench_eval.py [--points 2000000] [--keep DIR] [--bench dtu eth3d] [--code /work/main --code .]
 """
 
 from __future__ import annotations
@@ -69,37 +73,102 @@ def make_cloud(path: Path, rng, n: int) -> None:
     io.write_ply(path, np.concatenate([surf, outliers]).astype(np.float32))
 
 
+def make_eth3d(root: Path, rng, n: int) -> None:
+    """Two scans of a room (floor z = 0, walls at x = +-4, y = +-3, a 1 m box) and a cloud of n points."""
+    def surface(k):
+        pts = []
+        a = k // 6
+        pts.append(np.c_[rng.uniform(-4, 4, 2 * a), rng.uniform(-3, 3, 2 * a), np.zeros(2 * a)])
+        for x in (-4.0, 4.0):
+            pts.append(np.c_[np.full(a, x), rng.uniform(-3, 3, a), rng.uniform(0, 2.5, a)])
+        for y in (-3.0, 3.0):
+            pts.append(np.c_[rng.uniform(-4, 4, a), np.full(a, y), rng.uniform(0, 2.5, a)])
+        return np.concatenate(pts)
+
+    gt = root / "gt" / "dslr_scan_eval"
+    gt.mkdir(parents=True)
+    mats = []
+    for k, (t, yaw) in enumerate((((-1.5, 0.5, 1.6), 20.0), ((2.0, -1.0, 1.4), -70.0))):
+        T = np.eye(4)
+        c, s_ = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+        T[:3, :3] = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
+        T[:3, 3] = t
+        g = surface(600_000)
+        io.write_ply(gt / f"scan{k + 1}.ply", ((g - T[:3, 3]) @ T[:3, :3]).astype(np.float32))
+        mats.append(T)
+    rows = "".join(f'  <MLMesh label="scan{k + 1}.ply" filename="scan{k + 1}.ply">\n   <MLMatrix44>\n'
+                   + "".join(" ".join(f"{v:.9g}" for v in r) + " \n" for r in T) + "</MLMatrix44>\n  </MLMesh>\n"
+                   for k, T in enumerate(mats))
+    (gt / "scan_alignment.mlp").write_text(f"<!DOCTYPE MeshLabDocument>\n<MeshLabProject>\n <MeshGroup>\n{rows}"
+                                           " </MeshGroup>\n</MeshLabProject>\n")
+    surf = surface(int(n * 0.85))
+    surf += rng.normal(0, 0.005, surf.shape)
+    free = rng.uniform([-3.5, -2.5, 0.3], [3.5, 2.5, 2.2], (n - len(surf) - n // 20, 3))
+    behind = np.c_[rng.uniform(4.1, 4.6, n // 20), rng.uniform(-3, 3, n // 20), rng.uniform(0, 2.5, n // 20)]
+    io.write_ply(root / "eth3d_cloud.ply", np.concatenate([surf, free, behind]).astype(np.float32))
+
+
+def run_cli(code: Path, args: list[str]) -> dict:
+    """One `gomvs ...` in a fresh process with ``code`` first on the path: wall, CPU, peak RSS."""
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    cmd = [sys.executable, "-c", "from gomvs_cli.main import cli; cli()", "-q", *args]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    if proc.returncode:
+        sys.exit(f"gomvs failed ({code}):\n{proc.stderr}")
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (ru.ru_utime - before.ru_utime) + (ru.ru_stime - before.ru_stime)
+    return {"wall": wall, "cpu": cpu, "peak": ru.ru_maxrss / 1024}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=2_000_000)
     ap.add_argument("--keep", type=Path, help="write the data here and keep it")
+    ap.add_argument("--bench", nargs="+", default=["dtu", "eth3d"], choices=["dtu", "eth3d"])
+    ap.add_argument("--code", type=Path, action="append", help="checkout whose code runs (repeatable; default: this one)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs per checkout; the table gives medians")
     args = ap.parse_args()
+    codes = [c.resolve() for c in (args.code or [Path(__file__).resolve().parents[1]])]
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         root = args.keep or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        n_stl = make_gt(root / "gt", rng) if not (root / "gt").exists() else None
-        cloud = root / "cloud.ply"
-        if not cloud.exists():
-            make_cloud(cloud, rng, args.points)
-        cmd = [sys.executable, "-c", "from gomvs_cli.main import cli; cli()", "-q", "eval", str(cloud),
-               "--dtu", str(root / "gt"), "--scan", "1", "-o", str(root / "report")]
-        load = os.getloadavg()[0]  # the machine is shared: wall time means little when this is high
-        t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        if proc.returncode:
-            sys.exit(f"gomvs eval failed:\n{proc.stderr}")
-        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-        peak, cpu = ru.ru_maxrss / 1024, ru.ru_utime + ru.ru_stime  # KiB -> MiB (Linux)
-        rep = json.loads((root / "report" / "report.json").read_text())["results"][0]
-        s = rep["scores"]
-        print("| points | stl points | after 0.2 mm | in mask | acc (mm) | comp (mm) | scoring (s) | total wall (s) | total CPU (s) | load avg | peak RSS (MiB) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
-        print(f"| {s['n_points']} | {n_stl or '-'} | {s['n_reduced']} | {s['n_in_mask']} | {s['accuracy']:.5f} | "
-              f"{s['completeness']:.5f} | {rep['seconds']:.2f} | {wall:.2f} | {cpu:.2f} | {load:.1f} | {peak:.0f} |")
-        print("scoring = dtu.evaluate (reduction, mask, both distance directions, colours); total = the whole `gomvs eval` "
-              "process: imports, PLY reading, scoring, coloured clouds, plots; CPU = user + sys of that process")
+        if "dtu" in args.bench and not (root / "gt").exists():
+            make_gt(root / "gt", rng)
+        if "dtu" in args.bench and not (root / "cloud.ply").exists():
+            make_cloud(root / "cloud.ply", rng, args.points)
+        if "eth3d" in args.bench and not (root / "eth3d" / "eth3d_cloud.ply").exists():
+            make_eth3d(root / "eth3d", rng, args.points)
+        print("| benchmark | code | points | scores | scoring (s) | total wall (s) | total CPU (s) | load avg | peak RSS (MiB) |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for bench in args.bench:
+            for code in codes:
+                runs = []
+                for k in range(args.repeat):
+                    out = root / f"report_{bench}_{k}"
+                    if bench == "dtu":
+                        cli = ["eval", str(root / "cloud.ply"), "--dtu", str(root / "gt"), "--scan", "1", "-o", str(out)]
+                    else:
+                        cli = ["eval", str(root / "eth3d" / "eth3d_cloud.ply"), "--eth3d", str(root / "eth3d" / "gt"),
+                               "-o", str(out)]
+                    load = os.getloadavg()[0]  # the machine is shared: wall time means little when this is high
+                    r = run_cli(code, cli)
+                    rep = json.loads((out / "report.json").read_text())["results"][0]
+                    s = rep["scores"]
+                    if bench == "dtu":
+                        r["scores"] = f"acc {s['accuracy']:.5f} comp {s['completeness']:.5f} mm"
+                    else:
+                        r["scores"] = f"acc/comp/F1 @2cm {s['accuracy'][1]:.4f} {s['completeness'][1]:.4f} {s['f1'][1]:.4f}"
+                    runs.append({**r, "load": load, "seconds": rep["seconds"], "n": s["n_points"]})
+                med = {k: float(np.median([x[k] for x in runs])) for k in ("seconds", "wall", "cpu", "load", "peak")}
+                print(f"| {bench} | {code} | {runs[0]['n']} | {runs[0]['scores']} | {med['seconds']:.2f} | {med['wall']:.2f} | "
+                      f"{med['cpu']:.2f} | {med['load']:.1f} | {med['peak']:.0f} |", flush=True)
+        print("scoring = the benchmark's evaluate() inside the process (reading GT, reduction / beam tests, "
+              "distances, colours); total = the whole `gomvs eval` process: imports, PLY reading, scoring, coloured "
+              "clouds, plots; CPU = user + sys of that process; medians over --repeat runs")
 
 
 if __name__ == "__main__":

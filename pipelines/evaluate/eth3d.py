@@ -94,14 +94,16 @@ def double_coordinates(path: Path) -> bool:
 
 # ------------------------------------------------------------------------------------------ scoring
 def _beam_hits(p_s: np.ndarray, scan: dict, r0: float, tan_div: np.float32,
-               chunk: int = 250_000) -> tuple[np.ndarray, np.ndarray]:
+               chunk: int = 200_000, big_box: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """For points p_s [N,3] float32 in one scanner's frame: (min |q - p_s|^2 over relevant scan
     points q, float32, inf if none; any relevant q with q^.p_s < |q|).
 
-    Relevance is ClassifyPoint's test in float32: q in p's grid box (:func:`eth3d_float.grid_box`),
-    q^.p >= 0 and |p - (q^.p) q^|^2 <= beam^2. Candidates come from a KD-tree over the unit ray
-    directions, searched with the chord of the beam's half-angle at p's range plus a margin far
-    above float32 rounding, so the float tests alone decide."""
+    The candidates are ClassifyPoint's own: the scan points in the cells of each point's box on
+    the 2048 x 1024 azimuth/inclination grid (:func:`eth3d_float.box_candidates`); relevance is its
+    float32 test, q^.p >= 0 and |p - (q^.p) q^|^2 <= beam^2. Points whose box spans more than
+    ``big_box`` cells (next to the scanner, or near the poles) take their candidates from a KD-tree
+    over the ray directions instead, with a margin far above float32 rounding, then the same box
+    and float tests."""
     n = len(p_s)
     d2min = np.full(n, np.inf, np.float32)
     front = np.zeros(n, bool)
@@ -110,35 +112,42 @@ def _beam_hits(p_s: np.ndarray, scan: dict, r0: float, tan_div: np.float32,
     beam = f32.beam_radius(r, r0, tan_div)
     beam2 = beam * beam
     box = f32.grid_box(p_s, beam)
-    r64 = r.astype(np.float64)
-    sin_t = np.minimum(1.0, beam.astype(np.float64) / np.where(ok, r64, 1.0))
-    chord = 2 * np.sin(np.arcsin(sin_t) / 2) * (1 + 1e-4) + 1e-9
-    pdir = p_s.astype(np.float64) / np.where(ok, r64, 1.0)[:, None]
     q, qdir, qn = scan["q"], scan["qdir"], scan["qn"]
-    # group by search radius (powers of sqrt 2) so each group runs one fixed-radius pair search
-    group = np.where(ok, np.floor(np.log2(chord) * 2), np.inf)
-    for g in np.unique(group[ok]):
-        idx = np.flatnonzero(group == g)
-        rad = float(chord[idx].max())
-        for a in range(0, len(idx), chunk):
-            sub = idx[a:a + chunk]
-            pairs = cKDTree(pdir[sub]).sparse_distance_matrix(scan["tree"], rad, output_type="ndarray")
-            i, j = sub[pairs["i"]], pairs["j"]
-            del pairs
-            p, u = p_s[i], qdir[j]
-            dot = f32.dot3(u, p)
-            perp = p - dot[:, None] * u
-            rel = (dot >= 0) & (f32.sqnorm3(perp) <= beam2[i])
+
+    def test(i, j, check_box):
+        p, u = p_s[i], qdir[j]
+        dot = f32.dot3(u, p)
+        rel = (dot >= 0) & (f32.sqnorm3(p - dot[:, None] * u) <= beam2[i])
+        if check_box:
             rel &= f32.in_box(scan["cell_az"][j], scan["cell_inc"][j], box, i)
-            i, j, dot = i[rel], j[rel], dot[rel]
-            np.minimum.at(d2min, i, f32.sqnorm3(q[j] - p_s[i]))
-            front[i[dot < qn[j]]] = True
+        i, j, dot = i[rel], j[rel], dot[rel]
+        np.minimum.at(d2min, i, f32.sqnorm3(q[j] - p_s[i]))
+        front[i[dot < qn[j]]] = True
+
+    cells = np.minimum(box[1] - box[0] + 1, f32.CELLS_AZIMUTH) * (box[3] - box[2] + 1)
+    small = np.flatnonzero(ok & (cells <= big_box))
+    for a in range(0, len(small), chunk):
+        test(*f32.box_candidates(box, scan["order"], scan["start"], small[a:a + chunk]), False)
+    big = np.flatnonzero(ok & (cells > big_box))
+    if len(big):
+        r64 = r[big].astype(np.float64)
+        sin_t = np.minimum(1.0, beam[big].astype(np.float64) / r64)
+        chord = 2 * np.sin(np.arcsin(sin_t) / 2) * (1 + 1e-4) + 1e-9
+        pdir = p_s[big].astype(np.float64) / r64[:, None]
+        tree = cKDTree(qdir.astype(np.float64))
+        group = np.floor(np.log2(chord) * 2)  # powers of sqrt 2: one fixed-radius search per group
+        for g in np.unique(group):
+            sel = np.flatnonzero(group == g)
+            for a in range(0, len(sel), chunk // 10):
+                sub = sel[a:a + chunk // 10]
+                pairs = cKDTree(pdir[sub]).sparse_distance_matrix(tree, float(chord[sub].max()), output_type="ndarray")
+                test(big[sub[pairs["i"]]], pairs["j"], True)
     return d2min, front
 
 
 def prepare_scan(q: np.ndarray) -> dict:
     """A scan's points in its own frame as ComputeAccuracy keeps them: float32 points, their norms,
-    directions (q / |q|, Eigen's normalized()), grid cells; plus a KD-tree over the directions."""
+    directions (q / |q|, Eigen's normalized()), and their azimuth/inclination grid cells."""
     q = np.asarray(q, np.float32)
     qn = np.sqrt(f32.sqnorm3(q))
     keep = qn > 0
@@ -146,21 +155,63 @@ def prepare_scan(q: np.ndarray) -> dict:
     qdir = q / qn[:, None]
     _, az, inc = f32.spherical(q)
     cell_az, cell_inc = f32.grid_cells(az, inc)
-    return {"q": q, "qn": qn, "qdir": qdir, "cell_az": cell_az, "cell_inc": cell_inc,
-            "tree": cKDTree(qdir.astype(np.float64))}
+    order, start = f32.grid_index(cell_az, cell_inc)
+    return {"q": q, "qn": qn, "qdir": qdir, "cell_az": cell_az, "cell_inc": cell_inc, "order": order, "start": start}
 
 
-def _cell_mean(ids: list[np.ndarray], num: np.ndarray, den: np.ndarray) -> tuple[float, int]:
-    """Sum over cells (both grids) of num/den for cells with den > 0, and their count. The ratio is
-    a float division (``accurate_count / (1.0f * valid_point_count)``), the sum a double."""
-    total, cells = 0.0, 0
-    for c in ids:
-        n_ = np.bincount(c, num)
-        d_ = np.bincount(c, den)
-        v = d_ > 0
-        total += float((n_[v].astype(np.float32) / d_[v].astype(np.float32)).astype(np.float64).sum())
-        cells += int(v.sum())
-    return total, cells
+def completeness_sweep(d2_gt: np.ndarray, gt_ids: list[np.ndarray], t2: np.ndarray) -> np.ndarray:
+    """Completeness at every squared tolerance of ``t2`` (ascending) at once: the sum over cells of
+    complete/points equals the sum over complete points of 1/points-of-their-cell, so one sort of
+    the distances and a cumulative sum give every tolerance."""
+    n_cells = sum(int(c.max()) + 1 for c in gt_ids) if len(d2_gt) else 0
+    if n_cells == 0:
+        return np.zeros(len(t2))
+    w = sum(1.0 / np.bincount(c)[c] for c in gt_ids)
+    order = np.argsort(d2_gt, kind="stable")
+    cw = np.r_[0.0, np.cumsum(w[order])]
+    return cw[np.searchsorted(d2_gt[order], t2, side="right")] / n_cells
+
+
+def accuracy_sweep(d2: np.ndarray, front: np.ndarray, rec_ids: list[np.ndarray], t2: np.ndarray) -> np.ndarray:
+    """Accuracy at every squared tolerance of ``t2`` (ascending) at once: mean over cells with valid
+    (accurate or inaccurate) points of accurate/valid, the ratio a float division as in the C++.
+
+    A point becomes accurate at the first tolerance with d2 <= t^2 and valid then too, or from the
+    start if it lies in front of a measured point. Sweeping the tolerances upwards, only the cells
+    of the points that change are updated, so all tolerances cost one pass over the points."""
+    K = len(t2)
+    first_acc = np.searchsorted(t2, d2, side="left")  # K: accurate at no tolerance
+    first_valid = np.where(front, 0, first_acc)
+    total, cells = np.zeros(K), np.zeros(K)
+    for c in rec_ids:
+        n = int(c.max()) + 1 if len(c) else 0
+        A, V = np.zeros(n), np.zeros(n)
+        ratio = np.zeros(n)
+        run_sum, run_cells = 0.0, 0
+        oa, ov = np.argsort(first_acc, kind="stable"), np.argsort(first_valid, kind="stable")
+        sa = np.searchsorted(first_acc[oa], np.arange(K + 1))
+        sv = np.searchsorted(first_valid[ov], np.arange(K + 1))
+        for k in range(K):
+            ia, iv = c[oa[sa[k]:sa[k + 1]]], c[ov[sv[k]:sv[k + 1]]]
+            touched = np.unique(np.concatenate([ia, iv]))
+            run_cells += int((V[touched] == 0).sum())
+            np.add.at(A, ia, 1)
+            np.add.at(V, iv, 1)
+            new = (A[touched].astype(np.float32) / V[touched].astype(np.float32)).astype(np.float64)
+            run_sum += float((new - ratio[touched]).sum())
+            ratio[touched] = new
+            total[k] += run_sum
+            cells[k] += run_cells
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(cells > 0, total / np.maximum(cells, 1), 0.0)
+
+
+def _scores(acc: np.ndarray, comp: np.ndarray) -> np.ndarray:
+    """[K,3] accuracy, completeness, F1, stored as the C++ stores them (float), F1 in float."""
+    a, c = np.float32(acc), np.float32(comp)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f1 = np.where((a > 0) | (c > 0), np.float32(2) * (a * c) / (a + c), np.float32(0))
+    return np.c_[a, c, f1].astype(np.float64)
 
 
 def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolerances, voxel: float = 0.01,
@@ -194,21 +245,13 @@ def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolera
         d2min = np.minimum(d2min, d2)
         front |= fr
     rec_ids = [cell_ids(rec, voxel, s) for s in SHIFTS]
-
-    def scores_at(t, t2):
-        complete = d2_gt <= t2
-        c_sum = sum(float((np.bincount(c, complete) / np.bincount(c)).sum()) for c in gt_ids)
-        comp = float(np.float32(c_sum / n_gt_cells)) if n_gt_cells else 0.0
-        accurate = d2min <= t2
-        a_sum, a_cells = _cell_mean(rec_ids, accurate.astype(float), (accurate | front).astype(float))
-        acc = float(np.float32(a_sum / a_cells)) if a_cells else 0.0
-        a32, c32 = np.float32(acc), np.float32(comp)
-        f1 = float(np.float32(2) * (a32 * c32) / (a32 + c32)) if acc > 0 or comp > 0 else 0.0
-        return acc, comp, f1
-
     grid_t2 = np.float32(grid_t) * np.float32(grid_t)
-    table = np.array([scores_at(t, t2) for t, t2 in zip(tols, tols2)]) if len(rec) else np.zeros((len(tols), 3))
-    curve = np.array([scores_at(t, t2) for t, t2 in zip(grid_t, grid_t2)]) if len(rec) else np.zeros((len(grid_t), 3))
+    every = np.unique(np.concatenate([tols2, grid_t2]))  # one sweep for the table and the curve
+    if len(rec):
+        at = _scores(accuracy_sweep(d2min, front, rec_ids, every), completeness_sweep(d2_gt, gt_ids, every))
+    else:
+        at = np.zeros((len(every), 3))
+    table, curve = at[np.searchsorted(every, tols2)], at[np.searchsorted(every, grid_t2)]
     return {"tolerances": tols, "tolerances_squared": tols2, "table": table, "curve_t": grid_t, "curve": curve,
             "gt": gt, "d2_gt": d2_gt, "d2_rec": d2min, "front": front, "n_gt_cells": n_gt_cells}
 

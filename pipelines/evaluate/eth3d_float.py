@@ -118,3 +118,29 @@ def in_box(cell_az: np.ndarray, cell_inc: np.ndarray, box: tuple, i: np.ndarray)
     width = a1 - a0
     da = np.mod(cell_az - a0, CELLS_AZIMUTH)
     return (cell_inc >= c0) & (cell_inc <= c1) & ((width >= CELLS_AZIMUTH - 1) | (da <= width))
+
+
+def grid_index(cell_az: np.ndarray, cell_inc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scan points sorted by grid cell: (order [M], start [2048*1024 + 1]) so that the points of
+    cell k are order[start[k]:start[k+1]] (cell k = azimuth + 2048 * inclination)."""
+    key = cell_az + CELLS_AZIMUTH * cell_inc
+    order = np.argsort(key, kind="stable")
+    start = np.searchsorted(key[order], np.arange(CELLS_AZIMUTH * CELLS_INCLINATION + 1))
+    return order, start
+
+
+def box_candidates(box: tuple, order: np.ndarray, start: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every (point, scan point) pair that ClassifyPoint visits for the points ``idx``: all scan
+    points in all cells of each point's box. Returns (point index [P], scan point index [P])."""
+    a0, a1, c0, c1 = (b[idx] for b in box)
+    na = np.minimum(a1 - a0 + 1, CELLS_AZIMUTH)  # a box wider than the circle visits each cell once
+    nc = c1 - c0 + 1
+    cnt = na * nc
+    rep = np.repeat(np.arange(len(idx)), cnt)
+    local = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    cell = np.mod(a0[rep] + local % na[rep], CELLS_AZIMUTH) + CELLS_AZIMUTH * (c0[rep] + local // na[rep])
+    s, m = start[cell], start[cell + 1] - start[cell]
+    keep = m > 0
+    rep, s, m = rep[keep], s[keep], m[keep]
+    off = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)
+    return idx[np.repeat(rep, m)], order[np.repeat(s, m) + off]
