@@ -104,7 +104,7 @@ def spatial_order(points: np.ndarray, cell: float) -> np.ndarray:
         return np.zeros(0, np.int64)
     c = np.floor((points - points.min(0)) / cell).astype(np.int64)
     dims = c.max(0) + 1
-    return np.argsort((c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2], kind="stable")
+    return np.argsort((c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2])  # any order within a cell will do
 
 
 def _greedy_rounds(p: np.ndarray, prio: np.ndarray, dst: float) -> np.ndarray:
