@@ -24,8 +24,10 @@ from pipelines.synth.geometry import KINDS
               help="Number of GT surface samples written to gt/points.ply.")
 @click.option("--noise", "noise", type=float, default=0.0, show_default=True,
               help="Gaussian image noise, standard deviation in 8-bit grey levels.")
+@click.option("--path", "path", type=click.Choice(["orbit", "forward"]), default="orbit", show_default=True,
+              help="Camera path: orbit (around / along the scene) or forward (a hand-held video walking towards it).")
 def command(out: Path, kind: str, views: int, size: tuple[int, int], seed: int, textureless: bool,
-            points: int, noise: float) -> None:
+            points: int, noise: float, path: str) -> None:
     """Render a synthetic scene into OUT: images/, cams/, pair.txt and exact GT in gt/.
 
     \b
@@ -42,4 +44,4 @@ def command(out: Path, kind: str, views: int, size: tuple[int, int], seed: int, 
     if noise < 0:
         raise GomvsError(f"--noise {noise}: must be >= 0")
     render_scene(out, kind=kind, views=views, size=size, seed=seed, textureless=textureless,
-                 points=points, noise_sigma=noise)
+                 points=points, noise_sigma=noise, path=path)

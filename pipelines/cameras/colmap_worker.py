@@ -204,16 +204,25 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
 
     If incremental mapping leaves images out, it is retried once with relaxed registration
     thresholds (weakly linked views, e.g. a sparse ring) and the better model is kept.
+
+    Lens distortion is decided after mapping, not during it (:func:`decide_distortion`): with the
+    distortion held at zero the mapper refines the focal length only; a final bundle adjustment
+    then frees the distortion and keeps it only if it explains the observations clearly better.
+    Refining both from the start lets a forward-moving video trade focal length against radial
+    distortion (both only scale the radial image flow): a hand-held HoloLens video came out with
+    k1 = 0.26 and f 33 % too long, and every undistorted depth map 0.8x the true depth.
     """
     import pycolmap
 
-    def incremental(relaxed: bool):
+    def incremental(relaxed: bool, hold_distortion: bool = True):
         pycolmap.set_random_seed(seed)
         o = pycolmap.IncrementalPipelineOptions()
         o.num_threads = num_threads
         o.random_seed = seed
         if fixed_intrinsics:
             o.ba_refine_focal_length = o.ba_refine_principal_point = o.ba_refine_extra_params = False
+        elif hold_distortion:
+            o.ba_refine_extra_params = False
         if relaxed:
             o.mapper.abs_pose_min_num_inliers = 15
             o.mapper.abs_pose_min_inlier_ratio = 0.1
@@ -242,6 +251,14 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
         retry = max(incremental(True).values(), key=lambda r: r.num_reg_images(), default=None)
         if retry is not None and (best is None or retry.num_reg_images() > best.num_reg_images()):
             best, relaxed = retry, True
+    distortion = None
+    if mapper == "incremental" and not fixed_intrinsics and best is not None:
+        if best.num_reg_images() < n_images:  # held distortion may be what stops a strongly distorted lens
+            free = max(incremental(relaxed, hold_distortion=False).values(), key=lambda r: r.num_reg_images(),
+                       default=None)
+            if free is not None and free.num_reg_images() > best.num_reg_images():
+                best = free
+        best, distortion = decide_distortion(best)
     if best is None or best.num_reg_images() < 2:
         raise GomvsError(f"SfM registered {0 if best is None else best.num_reg_images()} of {n_images} images: "
                          "they share too few features (different scenes, no overlap or no texture); "
@@ -251,7 +268,31 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     shutil.rmtree(out_try, ignore_errors=True)
     return {"registered": best.num_reg_images(), "images": n_images, "points": best.num_points3D(),
             "reprojection_error": float(best.compute_mean_reprojection_error()), "relaxed_retry": relaxed,
-            "models": len(recs)}
+            "models": len(recs), "distortion": distortion}
+
+
+def decide_distortion(rec, min_gain: float = 0.1):
+    """Free the distortion parameters of a model mapped with them held at zero, in one global
+    bundle adjustment, and keep them only if they lower the mean reprojection error by at least
+    ``min_gain`` (10 %): a real lens distortion explains a clear share of the residual, a
+    distortion that only trades against the focal length (forward motion) does not.
+    Returns (model, {"kept", "error_held", "error_free", "params"})."""
+    import pycolmap
+
+    if not any(len(c.extra_params_idxs()) for c in rec.cameras.values()):
+        return rec, None
+    held = float(rec.compute_mean_reprojection_error())
+    free = pycolmap.Reconstruction(rec)
+    o = pycolmap.BundleAdjustmentOptions()
+    o.refine_extra_params = True
+    o.refine_focal_length = True
+    o.refine_principal_point = False
+    pycolmap.bundle_adjustment(free, o)
+    err = float(free.compute_mean_reprojection_error())
+    keep = err < (1 - min_gain) * held
+    out = free if keep else rec
+    return out, {"kept": bool(keep), "error_held": held, "error_free": err,
+                 "params": [list(map(float, c.params)) for c in free.cameras.values()]}
 
 
 def undistort_job(model: str, image_dir: str, output: str, max_image_size: int, num_threads: int) -> dict:

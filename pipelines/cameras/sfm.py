@@ -121,7 +121,7 @@ def step_keys(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dic
     feat = _h("features", inputs, conf.camera_model, camera_mode, conf.intrinsics, conf.max_features,
               conf.peak_threshold, conf.max_image_size, conf.seed)
     match = _h("matches", feat, matcher, conf.overlap, conf.retrieval_k)
-    mapping = _h("mapping", match, conf.mapper)
+    mapping = _h("mapping", match, conf.mapper, "distortion decided after mapping")
     undist = _h("undistort", mapping, conf.max_size)
     return {"features": feat, "matches": match, "mapping": mapping, "undistort": undist}
 
@@ -168,7 +168,10 @@ def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict
     d = asdict(conf)
     d.pop("num_threads")
     d.pop("images")
-    return {**d, "source": "sfm", "inputs": inputs, "camera_mode": camera_mode, "matcher": matcher}
+    # "distortion": lens distortion is decided after mapping (colmap_worker.decide_distortion);
+    # recorded so that workspaces mapped by the older rule are mapped again
+    return {**d, "source": "sfm", "inputs": inputs, "camera_mode": camera_mode, "matcher": matcher,
+            "distortion": "decided after mapping"}
 
 
 def _check_conf(conf: SfmConf) -> None:

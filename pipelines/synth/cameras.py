@@ -35,15 +35,27 @@ def intrinsics(size: tuple[int, int], fov_deg: float) -> np.ndarray:
     return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
 
 
-def sample_cameras(scene: Scene, views: int, size: tuple[int, int], seed: int = 0) -> list[Camera]:
+PATHS = ("orbit", "forward")
+
+
+def sample_cameras(scene: Scene, views: int, size: tuple[int, int], seed: int = 0,
+                   path: str = "orbit") -> list[Camera]:
     """Look-at cameras for ``scene``: a ring/hemisphere around an object, a walk along a street
     (looking at the facades), an inward ring inside a room. One K for all views (horizontal FOV
     50-65 deg). Neighbouring views are ~10-25 deg apart (object/room) or ~0.5-1 unit (street):
-    baselines that suit MVS. Depth-range fields are left 0; ``render_scene`` fills them from GT."""
+    baselines that suit MVS. Depth-range fields are left 0; ``render_scene`` fills them from GT.
+
+    ``path="forward"`` is a hand-held video instead (:func:`forward_path`): the camera walks
+    towards the scene with a short baseline, the case where SfM's scale and focal length are
+    least constrained."""
     if views < 1:
         raise GomvsError(f"need at least 1 view, got {views}")
+    if path not in PATHS:
+        raise GomvsError(f"camera path '{path}': use one of {', '.join(PATHS)}")
     rng = np.random.default_rng([int(seed), 7919, KINDS.index(scene.kind)])
     K = intrinsics(size, rng.uniform(50, 65))
+    if path == "forward":
+        return forward_path(scene, views, K, rng)
     poses = []
     if scene.kind == "object":
         hx, hy = scene.hint["half"]
@@ -83,4 +95,41 @@ def sample_cameras(scene: Scene, views: int, size: tuple[int, int], seed: int = 
             across = -C[:2] * rng.uniform(0.3, 1.0) + rng.normal(0, 0.4, 2)
             target = np.array([across[0], across[1], rng.uniform(0.7, 1.4)])
             poses.append(look_at(C, target, roll=rng.normal(0, 0.02)))
+    return [Camera(E, K.copy(), 0.0, 0.0) for E in poses]
+
+
+def forward_path(scene: Scene, views: int, K: np.ndarray, rng: np.random.Generator) -> list[Camera]:
+    """A hand-held video walking towards the scene: the camera advances 15-30 % of its distance to
+    what it looks at over the whole sequence, mostly along its viewing direction (a sideways drift
+    of up to a third of the advance), with hand jitter (a few mm, ~0.5 deg) and a slowly drifting
+    gaze. Frames are consecutive: neighbours are a few mm to cm apart."""
+    if scene.kind == "object":
+        hx, hy = scene.hint["half"]
+        target = np.array([0.0, 0.0, scene.hint["top"] * 0.3])
+        dist = max(hx, hy) * rng.uniform(2.0, 2.6)
+        az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(20, 40))
+        start = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    elif scene.kind == "street":
+        start = np.array([rng.uniform(-0.2, 0.2) * scene.hint["length"], rng.uniform(-5.0, -3.0), 1.6])
+        yaw = np.radians(rng.uniform(-25, 25))
+        target = start + np.array([np.sin(yaw), np.cos(yaw), 0.0]) * abs(start[1])
+    else:
+        W, D, H = scene.hint["size"]
+        az = rng.uniform(0, 2 * np.pi)
+        start = np.array([0.3 * W * np.cos(az), 0.3 * D * np.sin(az), rng.uniform(1.4, min(1.9, H - 0.6))])
+        target = np.array([-start[0] * 0.8, -start[1] * 0.8, rng.uniform(0.7, 1.2)])
+    ahead = target - start
+    dist = float(np.linalg.norm(ahead))
+    ahead /= dist
+    side = np.cross(ahead, UP)
+    side /= np.linalg.norm(side)
+    travel = dist * rng.uniform(0.15, 0.3)
+    drift = travel * rng.uniform(-0.33, 0.33)
+    t = np.linspace(0.0, 1.0, views)
+    jitter = np.cumsum(rng.normal(0, 0.002 * dist, (views, 3)), 0)  # a hand's random walk
+    gaze = np.cumsum(rng.normal(0, 0.01 * dist, (views, 3)), 0)
+    poses = []
+    for i in range(views):
+        C = start + ahead * travel * t[i] + side * drift * t[i] + jitter[i]
+        poses.append(look_at(C, target + gaze[i], roll=rng.normal(0, 0.01)))
     return [Camera(E, K.copy(), 0.0, 0.0) for E in poses]

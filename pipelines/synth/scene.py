@@ -210,8 +210,10 @@ def _check_args(kind: str, views: int, size) -> tuple[int, int]:
 
 def render_scene(out: Path, kind: str = "object", views: int = 16, size=(640, 480), seed: int = 0,
                  textureless: bool = False, points: int = 200_000, shadows: bool = True,
-                 noise_sigma: float = 0.0) -> Path:
+                 noise_sigma: float = 0.0, path: str = "orbit") -> Path:
     """Render a synthetic scene with exact GT into ``out`` (layout in the module docstring).
+    ``path``: the camera path, "orbit" (around / along the scene) or "forward" (a hand-held video
+    walking towards it; :func:`pipelines.synth.cameras.forward_path`).
 
     Writes into a temporary sibling folder and swaps it in at the end, so an interrupted run never
     leaves half a scene. An existing ``out`` is replaced only if it is empty or a previous synth
@@ -223,7 +225,7 @@ def render_scene(out: Path, kind: str = "object", views: int = 16, size=(640, 48
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "gt" / "scene.json").exists())):
         raise GomvsError(f"{out}: exists and is not an empty folder or a synth scene; choose a new folder")
     scene = make_scene(kind, seed, textureless)
-    cams = sample_cameras(scene, int(views), (w, h), seed)
+    cams = sample_cameras(scene, int(views), (w, h), seed, path)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.synth-"))
     try:
