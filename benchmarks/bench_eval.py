@@ -114,7 +114,7 @@ def run_cli(code: Path, args: list[str]) -> dict:
     cmd = [sys.executable, "-c", "from gomvs_cli.main import cli; cli()", "-q", *args]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=code)  # cwd: its own gomvs_cli
     wall = time.perf_counter() - t0
     if proc.returncode:
         sys.exit(f"gomvs failed ({code}):\n{proc.stderr}")
