@@ -36,6 +36,8 @@ def parse_intrinsics(spec: str | None) -> tuple[float, float, float, float] | No
 @click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential", "retrieval"]), default=_D.matcher,
               show_default=True, help="Which image pairs to match: auto = exhaustive up to --exhaustive-max images, "
               "retrieval (visual-word similarity + file-order neighbours) above; sequential for video frames.")
+@click.option("--overlap", type=int, default=_D.overlap, show_default=True,
+              help="--matcher sequential / retrieval: neighbours in file-name order matched with each image.")
 @click.option("--exhaustive-max", type=int, default=_D.exhaustive_max, show_default=True,
               help="Largest image count that --matcher auto matches exhaustively.")
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), default=_D.mapper, show_default=True,
@@ -58,7 +60,7 @@ def parse_intrinsics(spec: str | None) -> tuple[float, float, float, float] | No
 @click.option("--seed", type=int, default=_D.seed, show_default=True, help="Random seed (COLMAP RANSAC, mapping).")
 @click.option("--threads", type=int, default=_D.num_threads, show_default=True,
               help="COLMAP threads (-1: all cores); does not change the cache key.")
-def command(images: Path, workspace: Path, force: bool, matcher: str, exhaustive_max: int, mapper: str,
+def command(images: Path, workspace: Path, force: bool, matcher: str, overlap: int, exhaustive_max: int, mapper: str,
             camera_model: str, camera_mode: str, intrinsics: str | None, max_features: int, peak_threshold: float,
             max_size: int,
             num_src: int, depth_margin: float, seed: int, threads: int) -> None:
@@ -73,7 +75,9 @@ def command(images: Path, workspace: Path, force: bool, matcher: str, exhaustive
     if num_src < 1:
         raise GomvsError(f"--num-src {num_src}: need at least 1 source view")
     sel = replace(SelectionConf(), num_src=num_src, depth_margin=depth_margin)
-    conf = replace(_D, images=images, matcher=matcher, exhaustive_max=exhaustive_max, mapper=mapper, camera_model=camera_model,
+    if overlap < 1:
+        raise GomvsError(f"--overlap {overlap}: need at least 1 neighbour")
+    conf = replace(_D, images=images, matcher=matcher, overlap=overlap, exhaustive_max=exhaustive_max, mapper=mapper, camera_model=camera_model,
                    camera_mode=camera_mode, intrinsics=parse_intrinsics(intrinsics), max_features=max_features, peak_threshold=peak_threshold,
                    max_size=max_size, seed=seed, selection=sel, num_threads=threads)
     sfm.run(open_workspace(workspace), conf, force=force)
