@@ -52,7 +52,8 @@ def depth_scale(ws: Path, scene: Path, gt_depth) -> tuple[np.ndarray, float]:
         d = gt_depth(Path(n).stem)
         ok = (pc[:, 2] > 0) & (u >= 0) & (w >= 0) & (u < d.shape[1]) & (w < d.shape[0])
         true = d[w[ok], u[ok]]
-        ratios.append(np.median(pc[ok, 2][true > 0] / true[true > 0]))
+        seen = true > 0  # a view whose points all fall outside the true depth gives nan
+        ratios.append(np.median(pc[ok, 2][seen] / true[seen]) if seen.any() else np.nan)
     return np.array(ratios), est[0].K[0, 0] / gt[0].K[0, 0]
 
 
