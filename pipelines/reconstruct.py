@@ -27,12 +27,13 @@ class ReconstructConf:
     fuse: FuseConf = field(default_factory=FuseConf)
 
 
-def has_cameras(folder: Path) -> bool:
-    """An MVSNet-layout scene (cams/) or a COLMAP model (cameras.txt|bin somewhere below)."""
-    if (folder / "cams").is_dir():
+def has_cameras(folder: Path, owned=lambda p: False) -> bool:
+    """An MVSNet-layout scene (cams/) or a COLMAP model (cameras.txt|bin somewhere below).
+    ``owned(path)``: the workspace's own outputs, left out when the folder holds the workspace."""
+    if (folder / "cams").is_dir() and not owned(folder / "cams"):
         return True
     patterns = [f"{'*/' * depth}cameras.{ext}" for depth in range(3) for ext in ("bin", "txt")]
-    return any(any(folder.glob(p)) for p in patterns)
+    return any(not owned(p) for pat in patterns for p in folder.glob(pat))
 
 
 @exclusive
@@ -44,7 +45,7 @@ def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False)
 
     timer = log.Timer()
     images = Path(images)
-    if has_cameras(images):
+    if has_cameras(images, ws.is_owned):
         # A scene that already has cameras (MVSNet layout or a COLMAP model) enters by import.
         log.logger.info(f"{images} already has cameras: importing them instead of running SfM")
         # Its own depth maps, if any, are not taken in: the chain computes depth itself.

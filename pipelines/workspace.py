@@ -142,6 +142,12 @@ class Workspace:
             out.append(self.root / stage)
         return out
 
+    def is_owned(self, path: Path | str) -> bool:
+        """Whether ``path`` is (inside) something a stage of this workspace wrote: a scene finder
+        that searches a folder holding the workspace must not take our own outputs for input."""
+        p = Path(path).expanduser().resolve()
+        return any(p == o or o in p.parents for o in (q.resolve() for q in self.owned()))
+
     def plan_layout(self, inputs: Iterable[Path | str]) -> dict[str, str]:
         """Where the sfm stage's outputs go so that no input is written into, moved or deleted.
 

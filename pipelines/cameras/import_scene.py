@@ -190,10 +190,13 @@ def _k_scale(K: np.ndarray, w: int, h: int) -> float:
     return _snap_ratio(s)
 
 
-def find_mvsnet(scene: Path) -> dict | None:
-    img = next((scene / d for d in ("images", "blended_images") if (scene / d).is_dir()), None)
+def find_mvsnet(scene: Path, owned=lambda p: False) -> dict | None:
+    """images/ (or blended_images/) + cams/ (+ pair.txt) in ``scene``; ``owned(path)`` leaves out a
+    workspace's own outputs when the scene folder is (or holds) the workspace."""
+    img = next((scene / d for d in ("images", "blended_images") if (scene / d).is_dir() and not owned(scene / d)),
+               None)
     cams = scene / "cams"
-    if img is None or not cams.is_dir():
+    if img is None or not cams.is_dir() or owned(cams):
         return None
     pair = next((p for p in (scene / "pair.txt", cams / "pair.txt") if p.exists()), None)
     return {"images": img, "cams": cams, "pair": pair}
@@ -260,7 +263,8 @@ def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> tuple[Stag
         files += [found.depth[i] for i in derived]
     options = {"source": "import", "layout": "mvsnet", **_key_options(conf),
                "inputs": fingerprint(files, layout["cams"].parent)}
-    run = ws.begin("sfm", options, {}, force)
+    inputs = [layout["images"], layout["cams"], *([layout["pair"]] if layout["pair"] else [])]
+    run = ws.begin("sfm", options, {}, force, layout=ws.plan_layout(inputs), protect=inputs)
     if run is None:
         return ws.hit("sfm"), plan
     sizes, scaled = {}, 0
@@ -295,11 +299,12 @@ def _is_model(d: Path) -> bool:
     return all(any((d / f"{n}{e}").exists() for e in (".txt", ".bin")) for n in MODEL_FILES)
 
 
-def find_model(scene: Path) -> Path | None:
-    """The COLMAP model folder in ``scene`` (itself or below, 3 levels); undistorted ones first."""
+def find_model(scene: Path, owned=lambda p: False) -> Path | None:
+    """The COLMAP model folder in ``scene`` (itself or below, 3 levels); undistorted ones first;
+    ``owned(path)`` leaves out a workspace's own outputs (its sfm/ holds models too)."""
     found = [scene] if _is_model(scene) else []
     for depth in ("*", "*/*", "*/*/*"):
-        found += [d for d in sorted(scene.glob(depth)) if d.is_dir() and _is_model(d)]
+        found += [d for d in sorted(scene.glob(depth)) if d.is_dir() and _is_model(d) and not owned(d)]
     if not found:
         return None
     return min(found, key=lambda d: ("undistort" not in str(d.relative_to(scene)).lower(), len(d.parts)))
@@ -348,7 +353,7 @@ def import_colmap(ws, scene: Path, model: Path, conf: ImportConf, force: bool, v
                                             lambda v: (by_name[names[v]].width, by_name[names[v]].height),
                                             conf.allow_missing)
         plan = found, missing
-    run = ws.begin("sfm", options, {}, force)
+    run = ws.begin("sfm", options, {}, force, layout=ws.plan_layout([model, root]), protect=[model, root])
     if run is None:
         return ws.hit("sfm"), plan
     image_dir = root
@@ -390,8 +395,8 @@ def run(ws, conf: ImportConf, force: bool = False) -> StageResult:
     if not scene.is_dir():
         raise GomvsError(f"{scene}: not a folder; give the scene folder (with images/ and cams/, or a COLMAP model)")
     timer = log.Timer()
-    layout = find_mvsnet(scene)
-    model = None if layout else find_model(scene)
+    layout = find_mvsnet(scene, ws.is_owned)
+    model = None if layout else find_model(scene, ws.is_owned)
     if layout:
         result, plan = import_mvsnet(ws, layout, conf, force)
     elif model is not None:

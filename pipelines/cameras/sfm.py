@@ -194,6 +194,7 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> StageResult:
     images = Path(conf.images).expanduser().absolute()
     verbose = log.verbose()
     files = list_inputs(images)
+    layout = ws.plan_layout([images])  # never write where the photos are (one line if we cannot avoid it)
     inputs = fingerprint(files, images)
     if len(files) < MIN_IMAGES:
         raise GomvsError(f"{images}: only {len(files)} image; SfM needs at least {MIN_IMAGES} overlapping photos")
@@ -215,7 +216,7 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> StageResult:
     if conf.intrinsics and not same_size:
         raise GomvsError(f"{images}: --intrinsics needs photos of one size, found {sorted(set(sizes.values()))}")
     options = _options(conf, inputs, mode, matcher)
-    run_ = ws.begin("sfm", options, {}, force)
+    run_ = ws.begin("sfm", options, {}, force, layout=layout, protect=[images])
     if run_ is None:
         log.summary("sfm", "cache hit, nothing to do", timer.elapsed, str(ws.root))
         return ws.hit("sfm")
