@@ -31,8 +31,15 @@ def digest(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def is_temporary(name: str) -> bool:
+    """A half-written file of io.atomic_write_bytes / atomic_save (``.NAME.XXXX.tmp``,
+    ``.STEM.tmpPID.EXT``), left behind when its writer was killed: never an output."""
+    return name.startswith(".") and ".tmp" in name
+
+
 def files_under(root: Path, rels) -> list[str]:
-    """Every regular file in the outputs ``rels`` (files or folders relative to ``root``), sorted."""
+    """Every regular file in the outputs ``rels`` (files or folders relative to ``root``), sorted;
+    temporaries of killed writers are left out."""
     out = []
     for rel in rels:
         p = root / rel
@@ -41,6 +48,8 @@ def files_under(root: Path, rels) -> list[str]:
         elif p.is_dir():
             for dirpath, _, names in os.walk(p):
                 for n in names:
+                    if is_temporary(n):
+                        continue
                     q = Path(dirpath, n)
                     if q.is_file() and not q.is_symlink():
                         out.append(q.relative_to(root).as_posix())

@@ -154,9 +154,20 @@ class StageRun:
                 written.append(rel)
         return written
 
+    def _drop_temporaries(self) -> None:
+        """Half-written files of a killed earlier run (same key) must not be moved in with the rest."""
+        places = [self.dir / rel for rel in self.outputs]
+        places += [p for rel in self.outputs if not self._protected(p := self.ws.root / self.layout.get(rel, rel))]
+        for p in places:
+            for dirpath, _, names in os.walk(p) if p.is_dir() else ():
+                for n in names:
+                    if rec.is_temporary(n):
+                        Path(dirpath, n).unlink(missing_ok=True)
+
     def commit(self, info: dict | None = None) -> StageResult:
         """Move the staged outputs into the workspace, then write the manifest last."""
         root = self.ws.root
+        self._drop_temporaries()
         (self.dir / self.stage).mkdir(exist_ok=True)
         trash = root / ".staging" / f"trash-{self.stage}-{self.key}"
         shutil.rmtree(trash, ignore_errors=True)

@@ -92,3 +92,19 @@ def write_colmap_model(scene: Path, out: Path, model: str = "PINHOLE", binary: b
     (out / "sparse").mkdir()
     (rec.write_binary if binary else rec.write_text)(str(out / "sparse"))
     return out
+
+
+def gomvs_child(argv: list[str], log_path: str) -> None:
+    """Run `gomvs ARGV` in this (forked) process with its output in ``log_path``: the target of
+    the fault-injection test's children, forked from a server that imported the package once, so
+    that each killed run costs its work and not a fresh interpreter's torch import."""
+    import os
+    import sys
+
+    from gomvs_cli.main import cli
+
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    sys.argv = ["gomvs", *argv]
+    cli.main(argv, prog_name="gomvs")

@@ -1,0 +1,107 @@
+"""Issue #13, fault injection: SIGKILL `gomvs reconstruct` at 20 random points over every stage.
+
+Each child is a real process running `gomvs reconstruct` (forked from a server that imported the
+package once, so a run costs its work, not a torch import) and is killed with SIGKILL from here.
+A kill aims at a stage: the child is killed a random time after that stage's staging folder
+appears, drawn over the stage's duration in an uninterrupted run (so commits are hit too). Kills
+are chained (each run resumes what the killed one left, and is killed in its turn); the run that
+finally completes must leave a workspace whose outputs are byte-identical to the uninterrupted
+run's (tests/helpers.py outputs_digest), with no staging left behind.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import random
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from helpers import gomvs_child, outputs_digest
+
+from pipelines.workspace import Workspace
+
+STAGES = ("sfm", "normals", "depth", "fuse")
+# Kill targets of one chain: 4 chains x 5 kills = 20 kills, every stage aimed at.
+CHAIN = ("sfm", "normals", "depth", "depth", "fuse")
+CHAINS = 4
+
+
+@pytest.fixture(scope="module")
+def server():
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["helpers", "gomvs_cli.main", "pipelines.reconstruct", "pipelines.depth.classic.mvs",
+                                "pipelines.fusion", "pipelines.cameras.import_scene", "pipelines.normals.stage"])
+    return ctx
+
+
+def start(ctx, scene: Path, ws: Path, log: Path):
+    p = ctx.Process(target=gomvs_child, args=(["reconstruct", str(scene), "-w", str(ws), "--max-size", "128x96"],
+                                              str(log)))
+    p.start()
+    return p
+
+
+def landed(ws: Path, keys: dict[str, str]) -> str:
+    """The first stage not yet done as in the uninterrupted run (where the kill landed)."""
+    w = Workspace(ws)
+    for s in STAGES:
+        m = w.manifest(s)
+        if not m or m.get("key") != keys[s] or w.damage(s, m):
+            return s
+    return "done"
+
+
+def test_sigkill_anywhere_then_rerun_gives_the_same_workspace(server, tmp_path):
+    from pipelines.synth import render_scene
+
+    scene = render_scene(tmp_path / "scene", kind="object", views=5, size=(128, 96), seed=21, points=3000)
+    ref = tmp_path / "ref"
+    p = start(server, scene, ref, tmp_path / "ref.log")
+    p.join(300)
+    assert p.exitcode == 0, (tmp_path / "ref.log").read_text()
+    w = Workspace(ref)
+    keys = {s: w.manifest(s)["key"] for s in STAGES}
+    seconds = {s: w.manifest(s)["seconds"] for s in STAGES}
+    expect = outputs_digest(ref)
+
+    rng = random.Random(1313)
+    hits: dict[str, int] = {}
+    kills = attempts = 0
+    for chain in range(CHAINS):
+        ws = tmp_path / f"ws{chain}"
+        for k, target in enumerate(CHAIN):
+            log = tmp_path / f"run{chain}-{k}.log"
+            while True:  # a run that finished before its kill is a completed rerun: check it, draw again
+                attempts += 1
+                p = start(server, scene, ws, log)
+                t_end = time.monotonic() + 300
+                while p.is_alive() and time.monotonic() < t_end:  # wait for the target stage to begin
+                    if any((ws / ".staging").glob(f"{target}-*")):
+                        break
+                    time.sleep(0.002)
+                time.sleep(rng.uniform(0.0, seconds[target] * 1.1 + 0.01))
+                if p.is_alive():
+                    os.kill(p.pid, signal.SIGKILL)
+                p.join(60)
+                assert p.exitcode in (0, -signal.SIGKILL), log.read_text()
+                if p.exitcode or attempts > 40:
+                    break
+                assert outputs_digest(ws) == expect, log.read_text()
+                hits["finished first"] = hits.get("finished first", 0) + 1
+            if p.exitcode:
+                kills += 1
+                where = landed(ws, keys)
+                hits[where] = hits.get(where, 0) + 1
+        log = tmp_path / f"run{chain}-final.log"
+        p = start(server, scene, ws, log)
+        p.join(300)
+        assert p.exitcode == 0, log.read_text()
+        assert outputs_digest(ws) == expect, f"chain {chain}: {log.read_text()}"
+        left = [q.name for q in (ws / ".staging").iterdir() if not q.name.startswith(("lock", ".lock"))]
+        assert left == [], left
+    print(f"{kills} SIGKILLs; where the workspace stood (first stage not done) / runs that finished first:", hits)
+    assert kills == CHAINS * len(CHAIN), hits
+    assert {"sfm", "depth", "fuse"} <= set(hits), hits
