@@ -296,6 +296,12 @@ class Workspace:
         held = self._held(m, self.damage(stage, m))
         return all(held.get(v) == key for v in views) and (partial or m.get("key") == key)
 
+    def tidy(self, stage: str, key: str) -> None:
+        """After a full cache hit: staging of this very key was left by a run killed after its
+        manifest was written (everything it holds is committed), so nothing is lost by removing it."""
+        for old in (self.root / ".staging" / f"{stage}-{key}", self.root / ".staging" / f"trash-{stage}-{key}"):
+            shutil.rmtree(old, ignore_errors=True)
+
     def hit(self, stage: str) -> StageResult:
         """The result of a stage that was a cache hit: its manifest as it stands."""
         return StageResult(self, stage, ran=False, manifest=self.manifest(stage) or {})
@@ -313,6 +319,8 @@ class Workspace:
         self.ensure_writable()
         key = stage_key(stage, options, upstream)
         if not force and self.cached(stage, options, upstream, views, partial):
+            if not partial:
+                self.tidy(stage, key)
             return None
         m = self.manifest(stage)
         keep: dict[int, str] = {}

@@ -24,9 +24,9 @@ from helpers import gomvs_child, outputs_digest
 from pipelines.workspace import Workspace
 
 STAGES = ("sfm", "normals", "depth", "fuse")
-# Kill targets of one chain: 4 chains x 5 kills = 20 kills, every stage aimed at.
+# Kill targets of one chain (a fresh workspace, each run resuming the last); chains until 20 kills.
 CHAIN = ("sfm", "normals", "depth", "depth", "fuse")
-CHAINS = 4
+KILLS = 20
 
 
 @pytest.fixture(scope="module")
@@ -69,39 +69,41 @@ def test_sigkill_anywhere_then_rerun_gives_the_same_workspace(server, tmp_path):
 
     rng = random.Random(1313)
     hits: dict[str, int] = {}
-    kills = attempts = 0
-    for chain in range(CHAINS):
-        ws = tmp_path / f"ws{chain}"
-        for k, target in enumerate(CHAIN):
-            log = tmp_path / f"run{chain}-{k}.log"
-            while True:  # a run that finished before its kill is a completed rerun: check it, draw again
-                attempts += 1
-                p = start(server, scene, ws, log)
-                t_end = time.monotonic() + 300
-                while p.is_alive() and time.monotonic() < t_end:  # wait for the target stage to begin
-                    if any((ws / ".staging").glob(f"{target}-*")):
-                        break
-                    time.sleep(0.002)
-                time.sleep(rng.uniform(0.0, seconds[target] * 1.1 + 0.01))
-                if p.is_alive():
-                    os.kill(p.pid, signal.SIGKILL)
-                p.join(60)
-                assert p.exitcode in (0, -signal.SIGKILL), log.read_text()
-                if p.exitcode or attempts > 40:
+    kills = chains = 0
+    while kills < KILLS:
+        chains += 1
+        assert chains <= 3 * KILLS // len(CHAIN), hits
+        ws = tmp_path / f"ws{chains}"
+        for k, aim in enumerate(CHAIN):
+            now = landed(ws, keys)
+            if now == "done" or kills == KILLS:
+                break
+            target = max(aim, now, key=STAGES.index)  # a stage done already is not run again
+            log = tmp_path / f"run{chains}-{k}.log"
+            p = start(server, scene, ws, log)
+            t_end = time.monotonic() + 300
+            while p.is_alive() and time.monotonic() < t_end:  # wait for the target stage to begin
+                if any((ws / ".staging").glob(f"{target}-*")):
                     break
-                assert outputs_digest(ws) == expect, log.read_text()
+                time.sleep(0.002)
+            time.sleep(rng.uniform(0.0, seconds[target] * 1.1 + 0.01))
+            if p.is_alive():
+                os.kill(p.pid, signal.SIGKILL)
+            p.join(60)
+            assert p.exitcode in (0, -signal.SIGKILL), log.read_text()
+            if p.exitcode == 0:  # it finished before the kill: a completed rerun, checked below
                 hits["finished first"] = hits.get("finished first", 0) + 1
-            if p.exitcode:
-                kills += 1
-                where = landed(ws, keys)
-                hits[where] = hits.get(where, 0) + 1
-        log = tmp_path / f"run{chain}-final.log"
+                break
+            kills += 1
+            where = landed(ws, keys)
+            hits[where] = hits.get(where, 0) + 1
+        log = tmp_path / f"run{chains}-final.log"
         p = start(server, scene, ws, log)
         p.join(300)
         assert p.exitcode == 0, log.read_text()
-        assert outputs_digest(ws) == expect, f"chain {chain}: {log.read_text()}"
+        assert outputs_digest(ws) == expect, f"chain {chains}: {log.read_text()}"
         left = [q.name for q in (ws / ".staging").iterdir() if not q.name.startswith(("lock", ".lock"))]
         assert left == [], left
-    print(f"{kills} SIGKILLs; where the workspace stood (first stage not done) / runs that finished first:", hits)
-    assert kills == CHAINS * len(CHAIN), hits
+    print(f"{kills} SIGKILLs in {chains} chains; where the workspace stood after each (first stage not done):",
+          hits)
     assert {"sfm", "depth", "fuse"} <= set(hits), hits

@@ -208,6 +208,7 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> StageResult:
     for mode in modes:
         if not force and ws.cached("sfm", _options(conf, inputs, mode, matcher), {}):
             ws.ensure_writable()
+            ws.tidy("sfm", ws.manifest("sfm")["key"])
             log.summary("sfm", "cache hit, nothing to do", timer.elapsed, str(ws.root))
             return ws.hit("sfm")
     good, sizes, skipped = check_images(files)
