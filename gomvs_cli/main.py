@@ -2,22 +2,33 @@
 
 from __future__ import annotations
 
+import sys
+import time
 import traceback
+from pathlib import Path
 
 import click
 
 from pipelines import __version__, log
 from pipelines.errors import GomvsError
 
-from .commands import depth, evaluate, fuse, import_scene, normals, reconstruct, sfm, synth, train
+from .commands import depth, evaluate, fuse, import_scene, mesh, normals, reconstruct, sfm, synth, train
+from .commands.common import REPORT_KEY
 
 
 class GomvsGroup(click.Group):
     """Turns domain errors into one line on stderr and a non-zero exit, never a traceback."""
 
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        ctx.meta["gomvs.argv"] = list(args)  # for the report's "command" (CliRunner passes no sys.argv)
+        return super().parse_args(ctx, args)
+
     def invoke(self, ctx: click.Context):
+        started = time.time()
         try:
-            return super().invoke(ctx)
+            result = super().invoke(ctx)
+            _refresh_report(ctx, started)
+            return result
         except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort):
             raise  # click's own usage errors, --help and exits keep their behaviour
         except GomvsError as e:
@@ -36,6 +47,23 @@ class GomvsGroup(click.Group):
             ctx.exit(1)
 
 
+def _refresh_report(ctx: click.Context, started: float) -> None:
+    """After a command that worked in a workspace: note the command, rewrite WS/report.html, say where.
+    Reads only manifests and files; a failure here never fails the command that succeeded."""
+    ws = ctx.meta.get(REPORT_KEY)
+    if ws is None or not any(Path(ws).glob("*/manifest.json")):
+        return
+    from pipelines import report
+
+    try:
+        report.record_command(ws, ["gomvs", *ctx.meta.get("gomvs.argv", sys.argv[1:])], started, time.time() - started)
+        path = report.write(ws)
+    except Exception as e:  # noqa: BLE001 - the report is a convenience; say why it is missing
+        log.warn(f"report.html was not refreshed: {e.__class__.__name__}: {e}")
+        return
+    log.summary("report", "refreshed", time.time() - started, str(path))
+
+
 @click.group(cls=GomvsGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="gomvs")
 @click.option("-v", "--verbose", is_flag=True, help="Show detail: per-view timings, COLMAP's log, tracebacks.")
@@ -51,7 +79,7 @@ def cli(verbose: bool, quiet: bool) -> None:
     log.setup(verbose=verbose, quiet=quiet)
 
 
-for module in (reconstruct, sfm, import_scene, normals, depth, fuse, evaluate, train, synth):
+for module in (reconstruct, sfm, import_scene, normals, depth, fuse, mesh, evaluate, train, synth):
     cli.add_command(module.command)
 
 

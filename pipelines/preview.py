@@ -10,7 +10,7 @@ import numpy as np
 from .io import atomic_write_bytes
 
 
-def _png(path: Path, bgr: np.ndarray) -> None:
+def write_png(path: Path, bgr: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", bgr)
     if ok:
         atomic_write_bytes(Path(path), buf.tobytes())
@@ -27,20 +27,20 @@ def depth_png(path: Path, depth: np.ndarray, lo: float | None = None, hi: float 
     scaled = np.clip((depth - lo) / max(hi - lo, 1e-12), 0, 1)
     bgr = cv2.applyColorMap((255 * (1 - scaled)).astype(np.uint8), cv2.COLORMAP_TURBO)
     bgr[~valid] = 0
-    _png(path, bgr)
+    write_png(path, bgr)
 
 
 def normal_png(path: Path, normal: np.ndarray) -> None:
     """Normals [3,H,W] in [-1,1] shown as (n+1)/2 RGB, the usual convention; invalid (0) is black."""
     rgb = np.clip((normal.transpose(1, 2, 0) + 1) * 127.5, 0, 255).astype(np.uint8)
     rgb[np.abs(normal).sum(0) == 0] = 0
-    _png(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    write_png(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
 
 def confidence_png(path: Path, conf: np.ndarray) -> None:
     """Confidence in [0,1] as a grey-to-white-hot colour map (inferno)."""
     c = (255 * np.clip(np.nan_to_num(conf), 0, 1)).astype(np.uint8)
-    _png(path, cv2.applyColorMap(c, cv2.COLORMAP_INFERNO))
+    write_png(path, cv2.applyColorMap(c, cv2.COLORMAP_INFERNO))
 
 
 def _splat(xyz: np.ndarray, rgb: np.ndarray, K: np.ndarray, E: np.ndarray, hw: tuple[int, int],
@@ -79,13 +79,17 @@ def cloud_png(path: Path, xyz: np.ndarray, rgb: np.ndarray, K: np.ndarray, E: np
     size = (max(1, int(round(h * s))), width)
     left = _splat(xyz, rgb, Ks, E, size)
     centre = np.median(xyz, 0) if len(xyz) else np.zeros(3)
-    a = np.deg2rad(30.0)
-    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])  # about camera y (up)
+    right = _splat(xyz, rgb, Ks, orbit_extrinsic(E, centre), size)
+    write_png(path, cv2.cvtColor(np.concatenate([left, right], 1), cv2.COLOR_RGB2BGR))
+
+
+def orbit_extrinsic(E: np.ndarray, centre: np.ndarray, degrees: float = 30.0, back: float = 1.2) -> np.ndarray:
+    """Camera E orbited about its y axis (up in the image) around a world point, then moved back
+    by ``back`` x its distance: an oblique second look at what E sees."""
+    a = np.deg2rad(degrees)
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
     R, t = E[:3, :3], E[:3, 3]
-    c_cam = R @ centre + t  # orbit in the camera frame around the centre, then back out 20 %
-    R2 = Ry @ R
-    t2 = Ry @ (t - c_cam) + c_cam * 1.2
+    c_cam = R @ centre + t  # orbit in the camera frame around the centre
     E2 = np.eye(4)
-    E2[:3, :3], E2[:3, 3] = R2, t2
-    right = _splat(xyz, rgb, Ks, E2, size)
-    _png(path, cv2.cvtColor(np.concatenate([left, right], 1), cv2.COLOR_RGB2BGR))
+    E2[:3, :3], E2[:3, 3] = Ry @ R, Ry @ (t - c_cam) + c_cam * back
+    return E2

@@ -15,6 +15,7 @@ from . import log
 from .cameras.sfm import SfmConf
 from .depth import DepthConf
 from .fusion import FuseConf
+from .mesh import MeshConf
 from .normals.stage import NormalsConf
 from .workspace import StageResult, Workspace, exclusive
 
@@ -25,6 +26,8 @@ class ReconstructConf:
     normals: NormalsConf = field(default_factory=NormalsConf)
     depth: DepthConf = field(default_factory=DepthConf)
     fuse: FuseConf = field(default_factory=FuseConf)
+    mesh: MeshConf | None = None
+    """None: the chain ends at the fused cloud; a MeshConf adds the mesh stage."""
 
 
 def has_cameras(folder: Path, owned=lambda p: False) -> bool:
@@ -59,6 +62,10 @@ def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False)
         ("depth", lambda: depth.run(ws, conf.depth, force=force)),
         ("fuse", lambda: fusion.run(ws, conf.fuse, force=force)),
     )
+    if conf.mesh is not None:
+        from . import mesh
+
+        steps += (("mesh", lambda: mesh.run(ws, conf.mesh, force=force)),)
     done: dict[str, StageResult] = {}
     for name, step in steps:
         done[name] = step()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import resource
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -77,6 +78,7 @@ class StageRun:
         self.t0 = time.time()
         self.resumed = 0
         self.kept = 0
+        self.children_rss0 = _reset_peak_rss()
 
     def out(self, *parts: str) -> Path:
         """Path of an output inside staging (the parent folder is created)."""
@@ -185,6 +187,7 @@ class StageRun:
             "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "seconds": round(time.time() - self.t0, 3),
             "resumed_views": self.resumed,
+            "peak_rss_mb": _peak_rss_mb(self.children_rss0),
             "outputs": written,
             **(info or {}),
         }
@@ -207,3 +210,27 @@ class StageRun:
             for old in (root / ".staging").glob(f"{self.stage}-*"):
                 shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink(missing_ok=True)
         return StageResult(self.ws, self.stage, ran=True, manifest=manifest)
+
+
+def _reset_peak_rss() -> float:
+    """Restart this process's peak-RSS count (Linux: clear_refs 5 resets VmHWM), so each stage of
+    one `gomvs reconstruct` records its own peak. Returns the children's peak so far (MB)."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass  # not Linux, or not allowed: the peak then covers the process so far
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+
+
+def _peak_rss_mb(children_before: float) -> float:
+    """Peak resident memory (MB) since _reset_peak_rss: this process's VmHWM, or the largest child
+    process (COLMAP / worker processes) when one that ended during the stage peaked higher."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                peak = int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return round(max(peak, children if children > children_before else 0.0), 1)

@@ -51,9 +51,10 @@ STAGE_OUTPUTS: dict[str, tuple[str, ...]] = {
     "normals": ("normals",),
     "depth": ("depth", "confidence"),
     "fuse": ("fuse", "fused.ply"),
+    "mesh": ("mesh", "mesh.ply"),
 }
 # The stage each one reads; a rerun upstream reruns these.
-STAGE_ORDER = ("sfm", "normals", "depth", "fuse")
+STAGE_ORDER = ("sfm", "normals", "depth", "fuse", "mesh")
 # The sfm stage's MVSNet outputs move under this folder when an input sits where they belong.
 RELOCATABLE = ("images", "cams", "pair.txt")
 MVS_DIR = "mvs"

@@ -11,9 +11,24 @@ from pipelines.io import parse_id_list
 from pipelines.parallel import ParallelConf, parse_workers
 from pipelines.workspace import Workspace
 
+REPORT_KEY = "gomvs.workspace"  # ctx.meta entry: the workspace whose report.html the CLI refreshes
+
+
+def remember_workspace(path: Path | None) -> None:
+    """Note the workspace this command works in, so the CLI refreshes its report when it succeeds."""
+    ctx = click.get_current_context(silent=True)
+    if ctx is not None and path is not None:
+        ctx.meta[REPORT_KEY] = Path(path)
+
+
+def _remember(ctx: click.Context, param, value):
+    remember_workspace(value)
+    return value
+
+
 workspace_option = click.option(
     "-w", "--workspace", "workspace", type=click.Path(file_okay=False, path_type=Path), required=True,
-    help="Workspace folder for this scene (created if missing).")
+    callback=_remember, help="Workspace folder for this scene (created if missing).")
 force_option = click.option("--force", is_flag=True, help="Rerun this stage even if its cache key matches.")
 
 

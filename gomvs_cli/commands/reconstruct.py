@@ -40,12 +40,14 @@ from .sfm import parse_intrinsics
 @click.option("--device", default="auto", show_default=True, help="auto (CUDA when present), cpu or cuda.")
 @click.option("--fuse-preset", type=click.Choice(["default", "dtu", "tnt", "eth3d"]), default="default",
               show_default=True, help="Fusion thresholds (see `gomvs fuse --help`).")
+@click.option("--mesh", "with_mesh", is_flag=True, help="End with the mesh stage: WS/mesh.ply (see `gomvs mesh`).")
+@click.option("--simplify", type=int, default=None, metavar="N", help="With --mesh: at most N triangles.")
 @parallel_options
 @force_option
 @verify_option
 def command(images, workspace, weights, normal_weights, intrinsics, matcher, max_size, num_views, precision, device,
-            fuse_preset, workers, threads, ray_address, force) -> None:
-    """Photos in IMAGES -> WS/fused.ply: sfm, normals, depth, fuse.
+            fuse_preset, with_mesh, simplify, workers, threads, ray_address, force) -> None:
+    """Photos in IMAGES -> WS/fused.ply: sfm, normals, depth, fuse (and mesh with --mesh).
 
     Every stage caches its results in WS; a rerun with changed options redoes only the stages
     they affect (and the ones after them). Run single stages (gomvs sfm/normals/depth/fuse) for
@@ -53,6 +55,7 @@ def command(images, workspace, weights, normal_weights, intrinsics, matcher, max
     """
     from pipelines import depth, fusion, reconstruct
     from pipelines.cameras import sfm
+    from pipelines.mesh import MeshConf
     from pipelines.normals.stage import NormalsConf
 
     par = parallel_conf(workers, threads, ray_address)  # normals and depth fan out the same way
@@ -62,5 +65,6 @@ def command(images, workspace, weights, normal_weights, intrinsics, matcher, max
         depth=depth.DepthConf(weights=str(weights) if weights else None, num_views=num_views,
                               max_size=_size(max_size), precision=precision, device=device, parallel=par),
         fuse=fusion.make_conf(fuse_preset, device="cuda" if device.startswith("cuda") else "auto"),
+        mesh=MeshConf(simplify=simplify) if with_mesh or simplify else None,
     )
     reconstruct.run(open_workspace(workspace), images, conf, force=force)
