@@ -45,3 +45,20 @@ def golden_inprocess(shared_dir):
     with torch.inference_mode():
         res = model(*args)
     return res, out, args
+
+
+@pytest.fixture(scope="session")
+def mesh_chain(tmp_path_factory):
+    """A tiny real chain shared by the mesh and report tests: a synthetic object scene (6 views,
+    192x160) through `gomvs reconstruct --mesh`. Returns (scene folder, workspace)."""
+    from click.testing import CliRunner
+
+    from gomvs_cli.main import cli
+    from pipelines.synth import render_scene
+
+    root = tmp_path_factory.mktemp("mesh_chain")
+    scene = render_scene(root / "scene", kind="object", views=6, size=(192, 160), seed=5, points=20_000)
+    ws = root / "ws"
+    r = CliRunner().invoke(cli, ["reconstruct", str(scene), "-w", str(ws), "--max-size", "192x160", "--mesh"])
+    assert r.exit_code == 0, r.output
+    return scene, ws

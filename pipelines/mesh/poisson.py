@@ -5,12 +5,15 @@
 1. Scale. The typical point spacing (median nearest-neighbour distance) and the robust extent
    of the cloud fix the octree depth, so the finest Poisson cell is about ``cell_spacings``
    point spacings: finer cells fit the noise and cost time, coarser ones lose detail.
-2. Thin. Points are averaged per voxel of half a cell (position, normal, colour): Poisson cannot
-   resolve below its cell, and a 5 M-point cloud shrinks to what the octree can use.
+2. Thin. Points are averaged per voxel of one cell (position, normal, colour): Poisson cannot
+   resolve below its cell (it wants ~1.5 samples per finest node), and averaging also lowers the
+   noise, so a 5 M-point cloud shrinks to what the octree can use.
 3. Screened Poisson (Kazhdan & Hoppe 2013, via Open3D), point normals as fused.
 4. Trim. Poisson closes every surface, so it invents sheets where no view looked. Vertices whose
-   Poisson density (how many samples support them) is in the lowest ``density_quantile`` go, and
-   so does every vertex farther than ``trim_cells`` cells from the nearest input point (the real
+   Poisson density (the octree depth of the samples that support them) is ``density_drop`` levels
+   below the median go (a relative test: a fixed quantile would always cut that share, even off a
+   fully seen surface), and so does every vertex farther than ``trim_cells`` cells from the nearest
+   input point (the real
    cloud, not the thinned one); then pieces with fewer than ``min_piece`` triangles.
 5. Optional quadric decimation to a triangle budget.
 """
@@ -35,11 +38,12 @@ class SurfaceParams:
     """Bounds on the automatic depth (10: 1024 cells across; memory grows ~4x per level)."""
     cell_spacings: float = 2.0
     """Finest Poisson cell in point spacings (automatic depth)."""
-    density_quantile: float = 0.02
-    """Drop vertices whose Poisson density is in this lowest fraction."""
+    density_drop: float = 2.0
+    """Drop vertices whose Poisson density is this many octree levels below the median (support
+    ~4x sparser than typical); 0 = no density trim."""
     trim_cells: float = 1.5
     """Drop vertices farther than this many cells from the nearest input point."""
-    min_piece: int = 50
+    min_piece: int = 10
     """Drop connected pieces with fewer triangles than this (specks left by the trims)."""
     simplify: int | None = None
     """Triangle budget (quadric decimation); None = keep Poisson's resolution."""
@@ -100,7 +104,7 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     if rgb is not None:
         pcd.colors = o3d.utility.Vector3dVector(np.asarray(rgb, np.float64)[inside] / 255.0)
     if spacing < cell / 2:
-        pcd = pcd.voxel_down_sample(cell / 2)
+        pcd = pcd.voxel_down_sample(cell)
     n_used = len(pcd.points)
     lap("thin")
 
@@ -116,7 +120,7 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
 
     verts = np.asarray(mesh.vertices)
     far = tree.query(verts, k=1, distance_upper_bound=p.trim_cells * cell)[0] > p.trim_cells * cell
-    sparse = dens < np.quantile(dens, p.density_quantile) if p.density_quantile > 0 else np.zeros_like(far)
+    sparse = dens < np.median(dens) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)
     mesh.remove_vertices_by_mask(far | sparse)
     if p.min_piece > 0 and len(mesh.triangles):
         piece, size, _ = mesh.cluster_connected_triangles()

@@ -45,7 +45,7 @@ def render(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | Non
         base = np.einsum("nk,nkc->nc", bary, colors[tri].astype(np.float32))
     else:
         base = np.full((len(prim), 3), 200.0, np.float32)
-    out[ok] = np.clip(base * (0.35 + 0.65 * shade[:, None]), 0, 255).astype(np.uint8)
+    out[ok] = np.clip(base * (0.5 + 0.6 * shade[:, None]), 0, 255).astype(np.uint8)
     return out
 
 

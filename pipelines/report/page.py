@@ -172,7 +172,7 @@ def _views_section(ws: Workspace) -> str:
             if kind in v:
                 cells.append(_figure(ws, v[kind], f"{label}", THUMB))
             else:
-                cells.append(f"<figure><figcaption class='muted'>no {label} yet</figcaption></figure>")
+                cells.append(f"<figure><figcaption class='muted'>no {label} map saved</figcaption></figure>")
     more = (f"<p class='muted'>Showing {len(shown)} of {len(vs)} views; the others: "
             f"{html.escape(', '.join(v['name'] for v in vs[MAX_VIEWS:]))} (previews in depth/, confidence/, normals/)."
             "</p>") if len(vs) > MAX_VIEWS else ""

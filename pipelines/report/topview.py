@@ -43,7 +43,12 @@ def top_view(cams: list[Camera], ids: list[int], points: np.ndarray | None = Non
         p = px(points @ P.T)
         ok = np.all((p >= 0) & (p < size), 1)
         col = rgb[ok][:, ::-1] if rgb is not None else np.full((ok.sum(), 3), 120, np.uint8)
-        img[p[ok, 1], p[ok, 0]] = (0.6 * col + 0.4 * 160).astype(np.uint8)  # muted so cameras stand out
+        col = (0.7 * col + 0.3 * 120).astype(np.uint8)  # muted so the cameras stand out
+        r = 2 if ok.sum() < 5000 else 0  # a sparse SfM model is a few hundred points: draw them bigger
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                y, x = np.clip(p[ok, 1] + dy, 0, size - 1), np.clip(p[ok, 0] + dx, 0, size - 1)
+                img[y, x] = col
     tick = 0.06 * span
     for cam, i, c in zip(cams, ids, px(c2)):
         fwd = cam.R[2] - up * (cam.R[2] @ up)  # viewing direction, on the plane

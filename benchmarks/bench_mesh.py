@@ -1,0 +1,160 @@
+"""Mesh benchmark: the fused cloud vs the trimmed Poisson mesh against exact GT, and time/memory at 5 M points.
+
+Quality: synthetic scenes (pipelines.synth; object, street, room, several seeds; scenes in metres)
+run through the real chain (import -> depth -> fuse -> mesh, training-free depth) and are scored at
+2 cm: accuracy = median distance to the GT mesh (cloud: points, mesh: vertices); far = share of
+points (cloud) or of surface area (mesh) farther than 2 cm from GT; completeness = share of seen-GT
+samples within 2 cm of a cloud point / of the mesh surface.
+
+Scale: `--points N` times `pipelines.mesh.poisson.surface` in a fresh process on N points sampled
+from a synthetic scene's surface (3 mm noise, GT normals, colours) and reports wall time and peak
+RSS of that process (load average printed beside it: the machine is shared).
+
+    python benchmarks/bench_mesh.py --scenes object:21 street:22 room:23 --size 640 480 --views 12
+    python benchmarks/bench_mesh.py --points 5000000 --repeat 3
+    python benchmarks/bench_mesh.py --screenshot /tmp/report.png --scenes object:5   # + report.html in Chromium
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+TOL = 0.02
+
+
+def _loadavg() -> str:
+    try:
+        return Path("/proc/loadavg").read_text().split(" ", 3)[:3].__str__()
+    except OSError:
+        return "?"
+
+
+def quality(kind: str, seed: int, size, views: int, root: Path) -> dict:
+    from click.testing import CliRunner
+
+    from gomvs_cli.main import cli
+    from pipelines.io import read_ply
+    from pipelines.mesh import metrics
+    from pipelines.synth import render_scene
+
+    scene = root / f"{kind}{seed}"
+    if not (scene / "gt" / "scene.json").exists():
+        render_scene(scene, kind=kind, views=views, size=size, seed=seed, points=200_000)
+    ws = root / f"ws_{kind}{seed}"
+    r = CliRunner().invoke(cli, ["reconstruct", str(scene), "-w", str(ws), "--max-size", f"{size[0]}x{size[1]}",
+                                 "--mesh"])
+    if r.exit_code != 0:
+        raise SystemExit(r.output)
+    gt, gp = read_ply(scene / "gt" / "mesh.ply"), read_ply(scene / "gt" / "points.ply")["xyz"]
+    cloud, mesh = read_ply(ws / "fused.ply"), read_ply(ws / "mesh.ply")
+    man = json.loads((ws / "mesh" / "manifest.json").read_text())
+    return dict(scene=f"{kind}:{seed}", cloud=metrics.cloud_scores(cloud["xyz"], gt["xyz"], gt["faces"], gp, TOL),
+                mesh=metrics.mesh_scores(mesh["xyz"], mesh["faces"], gt["xyz"], gt["faces"], gp, TOL),
+                seconds=man["seconds"], peak_rss_mb=man.get("peak_rss_mb"), depth=man["stats"]["depth"], ws=str(ws))
+
+
+def _scale_child(n: int, out: str) -> None:
+    """In a fresh process: N noisy surface points -> surface(); writes time and peak RSS as JSON."""
+    from pipelines.mesh.poisson import SurfaceParams, surface
+    from pipelines.synth import make_scene, sample_surface
+
+    scene = make_scene("object", 3)
+    xyz, nrm, rgb = sample_surface(scene, n, seed=3)
+    xyz += nrm * np.random.default_rng(3).normal(0, 0.003, (n, 1))
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t = time.perf_counter()
+    m = surface(xyz.astype(np.float32), nrm.astype(np.float32), rgb, SurfaceParams())
+    sec = time.perf_counter() - t
+    Path(out).write_text(json.dumps(dict(points=n, seconds=sec, peak_rss_mb=resource.getrusage(
+        resource.RUSAGE_SELF).ru_maxrss / 1024, rss_before_mb=base, stats=m["stats"])))
+
+
+def scale(n: int, repeat: int) -> None:
+    runs = []
+    for i in range(repeat):
+        out = Path(f"/tmp/bench_mesh_scale_{os.getpid()}_{i}.json")
+        load = _loadavg()
+        subprocess.run([sys.executable, __file__, "--_child", str(n), str(out)], check=True)
+        r = json.loads(out.read_text())
+        out.unlink()
+        r["load"] = load
+        runs.append(r)
+        s = r["stats"]
+        print(f"  run {i + 1}: {r['points']:,} points -> {s['triangles']:,} triangles, depth {s['depth']}, "
+              f"{s['points_used']:,} used; {r['seconds']:.1f} s, peak RSS {r['peak_rss_mb']:.0f} MB "
+              f"(input arrays {r['rss_before_mb']:.0f} MB); steps {s['seconds']}; loadavg {load}", flush=True)
+    t = np.median([r["seconds"] for r in runs])
+    m = np.median([r["peak_rss_mb"] for r in runs])
+    print(f"scale: median {t:.1f} s, peak RSS {m:.0f} MB over {repeat} run(s) "
+          f"(targets: <= 60 s, <= 4096 MB on a 2-core machine)")
+
+
+def screenshot(ws: Path, png: Path) -> None:
+    from pipelines import report
+
+    page = report.write(ws)
+    chrome = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chrome is None:
+        raise SystemExit("chromium is not installed (apt-get install -y chromium)")
+    prof = Path(f"/tmp/bench_mesh_chrome_{os.getpid()}")
+    subprocess.run([chrome, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                    f"--user-data-dir={prof}", f"--screenshot={png}", "--window-size=1280,2000", page.as_uri()],
+                   capture_output=True, timeout=120)
+    shutil.rmtree(prof, ignore_errors=True)
+    print(f"screenshot of {page} -> {png}")
+
+
+def main() -> None:
+    if len(sys.argv) == 4 and sys.argv[1] == "--_child":
+        return _scale_child(int(sys.argv[2]), sys.argv[3])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", nargs="*", default=[], help="kind:seed, e.g. object:21 street:22 room:23")
+    ap.add_argument("--size", type=int, nargs=2, default=(640, 480))
+    ap.add_argument("--views", type=int, default=12)
+    ap.add_argument("--root", type=Path, default=Path("/tmp/bench_mesh"), help="scenes and workspaces (reused)")
+    ap.add_argument("--points", type=int, default=0, help="scale test: number of points (e.g. 5000000)")
+    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--screenshot", type=Path, default=None, help="report.html of the first scene in Chromium")
+    a = ap.parse_args()
+    from pipelines import log
+
+    log.setup(quiet=True)
+    rows = []
+    for spec in a.scenes:
+        kind, seed = spec.split(":")
+        r = quality(kind, int(seed), tuple(a.size), a.views, a.root)
+        rows.append(r)
+        c, m = r["cloud"], r["mesh"]
+        print(f"{r['scene']:>10}  cloud: acc {1000 * c['accuracy_median']:.2f} mm, far {100 * c['far_points']:.2f} % "
+              f"of points, comp {100 * c['completeness']:.1f} %, {c['points']:,} pts | mesh: acc "
+              f"{1000 * m['accuracy_median']:.2f} mm, far {100 * m['far_area']:.2f} % of area, comp "
+              f"{100 * m['completeness']:.1f} %, {m['triangles']:,} tris, depth {r['depth']}, {r['seconds']:.1f} s, "
+              f"{r['peak_rss_mb']:.0f} MB | loadavg {_loadavg()}", flush=True)
+    if rows:
+        ratio = np.median([r["mesh"]["accuracy_median"] / r["cloud"]["accuracy_median"] for r in rows])
+        comp = np.median([r["mesh"]["completeness"] - r["cloud"]["completeness"] for r in rows])
+        far = max(r["mesh"]["far_area"] for r in rows)
+        print(f"median mesh/cloud accuracy ratio {ratio:.2f} (target <= 1), median completeness gain "
+              f"{100 * comp:+.1f} points (target >= 0), worst far area {100 * far:.2f} % (target <= 2 %)")
+    if a.points:
+        scale(a.points, a.repeat)
+    if a.screenshot and rows:
+        screenshot(Path(rows[0]["ws"]), a.screenshot)
+
+
+if __name__ == "__main__":
+    main()

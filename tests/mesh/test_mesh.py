@@ -1,0 +1,130 @@
+"""gomvs mesh: the surface against exact ground truth, the stage's cache, bad input.
+
+Two levels. The method (poisson.surface) on points sampled from a synthetic scene's true surface
+with 4 mm noise and one region cut away (no view looked there): the mesh must be closer to GT
+than the points, must not bridge the cut, and must cover what the points cover. The stage on a
+real (tiny) chain: `gomvs reconstruct` then `gomvs mesh`, scored against the scene's GT.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from helpers import ws_digest
+
+from gomvs_cli.main import cli
+from pipelines.io import read_ply, write_ply
+from pipelines.mesh import metrics
+from pipelines.mesh.poisson import SurfaceParams, surface
+from pipelines.synth import make_scene, sample_surface
+
+TOL = 0.02  # 2 cm, the issue's tolerance (scenes in metres)
+
+
+@pytest.mark.parametrize("kind,seed,n", [("object", 4, 60_000), ("room", 9, 60_000)])
+def test_surface_is_closer_than_points_and_invents_nothing(kind, seed, n):
+    """Points on the true surface with 4 mm noise along the normal and a slab of the scene cut away.
+
+    Tolerance: the issue's 2 cm, or twice the point spacing where the test's sparse sample is
+    coarser than that (the claim is about the method, at the density it is given)."""
+    from scipy.spatial import cKDTree
+
+    scene = make_scene(kind, seed)
+    xyz, nrm, rgb = sample_surface(scene, n, seed=seed)
+    rng = np.random.default_rng(seed)
+    noisy = xyz + nrm * rng.normal(0, 0.004, (len(xyz), 1))
+    lo, hi = scene.bbox
+    a, b = lo[0] + 0.45 * (hi[0] - lo[0]), lo[0] + 0.7 * (hi[0] - lo[0])
+    keep = (xyz[:, 0] < a) | (xyz[:, 0] > b)  # no view looked at a < x < b; Poisson would close it
+    pts, nrm, rgb = noisy[keep], nrm[keep], rgb[keep]
+    m = surface(pts, nrm, rgb, SurfaceParams())
+    V, T = m["vertices"], m["triangles"]
+    assert len(T) > 1000 and m["colors"] is not None and m["colors"].shape == V.shape
+
+    tol = max(TOL, 2 * m["stats"]["spacing"])
+    gt = sample_surface(scene, 20_000, seed=seed + 1)[0]  # independent GT samples, where points were
+    gt = gt[(gt[:, 0] < a - tol) | (gt[:, 0] > b + tol)]
+    mesh = metrics.mesh_scores(V, T, scene.vertices, scene.triangles, gt, tol, samples=50_000)
+    cloud = metrics.cloud_scores(pts, scene.vertices, scene.triangles, gt, tol)
+    # Poisson averages the noise: vertices at most 80 % of the points' median error.
+    assert mesh["accuracy_median"] <= 0.8 * cloud["accuracy_median"], (mesh, cloud)
+    assert mesh["far_area"] <= 0.02, mesh  # at most 2 % of the area farther than tol from GT
+    assert mesh["completeness"] >= cloud["completeness"], (mesh, cloud)  # the surface fills between points
+    # Nothing across the cut: mesh area deeper than 2 cells inside the slab is under 1 %.
+    s = metrics.sample_triangles(V, T, 50_000)
+    c = 2 * m["stats"]["cell"]
+    assert ((s[:, 0] > a + c) & (s[:, 0] < b - c)).mean() < 0.01
+    # The colours are the points' colours: per vertex, close to the nearest point's (8-bit, mean abs).
+    near = cKDTree(pts).query(V[::20])[1]
+    assert np.abs(m["colors"][::20].astype(int) - rgb[near].astype(int)).mean() < 40
+
+
+def test_simplify_keeps_to_the_budget():
+    scene = make_scene("object", 2)
+    xyz, nrm, rgb = sample_surface(scene, 60_000, seed=2)
+    m = surface(xyz, nrm, rgb, SurfaceParams(simplify=5000))
+    assert 0 < len(m["triangles"]) <= 5000 and m["colors"] is not None
+
+
+# ------------------------------------------------------------------------------------------ the stage
+def test_mesh_on_a_real_chain_against_gt(mesh_chain):
+    scene, ws = mesh_chain
+    m = read_ply(ws / "mesh.ply")
+    cloud = read_ply(ws / "fused.ply")
+    gt = read_ply(scene / "gt" / "mesh.ply")
+    gt_pts = read_ply(scene / "gt" / "points.ply")["xyz"]
+    assert m["xyz"].dtype == np.float64 and "faces" in m and m["rgb"].shape == m["xyz"].shape
+    ms = metrics.mesh_scores(m["xyz"], m["faces"], gt["xyz"], gt["faces"], gt_pts, TOL, samples=50_000)
+    cs = metrics.cloud_scores(cloud["xyz"], gt["xyz"], gt["faces"], gt_pts, TOL)
+    # Stated tolerances for a 6-view 192x160 reconstruction (its cloud is far coarser than 2 cm):
+    assert ms["accuracy_median"] <= 1.15 * cs["accuracy_median"], (ms, cs)
+    assert ms["far_area"] <= max(0.05, 1.2 * cs["far_points"]), (ms, cs)
+    assert ms["completeness"] >= 0.8 * cs["completeness"], (ms, cs)
+    man = json.loads((ws / "mesh" / "manifest.json").read_text())
+    assert man["upstream"] == {"fuse": json.loads((ws / "fuse" / "manifest.json").read_text())["key"]}
+    assert man["stats"]["triangles"] == len(m["faces"]) and man["peak_rss_mb"] > 0
+    import cv2
+
+    prev = cv2.imread(str(ws / "mesh" / "preview.png"))
+    assert prev is not None and prev.std() > 5  # something was drawn
+
+
+def test_mesh_cache_and_option_change(mesh_chain, tmp_path):
+    ws = tmp_path / "ws"
+    shutil.copytree(mesh_chain[1], ws)
+    mtime = (ws / "mesh" / "manifest.json").stat().st_mtime_ns
+    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws)])
+    assert r.exit_code == 0 and (ws / "mesh" / "manifest.json").stat().st_mtime_ns == mtime, r.output
+    before = {s: (ws / s / "manifest.json").stat().st_mtime_ns for s in ("sfm", "depth", "fuse")}
+    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000"])
+    assert r.exit_code == 0, r.output
+    assert len(read_ply(ws / "mesh.ply")["faces"]) <= 3000
+    assert (ws / "mesh" / "manifest.json").stat().st_mtime_ns != mtime
+    assert {s: (ws / s / "manifest.json").stat().st_mtime_ns for s in before} == before
+
+
+def _one_error_line(r) -> str:
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert r.exit_code != 0 and len(lines) == 1 and lines[0].startswith("error:"), r.output
+    return lines[0]
+
+
+def test_mesh_before_fusion_says_what_to_run(tmp_path):
+    line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(tmp_path / "ws")]))
+    assert "gomvs fuse" in line
+
+
+def test_cloud_without_normals_says_what_to_run(mesh_chain, tmp_path):
+    _, ws = mesh_chain
+    ws2 = tmp_path / "ws"
+    shutil.copytree(ws, ws2, ignore=shutil.ignore_patterns("mesh", "mesh.ply"))
+    c = read_ply(ws2 / "fused.ply")
+    write_ply(ws2 / "fused.ply", c["xyz"], c["rgb"])  # an old or foreign cloud: no nx ny nz
+    before = ws_digest(ws2)
+    line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(ws2)]))
+    assert "normals" in line and "gomvs fuse" in line
+    assert ws_digest(ws2) == before
