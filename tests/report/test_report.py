@@ -81,7 +81,7 @@ def test_report_content_images_and_links(ws):
     page = ws / "report.html"
     links = _parse(page)
     # Every embedded picture decodes; every linked file exists beside the page; nothing from the network.
-    assert len(links.imgs) >= 6 * 4 + 3  # 6 views x (image, depth, confidence) + top view + cloud + mesh
+    assert len(links.imgs) >= 6 * 3 + 3  # 6 views x (image, depth, confidence) + top view + cloud + mesh
     for src in links.imgs:
         img = _decode(src)
         assert img is not None and img.size > 0 and img.std() > 0
