@@ -13,7 +13,7 @@ import numpy as np
 from .. import log
 from ..errors import GomvsError
 from ..io import atomic_save, read_cam
-from ..workspace import StageResult, Workspace
+from ..workspace import StageResult, Workspace, exclusive
 from .poisson import SurfaceParams, surface
 
 
@@ -59,6 +59,7 @@ def _preview_camera(ws: Workspace, stats_views: list[int] | None):
     return cam, hw
 
 
+@exclusive
 def run(ws: Workspace, conf: MeshConf | None = None, force: bool = False) -> StageResult:
     """The mesh stage: WS/fused.ply -> WS/mesh.ply and WS/mesh/preview.png; ran or cached."""
     from ..io import read_ply

@@ -72,12 +72,16 @@ def views(ws: Workspace) -> list[dict]:
         return []
     ids = sorted(i for p in ws.cams_dir.glob("*_cam.txt") if (i := numeric_id(p.name)) is not None)
     out = []
+    try:  # images/ may live under WS/mvs/ (the sfm manifest's layout); links are relative to WS
+        images = ws.images_dir.relative_to(ws.root).as_posix()
+    except ValueError:
+        images = None
     for v in ids:
         name = view_name(v)
         row = {"id": v, "name": name}
         for ext in (".jpg", ".png", ".jpeg"):
-            if (ws.images_dir / f"{name}{ext}").exists():
-                row["image"] = f"images/{name}{ext}"
+            if images is not None and (ws.images_dir / f"{name}{ext}").exists():
+                row["image"] = f"{images}/{name}{ext}"
                 break
         for kind in ("depth", "confidence", "normals"):
             if ws.path(kind, f"{name}.png").exists():

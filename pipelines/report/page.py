@@ -146,7 +146,7 @@ def _sfm_section(ws: Workspace, rows: list[dict]) -> str:
     else:
         parts.append("<p class='muted'>Every photo was registered.</p>")
     try:
-        ids = sorted(int(p.name[:8]) for p in ws.cams_dir.glob("*_cam.txt"))
+        ids = [v["id"] for v in collect.views(ws)]
         cams = [read_cam(ws.cam_path(i)) for i in ids]
     except Exception:  # a broken cam file: the stage commands report it; the page goes without the view
         cams = []

@@ -123,7 +123,11 @@ def test_cloud_without_normals_says_what_to_run(mesh_chain, tmp_path):
     ws2 = tmp_path / "ws"
     shutil.copytree(ws, ws2, ignore=shutil.ignore_patterns("mesh", "mesh.ply"))
     c = read_ply(ws2 / "fused.ply")
-    write_ply(ws2 / "fused.ply", c["xyz"], c["rgb"])  # an old or foreign cloud: no nx ny nz
+    # A workspace from an older gomvs: its fusion wrote no nx ny nz, its manifest no file records.
+    write_ply(ws2 / "fused.ply", c["xyz"], c["rgb"])
+    man = json.loads((ws2 / "fuse" / "manifest.json").read_text())
+    man.pop("files", None)
+    (ws2 / "fuse" / "manifest.json").write_text(json.dumps(man))
     before = ws_digest(ws2)
     line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(ws2)]))
     assert "normals" in line and "gomvs fuse" in line
