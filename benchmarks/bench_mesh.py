@@ -11,6 +11,7 @@ from a synthetic scene's surface (3 mm noise, GT normals, colours) and reports w
 RSS of that process (load average printed beside it: the machine is shared).
 
     python benchmarks/bench_mesh.py --scenes object:21 street:22 room:23 --size 640 480 --views 12
+    python benchmarks/bench_mesh.py --workspaces ws=scene ...   # remesh existing chains of synth scenes
     python benchmarks/bench_mesh.py --points 5000000 --repeat 3
     python benchmarks/bench_mesh.py --screenshot /tmp/report.png --scenes object:5   # + report.html in Chromium
 """
@@ -64,6 +65,24 @@ def quality(kind: str, seed: int, size, views: int, root: Path) -> dict:
     return dict(scene=f"{kind}:{seed}", cloud=metrics.cloud_scores(cloud["xyz"], gt["xyz"], gt["faces"], gp, TOL),
                 mesh=metrics.mesh_scores(mesh["xyz"], mesh["faces"], gt["xyz"], gt["faces"], gp, TOL),
                 seconds=man["seconds"], peak_rss_mb=man.get("peak_rss_mb"), depth=man["stats"]["depth"], ws=str(ws))
+
+
+def score_workspace(ws: Path, scene: Path) -> dict:
+    """Mesh an existing workspace's fused.ply again (the stage, --force) and score cloud and mesh."""
+    from pipelines import mesh as mesh_stage
+    from pipelines.io import read_ply
+    from pipelines.mesh import metrics
+    from pipelines.workspace import Workspace
+
+    res = mesh_stage.run(Workspace(ws), mesh_stage.MeshConf(), force=True)
+    gt, gp = read_ply(scene / "gt" / "mesh.ply"), read_ply(scene / "gt" / "points.ply")["xyz"]
+    cloud, mesh = read_ply(ws / "fused.ply"), read_ply(ws / "mesh.ply")
+    kind = json.loads((scene / "gt" / "scene.json").read_text())
+    return dict(scene=f"{kind['kind']}:{kind['seed']} {kind['size'][0]}x{kind['size'][1]}",
+                cloud=metrics.cloud_scores(cloud["xyz"], gt["xyz"], gt["faces"], gp, TOL),
+                mesh=metrics.mesh_scores(mesh["xyz"], mesh["faces"], gt["xyz"], gt["faces"], gp, TOL),
+                seconds=res.manifest["seconds"], peak_rss_mb=res.manifest.get("peak_rss_mb"),
+                depth=res.manifest["stats"]["depth"], ws=str(ws))
 
 
 def _scale_child(n: int, out: str) -> None:
@@ -123,6 +142,8 @@ def main() -> None:
         return _scale_child(int(sys.argv[2]), sys.argv[3])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", nargs="*", default=[], help="kind:seed, e.g. object:21 street:22 room:23")
+    ap.add_argument("--workspaces", nargs="*", default=[],
+                    help="WS=SCENE pairs: remesh a workspace's fused.ply (a synth SCENE's chain) and score it")
     ap.add_argument("--size", type=int, nargs=2, default=(640, 480))
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--root", type=Path, default=Path("/tmp/bench_mesh"), help="scenes and workspaces (reused)")
@@ -134,9 +155,11 @@ def main() -> None:
 
     log.setup(quiet=True)
     rows = []
-    for spec in a.scenes:
-        kind, seed = spec.split(":")
-        r = quality(kind, int(seed), tuple(a.size), a.views, a.root)
+    jobs = [lambda k=k, s=s: quality(k, int(s), tuple(a.size), a.views, a.root) for k, s in
+            (spec.split(":") for spec in a.scenes)]
+    jobs += [lambda w=w, s=s: score_workspace(Path(w), Path(s)) for w, s in (spec.split("=") for spec in a.workspaces)]
+    for job in jobs:
+        r = job()
         rows.append(r)
         c, m = r["cloud"], r["mesh"]
         print(f"{r['scene']:>10}  cloud: acc {1000 * c['accuracy_median']:.2f} mm, far {100 * c['far_points']:.2f} % "

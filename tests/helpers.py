@@ -8,12 +8,16 @@ import numpy as np
 
 from pipelines.io import read_cam, read_pfm, read_ply
 
+# Rewritten by every command that succeeds, by design (the run report and its command log).
+REPORT_FILES = ("report.html", "history.jsonl")
+
 
 def ws_digest(ws: Path) -> str:
-    """Hash of every file in the workspace outside .staging (what 'untouched' must preserve)."""
+    """Hash of every file in the workspace outside .staging (what 'untouched' must preserve),
+    leaving out the report page and command history that each successful command refreshes."""
     h = hashlib.sha1()
     for p in sorted(Path(ws).rglob("*")):
-        if p.is_file() and ".staging" not in p.parts:
+        if p.is_file() and ".staging" not in p.parts and p.relative_to(ws).as_posix() not in REPORT_FILES:
             h.update(str(p.relative_to(ws)).encode() + p.read_bytes())
     return h.hexdigest()
 

@@ -8,6 +8,8 @@ import click
 
 from pipelines.errors import GomvsError
 
+from .common import remember_workspace
+
 _path = click.Path(path_type=Path)
 _dir = click.Path(file_okay=False, path_type=Path)
 
@@ -80,3 +82,5 @@ def command(inputs, dtu, scan, mode, seed, unseeded, eth3d, tolerances, voxel_si
         depth_abs=_floats(depth_abs, "--depth-abs"), mode=mode, seed=None if unseeded else seed, out=out,
         clouds=not no_clouds, plots=not no_plots)
     evaluate.run(conf)
+    if inputs and "{" not in str(inputs[0]):  # scoring WS/fused.ply (or WS): refresh WS/report.html with it
+        remember_workspace(inputs[0] if Path(inputs[0]).is_dir() else Path(inputs[0]).parent)

@@ -42,7 +42,7 @@ text-align:right}th{background:#f0f2f5;font-weight:600}td:first-child,th:first-c
 .grid img,.wide img{width:100%;border-radius:4px;display:block;background:#222}
 figcaption{font-size:12px;color:#667;margin:2px 0 6px}.wide{margin:8px 0}.two{display:grid;
 grid-template-columns:1fr 1fr;gap:18px;align-items:start}.muted{color:#778;font-size:13px}.warn{color:#8a4b00}
-.viewrow{display:contents}.vhead{grid-column:1/-1;font-weight:600;font-size:13px;margin-top:6px;color:#445}
+.stages td:nth-child(2){text-align:left}.vhead{grid-column:1/-1;font-weight:600;font-size:13px;margin-top:6px;color:#445}
 """
 
 
@@ -90,7 +90,8 @@ def _stage_outputs(row: dict) -> str:
             return f"{m['registered']}/{m.get('images', '?')} photos registered, {m.get('points', '?')} points"
         return f"{m.get('views', '?')} views imported ({(m.get('options') or {}).get('layout', '')})"
     if st == "normals":
-        return f"source: {m.get('source', '?')}, {len(m.get('maps') or [])} maps"
+        n = len(m.get("maps") or [])
+        return f"{n} normal maps ({m.get('source', '?')})" if n else f"none saved: from the {m.get('source', '?')} depth"
     if st == "depth":
         return f"{len(m.get('views') or [])} depth maps ({m.get('method', m.get('options', {}).get('method', ''))})"
     if st == "fuse":
@@ -112,7 +113,7 @@ def _stage_table(rows: list[dict]) -> str:
                     f"<td><code>{r.get('key') or ''}</code></td><td>{html.escape(r.get('created') or '')}</td></tr>")
     head = ("<tr><th>stage</th><th style='text-align:left'>cache</th><th>time</th><th>peak memory</th>"
             "<th style='text-align:left'>result</th><th>key</th><th>written</th></tr>")
-    return f"<table>{head}{''.join(body)}</table>"
+    return f"<table class='stages'>{head}{''.join(body)}</table>"
 
 
 def _options_block(rows: list[dict]) -> str:

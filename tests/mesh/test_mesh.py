@@ -14,7 +14,7 @@ import shutil
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from helpers import ws_digest
+from helpers import forget_file_records, ws_digest
 
 from gomvs_cli.main import cli
 from pipelines.io import read_ply, write_ply
@@ -125,9 +125,7 @@ def test_cloud_without_normals_says_what_to_run(mesh_chain, tmp_path):
     c = read_ply(ws2 / "fused.ply")
     # A workspace from an older gomvs: its fusion wrote no nx ny nz, its manifest no file records.
     write_ply(ws2 / "fused.ply", c["xyz"], c["rgb"])
-    man = json.loads((ws2 / "fuse" / "manifest.json").read_text())
-    man.pop("files", None)
-    (ws2 / "fuse" / "manifest.json").write_text(json.dumps(man))
+    forget_file_records(ws2, "fuse")
     before = ws_digest(ws2)
     line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(ws2)]))
     assert "normals" in line and "gomvs fuse" in line

@@ -74,8 +74,12 @@ def test_every_command_refreshes_the_report_and_says_where(ws):
     assert "gomvs fuse -w" in page and "every stage was a cache hit" in page
 
 
-def test_report_content_images_and_links(ws):
-    # A changed mesh option: mesh runs now, the others are cache hits.
+def test_report_content_images_and_links(ws, mesh_chain):
+    # Scores inside the workspace (gomvs eval refreshes the page too), then a changed mesh option:
+    # mesh runs now, the other stages are cache hits.
+    r = CliRunner().invoke(cli, ["eval", str(ws), "--gt-depth", str(mesh_chain[0] / "gt" / "depth")])
+    assert r.exit_code == 0, r.output
+    assert "Evaluation" in (ws / "report.html").read_text()
     r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "4000"])
     assert r.exit_code == 0, r.output
     page = ws / "report.html"
@@ -99,6 +103,7 @@ def test_report_content_images_and_links(ws):
         assert ("ran now" if stage == "mesh" else "cached") in row, row
         assert f"{m['peak_rss_mb']:.0f} MB" in row, row
     assert "gomvs mesh -w" in text and "--simplify 4000" in text
+    assert "depth maps vs GT depth" in text and any(h.startswith("eval_depth/") for h in links.hrefs)
 
 
 def test_sfm_figures_dropped_photos_and_stale_stages(ws):
