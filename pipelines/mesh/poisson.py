@@ -92,17 +92,20 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     xyz = np.asarray(xyz, np.float64)
     lo, hi = robust_box(xyz)
     inside = np.all((xyz >= lo) & (xyz <= hi), axis=1)
-    tree = cKDTree(xyz[inside])  # distances to the real points, for the trim
-    spacing = point_spacing(xyz[inside], tree)
+    keep = (lambda a: a) if inside.all() else (lambda a: a[inside])  # copy only when there are outliers
+    pts = keep(xyz)
+    tree = cKDTree(pts)
+    spacing = point_spacing(pts, tree)
+    del tree  # rebuilt for the trim: at 5 M points it is ~0.4 GB that Poisson's octree need not sit beside
     extent = float((hi - lo).max())
     depth = octree_depth(extent, spacing, p)
     cell = 1.1 * extent / 2 ** depth
     lap("scale")
 
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[inside]))
-    pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64)[inside])
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.normals = o3d.utility.Vector3dVector(np.asarray(keep(normals), np.float64))
     if rgb is not None:
-        pcd.colors = o3d.utility.Vector3dVector(np.asarray(rgb, np.float64)[inside] / 255.0)
+        pcd.colors = o3d.utility.Vector3dVector(np.asarray(keep(rgb), np.float64) / 255.0)
     if spacing < cell / 2:
         pcd = pcd.voxel_down_sample(cell)
     n_used = len(pcd.points)
@@ -118,6 +121,7 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     v_poisson, t_poisson = len(mesh.vertices), len(mesh.triangles)
     lap("poisson")
 
+    tree = cKDTree(pts)  # distances to the real points, not the thinned ones
     verts = np.asarray(mesh.vertices)
     far = tree.query(verts, k=1, distance_upper_bound=p.trim_cells * cell)[0] > p.trim_cells * cell
     sparse = dens < np.median(dens) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)
