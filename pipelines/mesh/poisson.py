@@ -145,7 +145,7 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     out = dict(
         vertices=np.asarray(mesh.vertices, np.float32),
         triangles=np.asarray(mesh.triangles, np.int32),
-        colors=(np.clip(colors * 255 + 0.5, 0, 255).astype(np.uint8) if len(colors) else None),
+        colors=(np.clip(colors * 255 + 0.5, 0, 255).astype(np.uint8) if rgb is not None and len(colors) else None),
         vertex_normals=np.asarray(mesh.vertex_normals, np.float32),
     )
     out["stats"] = dict(
