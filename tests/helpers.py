@@ -40,12 +40,14 @@ MANIFEST_FIELDS = ("stage", "key", "options", "upstream", "outputs", "views", "v
 def outputs_digest(ws: Path) -> str:
     """Hash of what a run produced, independent of when and how it ran: every file's bytes outside
     .staging (logs left out), and of each manifest the fields that describe the result, not the run
-    (key, options, upstream, outputs, views, layout; not its times, resume counts or file mtimes)."""
+    (key, options, upstream, outputs, views, layout; not its times, resume counts or file mtimes);
+    the report page and command log are left out (they describe the runs)."""
     import json
 
     h = hashlib.sha1()
     for p in sorted(Path(ws).rglob("*")):
-        if not p.is_file() or ".staging" in p.parts or p.suffix == ".log":
+        if not p.is_file() or ".staging" in p.parts or p.suffix == ".log" or \
+                p.relative_to(ws).as_posix() in REPORT_FILES:
             continue
         h.update(str(p.relative_to(ws)).encode())
         if p.name == "manifest.json":
