@@ -124,7 +124,7 @@ def test_native_conv_equals_reference(stride, inverse, max_elems):
 @needs_native
 def test_native_epilogue_bn_relu_shuffle_skip_and_bf16():
     """BN affine + ReLU + pixel shuffle + skip addition fused in the epilogue equal the torch ops;
-    a bf16 layer (bf16 GEMM, float32 gather) stays within bf16 rounding of the float32 result."""
+    a bf16 layer (bf16 GEMM; float32 gather and output) stays within bf16 rounding of float32."""
     x, hyp, n, K = _inputs(b=1, c=4)
     weight = _weight(12, 4)
     g = torch.Generator().manual_seed(5)
@@ -137,8 +137,8 @@ def test_native_epilogue_bn_relu_shuffle_skip_and_bf16():
         torch.testing.assert_close(got, want + res, atol=1e-5, rtol=0)
         assert (want == 0).float().mean() > 0.2  # the ReLU clipped something
         low = gcp_fast.gcp_conv_native(x, hyp, n, K, weight.bfloat16(), scale=scale, shift=shift, relu=True)
-    assert low.dtype == torch.bfloat16
-    torch.testing.assert_close(low.float(), y, atol=0.05 * y.abs().max().item(), rtol=0)
+    assert low.dtype == torch.float32
+    torch.testing.assert_close(low, y, atol=0.05 * y.abs().max().item(), rtol=0)
 
 
 def test_model_without_native_kernels_takes_the_torch_path(monkeypatch):

@@ -192,3 +192,42 @@ def test_inverse_depth_cascade_runs_and_stays_inverse_uniform():
         torch.testing.assert_close(inv_step, inv_step[:1].expand_as(inv_step), atol=1e-5, rtol=1e-3)
         assert (hyp > 0).all() and (inv_step < 0).all()
         assert torch.isfinite(res[s]["depth"]).all()
+
+
+def _pose(tx, ang, K):
+    p = torch.zeros(1, 2, 4, 4)
+    c, s = float(np.cos(ang)), float(np.sin(ang))
+    p[0, 0] = torch.tensor([[c, 0, -s, tx], [0, 1, 0, 0], [s, 0, c, 0], [0, 0, 0, 1.0]])
+    p[0, 1, :3, :3] = K
+    return p
+
+
+def test_native_warp_similarity_equals_grid_sample():
+    """The fused C warp + correlation (no grad) equals grid_sample + mean (the torch path, with grad
+    enabled), incl. points behind the source camera and samples outside the image."""
+    from pipelines.depth.gomvs_net import model as M
+    from pipelines.depth.gomvs_net import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler")
+    g = torch.Generator().manual_seed(0)
+    src, ref = torch.rand(1, 8, 40, 56, generator=g), torch.rand(1, 8, 40, 56, generator=g)
+    K = torch.tensor([[50.0, 0, 28], [0, 50, 20], [0, 0, 1]])
+    hyp = torch.linspace(0.5, 4, 6).view(1, 6, 1, 1) + 0.3 * torch.rand(1, 1, 40, 56, generator=g)
+    hyp[0, 0, :3] = -1.0
+    want = M._homo_warp_similarity(src, ref, _pose(0.4, 0.2, K), _pose(0.0, 0.0, K), hyp, None)
+    assert (want == 0).float().mean() > 0.05  # some samples fall outside / behind
+    with torch.no_grad():
+        got = M._homo_warp_similarity(src, ref, _pose(0.4, 0.2, K), _pose(0.0, 0.0, K), hyp, None)
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+
+
+def test_pixelwise_net_eval_equals_official_layers(random_model):
+    """The per-voxel view-weight net (eval, C loop on CPU) equals conv3d -> BN -> ReLU ... -> max."""
+    p = random_model.DepthNet.pixel_wise_net
+    sim = torch.randn(2, 1, 7, 9, 11, generator=torch.Generator().manual_seed(1)) * 0.3
+    with torch.inference_mode():
+        want = torch.sigmoid(p.conv2(p.conv1(p.conv0(sim))).squeeze(1)).max(1, keepdim=True)[0]
+        got = p(sim)
+    assert got.shape == (2, 1, 9, 11)
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)

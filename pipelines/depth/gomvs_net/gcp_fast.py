@@ -169,7 +169,7 @@ def native_applies(x: Tensor, weight: Tensor) -> bool:
     """The C kernels run it: CPU, no autograd, float32/bf16, channel counts within the kernels' rows."""
     return (x.device.type == "cpu" and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
             and weight.dtype in (torch.float32, torch.bfloat16) and x.shape[1] <= native.MAX_C
-            and weight.shape[0] <= native.MAX_CO and native.lib() is not None)
+            and weight.shape[0] <= native.MAX_CO and 2 <= x.shape[2] <= native.MAX_D and native.lib() is not None)
 
 
 def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: Tensor, stride: int = 1,
@@ -179,7 +179,8 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
     """:func:`gcp_conv_fast` with the gather and the epilogue in C (native/gcp_kernels.c), per band:
     gather [M, 9C] -> GEMM [M, 3 C_out] (torch) -> depth taps, BN affine, ReLU, pixel shuffle
     (``shuffle``: physical output [B,2h',2w',D,C_out/4]) and skip addition (``res``, physical like the
-    output) straight into the output. Physical [B,h',w',D,C_out] (or shuffled) in weight's dtype.
+    output) straight into the output. Physical [B,h',w',D,C_out] (or shuffled), float32; the GEMM runs
+    in weight's dtype.
     """
     lib = native.lib()
     b, c, d, h, w = x.shape
@@ -191,19 +192,24 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
     xm = to_pixel_major(x)
     xm = (xm if xm.dtype in (torch.float32, torch.bfloat16) else xm.to(dt)).contiguous()
     xbf = int(xm.dtype == torch.bfloat16)
-    centre, ratio, h0, h1 = layer_geometry(hyp, normal, K, stride)
+    hyp = hyp.to(torch.float32).contiguous()
+    normal = normal.to(torch.float32).contiguous()
+    kf = K.to(torch.float32).tolist()
     wm = gemm_weight(weight)
     co = wm.shape[1] // 3
     shape = (b, 2 * ho, 2 * wo, d, co // 4) if shuffle else (b, ho, wo, d, co)
-    out = torch.empty(shape, dtype=dt)
+    # Volumes stay float32 also for bf16 layers: only the GEMM's operands are bf16. The gather then
+    # reads float32 (its fast path), and the U-Net carries no bf16 rounding from layer to layer.
+    out = torch.empty(shape, dtype=torch.float32)
     if res is not None:
-        res = res.to(dt).contiguous()
+        res = res.float().contiguous()
         assert res.shape == out.shape, (res.shape, out.shape)
     sc = None if scale is None else scale.float().contiguous()
     sh = None if shift is None else shift.float().contiguous()
     budget = FAST_ELEMS if max_elems is None else min(FAST_ELEMS, max_elems)
     band = max(1, min(ho, budget // max(wo * d * K2 * c, 1)))
-    geo = [[t[i].contiguous() for t in (centre, ratio, h0, h1)] for i in range(b)]
+    geo = [(hyp[i].data_ptr(), normal[i].data_ptr(), kf[i][0][0], kf[i][1][1], kf[i][0][2], kf[i][1][2])
+           for i in range(b)]
     tasks = [(i, r0, min(ho, r0 + band)) for i in range(b) for r0 in range(0, ho, band)]
 
     prof = profile.enabled()
@@ -216,13 +222,13 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
         for i, r0, r1 in iter(next_task, None):
             m = (r1 - r0) * wo * d
             t0 = clock()
-            lib.gcp_gather(xm[i].data_ptr(), xbf, h, w, d, c, *(t.data_ptr() for t in geo[i]), wo, stride,
+            lib.gcp_gather(xm[i].data_ptr(), xbf, h, w, d, c, *geo[i], wo, stride,
                            int(inverse), r0, r1, g.data_ptr(), bf, 1)
             t1 = clock()
             torch.mm(g[:m], wm, out=y[:m])
             t2 = clock()
             lib.gcp_epilogue(y.data_ptr(), bf, wo, d, co, r0, r1, _ptr(sc), _ptr(sh), int(relu), int(shuffle),
-                             None if res is None else res[i].data_ptr(), out[i].data_ptr(), bf, 1)
+                             None if res is None else res[i].data_ptr(), out[i].data_ptr(), 0, 1)
             t3 = clock()
             if prof:
                 spent.append((t1 - t0, t2 - t1, t3 - t2))  # list.append is atomic across threads

@@ -13,7 +13,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from . import gcp, gcp_fast, profile
+from . import gcp, gcp_fast, native, profile
 
 
 @dataclass
@@ -94,8 +94,38 @@ class PixelwiseNet(nn.Module):
         self.conv2 = nn.Conv3d(8, 1, 1, bias=True)
 
     def forward(self, sim: Tensor) -> Tensor:
-        x = torch.sigmoid(self.conv2(self.conv1(self.conv0(sim))).squeeze(1))  # [B,D,H,W]
+        if self.training:  # BN batch statistics need the whole volume
+            x = torch.sigmoid(self.conv2(self.conv1(self.conv0(sim))).squeeze(1))  # [B,D,H,W]
+        else:
+            x = self.per_voxel(sim)
+            if x.dim() == 4 and x.shape[1] == 1 and sim.shape[2] != 1:  # the C path maximised already
+                return x
         return x.max(dim=1, keepdim=True)[0]
+
+    def per_voxel(self, sim: Tensor) -> Tensor:
+        """Eval mode, float32 on CPU: the 1x1x1 convs as a per-voxel MLP in one C loop (the official's
+        [B,16,D,H,W] volume and its BN/ReLU passes cost ~10x more); same layers, the BNs folded the
+        way torch folds them. [B,D,H,W] before the max, or [B,1,H,W] already maximised (C path)."""
+        lib = native.lib() if sim.device.type == "cpu" and sim.dtype in (torch.float32, torch.bfloat16) else None
+        if lib is None:
+            return torch.sigmoid(self.conv2(self.conv1(self.conv0(sim))).squeeze(1))
+        b, _, d, h, w = sim.shape
+
+        def affine(bn):
+            a = bn.weight.float() / torch.sqrt(bn.running_var.float() + bn.eps)
+            return a.contiguous(), (bn.bias.float() - bn.running_mean.float() * a).contiguous()
+
+        a0, b0 = affine(self.conv0.bn)
+        a1, b1 = affine(self.conv1.bn)
+        w0, w1 = self.conv0.conv.weight.float().flatten().contiguous(), self.conv1.conv.weight.float().flatten(1).contiguous()
+        w2 = self.conv2.weight.float().flatten().contiguous()
+        sim = sim.float().contiguous()
+        out = torch.empty(b, 1, h, w, dtype=torch.float32)
+        for i in range(b):
+            lib.pixelwise_weight(sim[i].data_ptr(), d, h * w, w0.numel(), w2.numel(), w0.data_ptr(), a0.data_ptr(),
+                                 b0.data_ptr(), w1.data_ptr(), a1.data_ptr(), b1.data_ptr(), w2.data_ptr(),
+                                 float(self.conv2.bias.float()), out[i].data_ptr(), torch.get_num_threads())
+        return out.to(self.conv2.weight.dtype)
 
 
 # ------------------------------------------------------------------------------------ GCA 3-D

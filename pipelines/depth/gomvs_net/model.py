@@ -16,7 +16,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from . import gcp, profile
+from . import gcp, native, profile
 from .layers import FeatureNet, GCACostRegNet, GcpOptions, GoConv3D, PixelwiseNet
 
 STAGE_SCALES = (4, 2, 1)  # stage s works at 1/scale of the input
@@ -55,6 +55,15 @@ def _homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: 
                           torch.arange(w, dtype=torch.float32, device=src.device), indexing="ij")
     xyz = torch.stack([x.reshape(-1), y.reshape(-1), torch.ones(h * w, device=src.device)], 0)
     rot_xyz = rot @ xyz  # [B,3,HW]
+    lib = native.lib() if src.device.type == "cpu" and not torch.is_grad_enabled() else None
+    if lib is not None:  # warping and correlation in one C loop, no warped volume
+        src_pm, ref_pm = src.permute(0, 2, 3, 1).contiguous(), ref.permute(0, 2, 3, 1).contiguous()
+        hyp, trans = hyp.contiguous(), trans.contiguous()
+        sim = torch.empty(b, 1, d, h, w, dtype=torch.float32, device=src.device)
+        for i in range(b):
+            lib.warp_similarity(src_pm[i].data_ptr(), ref_pm[i].data_ptr(), h, w, c, rot_xyz[i].contiguous().data_ptr(),
+                                trans[i].data_ptr(), hyp[i].data_ptr(), d, sim[i].data_ptr(), torch.get_num_threads())
+        return sim
     chunk = d if max_elems is None else max(1, min(d, max_elems // max(b * c * h * w, 1)))
     sims = []
     for k0 in range(0, d, chunk):
@@ -167,10 +176,11 @@ class GoMVS(nn.Module):
                   gca_dtype: torch.dtype | None = None) -> "GoMVS":
         """Choose the GCP implementation, the memory budget (elements; None = unbounded) and dtype.
 
-        ``gca_dtype``: precision of the three GCA U-Nets; None = float32 when dtype is bf16 (on CPU
-        the "banded" GCP is bound by its float32 gather, so bf16 there gains nothing measurable and
-        flips winner-take-all near-ties: 93.5 % vs 99.4 % same depth, benchmarks/bench_gomvs.py),
-        else dtype. The FPN, view weights and matching run in dtype.
+        ``gca_dtype``: precision of the three GCA U-Nets' GEMMs (None = dtype); their volumes stay
+        float32 on CPU and the last layer (the logits) runs in float32 under bf16, since bf16 logits
+        tie under winner-take-all. bf16 U-Nets are ~3x faster in their GEMMs (AMX) and cost some
+        agreement with fp32 (golden vector, stage 3: 96.9 % same depth; 98.2 % with
+        ``gca_dtype=torch.float32``). The FPN, view weights and matching run in dtype.
         """
         for m in self.modules():
             if isinstance(m, GoConv3D):
@@ -180,9 +190,9 @@ class GoMVS(nn.Module):
             self.compute_dtype = dtype
             self.to(dtype)
             if gca_dtype is None:
-                gca_dtype = torch.float32 if dtype == torch.bfloat16 else dtype
+                gca_dtype = dtype
             self.cost_regularization.to(gca_dtype)
-            for reg in self.cost_regularization:
+            for reg in self.cost_regularization:  # the logits' layer in float32: bf16 logits tie under WTA
                 reg.prob.to(torch.float32 if gca_dtype == torch.bfloat16 else gca_dtype)
         return self
 

@@ -30,6 +30,7 @@ SOURCE = Path(__file__).with_name("gcp_kernels.c")
 FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fopenmp", "-fPIC", "-shared"]
 MAX_C = 256  # fixed-size per-thread rows in the kernels
 MAX_CO = 1024
+MAX_D = 1024
 
 _lib: ctypes.CDLL | None = None
 _tried = False
@@ -58,10 +59,15 @@ def _build(cc: str, out: Path) -> None:
 
 def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     i, p = ctypes.c_int, ctypes.c_void_p
-    lib.gcp_gather.argtypes = [p, i, i, i, i, i, p, p, p, p, i, i, i, i, i, p, i, i]
+    f = ctypes.c_float
+    lib.gcp_gather.argtypes = [p, i, i, i, i, i, p, p, f, f, f, f, i, i, i, i, i, p, i, i]
     lib.gcp_gather.restype = None
     lib.gcp_epilogue.argtypes = [p, i, i, i, i, i, i, p, p, i, i, p, p, i, i]
     lib.gcp_epilogue.restype = None
+    lib.warp_similarity.argtypes = [p, p, i, i, i, p, p, p, i, p, i]
+    lib.warp_similarity.restype = None
+    lib.pixelwise_weight.argtypes = [p, i, ctypes.c_long, i, i, p, p, p, p, p, p, p, f, p, i]
+    lib.pixelwise_weight.restype = None
     return lib
 
 

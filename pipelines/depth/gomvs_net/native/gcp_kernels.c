@@ -5,8 +5,7 @@
  *
  * Layouts (all contiguous, one batch element per call, rows r0..r1 of the output):
  *   x      pixel-major volume [h, w, D, C]            float32 or bfloat16 (uint16 bits)
- *   centre [ho, wo, D]   hypothesis k at the output pixel (float32)
- *   ratio, h0, h1 [ho, wo, 9]   rho_j and neighbour j's first two hypotheses (float32)
+ *   hyp    [D, h, w] per-pixel hypotheses, normal [3, h, w] (float32, the layer's input resolution)
  *   g      gathered band [(r1-r0)*wo*D, 9*C], row (pixel, k), column j*C + c
  *   y      band GEMM result [(r1-r0)*wo*D, 3*Co], column t*Co + o (depth tap t reads hypothesis k+t-1)
  *
@@ -54,26 +53,42 @@ static inline float gcp_index(float rho, float hc, float a0, float a1, int inver
     return idx - f;
 }
 
-/* g[row, j*C + c] = lerp(x[q_j, f, c], x[q_j, f+1, c], frac), taps outside [0, D) read zero. */
-void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c,
-                const float *centre, const float *ratio, const float *h0, const float *h1,
-                int wo, int stride, int inverse, int r0, int r1, void *g, int g_bf16, int nthreads) {
+/* rho_j of gcp.depth_ratio for the centre (cy0, cx0) and neighbour (qy, qx), same operation order. */
+static inline float depth_ratio(const float *normal, long hw, int w, int cy0, int cx0, int qy, int qx,
+                                float fx, float fy, float cx, float cy) {
+    const long q = (long)qy * w + qx;
+    const float n0 = normal[q], n1 = normal[hw + q], n2 = normal[2 * hw + q];
+    const float uc = ((float)cx0 - cx) / fx, vc = ((float)cy0 - cy) / fy;
+    const float uq = ((float)qx - cx) / fx, vq = ((float)qy - cy) / fy;
+    const float num = (n0 * uc + n1 * vc) + n2;
+    float den = (n0 * uq + n1 * vq) + n2;
+    if (fabsf(den) < 1e-8f) den = den > 0.0f ? 1e-8f : (den < 0.0f ? -1e-8f : 0.0f);
+    const float r = num / den;
+    return isfinite(r) ? r : 1.0f;  /* fronto-parallel fallback */
+}
+
+/* g[row, j*C + c] = lerp(x[q_j, f, c], x[q_j, f+1, c], frac), taps outside [0, D) read zero.
+ * hyp [D, h, w] and normal [3, h, w] (float32) at the input resolution, K's fx, fy, cx, cy there. */
+void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const float *hyp, const float *normal,
+                float fx, float fy, float cx, float cy, int wo, int stride, int inverse, int r0, int r1,
+                void *g, int g_bf16, int nthreads) {
     const long npix = (long)(r1 - r0) * wo;
-    const long row_len = 9L * c;
+    const long row_len = 9L * c, hw = (long)h * w;
 #pragma omp parallel if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
     {
-        float zero[256], a[256], b[256], out[256];  /* C <= 256 (checked by the caller) */
+        float zero[256], a[256], b[256], out[256], hc[1024];  /* C <= 256, D <= 1024 (checked by the caller) */
         memset(zero, 0, sizeof zero);
 #pragma omp for schedule(dynamic, 16)
         for (long p = 0; p < npix; p++) {
             const int r = r0 + (int)(p / wo), col = (int)(p % wo);
-            const long po = (long)r * wo + col;  /* output pixel in the geometry arrays */
-            const float *hc = centre + po * d;
+            const int cy0 = r * stride, cx0 = col * stride;  /* the window centre, always inside */
+            for (int k = 0; k < d; k++) hc[k] = hyp[k * hw + (long)cy0 * w + cx0];
             for (int j = 0; j < 9; j++) {
-                const int qy = clampi(r * stride + j / 3 - 1, 0, h - 1);
-                const int qx = clampi(col * stride + j % 3 - 1, 0, w - 1);
+                const int qy = clampi(cy0 + j / 3 - 1, 0, h - 1);
+                const int qx = clampi(cx0 + j % 3 - 1, 0, w - 1);
                 const long qbase = ((long)qy * w + qx) * d;  /* first depth row of neighbour q */
-                const float rho = ratio[po * 9 + j], a0 = h0[po * 9 + j], a1 = h1[po * 9 + j];
+                const float rho = depth_ratio(normal, hw, w, cy0, cx0, qy, qx, fx, fy, cx, cy);
+                const float a0 = hyp[(long)qy * w + qx], a1 = hyp[hw + (long)qy * w + qx];
                 for (int k = 0; k < d; k++) {
                     int f;
                     const float t = gcp_index(rho, hc[k], a0, a1, inverse, d, &f);
@@ -172,5 +187,88 @@ void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int 
                 }
             }
         }
+    }
+}
+
+/* Homography warping fused with the matching cost (model._homo_warp_similarity), float32.
+ *
+ * sim[k, y, x] = mean_c(src(bilinear at the projection of pixel (x, y) at depth hyp[k, y, x]) * ref[y, x, c]),
+ * with rot_xyz = R [x, y, 1] per pixel (computed by torch, [3, h*w]), p = rot_xyz * d + t, zero
+ * padding, align_corners=True and points with z < 1e-6 sampling zero, as the official. src, ref are
+ * pixel-major [h, w, C]; hyp, sim [D, h, w]. The bilinear weights and their sum follow torch's CPU
+ * grid_sample kernel, so the warped values are the ones the official computes; the warped volume
+ * itself is never written.
+ */
+void warp_similarity(const float *src, const float *ref, int h, int w, int c, const float *rot_xyz,
+                     const float *trans, const float *hyp, int d, float *sim, int nthreads) {
+    const long hw = (long)h * w;
+    const float sx = (float)(w - 1) / 2.0f, sy = (float)(h - 1) / 2.0f;  /* exact: (n - 1) / 2 */
+#pragma omp parallel for schedule(dynamic, 4) if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
+    for (long row = 0; row < (long)d * h; row++) {
+        const long k = row / h, y = row % h;
+        for (long x = 0; x < w; x++) {
+            const long q = y * w + x;
+            const float dep = hyp[k * hw + q];
+            const float pz = rot_xyz[2 * hw + q] * dep + trans[2];
+            float gx = -99.0f, gy = -99.0f;
+            if (!(pz < 1e-6f)) {
+                const float px = rot_xyz[q] * dep + trans[0], py = rot_xyz[hw + q] * dep + trans[1];
+                gx = px / pz / sx - 1.0f;
+                gy = py / pz / sy - 1.0f;
+            }
+            const float ix = (gx + 1.0f) * sx, iy = (gy + 1.0f) * sy;  /* grid_sample's unnormalize */
+            const float xw = floorf(ix), yn = floorf(iy);
+            const float fw = ix - xw, fe = 1.0f - fw, fn = iy - yn, fs = 1.0f - fn;
+            const float wt[4] = {fs * fe, fs * fw, fn * fe, fn * fw};  /* nw, ne, sw, se */
+            const float *corner[4] = {0, 0, 0, 0};
+            if (xw > -2.0f && xw < (float)w && yn > -2.0f && yn < (float)h) {  /* else all four outside */
+                const int x0 = (int)xw, y0 = (int)yn;
+                for (int i = 0; i < 4; i++) {
+                    const int cx = x0 + (i & 1), cy = y0 + (i >> 1);
+                    if (cx >= 0 && cx < w && cy >= 0 && cy < h) corner[i] = src + ((long)cy * w + cx) * c;
+                }
+            }
+            const float *rv = ref + q * c;
+            float acc = 0.0f;
+            for (int ch = 0; ch < c; ch++) {
+                float v = 0.0f;  /* (nw*a + ne*b) + sw*c) + se*d, zero for a corner outside */
+                v = v + (corner[0] ? wt[0] * corner[0][ch] : 0.0f);
+                v = v + (corner[1] ? wt[1] * corner[1][ch] : 0.0f);
+                v = v + (corner[2] ? wt[2] * corner[2][ch] : 0.0f);
+                v = v + (corner[3] ? wt[3] * corner[3][ch] : 0.0f);
+                acc = acc + v * rv[ch];
+            }
+            sim[k * hw + q] = acc / (float)c;
+        }
+    }
+}
+
+/* PixelwiseNet in eval mode (layers.PixelwiseNet): per voxel 1 -> c1 -> c2 -> 1 with the eval BNs as
+ * affine maps (a, b: torch's own folding, x * a + b) and ReLUs, a sigmoid, then the max over D.
+ * sim [D, hw] (one batch element), out [hw]. c1, c2 <= 64. */
+void pixelwise_weight(const float *sim, int d, long hw, int c1, int c2, const float *w0, const float *a0,
+                      const float *b0, const float *w1, const float *a1, const float *b1, const float *w2,
+                      float bias2, float *out, int nthreads) {
+#pragma omp parallel for schedule(dynamic, 256) if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
+    for (long q = 0; q < hw; q++) {
+        float best = -INFINITY;
+        for (int k = 0; k < d; k++) {
+            const float x = sim[k * hw + q];
+            float t1[64], z = 0.0f;
+            for (int o = 0; o < c1; o++) {
+                const float v = (x * w0[o]) * a0[o] + b0[o];
+                t1[o] = v > 0.0f ? v : 0.0f;
+            }
+            for (int o = 0; o < c2; o++) {
+                float acc = 0.0f;
+                for (int i = 0; i < c1; i++) acc = acc + t1[i] * w1[o * c1 + i];
+                float v = acc * a1[o] + b1[o];
+                v = v > 0.0f ? v : 0.0f;
+                z = z + v * w2[o];
+            }
+            const float s = 1.0f / (1.0f + expf(-(z + bias2)));
+            if (s > best || isnan(s)) best = s;
+        }
+        out[q] = best;
     }
 }
