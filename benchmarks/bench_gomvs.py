@@ -2,14 +2,19 @@
 
 Usage:
     python benchmarks/bench_gomvs.py                       # 640x512 and 1152x864, 5 views
-    python benchmarks/bench_gomvs.py --sizes 640x512 --configs official,fp32,bf16
+    python benchmarks/bench_gomvs.py --sizes 640x512 --configs official,fp32,bf16 --repeat 3
+    python benchmarks/bench_gomvs.py --busy 1              # the same with a busy process beside it
 
-Configs (each runs in a fresh subprocess, so peak memory is that config's own):
+Configs (each forward runs in a fresh subprocess, so peak memory is that config's own; the
+configs of one size are interleaved round by round and the median time is reported):
 - ``official``: the release's formulation: one materialised 5-D grid_sample per GoConv3D
-  (the 9x tensor for the whole volume), un-chunked warping, fp32, contiguous layout.
-- ``fp32``: our default fp32 path (banded gather + conv, chunked warping).
-- ``bf16``: bf16 weights/activations with channels_last_3d (oneDNN AMX on CPU), geometry in fp32.
+  (the 9x tensor for the whole volume), un-chunked warping, fp32, contiguous layout, torch ops.
+- ``fp32``: our default fp32 path (C gather/epilogue + GEMM in cache-sized bands, fused warping).
+- ``bf16``: bf16 FPN, view weights and U-Net GEMMs (AMX), float32 volumes, geometry and logits.
 - ``fp16``: CUDA only.
+Each config also prints its per-part profile (pipelines/depth/gomvs_net/profile.py: time and
+achieved GFLOP/s or GB/s of the feature net, warping, GCP gathers, GCA GEMMs, the rest of the
+regularisation, upsampling), and its stage-3 agreement on the golden vector (shared/reference/golden).
 On CUDA (auto-detected, or --device cuda) the same configs report GPU time and peak GPU memory.
 
 Weights: the golden random checkpoint (reference/golden) when present, else random init. The
@@ -87,19 +92,36 @@ def build(config: str, device: torch.device):
     if config == "official":
         model.configure(impl="reference", max_elems=None, channels_last=False, dtype=dtype)
     else:
-        model.configure(impl="banded", channels_last=dtype != torch.float32, dtype=dtype)
+        model.configure(impl="banded", channels_last=dtype != torch.float32, dtype=dtype)  # bf16: U-Nets too
     return model.to(device)
 
 
-def one(config: str, size: str, device: str, views: int, repeat: int, out: str | None) -> dict:
+def golden_agreement(model, device: torch.device) -> float | None:
+    """Fraction of stage-3 pixels with the golden vector's depth (within 1e-4 relative)."""
+    g = GOLDEN.parent
+    if not (g / "inputs.npz").exists():
+        return None
+    inp, out = np.load(g / "inputs.npz"), np.load(g / "outputs.npz")
+    proj = {f"stage{s}": torch.from_numpy(inp[f"proj_stage{s}"])[None].to(device) for s in (1, 2, 3)}
+    with torch.inference_mode():
+        res = model(torch.from_numpy(inp["imgs"])[None].to(device), proj,
+                    torch.from_numpy(inp["depth_values"])[None].to(device), torch.from_numpy(inp["normal"])[None].to(device))
+    d, want = res["stage3"]["depth"][0].float().cpu().numpy(), out["stage3.depth"]
+    return float((np.abs(d - want) <= 1e-4 * np.abs(want)).mean())
+
+
+def one(config: str, size: str, device: str, views: int, repeat: int, out: str | None, golden: bool) -> dict:
     """Run one config in this process and return its figures (peak RSS / GPU memory included)."""
-    from pipelines.depth.gomvs_net import stage_projections
+    from pipelines.depth.gomvs_net import profile, stage_projections
 
     dev = torch.device(device)
     w, h = (int(v) for v in size.split("x"))
     imgs, ext, K, dv, normal = synthetic_scene(w, h, views)
     model = build(config, dev)
     args = (imgs.to(dev), {k: p.to(dev) for k, p in stage_projections(ext, K).items()}, dv.to(dev), normal.to(dev))
+    with torch.inference_mode():  # warm-up on a small input: libraries, thread pools, the C kernels
+        wi, we, wk, wdv, wn = synthetic_scene(128, 96, views)
+        model(wi.to(dev), {k: p.to(dev) for k, p in stage_projections(we, wk).items()}, wdv.to(dev), wn.to(dev))
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if dev.type == "cuda":
         torch.cuda.synchronize()
@@ -107,14 +129,19 @@ def one(config: str, size: str, device: str, views: int, repeat: int, out: str |
     times = []
     with torch.inference_mode():
         for _ in range(repeat):
-            t = time.perf_counter()
+            profile.start()  # the last pass's profile is kept (it costs a clock read per band)
+            t, c = time.perf_counter(), time.process_time()
             res = model(*args)
             if dev.type == "cuda":
                 torch.cuda.synchronize()
-            times.append(time.perf_counter() - t)
+            times.append((time.perf_counter() - t, time.process_time() - c))
+            parts = profile.stop()
     fig = {"config": config, "size": size, "device": device, "threads": torch.get_num_threads(),
-           "seconds": min(times), "seconds_first": times[0],
-           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_mb": rss0}
+           "seconds": min(t for t, _ in times), "cpu_seconds": min(c for _, c in times),
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_mb": rss0,
+           "profile": parts, "loadavg": os.getloadavg()[0]}
+    if golden:
+        fig["golden_same"] = golden_agreement(model, dev)
     if dev.type == "cuda":
         fig["peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2**20
     if out:
@@ -130,60 +157,103 @@ def main() -> None:
     ap.add_argument("--configs", default=None, help="comma-separated: official,fp32,bf16[,fp16] (default by device)")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda")
     ap.add_argument("--views", type=int, default=5)
-    ap.add_argument("--repeat", type=int, default=1, help="forward passes per config (min time reported)")
+    ap.add_argument("--repeat", type=int, default=3, help="interleaved rounds (fresh process each; median reported)")
+    ap.add_argument("--official-repeat", type=int, default=1,
+                    help="rounds of the (slow, memory-hungry) official config (default 1)")
+    ap.add_argument("--busy", type=int, default=0, help="busy processes to run beside the benchmark (load test)")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--golden", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     device = ("cuda" if torch.cuda.is_available() else "cpu") if a.device == "auto" else a.device
     if a.one:
         config, size = a.one.split("@")
-        print("RESULT " + json.dumps(one(config, size, device, a.views, a.repeat, a.out)), flush=True)
+        print("RESULT " + json.dumps(one(config, size, device, a.views, 1, a.out, a.golden)), flush=True)
         return
     configs = a.configs.split(",") if a.configs else (["official", "fp32", "bf16"] + (["fp16"] if device == "cuda" else []))
     tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"bench_gomvs_{os.getpid()}"
     tmp.mkdir(parents=True, exist_ok=True)
     rows = []
     cpu = torch.backends.cpu.get_cpu_capability()
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
     print(f"# device {device}  torch {torch.__version__}  cpu capability {cpu}  threads {torch.get_num_threads()}  "
-          f"views {a.views}  weights {'golden random' if GOLDEN.exists() else 'random init'}", flush=True)
-    for size in a.sizes.split(","):
-        for config in configs:
-            out = tmp / f"{config}_{size}.npz"
-            cmd = [sys.executable, __file__, "--one", f"{config}@{size}", "--device", device, "--views", str(a.views),
-                   "--repeat", str(a.repeat), "--out", str(out)]
-            p = subprocess.run(cmd, capture_output=True, text=True)
-            line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-            if p.returncode != 0 or not line:
-                print(f"{size} {config}: failed: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else p.returncode}",
-                      flush=True)
-                continue
-            fig = json.loads(line[0][7:])
-            ref = tmp / f"official_{size}.npz"
-            if ref.exists() and out.exists():
-                r, o = np.load(ref), np.load(out)
-                fig["same"] = float((np.abs(o["depth"] - r["depth"]) <= 1e-4 * np.abs(r["depth"])).mean())
-                fig["within_step"] = float((np.abs(o["depth"] - r["depth"]) <= float(r["step"]) * 1.001).mean())
-            rows.append(fig)
-            _print_row(fig, rows)
-    print()
-    print(f"| size | config | s/view | peak RSS MB |{' peak GPU MB |' if device == 'cuda' else ''} speed-up vs official "
-          "| memory vs official | depth same | within 1 step |")
-    print("|---|---|---|---|" + ("---|" if device == "cuda" else "") + "---|---|---|---|")
+          f"views {a.views}  weights {'golden random' if GOLDEN.exists() else 'random init'}  busy processes {a.busy}  "
+          f"loadavg {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
+    try:
+        for size in a.sizes.split(","):
+            runs: dict[str, list[dict]] = {c: [] for c in configs}
+            for r in range(a.repeat):
+                for config in configs:
+                    if config == "official" and r >= a.official_repeat:
+                        continue
+                    fig = _run_one(config, size, device, a, tmp, golden=r == 0)
+                    if fig is not None:
+                        runs[config].append(fig)
+                        _print_row(fig)
+            for config in configs:
+                if runs[config]:
+                    rows.append(_median(runs[config], tmp / f"official_{size}.npz", tmp / f"{config}_{size}.npz"))
+    finally:
+        for p in busy:
+            p.kill()
+    print(f"\n# loadavg at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(f"| size | config | s (median) | cpu s | peak RSS MB |{' peak GPU MB |' if device == 'cuda' else ''} "
+          "speed-up vs official | memory vs official | depth same | within 1 step | golden stage-3 same |")
+    print("|---|---|---|---|---|" + ("---|" if device == "cuda" else "") + "---|---|---|---|---|")
     for f in rows:
         base = next((r for r in rows if r["size"] == f["size"] and r["config"] == "official"), None)
         mem_key = "peak_gpu_mb" if device == "cuda" else "peak_rss_mb"
         sp = f"{base['seconds'] / f['seconds']:.2f}x" if base else "-"
         mem = f"{f[mem_key] / base[mem_key]:.2f}" if base else "-"
         gpu = f" {f['peak_gpu_mb']:.0f} |" if device == "cuda" else ""
-        print(f"| {f['size']} | {f['config']} | {f['seconds']:.2f} | {f['peak_rss_mb']:.0f} |{gpu} {sp} | {mem} | "
-              f"{100 * f.get('same', float('nan')):.2f} % | {100 * f.get('within_step', float('nan')):.2f} % |")
+        gold = f"{100 * f['golden_same']:.3f} %" if f.get("golden_same") is not None else "-"
+        print(f"| {f['size']} | {f['config']} | {f['seconds']:.2f} | {f['cpu_seconds']:.2f} | {f['peak_rss_mb']:.0f} |{gpu} "
+              f"{sp} | {mem} | {100 * f.get('same', float('nan')):.3f} % | {100 * f.get('within_step', float('nan')):.3f} % "
+              f"| {gold} |")
+    print("\n## per-part profile (one forward; wall seconds, share, achieved rate)")
+    for f in rows:
+        tot = sum(v["seconds"] for v in f["profile"].values()) or 1.0
+        cells = []
+        for part, v in f["profile"].items():
+            sec = max(v["seconds"], 1e-9)
+            rate = (f"{v['flops'] / sec / 1e9:.1f} GFLOP/s" if v["flops"] else
+                    f"{v['bytes'] / sec / 1e9:.2f} GB/s" if v["bytes"] else "")
+            cells.append(f"{part} {v['seconds']:.2f} s ({100 * v['seconds'] / tot:.0f} %{', ' + rate if rate else ''})")
+        print(f"- {f['size']} {f['config']}: " + "; ".join(cells))
 
 
-def _print_row(f: dict, rows: list) -> None:
+def _run_one(config: str, size: str, device: str, a, tmp: Path, golden: bool) -> dict | None:
+    """One forward of one config in a fresh subprocess (its own peak memory); its depth saved to tmp."""
+    out = tmp / f"{config}_{size}.npz"
+    cmd = [sys.executable, __file__, "--one", f"{config}@{size}", "--device", device, "--views", str(a.views),
+           "--out", str(out)] + (["--golden"] if golden else [])
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+    if p.returncode != 0 or not line:
+        print(f"{size} {config}: failed: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else p.returncode}",
+              flush=True)
+        return None
+    return json.loads(line[0][7:])
+
+
+def _median(runs: list[dict], ref: Path, out: Path) -> dict:
+    """The run with the median time (its profile and memory), agreement with the official's depth."""
+    runs = sorted(runs, key=lambda f: f["seconds"])
+    fig = dict(runs[len(runs) // 2])
+    fig["golden_same"] = next((f["golden_same"] for f in runs if f.get("golden_same") is not None), None)
+    fig["peak_rss_mb"] = max(f["peak_rss_mb"] for f in runs)
+    if ref.exists() and out.exists():
+        r, o = np.load(ref), np.load(out)
+        fig["same"] = float((np.abs(o["depth"] - r["depth"]) <= 1e-4 * np.abs(r["depth"])).mean())
+        fig["within_step"] = float((np.abs(o["depth"] - r["depth"]) <= float(r["step"]) * 1.001).mean())
+    return fig
+
+
+def _print_row(f: dict) -> None:
     extra = f"  gpu {f['peak_gpu_mb']:.0f} MB" if "peak_gpu_mb" in f else ""
-    agree = f"  same {100 * f['same']:.2f} %  <=1step {100 * f['within_step']:.2f} %" if "same" in f else ""
-    print(f"{f['size']:>9} {f['config']:>8}: {f['seconds']:7.2f} s (first {f['seconds_first']:.2f})  "
-          f"peak RSS {f['peak_rss_mb']:.0f} MB{extra}{agree}", flush=True)
+    gold = f"  golden stage-3 same {100 * f['golden_same']:.3f} %" if f.get("golden_same") is not None else ""
+    print(f"{f['size']:>9} {f['config']:>8}: {f['seconds']:7.2f} s (cpu {f['cpu_seconds']:.2f})  "
+          f"peak RSS {f['peak_rss_mb']:.0f} MB{extra}{gold}  loadavg {f['loadavg']:.2f}", flush=True)
 
 
 if __name__ == "__main__":
