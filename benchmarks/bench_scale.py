@@ -6,7 +6,8 @@
 One synthetic scene (training-free method). Each repeat runs, in turn: ``--workers 1`` (in this
 process), ``--workers N`` (local processes) and ``--ray`` on a local cluster of two nodes with one
 CPU each (``ray.cluster_utils.Cluster``, started once, outside the timings), every run from an
-empty depth stage. Prints the median wall time of each, views/s, the ratios the issue asks for,
+empty depth stage. Ray's workers run at niceness 0 here (``RAY_worker_niceness``, Ray's default is
+15), like the local ones. Prints the median wall time of each, views/s, the ratios the issue asks for,
 CPU seconds per view (the work itself, which a busy machine does not inflate the way it does
 wall time), peak RSS per worker (from the manifest; for workers 1 it is this process), whether every run's files equal the serial run's bit for
 bit, and the load average before and after (the machine is shared: compare within one run).
@@ -69,6 +70,9 @@ def main() -> None:
         if not args.no_ray:
             from ray.cluster_utils import Cluster
 
+            # Ray starts its workers at nice 15 (to keep its daemons responsive); the local workers run
+            # at 0, and on this shared machine nice 15 alone halves a worker's CPU share.
+            os.environ.setdefault("RAY_worker_niceness", "0")
             cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
             cluster.add_node(num_cpus=1)
             cluster.wait_for_nodes()

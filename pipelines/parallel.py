@@ -169,7 +169,8 @@ class Task:
         t0, c0 = time.perf_counter(), time.process_time()
         result = self.job(item)
         return result, {"host": socket.gethostname(), "pid": os.getpid(), "seconds": time.perf_counter() - t0,
-                        "cpu_seconds": time.process_time() - c0, "peak_rss_mb": peak_rss_mb()}
+                        "cpu_seconds": time.process_time() - c0, "peak_rss_mb": peak_rss_mb(),
+                        "nice": os.nice(0)}
 
 
 def peak_rss_mb() -> float:
@@ -395,6 +396,8 @@ def summarize(infos: list[dict]) -> dict:
                                {"items": 0, "seconds": 0.0, "cpu_seconds": 0.0, "peak_rss_mb": 0.0})
         if "node" in info:
             w["node"] = info["node"]
+        if info.get("nice"):  # Ray starts workers at nice 15: slow wherever other work shares the node
+            w["nice"] = info["nice"]
         w["items"] += 1
         w["seconds"] = round(w["seconds"] + info["seconds"], 3)
         w["cpu_seconds"] = round(w["cpu_seconds"] + info.get("cpu_seconds", 0.0), 3)
