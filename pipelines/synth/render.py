@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..io import Camera
+from .look import restyle
 
 _MASK32 = np.uint32(0xFFFFFFFF)
 
@@ -117,6 +118,9 @@ def albedo(scene, points: np.ndarray, part: np.ndarray, footprint: np.ndarray | 
         col = col * (1 - 0.7 * np.clip((speck - 0.68) * 12.0, 0, 1))[:, None]
         lum = np.clip(0.2 + 1.6 * detail, 0.12, 1.7)[:, None]
         out[m] = np.clip(col * lum, 0, 1)
+        look = getattr(scene, "look", None)
+        if look is not None and not look.plain:
+            out[m] = restyle(look, out[m], pm, mat, scene.parts[pid].flat, int(pid), s, detail)
     return out
 
 
@@ -132,9 +136,10 @@ def _rays(scene, cam: Camera, w: int, h: int):
 
 
 def render_view(scene, cam: Camera, size: tuple[int, int], shadows: bool = True, noise_sigma: float = 0.0,
-                rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+                rng: np.random.Generator | None = None, gain: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """One view: image [H,W,3] uint8, depth [H,W] f32 (0 = miss), normal [3,H,W] f32 (camera frame,
-    facing the camera; 0 = miss), part [H,W] int32 (-1 = miss), plane [H,W] int32 (-1 = not flat)."""
+    facing the camera; 0 = miss), part [H,W] int32 (-1 = miss), plane [H,W] int32 (-1 = not flat).
+    ``gain`` [3]: this view's exposure x white balance on linear RGB (synth.look), None = 1."""
     import open3d as o3d
 
     w, h = size
@@ -186,6 +191,8 @@ def render_view(scene, cam: Camera, size: tuple[int, int], shadows: bool = True,
         dm = dirs[miss]
         up = np.clip((dm @ scene.up.astype(np.float32)) / np.linalg.norm(dm, axis=1) * 0.5 + 0.5, 0, 1)[:, None]
         img[miss] = scene.sky[0] * (1 - up) + scene.sky[1] * up
+    if gain is not None:
+        img *= gain
     out = _SRGB_LUT[(np.clip(img, 0, 1) * (len(_SRGB_LUT) - 1)).astype(np.int32)]
     if noise_sigma > 0:
         out = out + (rng or np.random.default_rng()).normal(0, noise_sigma, out.shape)

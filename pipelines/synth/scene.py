@@ -31,6 +31,7 @@ from .. import io, log, preview
 from ..errors import GomvsError
 from .cameras import intrinsics, look_at, sample_cameras  # noqa: F401
 from .geometry import KINDS, Scene, make_scene  # noqa: F401
+from .look import LOOKS, Look, get_look  # noqa: F401
 from .render import albedo, render_views  # noqa: F401
 
 DEPTH_NUM = 192
@@ -210,7 +211,7 @@ def _check_args(kind: str, views: int, size) -> tuple[int, int]:
 
 def render_scene(out: Path, kind: str = "object", views: int = 16, size=(640, 480), seed: int = 0,
                  textureless: bool = False, points: int = 200_000, shadows: bool = True,
-                 noise_sigma: float = 0.0, path: str = "orbit") -> Path:
+                 noise_sigma: float = 0.0, path: str = "orbit", look: "Look | str | None" = None) -> Path:
     """Render a synthetic scene with exact GT into ``out`` (layout in the module docstring).
     ``path``: the camera path, "orbit" (around / along the scene) or "forward" (a hand-held video
     walking towards it; :func:`pipelines.synth.cameras.forward_path`).
@@ -225,6 +226,7 @@ def render_scene(out: Path, kind: str = "object", views: int = 16, size=(640, 48
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "gt" / "scene.json").exists())):
         raise GomvsError(f"{out}: exists and is not an empty folder or a synth scene; choose a new folder")
     scene = make_scene(kind, seed, textureless)
+    scene.look = get_look(look)  # albedo and per-view exposure (synth.look); the default changes nothing
     cams = sample_cameras(scene, int(views), (w, h), seed, path)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.synth-"))
@@ -257,7 +259,7 @@ def _write(root: Path, scene: Scene, cams: list[io.Camera], size, seed, n_points
     depth = np.zeros((V, h, w), np.float32)
     planar_flags, textureless_flags = scene.planar_parts(), scene.textureless_parts()
     for i in log.track(range(V), "rendering views"):
-        o = render_view(scene, cams[i], (w, h), shadows, noise_sigma, rng)
+        o = render_view(scene, cams[i], (w, h), shadows, noise_sigma, rng, scene.look.view_gain(seed, i))
         name = io.view_name(i)
         depth[i] = o["depth"]
         cams[i] = depth_line(cams[i], o["depth"])
@@ -281,7 +283,7 @@ def _write(root: Path, scene: Scene, cams: list[io.Camera], size, seed, n_points
     meta = {
         "kind": scene.kind, "seed": int(seed), "views": V, "size": [w, h],
         "extent": scene.extent, "units": "scene units (object ~7 across; a storey ~3)",
-        "bbox": scene.bbox.tolist(), "textureless": bool(scene.textureless),
+        "bbox": scene.bbox.tolist(), "textureless": bool(scene.textureless), "look": scene.look.as_dict(),
         "light_dir": scene.light_dir.tolist(), "ambient": scene.ambient,
         "depth_convention": "z-depth, integer pixels: pixel (x,y) back-projects through K^-1 [x,y,1]",
         "parts": [{"name": p.name, "flat": p.flat, "textureless": p.material.textureless} for p in scene.parts],
