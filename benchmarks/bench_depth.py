@@ -166,9 +166,9 @@ def run_fscore(args):
     if not (root / "gt" / "scene.json").exists():
         render_scene(root, kind="object", views=16, size=tuple(args.size), seed=seed)
     ws = Path(args.cache) / f"ws-object-s{seed}"
-    thr = ClassicConf().fusion_threshold
+    thr = ClassicConf(passes=1).fusion_thresh
     t0 = time.perf_counter()
-    for cmd in (["import", str(root), "-w", str(ws)], ["depth", "-w", str(ws), "--method", "classic"],
+    for cmd in (["import", str(root), "-w", str(ws)], ["depth", "-w", str(ws), "--method", "classic-sweep"],
                 ["fuse", "-w", str(ws), "--conf-thresh", str(thr)]):
         subprocess.run([sys.executable, "-m", "gomvs_cli.main", "-q", *cmd], check=True, cwd=REPO)
     wall = time.perf_counter() - t0
@@ -233,7 +233,7 @@ def main():
 
     conf_gcp = ClassicConf()
     variants = [("gcp", conf_gcp)] + ([] if args.no_ablation else [("fp", ClassicConf(gcp=False))])
-    thr = conf_gcp.fusion_threshold
+    thr = ClassicConf(passes=1).fusion_thresh
     jobs = [(k, args.seed + i, False) for i, k in enumerate(args.kinds.split(","))]
     if args.textureless:
         jobs.append(("object", args.seed + 100, True))

@@ -42,9 +42,11 @@ def _size(spec: str) -> tuple[int, int]:
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="GoMVS checkpoint ({'model': state_dict}, the authors' format). Without it the "
                    "training-free method runs.")
-@click.option("--method", type=click.Choice(["auto", "gomvs", "classic"]), default="auto", show_default=True,
-              help="gomvs = the network (needs --weights); classic = training-free plane sweep; "
-                   "auto = gomvs when --weights is given.")
+@click.option("--method", type=click.Choice(["auto", "gomvs", "classic", "classic-sweep"]), default="auto",
+              show_default=True,
+              help="gomvs = the network (needs --weights); classic = training-free plane sweep refined by "
+                   "multi-view geometric consistency; classic-sweep = the sweep alone (previous default); "
+                   "auto = gomvs when --weights is given, else classic.")
 @click.option("--views", default=None, help="Reference views to compute, e.g. 0,3,5-8 (default: all).")
 @click.option("--num-views", type=int, default=5, show_default=True,
               help="Views per sample: the reference plus N-1 sources from pair.txt.")

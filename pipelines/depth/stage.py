@@ -4,7 +4,10 @@
 one *sample* per reference view and hands it to a method backend (``conf.method``):
 
 - ``"gomvs"``: the GoMVS network (pipelines/depth/gomvs_net; needs ``conf.weights``);
-- ``"classic"``: the training-free plane sweep (pipelines/depth/classic, imported lazily);
+- ``"classic"``: the training-free method (pipelines/depth/classic, imported lazily) in two passes:
+  a photometric plane sweep of every view, then each view refined against its sources' pass-1
+  depths with a geometric-consistency confidence (pass-1 maps live in staging, so they resume too);
+- ``"classic-sweep"``: the photometric sweep alone (the previous default, one pass);
 - ``"auto"``: gomvs when weights are given, else classic.
 
 A backend is ``make_backend(conf, device) -> predict`` with ``predict(sample) -> dict`` (and
@@ -38,10 +41,19 @@ import torch
 
 from .. import log, parallel, preview
 from ..errors import GomvsError
-from ..io import Camera, find_normal_file, pfm_is_complete, read_image, read_normal, view_name, write_pfm
+from ..io import (
+    Camera,
+    find_normal_file,
+    pfm_is_complete,
+    read_image,
+    read_normal,
+    read_pfm,
+    view_name,
+    write_pfm,
+)
 from ..workspace import StageResult, Workspace, exclusive
 
-METHODS = ("auto", "gomvs", "classic")
+METHODS = ("auto", "gomvs", "classic", "classic-sweep")
 PRECISIONS = ("fp32", "bf16", "fp16")
 BASE = 32  # the network's size multiple (three stride-2 levels below the 1/4 stage)
 LIST_LEN = 192  # the official initial hypothesis list length
@@ -98,10 +110,10 @@ GOMVS_FUSION_CONF = 0.03
 
 def fusion_conf_thresh(conf: DepthConf, method: str) -> float:
     """The confidence threshold fusion should default to for this method's maps (in the manifest)."""
-    if method == "classic":
-        from .classic.mvs import ClassicConf
+    if method in ("classic", "classic-sweep"):
+        from .classic.mvs import conf_for
 
-        return ClassicConf.from_options(conf.method_options).fusion_threshold
+        return conf_for(replace(conf, method=method)).fusion_thresh
     return GOMVS_FUSION_CONF
 
 
@@ -122,7 +134,7 @@ def make_backend(conf: DepthConf, method: str, device: torch.device):
         from .gomvs_net.backend import make_backend as make
     else:
         from .classic.mvs import make_backend as make
-    return make(conf, device)
+    return make(replace(conf, method=method), device)
 
 
 def file_digest(path: str | None) -> str | None:
@@ -326,6 +338,34 @@ def _files(v: int) -> list[str]:
     return [f"depth/{view_name(v)}.pfm", f"confidence/{view_name(v)}.pfm"]
 
 
+def _pass1_file(v: int) -> str:
+    """Pass-1 depth of a two-pass method, kept in staging (not an output; gone at commit)."""
+    return f"pass1/{view_name(v)}.pfm"
+
+
+def read_pass1(staging: Path, v: int, hw: tuple[int, int], padded: tuple[int, int], device) -> torch.Tensor | None:
+    """A view's pass-1 depth resized (nearest) to the sample's real size and zero-padded: [H,W] or None."""
+    p = Path(staging) / _pass1_file(v)
+    if not pfm_is_complete(p):
+        return None
+    d = read_pfm(p)
+    h, w = hw
+    if d.shape != (h, w):
+        d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
+    out = np.zeros(padded, np.float32)
+    out[:h, :w] = d
+    return torch.from_numpy(out).to(device)
+
+
+def pass1_todo(staging: Path, todo: list[ViewPlan], plans: list[ViewPlan]) -> list[ViewPlan]:
+    """The views pass 1 still has to compute: each pending view and its sources (also outside
+    --views, when they have a plan), without a pass-1 map in staging yet. A source without a plan
+    (no sources of its own) goes without: pass 2 then runs without its depth."""
+    by_id = {p.view: p for p in plans}
+    need = list(dict.fromkeys(v for p in todo for v in [p.view, *p.sources] if v in by_id))
+    return [by_id[v] for v in need if not pfm_is_complete(Path(staging) / _pass1_file(v))]
+
+
 def write_result(run, sample: dict, result: dict) -> None:
     """Crop back to the real pixels and write confidences, previews, then the depth PFM last."""
     h, w = sample["valid_hw"]
@@ -365,6 +405,8 @@ class DepthJob:
     """cpu | cuda[:N] | auto (Ray: the task's node decides; a GPU task sees its GPU as cuda)."""
     threads: int | None = None
     """torch threads of this worker; the training-free method follows it unless its options fix one."""
+    phase: str | None = None
+    """Two-pass methods: "pass1" writes pass-1 depth into staging, "pass2" refines with it; None = one pass."""
 
     def __getstate__(self) -> dict:
         return {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
@@ -372,7 +414,7 @@ class DepthJob:
     def backend(self, device: torch.device):
         if getattr(self, "_predict", None) is None:
             conf = self.conf
-            if self.method == "classic" and self.threads and "threads" not in conf.method_options:
+            if self.method in ("classic", "classic-sweep") and self.threads and "threads" not in conf.method_options:
                 conf = replace(conf, method_options={**conf.method_options, "threads": self.threads})
             self._predict = make_backend(conf, self.method, device)
         return self._predict
@@ -384,12 +426,32 @@ class DepthJob:
         device = torch.device(spec)
         predict = self.backend(device)
         ws, out = Workspace(self.root), parallel.StagingDir(self.staging)
+        if self.phase is not None:
+            for p in batch:
+                self._two_pass(ws, out, predict, p, device)
+            return [p.view for p in batch]
         batched = getattr(predict, "predict_batch", None) if len(batch) > 1 else None
         samples = [prepare_sample(ws, p, self.conf, device) for p in batch]
         results = batched(samples) if batched else [predict(s) for s in samples]
         for s, r in zip(samples, results):
             write_result(out, s, r)
         return [p.view for p in batch]
+
+
+    def _two_pass(self, ws: Workspace, out, predict, p: ViewPlan, device: torch.device) -> None:
+        s = prepare_sample(ws, p, self.conf, device)
+        if self.phase == "pass1":
+            h, w = s["valid_hw"]
+            d = np.nan_to_num(predict(s)["depth"].detach().float().cpu().numpy()[:h, :w], nan=0.0, posinf=0.0,
+                              neginf=0.0)
+            write_pfm(out.out(_pass1_file(p.view)), np.ascontiguousarray(np.maximum(d, 0)).astype(np.float32))
+            return
+        padded = tuple(s["imgs"].shape[-2:])
+        depth1 = read_pass1(self.staging, p.view, s["valid_hw"], padded, device)
+        if depth1 is None:
+            raise GomvsError(f"{self.staging}: pass-1 depth of view {view_name(p.view)} is missing; rerun")
+        srcs = [read_pass1(self.staging, u, s["valid_hw"], padded, device) for u in p.sources]
+        write_result(out, s, predict.refine(s, depth1, srcs))
 
 
 def job_device(conf: DepthConf, plan: parallel.Plan, device: torch.device) -> str:
@@ -485,7 +547,18 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
             + ("" if deferred else " (run `gomvs normals` for monocular normals)"))
     if todo:
         label = f"depth ({method}, {device.type}, {conf.precision}, {plan.describe()})"
-        runs = parallel.map_unordered(job, batches, conf.parallel, stage.dir, gpu=wants_gpu(conf, plan, device))
+        gpu = wants_gpu(conf, plan, device)
+        if getattr(job.backend(device if plan.backend != "ray" else torch.device("cpu")), "refine", None):
+            # Two passes (docs/depth_backends.md): pass 1 on every view a pending view needs, into staging.
+            all_plans = plans if conf.views is None else plan_views(ws, replace(conf, views=None))[0]
+            first = pass1_todo(stage.dir, todo, all_plans)
+            runs = parallel.map_unordered(replace(job, phase="pass1"), [[p] for p in first], conf.parallel,
+                                          stage.dir, gpu=gpu)
+            for _, _, info in log.track(runs, f"{label}, pass 1/2", total=len(first)):
+                infos.append(info)
+            job = replace(job, phase="pass2")
+            label += ", pass 2/2"
+        runs = parallel.map_unordered(job, batches, conf.parallel, stage.dir, gpu=gpu)
         for _, _, info in log.track(runs, label, total=len(batches)):
             infos.append(info)
         check_complete(stage.dir, [p.view for p in todo])

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from planes import look_at, render_planes  # noqa: E402  (tests/ is on the pythonpath)
 
 from pipelines.depth.classic import ClassicConf, estimate, make_backend, predict
 from pipelines.depth.classic import cost as C
@@ -14,102 +15,7 @@ from pipelines.depth.classic.propagate import gcp_neighbours
 from pipelines.errors import GomvsError
 
 # ----------------------------------------------------------------------------- analytic scenes
-# Textured planes rendered by exact ray-plane intersection (3x3 supersampled, so no aliasing),
-# with exact GT depth and an optional textureless disc.
-
-def look_at(eye, target, up=(0.0, -1.0, 0.0)) -> np.ndarray:
-    """World->camera 4x4 for an OpenCV camera at eye looking at target (y down)."""
-    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(up, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    E = np.eye(4)
-    E[:3, :3] = R
-    E[:3, 3] = -R @ eye
-    return E
-
-
-def _texture(uv: np.ndarray, rng_seed: int, freq: float) -> np.ndarray:
-    """Sum of random oriented sinusoids (frequencies freq .. 4 freq, amplitude ~ 1/f), values in
-    ~[0.1, 0.9]."""
-    rng = np.random.default_rng(rng_seed)
-    out = np.zeros(uv.shape[0])
-    n = 48
-    for _ in range(n):
-        a = rng.uniform(0, np.pi)
-        f = freq * np.exp(rng.uniform(0, np.log(4)))
-        ph = rng.uniform(0, 2 * np.pi)
-        out += np.sin(f * (uv[:, 0] * np.cos(a) + uv[:, 1] * np.sin(a)) + ph) / f
-    out = out / np.abs(out).max()
-    return 0.5 + 0.4 * out
-
-
-def render_planes(planes, K, extrinsics, size, seed=0, freq=15.0, textureless_disc=None, ss=3):
-    """Render views of textured planes.
-
-    planes: list of (normal[3], c) with n . X = c in world. K [3,3]; extrinsics list of [4,4];
-    size (W, H). textureless_disc: (centre[3], radius) on plane 0 drawn with constant albedo.
-    Returns imgs [V,3,H,W] float32 in [0,1], depth [V,H,W] (0 = no hit), flat [V,H,W] bool
-    (pixel shows the textureless disc).
-    """
-    W, H = size
-    offs = (np.arange(ss) - (ss - 1) / 2) / ss  # ss x ss supersampling around each pixel: no aliasing
-    imgs, depths, flats = [], [], []
-    for E in extrinsics:
-        acc = 0
-        for oy in offs:
-            for ox in offs:
-                rgb, depth, flat = _render_one(planes, K, E, W, H, ox, oy, seed, freq, textureless_disc)
-                acc = acc + rgb / ss ** 2
-                if ox == offs[ss // 2] and oy == offs[ss // 2]:
-                    d0, f0 = depth, flat
-        imgs.append(acc)
-        depths.append(d0)
-        flats.append(f0)
-    return (np.clip(np.stack(imgs), 0, 1).astype(np.float32), np.stack(depths).astype(np.float32),
-            np.stack(flats))
-
-
-def _render_one(planes, K, E, W, H, ox, oy, seed, freq, textureless_disc):
-    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
-    pix = np.stack([x + ox, y + oy, np.ones_like(x)], -1).reshape(-1, 3)
-    rays_c = pix @ np.linalg.inv(K).T  # z = 1
-    if True:
-        R, t = E[:3, :3], E[:3, 3]
-        C = -R.T @ t
-        dirs = rays_c @ R  # world directions (z-depth units)
-        best = np.full(len(dirs), np.inf)
-        col = np.zeros(len(dirs))
-        flat = np.zeros(len(dirs), bool)
-        for i, (n, c) in enumerate(planes):
-            n = np.asarray(n, np.float64)
-            n = n / np.linalg.norm(n)
-            den = dirs @ n
-            with np.errstate(divide="ignore", invalid="ignore"):
-                tt = (c - C @ n) / den
-            hit = np.isfinite(tt) & (tt > 1e-6) & (tt < best)
-            P = C + tt[hit, None] * dirs[hit]
-            a = np.cross(n, [0.3, 0.5, 0.8])
-            a /= np.linalg.norm(a)
-            b = np.cross(n, a)
-            uv = np.stack([P @ a, P @ b], -1)
-            val = _texture(uv, seed + 17 * i, freq)
-            fl = np.zeros(hit.sum(), bool)
-            if textureless_disc is not None and i == 0:
-                ctr, rad = textureless_disc
-                fl = np.linalg.norm(P - np.asarray(ctr), axis=1) < rad
-                val = np.where(fl, 0.55, val)
-            best[hit] = tt[hit]
-            col[hit] = val
-            flat[hit] = fl
-        depth = np.where(np.isfinite(best), best, 0.0).reshape(H, W)
-        shade = col.reshape(H, W)
-        rgb = np.stack([shade * 0.95, shade, shade * 0.9], 0)
-        return rgb, depth, flat.reshape(H, W)
-
+# Textured planes with exact GT (tests/planes.py).
 
 def slanted_plane_scene(size=(160, 120), views=5, seed=0, slant_deg=60.0, baseline=0.6,
                         textureless=False):
@@ -138,7 +44,7 @@ def slanted_plane_scene(size=(160, 120), views=5, seed=0, slant_deg=60.0, baseli
 # 160x120 is too small for the default 1/4-resolution first stage (a 40x30 image); the tests use
 # the same method with a two-stage cascade (1/2, full). The default cascade is measured at 640x480
 # by benchmarks/bench_depth.py.
-TINY = dict(factors=(2, 1), ndepths=(64, 8), range_steps=(2.0,), windows=(5, 5), dilations=((1, 2, 4), (1, 2)))
+TINY = dict(passes=1, factors=(2, 1), ndepths=(64, 8), range_steps=(2.0,), windows=(5, 5), dilations=((1, 2, 4), (1, 2)))
 
 
 def run(scene, **opts):
@@ -175,7 +81,7 @@ def test_shapes_and_confidence_range(slanted, slanted_results):
 def test_slanted_plane_accuracy(slanted, slanted_results):
     depth, conf, _, c = slanted_results[0]
     gt = slanted["gt"]
-    sel = (gt > 0) & (conf > c.fusion_threshold)
+    sel = (gt > 0) & (conf > c.fusion_thresh)
     rel = rel_error(depth, gt)[sel]
     # 160x120 with ~10-20 px disparity: 0.5 % of depth is ~0.1 px.
     assert sel.mean() > 0.5, f"confident coverage {sel.mean():.2f}"
@@ -198,10 +104,10 @@ def test_textureless_region_gets_low_confidence():
     depth, conf, _, c = run(scene)
     flat = scene["flat"]
     assert flat.sum() > 500
-    above = (conf[flat] > c.fusion_threshold).mean()
+    above = (conf[flat] > c.fusion_thresh).mean()
     assert above < 0.35, f"{above:.2f} of the textureless disc is above the fusion threshold"
     textured = (scene["gt"] > 0) & ~flat
-    assert (conf[textured] > c.fusion_threshold).mean() > above + 0.3
+    assert (conf[textured] > c.fusion_thresh).mean() > above + 0.3
 
 
 def test_gcp_neighbours_equal_network_operator():

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from pipelines.errors import GomvsError
 
 from . import cost as C
+from . import geometric
 from .propagate import aggregate, normals
 
 
@@ -55,12 +56,33 @@ class ClassicConf:
     """Aggregated ZNCC at or below this gives confidence 0; ramps linearly to 1 at ncc_hi."""
     ncc_hi: float = 0.7
     """Aggregated ZNCC at or above this gives full photometric confidence."""
-    fusion_threshold: float = 0.3
-    """Suggested confidence threshold for fusion (documented; the fusion stage decides)."""
+    passes: int = 2
+    """1 = photometric sweep only (the previous method, `--method classic-sweep`); 2 = then refine every
+    view against its sources' pass-1 depths and make confidence geometric consistency (geometric.py)."""
+    geo_px: float = 1.0
+    """Pass 2: a source agrees when the forward-backward reprojection error is under this (pixels) ..."""
+    geo_rel: float = 0.01
+    """... and the depths differ by less than this fraction."""
+    geo_weight: float = 0.2
+    """Pass 2 candidate score: ZNCC + geo_weight per agreeing source (up to geo_views)."""
+    geo_views: int = 2
+    """Agreeing sources for full confidence (confidence = min(agreeing, geo_views) / geo_views)."""
+    geo_step: float = 0.0
+    """Pass 2 local sweep: +-this fraction of the depth around the winning candidate (0 = none: on
+    the development scene it changed no figure and costs a third of pass 2)."""
+    fusion_threshold: float | None = None
+    """Confidence threshold fusion defaults to (None: 0.3 for the photometric confidence of passes=1,
+    0.4 for the geometric one of passes=2, i.e. at least one agreeing source of two)."""
     threads: int = 1
     """torch intra-op threads while `predict` runs (0 = leave torch's setting). The method is many
     small memory-bound ops: on the shared 2-core box 1 thread ran a view in ~3 s where 2 threads
     took ~20 s (thread spinning under contention). Restored afterwards."""
+
+    @property
+    def fusion_thresh(self) -> float:
+        if self.fusion_threshold is not None:
+            return self.fusion_threshold
+        return 0.3 if self.passes == 1 else 0.4
 
     def __post_init__(self):
         n = len(self.factors)
@@ -72,6 +94,8 @@ class ClassicConf:
             raise GomvsError("classic depth: stage factors must be decreasing powers of two, e.g. 4,2,1")
         if any(d < 3 for d in self.ndepths):
             raise GomvsError("classic depth: every stage needs at least 3 hypotheses")
+        if self.passes not in (1, 2) or self.geo_views < 1:
+            raise GomvsError("classic depth: passes must be 1 or 2 and geo_views at least 1")
 
     @classmethod
     def from_options(cls, options: dict | None) -> "ClassicConf":
@@ -242,6 +266,43 @@ def _local_step(hyp, k, inverse, depth):
 
 
 # ----------------------------------------------------------------------------- backend interface
+class _threads:
+    """Set torch's intra-op threads for a block and restore them (conf.threads 0 = leave as is)."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def __enter__(self):
+        self.before = torch.get_num_threads()
+        if self.n > 0:
+            torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc):
+        torch.set_num_threads(self.before)
+
+
+def _mask_padding(out: dict, sample: dict) -> dict:
+    vhw = sample.get("valid_hw")
+    if vhw is not None:  # padding holds no real pixels: no estimate there
+        mask = torch.zeros_like(out["confidence"], dtype=torch.bool)
+        mask[: vhw[0], : vhw[1]] = True
+        out["confidence"] = out["confidence"] * mask
+        out["confidence_stages"] = [c * mask for c in out.get("confidence_stages", [])]
+    return out
+
+
+def refine(sample: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicConf | None = None) -> dict:
+    """Pass 2 of one prepared sample (geometric.refine): depth1 [H,W] the reference's pass-1 depth,
+    src_depths per source [H,W] pass-1 depth at the sample's size (0 = none) or None."""
+    conf = conf or ClassicConf()
+    with _threads(conf.threads):
+        out = geometric.refine(torch.as_tensor(sample["imgs"]), torch.as_tensor(sample["intrinsics"]).float(),
+                               torch.as_tensor(sample["extrinsics"]).float(), depth1.float(),
+                               [None if d is None else d.float() for d in src_depths], conf)
+    out = _mask_padding({"depth": out["depth"], "confidence": out["confidence"], "confidence_stages": []}, sample)
+    return out
+
+
 def predict(sample: dict, conf: ClassicConf | None = None) -> dict:
     """One prepared depth-stage sample -> {"depth", "confidence", "confidence_stages"} ([H,W] each).
 
@@ -249,35 +310,38 @@ def predict(sample: dict, conf: ClassicConf | None = None) -> dict:
     intrinsics [V,3,3], depth_range (dmin, dmax), normal [3,H,W] or None, valid_hw (h, w) optional.
     """
     conf = conf or ClassicConf()
-    before = torch.get_num_threads()
-    if conf.threads > 0:
-        torch.set_num_threads(conf.threads)
-    try:
+    with _threads(conf.threads):
         out = estimate(torch.as_tensor(sample["imgs"]), torch.as_tensor(sample["extrinsics"]),
                        torch.as_tensor(sample["intrinsics"]), sample["depth_range"], conf,
                        None if sample.get("normal") is None else torch.as_tensor(sample["normal"]))
-    finally:
-        torch.set_num_threads(before)
-    vhw = sample.get("valid_hw")
-    if vhw is not None:  # padding holds no real pixels: no estimate there
-        mask = torch.zeros_like(out["confidence"], dtype=torch.bool)
-        mask[: vhw[0], : vhw[1]] = True
-        out["confidence"] = out["confidence"] * mask
-        out["confidence_stages"] = [c * mask for c in out["confidence_stages"]]
-    return {"depth": out["depth"], "confidence": out["confidence"],
-            "confidence_stages": out["confidence_stages"]}
+    return _mask_padding({"depth": out["depth"], "confidence": out["confidence"],
+                          "confidence_stages": out["confidence_stages"]}, sample)
+
+
+def conf_for(depth_conf) -> ClassicConf:
+    """The ClassicConf of a depth-stage conf: `method_options`, and passes=1 for `classic-sweep`."""
+    options = dict(getattr(depth_conf, "method_options", None) or {})
+    if getattr(depth_conf, "method", None) == "classic-sweep":
+        if options.get("passes", 1) != 1:
+            raise GomvsError("--method classic-sweep is the one-pass method; drop the passes option")
+        options["passes"] = 1
+    return ClassicConf.from_options(options)
 
 
 def make_backend(depth_conf, device: torch.device | None = None):
     """Depth-stage hook: build once per run, returns predict(sample) -> dict.
 
     Reads `method_options` (ClassicConf fields). The network's ndepths / interval ratios do not
-    apply (the classic cascade sizes its own hypotheses).
+    apply (the classic cascade sizes its own hypotheses). With passes=2 the callable also has
+    ``refine(sample, depth1, src_depths) -> dict``: the stage runs predict on every view first, then
+    refine on each with its sources' pass-1 depths (docs/depth_backends.md).
     """
-    conf = ClassicConf.from_options(getattr(depth_conf, "method_options", None))
+    conf = conf_for(depth_conf)
 
     def _predict(sample: dict) -> dict:
         return predict(sample, conf)
 
     _predict.conf = conf
+    if conf.passes == 2:
+        _predict.refine = lambda sample, depth1, src_depths: refine(sample, depth1, src_depths, conf)
     return _predict

@@ -1,0 +1,272 @@
+"""The training-free depth methods end to end: synthetic scenes of every kind and look, and the real sets.
+
+For each scene and each method (default: the new `classic` and the previous `classic-sweep`, side by
+side in one run) the chain `import -> depth -> fuse` runs with default options in its own workspace,
+the depth stage in a fresh child process (so its peak RSS is its own). Printed per scene and method:
+
+  F@1/2/5cm  fused-cloud F-score against the exact GT mesh / seen surface (synthetic scenes; metres)
+  P@2        precision at 2 cm
+  px<1%      share of ALL GT pixels (every view) whose written depth is within 1 % (no estimate = miss)
+  med%       median relative error over all GT pixels (a missing depth counts as an infinite error)
+  cover      share of GT pixels whose confidence passes the fusion threshold of the method's manifest
+  s/view     depth-stage wall seconds per view (torch threads as the method sets them), and the
+             load average at the end of the stage (the machine is shared: compare rows of one run)
+  MB         peak RSS of the depth process
+
+Real sets (../shared/data; skipped when absent):
+  dtu-scan24-masks   20 DTU views at 800x600: mask precision (share of fused points inside the object
+                     mask of every view whose frame they project into) and mask coverage (share of mask
+                     pixels hit by a projected fused point), pooled over views;
+  hololens-office-video  20 video frames with sensor depth: share of GT pixels with a confident depth,
+                     median relative error and share within 5 % over those.
+
+  python benchmarks/bench_mvs.py                              # 3 kinds x looks, both methods, real sets
+  python benchmarks/bench_mvs.py --kinds object --looks dark --size 320 240 --no-real   # quick look
+Rendered scenes and workspaces are cached under --cache; a workspace whose depth stage is a cache hit
+reuses its recorded timing. Seeds default to ones the method was not developed on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from bench_depth import fscore  # noqa: E402
+
+from pipelines import io  # noqa: E402
+
+SHARED = REPO.parent / "shared" / "data"
+if not SHARED.is_dir():
+    SHARED = Path("/work/shared/data")
+
+
+# ----------------------------------------------------------------------------- the chain
+def depth_child(ws: str, method: str, options: str) -> None:
+    """Run inside a fresh process: the depth stage, then print its figures as one JSON line."""
+    import resource
+
+    from pipelines import log
+    from pipelines.depth import DepthConf
+    from pipelines.depth.stage import run
+    from pipelines.workspace import Workspace
+
+    log.setup(quiet=True)
+    t0 = time.perf_counter()
+    res = run(Workspace(ws), DepthConf(method=method, method_options=json.loads(options)))
+    wall = time.perf_counter() - t0
+    print(json.dumps({"ran": res.ran, "wall": wall, "views": len(res.manifest.get("views", [])),
+                      "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "load": os.getloadavg()[0]}))
+
+
+def run_chain(scene: Path, ws: Path, method: str, options: dict | None = None, fuse: bool = True) -> dict:
+    """import -> depth (child process) -> fuse with defaults; returns timing and memory figures."""
+    from pipelines import log
+    from pipelines.cameras import import_scene
+    from pipelines.fusion.stage import make_conf
+    from pipelines.fusion.stage import run as fuse_run
+    from pipelines.workspace import Workspace
+
+    log.setup(quiet=True)
+    w = Workspace(ws)
+    import_scene.run(w, import_scene.ImportConf(scene=scene))
+    out = subprocess.run([sys.executable, __file__, "--child", str(ws), method, json.dumps(options or {})],
+                         capture_output=True, text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+    if out.returncode != 0:
+        raise RuntimeError(f"depth ({method}) failed on {scene}:\n{out.stderr[-3000:]}")
+    fig = json.loads(out.stdout.strip().splitlines()[-1])
+    record = ws / "bench_depth.json"
+    if fig["ran"]:
+        record.write_text(json.dumps(fig))
+    elif record.exists():  # cache hit: the figures of the run that made these maps
+        fig = json.loads(record.read_text())
+    if fuse:
+        fuse_run(w, make_conf())
+    return fig
+
+
+def depth_maps(ws: Path, v: int) -> tuple[np.ndarray, np.ndarray]:
+    name = f"{v:08d}"
+    return io.read_pfm(ws / "depth" / f"{name}.pfm"), io.read_pfm(ws / "confidence" / f"{name}.pfm")
+
+
+def conf_thresh(ws: Path) -> float:
+    """The fusion threshold the depth stage recorded for its method."""
+    from pipelines.workspace import Workspace
+
+    return float((Workspace(ws).manifest("depth") or {})["fusion_conf_thresh"])
+
+
+# ----------------------------------------------------------------------------- metrics
+def pixel_metrics(ws: Path, gt_of, views: list[int], thr: float) -> dict:
+    """Pooled over views: share of GT pixels within 1 % / 5 %, median rel error (missing = inf),
+    confident coverage and the median / within-5 % over the confident pixels."""
+    rel_all, rel_conf, n_gt = [], [], 0
+    for v in views:
+        d, c = depth_maps(ws, v)
+        g = gt_of(v, d.shape)
+        m = g > 0
+        rel = np.where(d[m] > 0, np.abs(d[m] - g[m]) / g[m], np.inf)
+        rel_all.append(rel)
+        rel_conf.append(rel[c[m] > thr])
+        n_gt += int(m.sum())
+    a, cf = np.concatenate(rel_all), np.concatenate(rel_conf)
+    return {"px1": float((a < 0.01).mean()), "px5": float((a < 0.05).mean()), "med": float(np.median(a) * 100),
+            "cover": len(cf) / max(n_gt, 1), "conf_med": float(np.median(cf) * 100) if len(cf) else float("nan"),
+            "conf5": float((cf < 0.05).mean()) if len(cf) else float("nan")}
+
+
+def mask_metrics(ws: Path, data: Path) -> dict:
+    """DTU masks: precision of the fused points against every view's mask, and mask coverage."""
+    pts = io.read_ply(ws / "fused.ply")["xyz"].astype(np.float64)
+    inside_all = np.ones(len(pts), bool)
+    hit, total = 0, 0
+    for cam_path in sorted((data / "cams").glob("*_cam.txt")):
+        v = int(cam_path.name[:8])
+        cam = io.read_cam(cam_path)
+        mask = io.read_image(data / "masks" / f"{v:08d}.png")
+        mask = (mask[..., 0] if mask.ndim == 3 else mask) > 127
+        H, W = mask.shape
+        pc = pts @ cam.extrinsic[:3, :3].T + cam.extrinsic[:3, 3]
+        z = pc[:, 2]
+        uv = pc @ np.asarray(cam.K).T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = np.round(uv[:, 0] / z).astype(np.int64), np.round(uv[:, 1] / z).astype(np.int64)
+        frame = (z > 0) & (x >= 0) & (x < W) & (y >= 0) & (y < H)
+        inside_all[frame] &= mask[y[frame], x[frame]]
+        covered = np.zeros_like(mask)
+        covered[y[frame], x[frame]] = True
+        hit += int((covered & mask).sum())
+        total += int(mask.sum())
+    return {"mask_prec": float(inside_all.mean()) if len(pts) else 0.0, "mask_cover": hit / max(total, 1),
+            "points": len(pts)}
+
+
+# ----------------------------------------------------------------------------- scenes
+def synth_rows(args, methods) -> list[dict]:
+    from pipelines.synth import render_scene
+
+    rows = []
+    kinds, looks = args.kinds.split(","), args.looks.split(",")
+    for i, kind in enumerate(kinds):
+        for j, look in enumerate(looks):
+            seed = args.seed + 10 * i + j
+            name = f"{kind}-{look}-s{seed}"
+            root = Path(args.cache) / f"{name}-{args.size[0]}x{args.size[1]}-v{args.views}"
+            if not (root / "gt" / "scene.json").exists():
+                render_scene(root, kind=kind, views=args.views, size=tuple(args.size), seed=seed, look=look)
+            for method in methods:
+                ws = Path(args.cache) / f"ws-{root.name}-{method}"
+                fig = run_chain(root, ws, method)
+                views = sorted(int(p.name[:8]) for p in (root / "cams").glob("*_cam.txt"))
+                gt = lambda v, shape, root=root: _resample(io.read_pfm(root / "gt" / "depth" / f"{v:08d}.pfm"), shape)  # noqa: E731
+                r = pixel_metrics(ws, gt, views, conf_thresh(ws))
+                f = fscore(io.read_ply(ws / "fused.ply")["xyz"], root)
+                r.update(scene=name, method=method, f1=f[0][3], f2=f[1][3], f5=f[2][3], p2=f[1][1],
+                         spv=fig["wall"] / max(fig["views"], 1), mb=fig["maxrss_mb"], load=fig["load"])
+                rows.append(r)
+                _print_row(r)
+    return rows
+
+
+def _resample(g: np.ndarray, shape) -> np.ndarray:
+    from pipelines.evaluate.depth_metrics import _resample_nearest
+
+    return _resample_nearest(g, *shape)
+
+
+def real_rows(args, methods) -> list[dict]:
+    rows = []
+    dtu = SHARED / "dtu-scan24-masks"
+    if dtu.is_dir():
+        for method in methods:
+            ws = Path(args.cache) / f"ws-dtu24masks-{method}"
+            fig = run_chain(dtu, ws, method)
+            r = mask_metrics(ws, dtu)
+            r.update(scene="dtu-scan24-masks", method=method, spv=fig["wall"] / max(fig["views"], 1),
+                     mb=fig["maxrss_mb"], load=fig["load"])
+            rows.append(r)
+            _print_row(r)
+    holo = SHARED / "hololens-office-video"
+    if holo.is_dir():
+        for method in methods:
+            ws = Path(args.cache) / f"ws-hololens-{method}"
+            fig = run_chain(holo, ws, method, fuse=False)
+            views = sorted(int(p.name[:8]) for p in (holo / "cams").glob("*_cam.txt"))
+
+            def gt(v, shape):
+                g = io.read_image(holo / "gt_depth" / f"{v:08d}.png").astype(np.float64) / 1000.0
+                return _resample(g[..., 0] if g.ndim == 3 else g, shape)
+
+            r = pixel_metrics(ws, gt, views, conf_thresh(ws))
+            r.update(scene="hololens-office-video", method=method, spv=fig["wall"] / max(fig["views"], 1),
+                     mb=fig["maxrss_mb"], load=fig["load"])
+            rows.append(r)
+            _print_row(r)
+    return rows
+
+
+HEADER = (f"{'scene':<24}{'method':<15}{'F@1':>6}{'F@2':>6}{'F@5':>6}{'P@2':>6}{'px<1%':>7}{'med%':>7}"
+          f"{'cover':>7}{'cmed%':>7}{'c<5%':>6}{'mPrec':>7}{'mCov':>6}{'s/view':>7}{'load':>6}{'MB':>6}")
+
+
+def _print_row(r: dict) -> None:
+    def g(k, fmt):
+        v = r.get(k)
+        return f"{v:{fmt}}" if v is not None and v == v else f"{'-':>{int(fmt.split('.')[0])}}"
+
+    print(f"{r['scene']:<24}{r['method']:<15}{g('f1', '6.3f')}{g('f2', '6.3f')}{g('f5', '6.3f')}{g('p2', '6.3f')}"
+          f"{g('px1', '7.3f')}{g('med', '7.3f')}{g('cover', '7.3f')}{g('conf_med', '7.2f')}{g('conf5', '6.3f')}"
+          f"{g('mask_prec', '7.3f')}{g('mask_cover', '6.3f')}{g('spv', '7.2f')}{g('load', '6.1f')}{g('mb', '6.0f')}",
+          flush=True)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--kinds", default="object,street,room")
+    ap.add_argument("--looks", default="plain,hard", help="synth looks (pipelines.synth.look.LOOKS)")
+    ap.add_argument("--methods", default="classic,classic-sweep")
+    ap.add_argument("--seed", type=int, default=9100, help="first seed (held out from development)")
+    ap.add_argument("--views", type=int, default=16)
+    ap.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
+    ap.add_argument("--no-real", action="store_true", help="skip the real sets")
+    ap.add_argument("--no-synth", action="store_true", help="only the real sets")
+    ap.add_argument("--cache", default="/tmp/bench_mvs")
+    ap.add_argument("--json", help="also write the rows here")
+    ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        depth_child(*args.child)
+        return
+    methods = args.methods.split(",")
+    print(f"load average at start {os.getloadavg()[0]:.1f} (2-core machine shared with others)")
+    print(HEADER)
+    print("-" * len(HEADER))
+    rows = ([] if args.no_synth else synth_rows(args, methods)) + ([] if args.no_real else real_rows(args, methods))
+    print()
+    print("summary: medians over scenes per method")
+    for method in methods:
+        sel = [r for r in rows if r["method"] == method and "f1" in r]
+        if sel:
+            med = {k: float(np.median([r[k] for r in sel])) for k in ("f1", "f2", "f5", "p2", "px1", "med", "cover", "spv")}
+            worst = {k: min(r[k] for r in sel) for k in ("f1", "f2", "f5", "p2")}
+            print(f"  {method:<15} F {med['f1']:.3f}/{med['f2']:.3f}/{med['f5']:.3f} (worst {worst['f1']:.3f}/"
+                  f"{worst['f2']:.3f}/{worst['f5']:.3f}), P@2 {med['p2']:.3f} (worst {worst['p2']:.3f}), "
+                  f"px<1% {med['px1']:.3f}, med {med['med']:.3f} %, cover {med['cover']:.3f}, {med['spv']:.2f} s/view")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

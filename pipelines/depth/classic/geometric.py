@@ -1,0 +1,172 @@
+"""Pass 2 of the training-free method: multi-view geometric consistency (ACMM-style).
+
+Pass 1 (mvs.estimate) gives every view a photometric depth map. Pass 2 revisits one reference view
+knowing its sources' pass-1 depths:
+
+1. candidates: the reference's own pass-1 depth, plus each source's pass-1 depth carried into the
+   reference (forward splat, z-buffered). Where the reference's own sweep failed (too few sources
+   saw it, a dark or flat patch) a source that saw the surface proposes it (ACMM's propagation of
+   hypotheses between views, with whole views as the neighbours);
+2. each candidate is scored photometrically (windowed ZNCC, mean of the best-k sources, as pass 1)
+   plus `geo_weight` per source whose depth agrees with it (forward-backward check: reprojection
+   error under `geo_px` pixels and relative depth difference under `geo_rel`), and the best wins;
+3. a short local sweep around the winner (3 hypotheses, parabola) restores sub-step precision;
+4. confidence = geometric consistency: min(votes, `geo_views`) / `geo_views`, a vote being a source
+   (or the reference's own pass-1 depth) that agrees with the final depth, except the one whose
+   candidate won (it agrees with itself trivially). It means
+   "the other views saw the same surface here", so correct depth on dark, low-contrast surfaces
+   keeps it and a photometrically good but wrong depth (repetitive texture) loses it.
+
+Every step is a pure function of (sample, source depth maps): deterministic, no random numbers.
+Shapes: S sources, N candidates, h x w the reference resolution (all maps at the sample's size).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from . import cost as C
+
+
+def _backproject(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
+    """World points [3, *depth.shape] of every pixel of the camera (K [3,3], E world->cam [4,4])."""
+    h, w = depth.shape[-2:]
+    ray = C.pixel_rays(K, h, w)  # [3,h,w]
+    Ei = torch.linalg.inv(E)
+    pc = ray.view(3, *([1] * (depth.dim() - 2)), h, w) * depth.unsqueeze(0)
+    return torch.einsum("ij,j...->i...", Ei[:3, :3], pc) + Ei[:3, 3].view(3, *([1] * depth.dim()))
+
+
+def _project(X: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """World points [3,...] -> (x, y, z) pixel coordinates and depth in the camera K, E."""
+    pc = torch.einsum("ij,j...->i...", E[:3, :3], X) + E[:3, 3].view(3, *([1] * (X.dim() - 1)))
+    z = pc[2]
+    zs = z.clamp(min=1e-9)
+    uv = torch.einsum("ij,j...->i...", K[:2], pc)
+    return uv[0] / zs, uv[1] / zs, z
+
+
+def _nearest(img: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """img [h,w] at rounded (x, y) (any shape); returns (values, inside mask)."""
+    h, w = img.shape
+    xi, yi = torch.round(x).long(), torch.round(y).long()
+    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    idx = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1))
+    return img.reshape(-1)[idx.reshape(-1)].view(x.shape) * inside, inside
+
+
+def consistency(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list[torch.Tensor | None],
+                px: float, rel: float) -> torch.Tensor:
+    """Which sources agree with each candidate depth: [S,N,h,w] bool (all False for a None source).
+
+    cand [N,h,w] reference depths (0 = none); K [V,3,3], E [V,4,4] (reference first); src_depths:
+    per source [h,w] pass-1 depth at the sample's resolution (0 = none) or None (not available).
+    Forward-backward: the candidate's point is projected into the source, the source's depth at that
+    pixel back-projected and projected into the reference again; it agrees when it lands within `px`
+    pixels of where it started and its depth is within `rel` of the candidate's. The source's depth
+    is back-projected at the projected point itself (not the rounded pixel), so the round trip
+    measures depth disagreement rather than rounding.
+    """
+    N, h, w = cand.shape
+    K, E = K.double(), E.double()
+    ray = C.pixel_rays(K[0], h, w).to(cand.dtype)  # [3,h,w]
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=cand.dtype, device=cand.device),
+                            torch.arange(w, dtype=cand.dtype, device=cand.device), indexing="ij")
+    out = torch.zeros(len(src_depths), N, h, w, dtype=torch.bool, device=cand.device)
+    Ei = torch.linalg.inv(E[0])
+    for j, dj in enumerate(src_depths, start=1):
+        if dj is None:
+            continue
+        rel_T = E[j] @ Ei  # ref camera -> source camera
+        R, t = rel_T[:3, :3], rel_T[:3, 3]
+        a = torch.einsum("ij,jhw->ihw", (K[j] @ R).to(cand.dtype), ray)  # [3,h,w]
+        b = (K[j] @ t).to(cand.dtype)
+        hx, hy, hz = (a[i] * cand + b[i] for i in range(3))  # homogeneous source pixel, [N,h,w]
+        zs = hz.clamp(min=1e-9)
+        u, v = hx / zs, hy / zs
+        ds, inside = _nearest(dj, u, v)
+        ok = inside & (ds > 0) & (hz > 0) & (cand > 0)
+        # back: X_ref = R^T (ds K_j^-1 [u,v,1] - t), pixel = K_ref X_ref
+        M = (K[0] @ R.T @ torch.linalg.inv(K[j])).to(cand.dtype)
+        c = (-(K[0] @ R.T @ t)).to(cand.dtype)
+        gx, gy, gz = (ds * (M[i, 0] * u + M[i, 1] * v + M[i, 2]) + c[i] for i in range(3))
+        gzs = gz.clamp(min=1e-9)
+        err2 = (gx / gzs - xs) ** 2 + (gy / gzs - ys) ** 2
+        out[j - 1] = ok & (err2 < px * px) & ((gz - cand).abs() < rel * cand)
+    return out
+
+
+def splat(src_depth: torch.Tensor, K_src: torch.Tensor, E_src: torch.Tensor, K_ref: torch.Tensor,
+          E_ref: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """A source's depth map [hs,ws] carried into the reference view: [h,w] z-depths (0 = none).
+
+    Each source pixel's point lands on the reference pixel nearest to its projection (at most half
+    a pixel off, so a slanted surface's depth stays within half a pixel's depth gradient; the local
+    sweep of refine() removes the rest); the nearest surface wins (z-buffer via scatter_reduce amin,
+    order-independent, so deterministic). Where the source is magnified some pixels stay empty.
+    """
+    X = _backproject(src_depth, K_src, E_src).reshape(3, -1)
+    keep = src_depth.reshape(-1) > 0
+    x, y, z = _project(X[:, keep], K_ref, E_ref)
+    big = torch.finfo(z.dtype).max
+    buf = torch.full((h * w,), big, dtype=z.dtype, device=z.device)
+    xi, yi = torch.round(x).long(), torch.round(y).long()
+    ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h) & (z > 0)
+    buf.scatter_reduce_(0, (yi * w + xi)[ok], z[ok], reduce="amin")
+    return torch.where(buf < big, buf, torch.zeros_like(buf)).view(h, w)
+
+
+def photometric(gray: torch.Tensor, K: torch.Tensor, E: torch.Tensor, hyp: torch.Tensor, window: int,
+                var_floor: float, topk: int) -> torch.Tensor:
+    """ZNCC of candidate depths hyp [N,h,w] (fronto-parallel windows, best-k sources): [N,h,w]."""
+    warped, valid = C.warp_sources(gray[1:], K[0], E[0], K[1:], E[1:], hyp.clamp(min=1e-6))
+    sim = C.zncc_volume(gray[:1], warped, valid, window, var_floor)
+    return torch.where(hyp > 0, C.best_k_mean(sim, topk), hyp.new_tensor(-1.0))
+
+
+@torch.inference_mode()
+def refine(imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth1: torch.Tensor,
+           src_depths: list[torch.Tensor | None], conf) -> dict:
+    """Pass 2 for one reference view.
+
+    imgs [V,3,h,w] in [0,1] (reference first), K [V,3,3], E [V,4,4], depth1 [h,w] the reference's
+    pass-1 depth, src_depths per source [h,w] or None; conf: ClassicConf (geo_* fields, window,
+    var_floor, topk). Returns depth [h,w], confidence [h,w] in [0,1] and diagnostics.
+    """
+    V, _, h, w = imgs.shape
+    gray = C.to_gray(imgs.float())
+    owner = [0] + [j for j, d in enumerate(src_depths, 1) if d is not None]  # who proposed each candidate
+    cand = torch.stack([depth1] + [splat(src_depths[j - 1], K[j], E[j], K[0], E[0], h, w) for j in owner[1:]])
+    win = conf.windows[-1]
+    photo = photometric(gray, K, E, cand, win, conf.var_floor, conf.topk)
+    geo = consistency(cand, K, E, src_depths, conf.geo_px, conf.geo_rel).sum(0)
+    score = photo + conf.geo_weight * geo.clamp(max=conf.geo_views).float()
+    score = torch.where(cand > 0, score, score.new_tensor(-1e9))
+    best = score.argmax(0, keepdim=True)
+    depth = cand.gather(0, best)[0]
+    photo_best = photo.gather(0, best)[0]
+    if conf.geo_step > 0:
+        # local sweep around the winner: the splatted candidates sit up to half a pixel off their point
+        step = conf.geo_step * depth
+        lin = torch.tensor([-1.0, 0.0, 1.0], dtype=depth.dtype, device=depth.device).view(3, 1, 1)
+        hyp = depth + lin * step
+        ph = photometric(gray, K, E, torch.where(depth > 0, hyp, torch.zeros_like(hyp)), win, conf.var_floor, conf.topk)
+        sm, s0, sp = ph.unbind(0)
+        denom = sm - 2 * s0 + sp
+        ok = (denom < -1e-6) & (s0 >= sm) & (s0 >= sp)
+        off = torch.where(ok, 0.5 * (sm - sp) / denom.clamp(max=-1e-6), torch.zeros_like(s0)).clamp(-1, 1)
+        depth = torch.where(depth > 0, depth + off * step, depth)
+        photo_best = torch.maximum(s0, torch.maximum(sm, sp))
+    # Votes: the sources, and the reference's own pass-1 depth, that agree with the final depth;
+    # the one that proposed the winning candidate does not vote (it agrees with itself trivially).
+    agree = consistency(depth[None], K, E, src_depths, conf.geo_px, conf.geo_rel)[:, 0]  # [S,h,w]
+    own = (depth - depth1).abs() < conf.geo_rel * depth
+    voters = torch.cat([own[None], agree], 0)  # [1+S,h,w], index = proposer id
+    proposer = torch.tensor(owner, device=depth.device)[best[0]]  # [h,w]
+    ids = torch.arange(voters.shape[0], device=depth.device).view(-1, 1, 1)
+    n_agree = (voters & (ids != proposer)).sum(0)
+    avail = sum(d is not None for d in src_depths)
+    need = max(1, min(conf.geo_views, avail))
+    confidence = (n_agree.clamp(max=need).float() / need) * (depth > 0)
+    return {"depth": depth, "confidence": confidence, "agree": n_agree, "choice": best[0],
+            "photo": photo_best}

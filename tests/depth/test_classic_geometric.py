@@ -1,0 +1,76 @@
+"""Pass 2 of the training-free method (pipelines.depth.classic.geometric): the forward-backward
+consistency count, the splat of a source's depth into the reference, and refine() recovering a
+broken patch from its sources while its confidence drops depth no source agrees with. Analytic
+textured planes with exact GT depth in every view (test_classic's renderer), 160x120, 5 views."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from planes import look_at, render_planes  # tests/planes.py
+
+from pipelines.depth.classic import ClassicConf
+from pipelines.depth.classic.geometric import consistency, refine, splat
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A slanted textured plane in front of a back wall (an occlusion edge), 5 cameras on an arc."""
+    W, H = 160, 120
+    f = 0.9 * W
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    s = np.deg2rad(40.0)
+    n0 = np.array([0.0, np.sin(s), -np.cos(s)])
+    n1 = np.array([0.0, 0.0, -1.0])
+    planes = [(n0, n0 @ np.array([0.0, 0.0, 4.0])), (n1, n1 @ np.array([0.0, 0.0, 5.5]))]
+    xs = np.linspace(-0.6, 0.6, 5)
+    order = [2, 0, 1, 3, 4]
+    Es = [look_at([xs[i], 0.05 * (i % 2), 0.0], [0.0, 0.0, 4.5]) for i in order]
+    imgs, depth, _ = render_planes(planes, K, Es, (W, H), seed=5)
+    return {"imgs": torch.tensor(imgs), "K": torch.tensor(np.repeat(K[None], 5, 0), dtype=torch.float32),
+            "E": torch.tensor(np.stack(Es), dtype=torch.float32), "depth": torch.tensor(depth)}
+
+
+def test_consistency_counts_agreeing_sources(scene):
+    d, K, E = scene["depth"], scene["K"], scene["E"]
+    srcs = list(d[1:])
+    right = consistency(d[:1], K, E, srcs, px=1.0, rel=0.01)[:, 0].sum(0)
+    wrong = consistency(d[:1] * 1.03, K, E, srcs, px=1.0, rel=0.01)[:, 0].sum(0)
+    assert right.float().mean() > 3.0  # of 4 sources; a few pixels fall outside a source or behind the edge
+    assert (right >= 2).float().mean() > 0.95
+    assert (wrong == 0).float().mean() > 0.99  # 3 % off is never "the same surface"
+    none = consistency(d[:1], K, E, [None, None, None, None], px=1.0, rel=0.01)
+    assert int(none.sum()) == 0
+
+
+def test_splat_carries_a_source_depth_into_the_reference(scene):
+    d, K, E = scene["depth"], scene["K"], scene["E"]
+    H, W = d.shape[-2:]
+    s = splat(d[1], K[1], E[1], K[0], E[0], H, W)
+    both = (s > 0) & (d[0] > 0)
+    assert both.float().mean() > 0.85
+    rel = ((s - d[0]).abs() / d[0])[both]
+    assert (rel < 0.005).float().mean() > 0.93  # off only at the occlusion edge and half-pixel slants
+    assert torch.equal(s, splat(d[1], K[1], E[1], K[0], E[0], H, W))  # deterministic (amin z-buffer)
+
+
+def test_refine_recovers_a_broken_patch_and_confidence_means_agreement(scene):
+    d, K, E = scene["depth"], scene["K"], scene["E"]
+    gen = torch.Generator().manual_seed(0)
+    broken = d[0].clone()
+    patch = (slice(30, 80), slice(40, 110))
+    broken[patch] = broken[patch] * (1 + 0.3 * (torch.rand(broken[patch].shape, generator=gen) - 0.5))
+    conf = ClassicConf(windows=(5, 5, 5))
+    out = refine(scene["imgs"], K, E, broken, list(d[1:]), conf)
+    rel = (out["depth"] - d[0]).abs() / d[0]
+    assert (rel[patch] < 0.01).float().mean() > 0.9  # the sources' depths won back the patch
+    assert (rel < 0.01).float().mean() > 0.95
+    assert (out["confidence"][patch] >= 0.5).float().mean() > 0.9
+    again = refine(scene["imgs"], K, E, broken, list(d[1:]), conf)
+    assert torch.equal(out["depth"], again["depth"]) and torch.equal(out["confidence"], again["confidence"])
+    # Sources that disagree with the reference and with each other (each off by its own 5-7 %): no
+    # depth gets a vote, so no confidence, although the reference's own depth is right and
+    # photometrically perfect; a source's own proposal does not vote for itself.
+    liar = refine(scene["imgs"], K, E, d[0], [x * s for x, s in zip(d[1:], (0.93, 0.95, 1.05, 1.07))], conf)
+    assert (liar["confidence"] == 0).float().mean() > 0.98
