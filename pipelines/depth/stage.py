@@ -531,6 +531,7 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
     todo_ids = set(stage.pending([p.view for p in plans], _files))
     todo = [p for p in plans if p.view in todo_ids]
     infos: list[dict] = []
+    infos1: list[dict] = []  # pass 1 of a two-pass method (its own workers)
     if todo:
         batches = [todo[i:i + conf.batch_size] for i in range(0, len(todo), conf.batch_size)]
         plan = parallel.resolve(conf.parallel, len(batches))
@@ -555,7 +556,7 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
             runs = parallel.map_unordered(replace(job, phase="pass1"), [[p] for p in first], conf.parallel,
                                           stage.dir, gpu=gpu)
             for _, _, info in log.track(runs, f"{label}, pass 1/2", total=len(first)):
-                infos.append(info)
+                infos1.append(info)
             job = replace(job, phase="pass2")
             label += ", pass 2/2"
         runs = parallel.map_unordered(job, batches, conf.parallel, stage.dir, gpu=gpu)
@@ -565,7 +566,8 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
     result = stage.commit({"skipped_views": lonely,
                              "views_without_normals": no_normal, "device": str(device), "method": method,
                              "fusion_conf_thresh": fusion_conf_thresh(conf, method),
-                             "workers": parallel.summarize(infos)})
+                             "workers": parallel.summarize(infos),
+                             **({"workers_pass1": parallel.summarize(infos1)} if infos1 else {})})
     kept = f", {stage.kept} kept" if stage.kept else ""
     log.summary("depth", f"{len(todo)} views computed, {stage.resumed} resumed{kept} ({method})", timer.elapsed,
                 str(ws.path("depth")))
