@@ -206,8 +206,10 @@ def real_rows(args, methods) -> list[dict]:
             views = sorted(int(p.name[:8]) for p in (holo / "cams").glob("*_cam.txt"))
 
             def gt(v, shape):
-                g = io.read_image(holo / "gt_depth" / f"{v:08d}.png").astype(np.float64) / 1000.0
-                return _resample(g[..., 0] if g.ndim == 3 else g, shape)
+                import cv2  # 16-bit PNG in millimetres: io.read_image would give 8-bit RGB
+
+                g = cv2.imread(str(holo / "gt_depth" / f"{v:08d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
+                return _resample(g / 1000.0, shape)
 
             r = pixel_metrics(ws, gt, views, conf_thresh(ws))
             r.update(scene="hololens-office-video", method=method, spv=fig["wall"] / max(fig["views"], 1),
