@@ -17,7 +17,6 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .errors import GomvsError
@@ -362,6 +361,8 @@ def list_images(folder: Path) -> list[Path]:
 
 def read_image(path: Path) -> np.ndarray:
     """Read an image as uint8 RGB [H, W, 3]; unreadable or truncated files raise :class:`GomvsError`."""
+    import cv2  # here, not at module level: `gomvs --help` and cache hits never load OpenCV
+
     path = Path(path)
     data = np.fromfile(path, dtype=np.uint8) if path.exists() else None
     if data is None:
@@ -386,6 +387,8 @@ def is_truncated(path: Path, data: np.ndarray) -> bool:
 
 
 def write_image(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
     path = Path(path)
     bgr = cv2.cvtColor(np.asarray(rgb), cv2.COLOR_RGB2BGR) if np.asarray(rgb).ndim == 3 else rgb
     ok, buf = cv2.imencode(path.suffix, bgr)

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .io import atomic_write_bytes
 
 
 def write_png(path: Path, bgr: np.ndarray) -> None:
+    import cv2
+
     ok, buf = cv2.imencode(".png", bgr)
     if ok:
         atomic_write_bytes(Path(path), buf.tobytes())
@@ -18,6 +19,8 @@ def write_png(path: Path, bgr: np.ndarray) -> None:
 
 def depth_png(path: Path, depth: np.ndarray, lo: float | None = None, hi: float | None = None) -> None:
     """Turbo colour map over the 2nd..98th percentile of valid depth; no estimate (0) is black."""
+    import cv2
+
     valid = np.isfinite(depth) & (depth > 0)
     if lo is None or hi is None:
         if valid.any():
@@ -32,6 +35,8 @@ def depth_png(path: Path, depth: np.ndarray, lo: float | None = None, hi: float 
 
 def normal_png(path: Path, normal: np.ndarray) -> None:
     """Normals [3,H,W] in [-1,1] shown as (n+1)/2 RGB, the usual convention; invalid (0) is black."""
+    import cv2
+
     rgb = np.clip((normal.transpose(1, 2, 0) + 1) * 127.5, 0, 255).astype(np.uint8)
     rgb[np.abs(normal).sum(0) == 0] = 0
     write_png(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
@@ -39,6 +44,8 @@ def normal_png(path: Path, normal: np.ndarray) -> None:
 
 def confidence_png(path: Path, conf: np.ndarray) -> None:
     """Confidence in [0,1] as a grey-to-white-hot colour map (inferno)."""
+    import cv2
+
     c = (255 * np.clip(np.nan_to_num(conf), 0, 1)).astype(np.uint8)
     write_png(path, cv2.applyColorMap(c, cv2.COLORMAP_INFERNO))
 
@@ -71,6 +78,8 @@ def cloud_png(path: Path, xyz: np.ndarray, rgb: np.ndarray, K: np.ndarray, E: np
               hw: tuple[int, int], width: int = 640) -> None:
     """A look-at-able render of a point cloud: the view from camera (K, E) at image size hw beside
     an oblique view (the same camera orbited 30 degrees about the cloud's median point)."""
+    import cv2
+
     xyz = np.asarray(xyz, np.float64)
     h, w = hw
     s = width / w

@@ -55,9 +55,17 @@ def parse_views(spec: str | None) -> list[int] | None:
     if not spec:
         return None
     try:
-        return parse_id_list(spec)
+        ids = parse_id_list(spec)
     except ValueError:
         raise GomvsError(f"--views '{spec}': expected ids like 0,3,5-8") from None
+    for part in spec.split(","):
+        a, _, b = part.partition("-")
+        if b and int(b) < int(a):
+            raise GomvsError(f"--views '{spec}': the range {part} is empty (it ends before it starts); "
+                             f"write {b}-{a}")
+    if not ids:
+        raise GomvsError(f"--views '{spec}': no view ids given; e.g. --views 0,3,5-8")
+    return ids
 
 
 def not_built(command: str, issue: int) -> None:

@@ -175,13 +175,17 @@ def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict
 
 
 def _check_conf(conf: SfmConf) -> None:
+    if conf.max_features < 16 or conf.peak_threshold <= 0:
+        raise GomvsError("--max-features must be >= 16 and --peak-threshold > 0")
+
+
+def _check_camera_model(conf: SfmConf) -> None:
+    """After the cache check: loading pycolmap costs more than a whole cache hit."""
     import pycolmap
 
     models = [m for m in pycolmap.CameraModelId.__members__ if m not in ("INVALID", "EQUIRECTANGULAR")]
     if conf.camera_model not in models:
         raise GomvsError(f"--camera-model {conf.camera_model}: not a COLMAP camera model; use one of {', '.join(models)}")
-    if conf.max_features < 16 or conf.peak_threshold <= 0:
-        raise GomvsError("--max-features must be >= 16 and --peak-threshold > 0")
 
 
 @exclusive
@@ -211,6 +215,7 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> StageResult:
             ws.tidy("sfm", ws.manifest("sfm")["key"])
             log.summary("sfm", "cache hit, nothing to do", timer.elapsed, str(ws.root))
             return ws.hit("sfm")
+    _check_camera_model(conf)
     good, sizes, skipped = check_images(files)
     same_size = len(set(sizes.values())) == 1
     mode = conf.camera_mode if conf.camera_mode != "auto" else ("single" if same_size else "per-image")

@@ -35,9 +35,7 @@ import struct
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
-import torch
 
 from .. import log, parallel, preview
 from ..errors import GomvsError
@@ -51,7 +49,12 @@ from ..io import (
     view_name,
     write_pfm,
 )
+from ..lazy import lazy_import
 from ..workspace import StageResult, Workspace, exclusive
+
+# Loaded when a view is computed, not for a cache hit (see pipelines/lazy.py).
+cv2 = lazy_import("cv2")
+torch = lazy_import("torch")
 
 METHODS = ("auto", "gomvs", "classic", "classic-sweep")
 PRECISIONS = ("fp32", "bf16", "fp16")
@@ -516,9 +519,19 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
     ws.require_scene()
     sfm_key = ws.require_key("sfm", f"run `gomvs sfm IMAGES -w {ws.root}` or `gomvs import SCENE -w {ws.root}` first")
     method = resolve_method(conf)
-    # On Ray the GPUs are the cluster's: the driver need not have one.
+    # On Ray the GPUs are the cluster's: the driver need not have one. An explicit device (or fp16,
+    # which needs CUDA) is checked before anything else; "auto" is resolved only when there is
+    # work, so a cache hit never loads torch.
     remote_cuda = conf.parallel.ray is not None and conf.device.startswith("cuda")
-    device = torch.device("cuda") if remote_cuda else resolve_device(conf.device)
+    if remote_cuda:
+        device = torch.device("cuda")
+    elif conf.device != "auto" or conf.precision == "fp16":
+        device = resolve_device(conf.device)
+    else:
+        device = None
+    if conf.precision == "fp16" and device.type != "cuda":
+        raise GomvsError(f"--precision fp16 needs a CUDA device (this run would use {device.type}); "
+                         "use --precision bf16 (fast on recent CPUs) or fp32")
     plans, lonely = plan_views(ws, conf)
     if not plans:
         raise GomvsError(f"{ws.pair_path}: no view has source views; check pair.txt (rerun `gomvs sfm`)")
@@ -530,6 +543,7 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
         return ws.hit("depth")
     todo_ids = set(stage.pending([p.view for p in plans], _files))
     todo = [p for p in plans if p.view in todo_ids]
+    device = device or resolve_device(conf.device)
     infos: list[dict] = []
     infos1: list[dict] = []  # pass 1 of a two-pass method (its own workers)
     if todo:

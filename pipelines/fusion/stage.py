@@ -25,15 +25,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
-import cv2
 import numpy as np
-import torch
 
 from .. import log
 from ..errors import GomvsError
+from ..lazy import lazy_import
 from ..preview import cloud_png
 from ..workspace import StageResult, Workspace, exclusive
-from . import filters as ff
 from .views import (
     ArraySource,
     MemorySink,
@@ -45,6 +43,11 @@ from .views import (
     depth_camera,
     reference_order,
 )
+
+# Loaded when fusion computes, not for a cache hit (see pipelines/lazy.py).
+cv2 = lazy_import("cv2")
+torch = lazy_import("torch")
+ff = lazy_import("pipelines.fusion.filters")
 
 # ---------------------------------------------------------------------------------------- config
 # GoMVS dynamic_fusion.py per-scene photometric thresholds (t0, t1, t2), reference 3.5.

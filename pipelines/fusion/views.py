@@ -16,12 +16,14 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import torch
 
 from .. import log
 from ..errors import GomvsError
 from ..io import Camera, find_normal_file, read_image, read_normal, read_pfm, view_name
+from ..lazy import lazy_import
 from ..workspace import Workspace
+
+torch = lazy_import("torch")  # loaded when a view is (see pipelines/lazy.py)
 
 
 # ---------------------------------------------------------------------------------------- inputs

@@ -8,12 +8,13 @@
 Heavy pieces (the network, timm) are imported lazily, so depth code can import this package cheaply.
 """
 
-from .from_depth import normals_from_depth, valid_depth_mask
-
 __all__ = ["normals_from_depth", "valid_depth_mask", "run", "NormalsConf"]
 
 
-def __getattr__(name):  # lazy: the stage pulls in the workspace and log modules
+def __getattr__(name):  # lazy: from_depth pulls in torch, the stage the workspace and log modules
+    if name in ("normals_from_depth", "valid_depth_mask"):
+        from . import from_depth
+        return getattr(from_depth, name)
     if name in ("run", "NormalsConf"):
         from . import stage
         return getattr(stage, name)

@@ -22,12 +22,13 @@ import hashlib
 import importlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
-
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING, Callable
 
 from ..errors import GomvsError
+
+if TYPE_CHECKING:  # torch is imported by the model loaders, not by the registry (`gomvs --help`)
+    import torch
+    from torch import Tensor
 
 # name -> "module:function"; imported only when chosen, so heavy models cost nothing until used.
 MODELS: dict[str, str] = {
