@@ -30,6 +30,22 @@ def view_name(view_id: int) -> str:
 
 
 # ----------------------------------------------------------------------------------------- atomic
+def _read_umask() -> int:
+    # Python has no getter: set and restore. Done once at import, before any worker thread exists,
+    # because the umask is process-wide and a thread creating a file in between would get mode 0666.
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+UMASK = _read_umask()
+
+
+def default_mode(directory: bool = False) -> int:
+    """The mode open()/mkdir() would give a new file or folder under the process umask."""
+    return (0o777 if directory else 0o666) & ~UMASK
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write through a temp file in the same folder and rename, so readers never see half a file.
 
@@ -40,6 +56,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, default_mode())  # mkstemp makes 0600; the result should look like any written file
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -83,3 +83,35 @@ def test_fp16_on_cpu_is_refused_before_any_work(done_ws):
     assert "fp16 needs a CUDA device" in r.output, r.output
     assert len([ln for ln in r.output.splitlines() if ln.strip()]) == 1
     assert _manifests(ws) == before
+
+
+def test_every_workspace_file_respects_the_umask(done_ws):
+    """Atomic writes (mkstemp) used to leave cams, pair.txt, PFMs, PNGs and manifests at 0600."""
+    from pipelines.io import default_mode
+
+    _, ws = done_ws
+    wrong = {}
+    for p in ws.rglob("*"):
+        if ".staging" in p.parts or p.is_symlink():
+            continue
+        want = default_mode(directory=p.is_dir())
+        if (p.stat().st_mode & 0o777) != want:
+            wrong[str(p.relative_to(ws))] = oct(p.stat().st_mode & 0o777)
+    assert not wrong, f"not {oct(default_mode())}: {dict(list(wrong.items())[:8])}"
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027, 0o002])
+def test_atomic_writes_follow_any_umask(tmp_path, umask):
+    code = f"""
+import os; os.umask({umask})
+import numpy as np
+from pipelines import io
+io.write_pfm('{tmp_path}/d.pfm', np.ones((2, 3), np.float32))
+io.atomic_write_bytes('{tmp_path}/m.json', b'{{}}')
+from pipelines.synth import render_scene
+render_scene('{tmp_path}/scene', kind='object', views=2, size=(32, 24), seed=0, points=10)
+"""
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    for name in ("d.pfm", "m.json", "scene/pair.txt"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o666 & ~umask, name
+    assert (tmp_path / "scene").stat().st_mode & 0o777 == 0o777 & ~umask

@@ -230,6 +230,7 @@ def render_scene(out: Path, kind: str = "object", views: int = 16, size=(640, 48
     cams = sample_cameras(scene, int(views), (w, h), seed, path)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.synth-"))
+    tmp.chmod(io.default_mode(directory=True))  # mkdtemp makes 0700; the scene folder is renamed from it
     try:
         _write(tmp, scene, cams, (w, h), seed, points, shadows, noise_sigma)
         if out.exists():
