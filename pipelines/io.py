@@ -165,10 +165,14 @@ def read_cam(path: Path) -> Camera:
             raise GomvsError(f"{path}: depth line needs at least 'depth_min depth_interval'")
     if not (np.isfinite(extrinsic).all() and np.isfinite(K).all() and np.isfinite(depth).all()):
         raise GomvsError(f"{path}: the cam file contains NaN or inf; regenerate it (gomvs sfm or gomvs import)")
-    if abs(K[0, 0]) < 1e-12 or abs(K[1, 1]) < 1e-12:
-        raise GomvsError(f"{path}: intrinsic has a zero focal length")
+    check_intrinsic(K, path)
+    if rest and not (depth[0] > 0 and depth[1] > 0):
+        raise GomvsError(f"{path}: depth line '{rest[0]}' needs depth_min > 0 and depth_interval > 0; "
+                         "regenerate the cam file (gomvs sfm or gomvs import) or fix its line 11")
     R = extrinsic[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3):
+    with np.errstate(all="ignore"):  # 1e300 entries overflow here; the check still fails as it should
+        rotation = np.allclose(R @ R.T, np.eye(3), atol=1e-3)
+    if not rotation:
         raise GomvsError(f"{path}: the extrinsic's 3x3 block is not a rotation (world->camera expected)")
     cam = Camera(extrinsic, K, depth[0], depth[1])
     if len(depth) >= 3:
@@ -182,6 +186,19 @@ def _num(v: float) -> str:
     """Shortest text that reads back as the same float64 (repr): a cam file written from a read one
     keeps its numbers exactly (the depth list is built from them, so an ulp matters)."""
     return repr(float(v))
+
+
+def check_intrinsic(K: np.ndarray, path: Path) -> None:
+    """A pinhole K: [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 and a skew far below fx."""
+    fx, fy = K[0, 0], K[1, 1]
+    if not (np.allclose(K[2], [0, 0, 1], atol=1e-6) and abs(K[1, 0]) < 1e-6):
+        raise GomvsError(f"{path}: the intrinsic is not a camera matrix (rows 2-3 must be '0 fy cy' and "
+                         f"'0 0 1', got {K[1].tolist()} and {K[2].tolist()})")
+    if not (fx > 1e-9 and fy > 1e-9):
+        raise GomvsError(f"{path}: the intrinsic's focal length must be positive (fx {fx:g}, fy {fy:g})")
+    if abs(K[0, 1]) > 0.05 * fx or not (1e-3 < fx / fy < 1e3):
+        raise GomvsError(f"{path}: implausible intrinsic (skew {K[0, 1]:g}, fx {fx:g}, fy {fy:g}); "
+                         "check that the matrix is K in pixels")
 
 
 def format_cam(cam: Camera) -> str:
@@ -240,6 +257,9 @@ def read_pair(path: Path) -> Pairs:
         if m < 0:
             raise GomvsError(f"{path}: malformed pair file, view {ref} has a negative source count")
         pairs[ref] = [(take(int), take(float)) for _ in range(m)]
+        if any(s == ref for s, _ in pairs[ref]):
+            raise GomvsError(f"{path}: malformed pair file, view {ref} is listed as its own source; "
+                             "regenerate it (gomvs sfm or gomvs import --recompute-pairs)")
     if pos != len(tokens):
         raise GomvsError(f"{path}: malformed pair file, {len(tokens) - pos} extra tokens after {n} views")
     return pairs
@@ -266,7 +286,11 @@ def read_pfm(path: Path) -> np.ndarray:
             while dims.startswith("#"):
                 dims = f.readline().decode("latin-1")
             w, h = (int(v) for v in dims.split())
+            if w <= 0 or h <= 0:
+                raise ValueError(f"dimensions {w} x {h}")
             scale = float(f.readline().decode("latin-1").strip())
+            if not np.isfinite(scale) or scale == 0:
+                raise ValueError(f"scale {scale}")
             data = np.fromfile(f, dtype="<f4" if scale < 0 else ">f4")
     except (OSError, ValueError, UnicodeDecodeError) as e:
         raise GomvsError(f"{path}: not a readable PFM file ({e})") from None
@@ -295,6 +319,29 @@ def pfm_is_complete(path: Path) -> bool:
     return ch is not None and body == w * h * ch * 4
 
 
+def read_depth(path: Path) -> np.ndarray:
+    """A depth map [H, W]: finite and >= 0 everywhere (0 = no estimate), else one line naming the file."""
+    d = read_pfm(path)
+    if d.ndim != 2:
+        raise GomvsError(f"{path}: a depth map must have one channel, got {d.shape}")
+    bad = ~np.isfinite(d) | (d < 0)
+    if bad.any():
+        raise GomvsError(f"{path}: {int(bad.sum())} depth values are NaN, inf or negative (0 means no estimate); "
+                         "recompute it (gomvs depth --force)")
+    return d
+
+
+def read_confidence(path: Path) -> np.ndarray:
+    """A confidence map [H, W] with values in [0, 1], else one line naming the file."""
+    c = read_pfm(path)
+    if c.ndim != 2:
+        raise GomvsError(f"{path}: a confidence map must have one channel, got {c.shape}")
+    if not (np.isfinite(c).all() and c.min(initial=0) >= 0 and c.max(initial=0) <= 1 + 1e-6):
+        raise GomvsError(f"{path}: confidence values must lie in [0, 1] (found {np.nanmin(c):g} .. {np.nanmax(c):g} "
+                         "or NaN); recompute it (gomvs depth --force)")
+    return c
+
+
 def write_pfm(path: Path, image: np.ndarray) -> None:
     """Write float32 PFM (little endian, rows bottom-to-top, as MVSNet/GoMVS write it)."""
     image = np.asarray(image, dtype=np.float32)
@@ -321,8 +368,10 @@ def read_normal(path: Path, unit: bool = True) -> np.ndarray:
     path = Path(path)
     try:
         arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise GomvsError(f"{path}: not a readable normal map (.npy expected: {e})") from None
+    except Exception as e:  # numpy parses the header with tokenize/ast: many error types on garbage
+        raise GomvsError(f"{path}: not a readable normal map (.npy expected: {e.__class__.__name__})") from None
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
+        raise GomvsError(f"{path}: a normal map must be a numeric .npy array")
     if arr.ndim == 3 and arr.shape[0] != 3 and arr.shape[2] == 3:
         arr = arr.transpose(2, 0, 1)
     if arr.ndim != 3 or arr.shape[0] != 3:
@@ -384,7 +433,11 @@ def read_image(path: Path) -> np.ndarray:
     data = np.fromfile(path, dtype=np.uint8) if path.exists() else None
     if data is None:
         raise GomvsError(f"{path}: image not found")
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    try:  # decodes EXIF-rotated JPEGs upright, as viewers show them (sfm feeds COLMAP the same pixels)
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    except cv2.error as e:  # e.g. a header claiming more pixels than OpenCV's limit
+        msg = str(e).strip().splitlines()[-1] if str(e).strip() else "decoder error"
+        raise GomvsError(f"{path}: not a readable image ({msg})") from None
     if img is None:
         raise GomvsError(f"{path}: not a readable image (corrupt, truncated or not an image)")
     if is_truncated(path, data):
@@ -456,8 +509,15 @@ def read_ply(path: Path) -> dict[str, np.ndarray]:
         v = ply["vertex"].data
     except Exception as e:  # plyfile raises several types on malformed files
         raise GomvsError(f"{path}: not a readable PLY file ({e})") from None
-    names = v.dtype.names
-    out = {"xyz": np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)}
+    names = v.dtype.names or ()
+    missing = [c for c in "xyz" if c not in names]
+    if missing:
+        raise GomvsError(f"{path}: the PLY's vertices have no {', '.join(missing)} property; a point cloud needs "
+                         "'property float x', 'y' and 'z'")
+    try:
+        out = {"xyz": np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)}
+    except (TypeError, ValueError) as e:  # list-typed coordinates
+        raise GomvsError(f"{path}: unreadable vertex coordinates ({e})") from None
     if {"red", "green", "blue"} <= set(names):
         out["rgb"] = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8)
     if {"nx", "ny", "nz"} <= set(names):

@@ -183,6 +183,8 @@ def _snap_ratio(r: float) -> float:
 def _k_scale(K: np.ndarray, w: int, h: int) -> float:
     """Factor that brings K to a w x h image: 1 when its principal point fits the image, else the ratio
     of the image to the resolution K was made for (principal point near the centre of that one)."""
+    if not (K[0, 2] > 1e-3 * w and K[1, 2] > 1e-3 * h):
+        return 1.0  # a principal point at (or left of) the corner says nothing about a resolution
     sx, sy = w / (2 * K[0, 2]), h / (2 * K[1, 2])
     s = np.sqrt(sx * sy)
     if abs(np.log(s)) < np.log(1.3) or abs(sx - sy) > 0.15 * s:

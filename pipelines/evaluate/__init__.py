@@ -95,8 +95,20 @@ def run(conf: EvalConfig) -> dict:
         raise GomvsError("give the reconstruction to score (a .ply, a workspace folder, or a {scan} pattern)")
     timer = log.Timer()
     kind = chosen[0]
+    failed: list[OSError] = []  # the first write error; scoring goes on, the table is printed first
+
+    def save_vis(res: dict, out: Path) -> None:
+        if failed:
+            res.pop("vis", None)
+            return
+        try:
+            report.write_vis(res, out, conf.clouds)
+        except OSError as e:
+            res.pop("vis", None)
+            failed.append(e)
+
     if kind == "dtu":
-        results, out = _run_dtu(conf)
+        results, out = _run_dtu(conf, save_vis)
     else:
         first = Path(conf.inputs[0]) if kind == "gt_depth" else _resolve_cloud(conf.inputs[0])
         out = Path(conf.out) if conf.out else _default_out(conf.inputs[0], kind)
@@ -112,16 +124,25 @@ def run(conf: EvalConfig) -> dict:
             from . import depth_metrics
 
             res = depth_metrics.evaluate_workspace(first, conf)
-        report.write_vis(res, out, conf.clouds)
+        save_vis(res, out)
         results = [res]
-    rep = report.write(results, out, kind, plots=conf.plots)
-    report.print_table(rep)
+    report.print_table(report.build(results, out, kind))
+    if not failed:
+        try:
+            rep = report.write(results, out, kind, plots=conf.plots)
+        except OSError as e:
+            failed.append(e)
+    if failed:
+        e = failed[0]
+        where = e.filename or out
+        raise GomvsError(f"{where}: cannot write the report ({e.strerror or e}); the scores are printed above but "
+                         "not saved; choose a writable report folder with -o DIR")
     log.summary("eval", f"{kind} scores for {len(results)} {'scene' if len(results) == 1 else 'scenes'}",
                 timer.elapsed, str(out))
     return rep
 
 
-def _run_dtu(conf: EvalConfig) -> tuple[list[dict], Path]:
+def _run_dtu(conf: EvalConfig, save_vis) -> tuple[list[dict], Path]:
     from . import dtu
     from .points import load_cloud
 
@@ -149,6 +170,6 @@ def _run_dtu(conf: EvalConfig) -> tuple[list[dict], Path]:
         res = dtu.evaluate(pts, gt, seed=conf.seed, reduce=conf.reduce, source=str(cloud))
         res["input"] = info
         res["options"] = {"seed": conf.seed, "reduce": conf.reduce, "mode": conf.mode}
-        report.write_vis(res, out, conf.clouds)  # now, so memory does not grow with the number of scans
+        save_vis(res, out)  # now, so memory does not grow with the number of scans
         results.append(res)
     return results, out

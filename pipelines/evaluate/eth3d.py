@@ -77,6 +77,8 @@ def parse_mlp(path: Path) -> list[tuple[Path, np.ndarray]]:
             T = np.array([parse_float32(x) for x in (mat.text or "").split()], np.float32).reshape(4, 4)
         except (AttributeError, ValueError):
             raise GomvsError(f"{path}: the matrix of {name} is not 16 numbers") from None
+        if not np.isfinite(T).all():
+            raise GomvsError(f"{path}: the matrix of {name} contains NaN or inf")
         if not np.allclose(T[3], [0, 0, 0, 1]):
             raise GomvsError(f"{path}: the matrix of {name} has last row {T[3].tolist()}, expected 0 0 0 1")
         if not ply.is_file():
@@ -267,6 +269,9 @@ def evaluate_file(cloud: Path, conf) -> dict:
         scans.append((pts, T))
     data = io.read_ply(cloud)
     rec = data["xyz"][np.isfinite(data["xyz"]).all(1)]
+    if len(rec) == 0:
+        raise GomvsError(f"{cloud}: the cloud has no points with finite coordinates ({len(data['xyz'])} vertices); "
+                         "nothing to score (did fusion keep any points?)")
     notes = []
     if double_coordinates(cloud):
         notes.append("this PLY stores double x/y/z: read correctly here, but the official ETH3D evaluator "

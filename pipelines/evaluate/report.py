@@ -168,6 +168,15 @@ def write_vis(result: dict, out: Path, clouds: bool = True) -> None:
             result["files"].append(v["file"])
 
 
+def build(results: list[dict], out: Path, kind: str) -> dict:
+    """The JSON-able report of ``results`` (what report.json holds), written nowhere."""
+    rep = {"benchmark": kind, "version": __version__, "out": str(out),
+           "results": [{k: v for k, v in r.items() if k != "vis"} for r in results]}
+    if kind == "dtu":
+        rep["mean"] = _dtu_mean(results)
+    return rep
+
+
 def write(results: list[dict], out: Path, kind: str, plots: bool = True) -> dict:
     """Write plots, report.json and report.md to ``out`` and return the JSON-able report
     (coloured clouds are written before, per result, by :func:`write_vis`)."""
@@ -185,10 +194,7 @@ def write(results: list[dict], out: Path, kind: str, plots: bool = True) -> dict
     if missing_mpl:
         log.warn("matplotlib is not installed: no PNG plots (pip install matplotlib==3.10.8); the curves are in "
                  "report.json")
-    rep = {"benchmark": kind, "version": __version__, "out": str(out),
-           "results": [{k: v for k, v in r.items() if k != "vis"} for r in results]}
-    if kind == "dtu":
-        rep["mean"] = _dtu_mean(results)
+    rep = build(results, out, kind)
     io.atomic_write_bytes(out / "report.json", json.dumps(rep, indent=1, default=_json_default).encode())
     io.atomic_write_bytes(out / "report.md", _markdown(rep).encode())
     return rep

@@ -156,6 +156,10 @@ def evaluate_file(cloud: Path, conf) -> dict:
     if len(np.asarray(vol.bounding_polygon)) < 3:
         raise GomvsError(f"{files['crop']}: not a SelectionPolygonVolume with a bounding polygon")
     rec = io.read_ply(cloud)["xyz"]
+    rec = rec[np.isfinite(rec).all(1)]
+    if len(rec) == 0:
+        raise GomvsError(f"{cloud}: the cloud has no points with finite coordinates; nothing to score "
+                         "(did fusion keep any points?)")
     gt = io.read_ply(files["gt"])["xyz"]
     frame = conf.tnt_frame
     if frame == "colmap":

@@ -19,7 +19,7 @@ import numpy as np
 
 from .. import log
 from ..errors import GomvsError
-from ..io import Camera, find_normal_file, read_image, read_normal, read_pfm, view_name
+from ..io import Camera, find_normal_file, read_confidence, read_depth, read_image, read_normal, view_name
 from ..lazy import lazy_import
 from ..workspace import Workspace
 
@@ -118,16 +118,14 @@ class WorkspaceSource(Source):
         return str(self.ws.path("depth", f"{view_name(v)}.pfm"))
 
     def load(self, v):
-        depth = read_pfm(self.ws.path("depth", f"{view_name(v)}.pfm"))
-        if depth.ndim != 2:
-            raise GomvsError(f"{self.where(v)}: a depth map must have one channel, got {depth.shape}")
+        depth = read_depth(self.ws.path("depth", f"{view_name(v)}.pfm"))  # finite, >= 0, one channel
         return depth, self.ws.camera(v), read_image(self.ws.image_path(v))
 
     def _conf(self, name: str, shape) -> np.ndarray | None:
         p = self.ws.path("confidence", name)
         if not p.exists():
             return None
-        c = read_pfm(p)
+        c = read_confidence(p)  # in [0, 1]: a stray 1e30 must not reach fused.ply
         if c.shape != shape:
             raise GomvsError(f"{p}: confidence is {c.shape[1]}x{c.shape[0]} but its depth map is {shape[1]}x{shape[0]}; "
                              "rerun `gomvs depth --force`")
