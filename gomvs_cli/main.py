@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import sys
 import time
 import traceback
@@ -35,16 +36,36 @@ class GomvsGroup(click.Group):
             click.echo(f"error: {e}", err=True)
             ctx.exit(e.exit_code)
         except KeyboardInterrupt:
-            click.echo("interrupted: finished per-view results are kept; rerun the same command to resume", err=True)
+            click.echo("interrupted: finished work (per-view results, COLMAP steps) is kept; rerun the same command "
+                       "to resume", err=True)
             ctx.exit(130)
         except MemoryError:
             click.echo("error: out of memory; lower --max-size or the number of views", err=True)
             ctx.exit(1)
-        except Exception as e:  # an unexpected failure still gets one line unless -v asks for detail
+        except OSError as e:
+            if e.errno not in _CANNOT_WRITE:
+                self._internal(ctx, e)
             if log.verbose():
                 traceback.print_exc()
-            click.echo(f"internal error: {e.__class__.__name__}: {e} (rerun with -v for the traceback)", err=True)
+            where = e.filename or ctx.meta.get("gomvs.workspace") or "a file"
+            click.echo(f"error: cannot write {where}: {e.strerror}; what was finished before is kept (a rerun "
+                       "resumes it); free disk space or make the folder writable, then rerun the same command",
+                       err=True)
             ctx.exit(1)
+        except Exception as e:
+            self._internal(ctx, e)
+
+    @staticmethod
+    def _internal(ctx: click.Context, e: Exception):
+        """An unexpected failure still gets one line unless -v asks for detail."""
+        if log.verbose():
+            traceback.print_exc()
+        click.echo(f"internal error: {e.__class__.__name__}: {e} (rerun with -v for the traceback)", err=True)
+        ctx.exit(1)
+
+
+# A full disk, a read-only or over-quota folder: the user's to fix, not a bug.
+_CANNOT_WRITE = {errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EFBIG}
 
 
 def _refresh_report(ctx: click.Context, started: float) -> None:

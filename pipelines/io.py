@@ -46,6 +46,11 @@ def default_mode(directory: bool = False) -> int:
     return (0o777 if directory else 0o666) & ~UMASK
 
 
+def _named(e: OSError, path: Path) -> OSError:
+    """A write error that says which file (a failed write() carries no file name)."""
+    return OSError(e.errno, e.strerror or str(e), str(path))
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write through a temp file in the same folder and rename, so readers never see half a file.
 
@@ -62,6 +67,11 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        if e.filename:
+            raise
+        raise _named(e, path) from e
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -80,6 +90,11 @@ def atomic_save(path: Path, writer) -> None:
         finally:
             os.close(fd)
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.filename:
+            raise
+        raise _named(e, path) from e
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from typing import Iterable, Iterator, TypeVar
@@ -24,6 +26,9 @@ T = TypeVar("T")
 logger = logging.getLogger("gomvs")
 console = Console(stderr=True)
 _state = {"verbose": False, "quiet": False}
+# Seconds between plain progress lines when stderr is not a terminal (CI logs, `2>&1 | tee`), where
+# a progress bar cannot redraw: without them a long stage is silent until it ends.
+PROGRESS_EVERY = float(os.environ.get("GOMVS_PROGRESS_SECONDS", "10"))
 
 
 def setup(verbose: bool = False, quiet: bool = False) -> None:
@@ -44,8 +49,11 @@ def track(items: Iterable[T], description: str, total: int | None = None) -> Ite
     """Iterate with a rich progress bar on stderr (plain iteration when not a terminal)."""
     if total is None and hasattr(items, "__len__"):
         total = len(items)  # type: ignore[arg-type]
-    if _state["quiet"] or not console.is_terminal:
+    if _state["quiet"]:
         yield from items
+        return
+    if not console.is_terminal:
+        yield from _plain_track(items, description, total)
         return
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn(), TimeRemainingColumn())
@@ -56,15 +64,54 @@ def track(items: Iterable[T], description: str, total: int | None = None) -> Ite
             progress.advance(task)
 
 
+def _plain(line: str) -> None:
+    console.print(line, highlight=False, markup=False, soft_wrap=True)
+
+
+def _plain_track(items: Iterable[T], description: str, total: int | None) -> Iterator[T]:
+    """One line every PROGRESS_EVERY seconds: done/total, percent, elapsed and remaining time."""
+    t0 = last = time.perf_counter()
+    done = 0
+    for item in items:
+        yield item
+        done += 1
+        now = time.perf_counter()
+        if now - last >= PROGRESS_EVERY:
+            last = now
+            if total:
+                left = (now - t0) / done * (total - done)
+                _plain(f"{description}: {done}/{total} ({100 * done // total} %), {now - t0:.0f} s, "
+                       f"about {left:.0f} s left")
+            else:
+                _plain(f"{description}: {done} done, {now - t0:.0f} s")
+
+
 @contextmanager
 def status(message: str) -> Iterator[None]:
-    """A spinner for one long step with no natural count (e.g. COLMAP mapping)."""
-    if _state["quiet"] or not console.is_terminal:
-        logger.debug(message)
+    """A spinner for one long step with no natural count (e.g. COLMAP mapping); when not a
+    terminal, a still-running line every PROGRESS_EVERY seconds (short steps print nothing)."""
+    if _state["quiet"]:
         yield
         return
-    with console.status(message):
+    if console.is_terminal:
+        with console.status(message):
+            yield
+        return
+    logger.debug(message)
+    stop = threading.Event()
+    t0 = time.perf_counter()
+
+    def beat() -> None:
+        while not stop.wait(PROGRESS_EVERY):
+            _plain(f"{message}: still running, {time.perf_counter() - t0:.0f} s")
+
+    thread = threading.Thread(target=beat, daemon=True)
+    thread.start()
+    try:
         yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 def summary(stage: str, what: str, seconds: float, where: str) -> None:

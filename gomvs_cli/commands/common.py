@@ -47,6 +47,8 @@ def open_workspace(path: Path) -> Workspace:
     if path.exists() and not path.is_dir():
         raise GomvsError(f"{path}: the workspace path is a file; give a folder")
     ctx = click.get_current_context(silent=True)
+    if ctx is not None:  # the CLI names it when a write fails without a file name (a full disk)
+        ctx.meta["gomvs.workspace"] = str(path)
     return Workspace(path, verify=bool(ctx and ctx.meta.get("gomvs.verify")))
 
 

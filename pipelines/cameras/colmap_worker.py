@@ -12,7 +12,12 @@ Jobs (module-level functions taking keyword arguments, returning a small picklab
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import shutil
+import signal
+import sys
+import threading
+import time
 import traceback
 from pathlib import Path
 
@@ -26,7 +31,8 @@ def run_isolated(job: str, log_path: Path, verbose: bool = False, **kwargs) -> d
     """Run ``<job>(**kwargs)`` of this module in a spawned child; return its result dict."""
     ctx = mp.get_context("spawn")
     recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(send, job, str(log_path), verbose, kwargs), daemon=True)
+    step = job.replace("_job", "")
+    proc = ctx.Process(target=_child, args=(send, job, str(log_path), verbose, os.getpid(), kwargs), daemon=True)
     proc.start()
     send.close()
     try:
@@ -34,7 +40,7 @@ def run_isolated(job: str, log_path: Path, verbose: bool = False, **kwargs) -> d
             status, payload = recv.recv()
         except EOFError:
             proc.join()
-            raise GomvsError(f"COLMAP crashed during {job.replace('_job', '')} (exit code {proc.exitcode}); "
+            raise GomvsError(f"COLMAP crashed during {step} (exit code {proc.exitcode}); "
                              f"see its log {log_path}") from None
         proc.join()
     except BaseException:
@@ -48,34 +54,93 @@ def run_isolated(job: str, log_path: Path, verbose: bool = False, **kwargs) -> d
     if status == "ok":
         return payload
     if status == "user":
-        raise GomvsError(payload)
-    raise GomvsError(f"COLMAP failed during {job.replace('_job', '')}: {payload}; see its log {log_path}")
+        raise GomvsError(f"{payload} (COLMAP's log: {log_path})")
+    if any(s in payload.lower() for s in _DISK_FULL):
+        raise GomvsError(f"{kwargs.get('database') or kwargs.get('output') or log_path}: the disk is full or "
+                         f"read-only, COLMAP stopped during {step} ({payload}); the workspace's earlier results are "
+                         "kept: free disk space (or choose another -w) and rerun the same command")
+    raise GomvsError(f"COLMAP failed during {step}: {payload}; see its log {log_path}")
+
+
+_DISK_FULL = ("no space left", "disk is full", "read-only file system", "disk quota")
 
 
 def _collect_log(log_path: Path) -> None:
     """glog appends a timestamp to the destination it is given: fold those files into one log."""
     parts = sorted(log_path.parent.glob(log_path.name + ".part*"))
-    with open(log_path, "ab") as out:
-        for p in parts:
-            out.write(p.read_bytes())
-            p.unlink()
-
-
-def _child(conn, job: str, log_path: str, verbose: bool, kwargs: dict) -> None:
-    import pycolmap
-
-    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
-    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, log_path + ".part")
-    pycolmap.logging.alsologtostderr = bool(verbose)
-    pycolmap.logging.minloglevel = 0
     try:
+        with open(log_path, "ab") as out:
+            for p in parts:
+                out.write(p.read_bytes())
+                p.unlink()
+    except OSError:  # a full disk: the log is best effort, the error line says what happened
+        pass
+
+
+def _die_with_parent(parent: int) -> None:
+    """A child must not outlive ``gomvs`` (kill -9 leaves no orphan COLMAP using the cores).
+
+    Linux: the kernel sends SIGKILL when the parent dies (prctl PR_SET_PDEATHSIG). Elsewhere a
+    watchdog thread polls the parent id. Either way, a parent already gone is checked right after.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if sys.platform.startswith("linux") and libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:  # PR_SET_PDEATHSIG
+            if os.getppid() != parent:
+                os._exit(1)
+            return
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.2)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _quiet_stderr(path: str) -> None:
+    """Send the child's stderr (glog's ERROR lines, libjpeg warnings, a Python traceback) to the log,
+    so the terminal shows only gomvs' own lines; -v keeps them on the terminal."""
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666)
+    except OSError:
+        fd = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(fd, 2)
+    os.close(fd)
+
+
+def _child(conn, job: str, log_path: str, verbose: bool, parent: int, kwargs: dict) -> None:
+    _die_with_parent(parent)
+    # Ctrl-C reaches the whole process group: the parent stops this child itself (terminate), so
+    # the child does not print its own KeyboardInterrupt traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        pass
+    if not verbose:
+        _quiet_stderr(log_path + ".part~stderr")
+    try:
+        import pycolmap
+
+        pycolmap.logging.set_log_destination(pycolmap.logging.INFO, log_path + ".part")
+        pycolmap.logging.alsologtostderr = bool(verbose)
+        pycolmap.logging.minloglevel = 0
         conn.send(("ok", globals()[job](**kwargs)))
     except GomvsError as e:
         conn.send(("user", str(e)))
     except Exception as e:  # pycolmap raises ValueError/RuntimeError with COLMAP's message
-        with open(log_path + ".part~traceback", "a") as f:
-            f.write(traceback.format_exc())
-        conn.send(("error", f"{e.__class__.__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"))
+        try:
+            with open(log_path + ".part~traceback", "a") as f:
+                f.write(traceback.format_exc())
+        except OSError:  # a full disk: the message below still reaches the parent
+            pass
+        text = str(e).strip()
+        conn.send(("error", f"{e.__class__.__name__}: {text.splitlines()[-1] if text else ''}"))
     finally:
         conn.close()
 
@@ -240,6 +305,8 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
 
     db = pycolmap.Database.open(database)
     n_images = db.num_images()
+    _, geoms = db.read_two_view_geometries()
+    verified = sum(len(g.inlier_matches) >= 15 for g in geoms)
     db.close()
     out = Path(output)
     out_try = out.parent / (out.name + ".try")
@@ -260,9 +327,13 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
                 best = free
         best, distortion = decide_distortion(best)
     if best is None or best.num_reg_images() < 2:
-        raise GomvsError(f"SfM registered {0 if best is None else best.num_reg_images()} of {n_images} images: "
-                         "they share too few features (different scenes, no overlap or no texture); "
-                         "take overlapping photos of one scene")
+        got = 0 if best is None else best.num_reg_images()
+        if verified:  # the photos do overlap: the geometry, not the content, is the problem
+            raise GomvsError(f"SfM registered {got} of {n_images} images although {verified} image pair(s) match: "
+                             "COLMAP found no pair of photos with enough baseline to start from (viewpoints too "
+                             "close together, or too few photos); add photos taken from further apart")
+        raise GomvsError(f"SfM registered {got} of {n_images} images: no image pair shares enough features "
+                         "(different scenes, no overlap or no texture); take overlapping photos of one scene")
     out.mkdir(parents=True, exist_ok=True)
     best.write(str(out))
     shutil.rmtree(out_try, ignore_errors=True)

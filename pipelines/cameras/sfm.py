@@ -29,6 +29,7 @@ from ..errors import GomvsError
 from ..io import IMAGE_EXTS, read_image
 from ..workspace import StageResult, Workspace, exclusive
 from .import_scene import fingerprint, write_model_scene
+from .orientation import exif_orientation, upright_folder
 from .view_selection import SelectionConf
 
 MIN_IMAGES = 2
@@ -158,6 +159,30 @@ def reuse_steps(ws: Workspace, sfm_dir: Path, keys: dict[str, str]) -> list[str]
     return done
 
 
+def staged_steps(progress: Path, keys: dict[str, str]) -> list[str]:
+    """The leading steps an interrupted run of this staging folder finished (same step keys)."""
+    try:
+        prev = json.loads(progress.read_text())
+    except (OSError, json.JSONDecodeError):
+        return []
+    done = []
+    for step in ("features", "matches", "mapping", "undistort"):
+        if prev.get(step) != keys[step]:
+            break
+        done.append(step)
+    return done
+
+
+def _clean(folder: Path, names: list[str]) -> None:
+    """Remove what a step about to (re)run writes: an interrupted try may have left half of it."""
+    for name in names:
+        p = folder / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink(missing_ok=True)
+
+
 # ----------------------------------------------------------------------------------------- stage
 def _colmap_intrinsics(k: tuple[float, float, float, float] | None) -> list[float] | None:
     """fx, fy, cx, cy in the workspace convention (pixel centres at integers, as OpenCV) -> COLMAP's (+0.5)."""
@@ -229,15 +254,11 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> StageResult:
     run_.clear()  # SfM never resumes from staging (its steps reuse WS/sfm): start from an empty one
     for msg in skipped:  # after begin(): an unwritable workspace is the one error line
         log.warn(f"skipped: {msg}")
-    log_path = ws.root / ".staging" / f"sfm-{run_.key}-colmap.log"
-    log_path.unlink(missing_ok=True)  # left by an earlier failed try of the same key
-    try:
-        info = _run_steps(ws, run_, images, [p.name for p in good], conf, mode, matcher, inputs, log_path, verbose)
-    except BaseException:
-        shutil.rmtree(run_.dir, ignore_errors=True)
-        raise
-    if log_path.exists():
-        os.replace(log_path, run_.out("sfm", "colmap.log"))
+    # A failed or interrupted run keeps its staging folder: the COLMAP steps it finished
+    # (sfm/progress.json) are resumed by the next run with the same options, and COLMAP's log,
+    # which every error line names, stays there (it becomes WS/sfm/colmap.log on success).
+    log_path = run_.out("sfm", "colmap.log")
+    info = _run_steps(ws, run_, images, [p.name for p in good], conf, mode, matcher, inputs, log_path, verbose)
     result = run_.commit(info)
     log.summary("sfm", f"{info['registered']}/{len(files)} images registered, {info['points']} points, "
                 f"{info['views']} views", timer.elapsed, str(ws.root))
@@ -259,11 +280,27 @@ def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: st
 
     sfm_dir = run_.out("sfm", "x").parent
     keys = step_keys(conf, inputs, mode, matcher)
-    reused = reuse_steps(ws, sfm_dir, keys)
+    progress = sfm_dir / "progress.json"
+    reused = staged_steps(progress, keys)  # finished by an interrupted run with these options
+    if not reused:
+        _clean(sfm_dir, ["database.db", "sparse_raw", "undistorted"])
+        reused = reuse_steps(ws, sfm_dir, keys)
+    if reused:
+        log.logger.info(f"sfm: reusing finished COLMAP steps: {', '.join(reused)}")
+
+    def finished(step: str) -> None:  # recorded after each step, so an interruption resumes here
+        done = staged_steps(progress, keys) or list(reused)
+        progress.write_text(json.dumps({s: keys[s] for s in [*done, step]}) + "\n")
+
+    rotated = [n for n in names if exif_orientation(images / n) != 1]
+    if rotated:
+        log.logger.info(f"{len(rotated)} photo(s) carry an EXIF rotation (e.g. {rotated[0]}); COLMAP gets upright copies")
+        images = upright_folder(images, names, rotated, sfm_dir / "upright")
     db = str(sfm_dir / "database.db")
     common = {"num_threads": conf.num_threads}
     stats: dict = {}
     if "features" not in reused:
+        _clean(sfm_dir, ["database.db", "database.db-wal", "database.db-shm"])
         with log.status(f"extracting SIFT features from {len(names)} images"):
             stats["features"] = run_isolated(
                 "features_job", log_path, verbose, database=db, image_dir=str(images), image_names=names,
@@ -274,6 +311,7 @@ def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: st
         if empty > len(names) - MIN_IMAGES:
             raise GomvsError(f"{images}: no features found in {empty} of {len(names)} images "
                              "(blank or textureless?); SfM cannot register them")
+        finished("features")
     if "matches" not in reused:
         with log.status(f"matching ({matcher})"):
             stats["matches"] = run_isolated(
@@ -283,25 +321,32 @@ def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: st
         if stats["matches"]["verified_pairs"] == 0:
             raise GomvsError(f"{images}: no two images share enough features (0 verified pairs); "
                              "SfM registers nothing; take overlapping photos of one scene")
+        finished("matches")
     if "mapping" not in reused:
+        _clean(sfm_dir, ["sparse_raw", "sparse_raw.try"])
         with log.status(f"mapping ({conf.mapper})"):
             stats["mapping"] = run_isolated(
                 "mapping_job", log_path, verbose, database=db, image_dir=str(images),
                 output=str(sfm_dir / "sparse_raw"), mapper=conf.mapper, fixed_intrinsics=bool(conf.intrinsics),
                 seed=conf.seed, **common)
+        finished("mapping")
         m = stats["mapping"]
         if m["registered"] < m["images"]:
             log.warn(f"SfM registered {m['registered']} of {m['images']} images; the others are left out")
     if "undistort" not in reused:
+        _clean(sfm_dir, ["undistorted"])
         with log.status("undistorting to PINHOLE"):
             run_isolated("undistort_job", log_path, verbose, model=str(sfm_dir / "sparse_raw"),
                          image_dir=str(images), output=str(sfm_dir / "undistorted"),
                          max_image_size=conf.max_size, **common)
+        finished("undistort")
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(sfm_dir / "undistorted" / "sparse"))
     info = write_model_scene(run_, rec, sfm_dir / "undistorted" / "images", conf.selection, link=True)
     (sfm_dir / "steps.json").write_text(json.dumps(keys, indent=1) + "\n")
+    progress.unlink(missing_ok=True)
+    _clean(sfm_dir, ["upright"])  # links to the photos: nothing after undistortion reads them
     for junk in ("stereo", "run-colmap-geometric.sh", "run-colmap-photometric.sh"):
         p = sfm_dir / "undistorted" / junk
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
