@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -115,3 +116,63 @@ render_scene('{tmp_path}/scene', kind='object', views=2, size=(32, 24), seed=0, 
     for name in ("d.pfm", "m.json", "scene/pair.txt"):
         assert (tmp_path / name).stat().st_mode & 0o777 == 0o666 & ~umask, name
     assert (tmp_path / "scene").stat().st_mode & 0o777 == 0o777 & ~umask
+
+
+def test_full_disk_mid_stage_is_one_line_and_keeps_the_results(done_ws, monkeypatch):
+    """ENOSPC from a writer (here the 3rd file the depth stage writes) used to end in
+    `internal error: OSError: [Errno 28] ...` with no path and no hint."""
+    import errno
+
+    from pipelines import io
+
+    _, ws = done_ws
+    before = _manifests(ws)
+    fused = (ws / "fused.ply").read_bytes()
+    opened = []
+
+    class FullFile:  # write() fails as on a full disk: ENOSPC and no file name
+        def __init__(self, f):
+            self.f = f
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+        def write(self, data):
+            if len(opened) >= 3:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return self.f.write(data)
+
+    class FullDiskOs:  # pipelines.io's view of os: its temp files are FullFiles
+        def __getattr__(self, name):
+            return getattr(os, name)
+
+        def fdopen(self, fd, mode="r"):
+            opened.append(fd)
+            return FullFile(os.fdopen(fd, mode))
+
+    monkeypatch.setattr(io, "os", FullDiskOs())
+    r = CliRunner().invoke(cli, ["-q", "depth", "-w", str(ws), "--force", "--max-size", "96x80"])
+    assert r.exit_code == 1, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1, r.output
+    assert lines[0].startswith(f"error: cannot write {ws}/.staging/depth-"), lines[0]  # the file, named
+    assert "No space left on device" in lines[0] and "kept" in lines[0] and "rerun" in lines[0]
+    assert _manifests(ws) == before and (ws / "fused.ply").read_bytes() == fused
+
+
+def test_plain_progress_lines_when_not_a_terminal(monkeypatch, capsys):
+    from pipelines import log
+
+    monkeypatch.setattr(log, "PROGRESS_EVERY", 0.0)
+    log.setup()
+    assert list(log.track(range(4), "depth (classic)")) == [0, 1, 2, 3]
+    with log.status("mapping (incremental)"):
+        import time
+
+        time.sleep(0.05)
+    err = capsys.readouterr().err
+    assert "depth (classic): 2/4 (50 %)" in err and "about" in err, err
+    assert "mapping (incremental): still running" in err, err
