@@ -251,7 +251,6 @@ def run(ws: Workspace, conf: SfmConf, force: bool = False) -> StageResult:
     if run_ is None:
         log.summary("sfm", "cache hit, nothing to do", timer.elapsed, str(ws.root))
         return ws.hit("sfm")
-    run_.clear()  # SfM never resumes from staging (its steps reuse WS/sfm): start from an empty one
     for msg in skipped:  # after begin(): an unwritable workspace is the one error line
         log.warn(f"skipped: {msg}")
     # A failed or interrupted run keeps its staging folder: the COLMAP steps it finished
@@ -343,6 +342,7 @@ def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: st
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(sfm_dir / "undistorted" / "sparse"))
+    _clean(run_.dir, ["images", "cams", "pair.txt"])  # an interrupted try may have written some
     info = write_model_scene(run_, rec, sfm_dir / "undistorted" / "images", conf.selection, link=True)
     (sfm_dir / "steps.json").write_text(json.dumps(keys, indent=1) + "\n")
     progress.unlink(missing_ok=True)
