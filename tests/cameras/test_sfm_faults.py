@@ -4,6 +4,7 @@ processes and signals: `gomvs sfm` runs as a child of the test."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -61,19 +62,28 @@ def _wait(cond, timeout: float, step: float = 0.02):
 def test_kill_9_takes_the_colmap_child_with_it(photos, tmp_path):
     p = subprocess.Popen([*CLI, "sfm", str(photos), "-w", str(tmp_path / "ws"), "--threads", "1"],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    kids = None
     try:
         kids = _wait(lambda: _children(p.pid), 60)
         assert kids, "no COLMAP child appeared"
-        time.sleep(0.5)  # inside COLMAP by now
+        # Its log parts appear once the child runs its job (after its start-up, which arms the
+        # parent-death signal; a parent killed before that is noticed by the child's own check).
+        assert _wait(lambda: list((tmp_path / "ws").glob(".staging/sfm-*/sfm/colmap.log.part*")), 60)
+        # Stopped, the child cannot finish its step and exit by itself: only the kernel's
+        # parent-death signal can end it now (an orphan would stay, stopped, for ever).
+        for k in kids:
+            os.kill(k, signal.SIGSTOP)
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         t0 = time.monotonic()
-        gone = _wait(lambda: not any(_alive(k) for k in kids), 5)
-        assert gone, f"COLMAP child {kids} still running {time.monotonic() - t0:.1f} s after its parent died"
-        assert time.monotonic() - t0 < 1.0
+        gone = _wait(lambda: not any(_alive(k) for k in kids), 10)
+        assert gone, f"COLMAP child {kids} still there {time.monotonic() - t0:.1f} s after its parent died"
     finally:
-        with __import__("contextlib").suppress(ProcessLookupError):
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(p.pid, signal.SIGKILL)
+        for k in kids or []:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(k, signal.SIGKILL)
 
 
 def test_ctrl_c_then_rerun_resumes_the_finished_steps(photos, tmp_path):
@@ -89,7 +99,7 @@ def test_ctrl_c_then_rerun_resumes_the_finished_steps(photos, tmp_path):
         os.killpg(p.pid, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
         out, err = p.communicate(timeout=60)
     finally:
-        with __import__("contextlib").suppress(ProcessLookupError):
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(p.pid, signal.SIGKILL)
     if p.returncode == 0:
         pytest.skip("SfM finished before the interrupt landed (machine too fast for this timing)")
