@@ -40,6 +40,7 @@ def run_isolated(job: str, log_path: Path, verbose: bool = False, **kwargs) -> d
             status, payload = recv.recv()
         except EOFError:
             proc.join()
+            _check_disk(Path(log_path), step)
             raise GomvsError(f"COLMAP crashed during {step} (exit code {proc.exitcode}); "
                              f"see its log {log_path}") from None
         proc.join()
@@ -55,14 +56,27 @@ def run_isolated(job: str, log_path: Path, verbose: bool = False, **kwargs) -> d
         return payload
     if status == "user":
         raise GomvsError(f"{payload} (COLMAP's log: {log_path})")
-    if any(s in payload.lower() for s in _DISK_FULL):
-        raise GomvsError(f"{kwargs.get('database') or kwargs.get('output') or log_path}: the disk is full or "
-                         f"read-only, COLMAP stopped during {step} ({payload}); the workspace's earlier results are "
-                         "kept: free disk space (or choose another -w) and rerun the same command")
+    _check_disk(Path(log_path), step, payload)
     raise GomvsError(f"COLMAP failed during {step}: {payload}; see its log {log_path}")
 
 
 _DISK_FULL = ("no space left", "disk is full", "read-only file system", "disk quota")
+MIN_FREE = 16 << 20  # below this, a COLMAP failure is taken for a full disk (its own messages vary:
+                     # sqlite says "No registered database factory succeeded" when it cannot create one)
+
+
+def _check_disk(log_path: Path, step: str, payload: str = "") -> None:
+    """Word a failure caused by a full or read-only disk as such (COLMAP rarely says so itself)."""
+    folder = log_path.parent
+    try:
+        st = os.statvfs(folder)
+        free, read_only = st.f_bavail * st.f_frsize, bool(st.f_flag & os.ST_RDONLY)
+    except OSError:
+        return
+    if read_only or free < MIN_FREE or any(s in payload.lower() for s in _DISK_FULL):
+        what = "read-only" if read_only else f"full ({free >> 10} KiB free)"
+        raise GomvsError(f"{folder}: the disk is {what}, so COLMAP stopped during {step}; the workspace's earlier "
+                         "results are kept: free disk space (or choose another -w) and rerun the same command")
 
 
 def _collect_log(log_path: Path) -> None:

@@ -150,7 +150,7 @@ def test_full_disk_during_sfm_is_one_line(photos, tmp_path):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "still running" not in ln]
     assert r.returncode == 1, r.stderr
     assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr  # no traceback from the child
-    assert "full" in lines[0] or "No space left" in lines[0], lines[0]
+    assert "the disk is full" in lines[0] and "rerun" in lines[0], lines[0]
     assert "internal error" not in lines[0]
 
 
