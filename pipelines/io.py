@@ -181,9 +181,10 @@ def read_cam(path: Path) -> Camera:
     if not (np.isfinite(extrinsic).all() and np.isfinite(K).all() and np.isfinite(depth).all()):
         raise GomvsError(f"{path}: the cam file contains NaN or inf; regenerate it (gomvs sfm or gomvs import)")
     check_intrinsic(K, path)
-    if rest and not (depth[0] > 0 and depth[1] > 0):
-        raise GomvsError(f"{path}: depth line '{rest[0]}' needs depth_min > 0 and depth_interval > 0; "
-                         "regenerate the cam file (gomvs sfm or gomvs import) or fix its line 11")
+    # An all-zero line means "no range known" (the stages that need one say so); otherwise both > 0.
+    if rest and any(depth) and not (depth[0] > 0 and depth[1] > 0):
+        raise GomvsError(f"{path}: depth line '{rest[0]}' needs depth_min > 0 and depth_interval > 0 (or all "
+                         "zeros for no range); regenerate the cam file (gomvs sfm or gomvs import) or fix its line 11")
     R = extrinsic[:3, :3]
     with np.errstate(all="ignore"):  # 1e300 entries overflow here; the check still fails as it should
         rotation = np.allclose(R @ R.T, np.eye(3), atol=1e-3)

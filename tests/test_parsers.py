@@ -102,6 +102,11 @@ def test_cam_garbage_is_rejected(tmp_path, old, new, what):
         io.read_cam(_cam(tmp_path, CAM.replace(old, new)))
 
 
+def test_all_zero_depth_line_means_no_range(tmp_path):
+    cam = io.read_cam(_cam(tmp_path, CAM.replace("425 2.5 192 905", "0 0 0 0")))
+    assert cam.depth_min == 0 and cam.depth_interval == 0
+
+
 def test_pair_with_a_view_as_its_own_source(tmp_path):
     p = tmp_path / "pair.txt"
     p.write_text(PAIR)
