@@ -28,13 +28,21 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import torch
 
 from .. import io, log, parallel, preview
 from ..errors import GomvsError
+from ..lazy import lazy_import
 from ..workspace import StageResult, Workspace, exclusive
-from .from_depth import normals_from_depth
-from .tiling import TilingConf, predict_tiled
+
+# torch loads only when a view is computed, never for a cache hit (see pipelines/lazy.py).
+torch = lazy_import("torch")
+_tiling = lazy_import("pipelines.normals.tiling")
+_from_depth = lazy_import("pipelines.normals.from_depth")
+
+
+def predict_tiled(image, predict, conf):
+    """:func:`pipelines.normals.tiling.predict_tiled` (a module attribute, so tests can wrap it)."""
+    return _tiling.predict_tiled(image, predict, conf)
 
 Source = Literal["auto", "mono", "depth", "coarse", "files"]
 
@@ -186,20 +194,18 @@ class NormalsJob:
         ws, out, conf = Workspace(self.root), parallel.StagingDir(self.staging), self.conf
         if self.source == "mono":
             model = self.model()
-            tiling = TilingConf(conf.tile_size, conf.overlap, conf.batch_size, conf.scale, conf.align_global)
+            tiling = _tiling.TilingConf(conf.tile_size, conf.overlap, conf.batch_size, conf.scale, conf.align_global)
             img = io.read_image(ws.image_path(v))
             x = torch.from_numpy(img).permute(2, 0, 1).float().div(255)
             n = predict_tiled(x, model.predict, tiling).cpu().numpy()
             _write(out, v, _oriented(n, ws.camera(v).K))
             return v
         path = Path(self.depth_files[v])
-        depth = io.read_pfm(path)
-        if depth.ndim != 2:
-            raise GomvsError(f"{path}: a depth map must have one channel")
+        depth = io.read_depth(path)  # one channel, finite, >= 0
         h_img, w_img = _image_size(ws, v)
         cam = ws.camera(v).scaled(depth.shape[1] / w_img, depth.shape[0] / h_img)
-        n = normals_from_depth(torch.from_numpy(depth)[None], torch.from_numpy(cam.K).float()[None],
-                               max_depth_jump=conf.max_depth_jump)[0].numpy()
+        n = _from_depth.normals_from_depth(torch.from_numpy(depth)[None], torch.from_numpy(cam.K).float()[None],
+                                           max_depth_jump=conf.max_depth_jump)[0].numpy()
         _write(out, v, n)
         return v
 
