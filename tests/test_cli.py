@@ -140,6 +140,9 @@ def test_full_disk_mid_stage_is_one_line_and_keeps_the_results(done_ws, monkeypa
         def __exit__(self, *exc):
             self.f.close()
 
+        def __getattr__(self, name):  # flush, fileno, ...
+            return getattr(self.f, name)
+
         def write(self, data):
             if len(opened) >= 3:
                 raise OSError(errno.ENOSPC, "No space left on device")
