@@ -65,7 +65,8 @@ def test_cached_reconstruct_loads_no_torch(done_ws):
     p, loaded = _probe("reconstruct", str(scene), "-w", str(ws), "--max-size", "96x80")
     assert p.returncode == 0, p.stderr
     assert "all cached" in p.stdout + p.stderr
-    assert loaded == [], f"a fully cached reconstruct imported {loaded}"
+    # cv2 (~0.1 s) is allowed: the report page (WS/report.html) is refreshed after every command.
+    assert [m for m in loaded if m != "cv2"] == [], f"a fully cached reconstruct imported {loaded}"
     assert _manifests(ws) == before
 
 
