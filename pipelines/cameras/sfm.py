@@ -136,15 +136,7 @@ def _link_or_copy(src: str, dst: str) -> None:
 
 def reuse_steps(ws: Workspace, sfm_dir: Path, keys: dict[str, str]) -> list[str]:
     """Bring the outputs of the leading steps whose keys match the last run's into staging."""
-    try:
-        prev = json.loads(ws.path("sfm", "steps.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return []
-    done = []
-    for step in ("features", "matches", "mapping", "undistort"):
-        if prev.get(step) != keys[step]:
-            break
-        done.append(step)
+    done = staged_steps(ws.path("sfm", "steps.json"), keys)
     old = ws.path("sfm")
     need = {"features": ["database.db"], "matches": ["database.db"], "mapping": ["database.db", "sparse_raw"],
             "undistort": ["database.db", "sparse_raw", "undistorted"]}
@@ -160,7 +152,8 @@ def reuse_steps(ws: Workspace, sfm_dir: Path, keys: dict[str, str]) -> list[str]
 
 
 def staged_steps(progress: Path, keys: dict[str, str]) -> list[str]:
-    """The leading steps an interrupted run of this staging folder finished (same step keys)."""
+    """The leading steps recorded in ``progress`` (a step-key JSON: the last run's, or an interrupted
+    run's in staging) whose keys match ``keys``."""
     try:
         prev = json.loads(progress.read_text())
     except (OSError, json.JSONDecodeError):
