@@ -76,13 +76,14 @@ def _refresh_report(ctx: click.Context, started: float) -> None:
         return
     from pipelines import report
 
+    t0 = time.time()  # the summary times the refresh itself, not the command before it
     try:
-        report.record_command(ws, ["gomvs", *ctx.meta.get("gomvs.argv", sys.argv[1:])], started, time.time() - started)
+        report.record_command(ws, ["gomvs", *ctx.meta.get("gomvs.argv", sys.argv[1:])], started, t0 - started)
         path = report.write(ws)
     except Exception as e:  # noqa: BLE001 - the report is a convenience; say why it is missing
         log.warn(f"report.html was not refreshed: {e.__class__.__name__}: {e}")
         return
-    log.summary("report", "refreshed", time.time() - started, str(path))
+    log.summary("report", "refreshed", time.time() - t0, str(path))
 
 
 @click.group(cls=GomvsGroup, context_settings={"help_option_names": ["-h", "--help"]})
