@@ -185,6 +185,7 @@ class StageRun:
             "options": self.options,
             "upstream": self.upstream,
             "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "created_unix": round(time.time(), 3),  # the report tells "ran now" from "cached" by it
             "seconds": round(time.time() - self.t0, 3),
             "resumed_views": self.resumed,
             "peak_rss_mb": _peak_rss_mb(self.children_rss0),

@@ -37,7 +37,9 @@ def history(ws: Workspace) -> list[dict]:
 
 
 def _created_unix(m: dict) -> float | None:
-    try:
+    if isinstance(m.get("created_unix"), (int, float)):
+        return float(m["created_unix"])
+    try:  # manifests written before created_unix: whole seconds only
         return time.mktime(time.strptime(m["created"], "%Y-%m-%dT%H:%M:%S"))
     except (KeyError, ValueError, TypeError):
         return None
@@ -58,8 +60,10 @@ def stages(ws: Workspace, since: float | None) -> list[dict]:
         up = m.get("upstream") or {}
         stale = [u for u in READS.get(s, ()) if u in up and manifests.get(u) and up[u] != manifests[u].get("key")]
         created = _created_unix(m)
-        state = "stale" if stale else ("ran" if since is not None and created is not None and created >= int(since)
-                                      else "cached")
+        # Whole-second manifests (older ones) can only be compared with the command's whole second.
+        start = None if since is None else (since if "created_unix" in m else int(since))
+        ran_now = start is not None and created is not None and created >= start
+        state = "stale" if stale else ("ran" if ran_now else "cached")
         rows.append({"stage": s, "state": state, "stale_because": stale, "seconds": m.get("seconds"),
                      "peak_rss_mb": m.get("peak_rss_mb"), "key": m.get("key"), "created": m.get("created"),
                      "options": m.get("options", {}), "manifest": m})
