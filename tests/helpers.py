@@ -2,6 +2,7 @@
 
 import hashlib
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -114,3 +115,14 @@ def gomvs_child(argv: list[str], log_path: str) -> None:
     os.dup2(fd, 2)
     sys.argv = ["gomvs", *argv]
     cli.main(argv, prog_name="gomvs")
+
+
+def wait_until(cond, timeout: float, step: float = 0.02):
+    """Poll ``cond()`` every ``step`` s until it returns something truthy (returned) or ``timeout`` s pass (None)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        got = cond()
+        if got:
+            return got
+        time.sleep(step)
+    return None

@@ -12,12 +12,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from helpers import wait_until
 
 from gomvs_cli.main import cli
 from pipelines import parallel
@@ -176,13 +176,10 @@ def _workers(driver: int) -> list[int]:
 
 
 def _wait_for(cond, what: str, timeout: float = 120.0):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+    got = wait_until(cond, timeout, 0.05)
+    if not got:
+        raise AssertionError(f"timed out waiting for {what}")
+    return got
 
 
 def _staged(ws: Path) -> list[Path]:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import wait_until
 
 from pipelines import io
 
@@ -48,27 +49,17 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
-def _wait(cond, timeout: float, step: float = 0.02):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        got = cond()
-        if got:
-            return got
-        time.sleep(step)
-    return None
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_kill_9_takes_the_colmap_child_with_it(photos, tmp_path):
     p = subprocess.Popen([*CLI, "sfm", str(photos), "-w", str(tmp_path / "ws"), "--threads", "1"],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     kids = None
     try:
-        kids = _wait(lambda: _children(p.pid), 60)
+        kids = wait_until(lambda: _children(p.pid), 60)
         assert kids, "no COLMAP child appeared"
         # Its log parts appear once the child runs its job (after its start-up, which arms the
         # parent-death signal; a parent killed before that is noticed by the child's own check).
-        assert _wait(lambda: list((tmp_path / "ws").glob(".staging/sfm-*/sfm/colmap.log.part*")), 60)
+        assert wait_until(lambda: list((tmp_path / "ws").glob(".staging/sfm-*/sfm/colmap.log.part*")), 60)
         # Stopped, the child cannot finish its step and exit by itself: only the kernel's
         # parent-death signal can end it now (an orphan would stay, stopped, for ever).
         for k in kids:
@@ -76,7 +67,7 @@ def test_kill_9_takes_the_colmap_child_with_it(photos, tmp_path):
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         t0 = time.monotonic()
-        gone = _wait(lambda: not any(_alive(k) for k in kids), 10)
+        gone = wait_until(lambda: not any(_alive(k) for k in kids), 10)
         assert gone, f"COLMAP child {kids} still there {time.monotonic() - t0:.1f} s after its parent died"
     finally:
         with contextlib.suppress(ProcessLookupError):
@@ -95,7 +86,7 @@ def test_ctrl_c_then_rerun_resumes_the_finished_steps(photos, tmp_path):
         return any("features" in q.read_text() for q in ws.glob(".staging/sfm-*/sfm/progress.json"))
 
     try:
-        assert _wait(features_done, 120, 0.01), "features never finished"
+        assert wait_until(features_done, 120, 0.01), "features never finished"
         os.killpg(p.pid, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
         out, err = p.communicate(timeout=60)
     finally:
