@@ -149,7 +149,7 @@ def test_full_disk_mid_stage_is_one_line_and_keeps_the_results(done_ws, monkeypa
                 raise OSError(errno.ENOSPC, "No space left on device")
             return self.f.write(data)
 
-    class FullDiskOs:  # pipelines.io's view of os: its temp files are FullFiles
+    class FullDiskOs:  # pipelines.io.atomic's view of os: its temp files are FullFiles
         def __getattr__(self, name):
             return getattr(os, name)
 
@@ -157,7 +157,7 @@ def test_full_disk_mid_stage_is_one_line_and_keeps_the_results(done_ws, monkeypa
             opened.append(fd)
             return FullFile(os.fdopen(fd, mode))
 
-    monkeypatch.setattr(io, "os", FullDiskOs())
+    monkeypatch.setattr(io.atomic, "os", FullDiskOs())
     r = CliRunner().invoke(cli, ["-q", "depth", "-w", str(ws), "--force", "--max-size", "96x80"])
     assert r.exit_code == 1, r.output
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
