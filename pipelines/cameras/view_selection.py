@@ -171,13 +171,21 @@ def frustum_points(Ks: np.ndarray, extrinsics: np.ndarray, sizes: np.ndarray, ra
     Samples a grid of pixels at a few depths inside each view's depth range and calls a sample
     "seen" by every view it projects into, in front of the camera and inside the depth range.
     Returns (points [P,3], point_index [M], view_index [M]) for :func:`pair_scores`.
+
+    The depths are uniform in inverse depth, the prior the depth stage's sweep assumes (its
+    hypotheses are uniform in 1/d). Uniform in depth, a generic range (a video's 0.25-10 m) puts
+    three of four samples in its far half, where every baseline looks narrow and distant frames
+    still "overlap": the score then picked a video's far frames (frame 0 got 19, 14, 15, 13 of 20),
+    which share little of the near scene. In 1/d the near samples, where overlap falls off with
+    baseline and rotation, weigh as much as a disparity step does in the sweep. A tight range (an
+    object's bounding sphere) gives nearly the same samples either way.
     """
     pts = []
     for v in range(len(Ks)):
         w, h = sizes[v]
         xs, ys = np.meshgrid(np.linspace(0.1, 0.9, grid) * w, np.linspace(0.1, 0.9, grid) * h)
         rays = np.linalg.inv(Ks[v]) @ np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
-        for d in np.linspace(ranges[v, 0], ranges[v, 1], depths + 2)[1:-1]:
+        for d in 1.0 / np.linspace(1.0 / ranges[v, 0], 1.0 / ranges[v, 1], depths + 2)[1:-1]:
             cam = rays * d
             R, t = extrinsics[v, :3, :3], extrinsics[v, :3, 3]
             pts.append((R.T @ (cam - t[:, None])).T)
