@@ -16,7 +16,12 @@ the depth stage in a fresh child process (so its peak RSS is its own). Printed p
 Real sets (../shared/data; skipped when absent):
   dtu-scan24-masks   20 DTU views at 800x600: mask precision (share of fused points inside the object
                      mask of every view whose frame they project into) and mask coverage (share of mask
-                     pixels hit by a projected fused point), pooled over views;
+                     pixels hit by a projected fused point), pooled over views. The masks are
+                     silhouettes, so a point on the object lies inside the mask of every view that
+                     frames it, seen or occluded: no visibility test is needed, and one (a depth test
+                     against each view's own map) only drops views (0.960 -> 0.967 on the same cloud).
+                     The test is strict at the silhouette: a point 1-2 px outside one view's mask
+                     counts as out (the same cloud with masks grown by 2 px: 0.960 -> 0.991);
   hololens-office-video  20 video frames with sensor depth: share of GT pixels with a confident depth,
                      median relative error and share within 5 % over those.
 

@@ -11,7 +11,7 @@ import torch
 from planes import look_at, render_planes  # tests/planes.py
 
 from pipelines.depth.classic import ClassicConf
-from pipelines.depth.classic.geometric import consistency, refine, splat
+from pipelines.depth.classic.geometric import consistency, flat_windows, noise_sigma, refine, splat
 
 
 @pytest.fixture(scope="module")
@@ -74,3 +74,33 @@ def test_refine_recovers_a_broken_patch_and_confidence_means_agreement(scene):
     # photometrically perfect; a source's own proposal does not vote for itself.
     liar = refine(scene["imgs"], K, E, d[0], [x * s for x, s in zip(d[1:], (0.93, 0.95, 1.05, 1.07))], conf)
     assert (liar["confidence"] == 0).float().mean() > 0.98
+
+
+def test_flat_windows_are_relative_to_the_image_noise():
+    """A window is flat when its spread is under the image's own noise: a clipped (saturated)
+    background and a noise-only shaded wall are; a dark, low-contrast texture a few times above
+    the noise is not, however dark. The noise estimate ignores smooth shading and texture edges
+    (shading over a window is signal, not flatness)."""
+    rng = np.random.default_rng(3)
+    h, w = 120, 160
+    y, x = np.mgrid[0:h, 0:w] / 160.0
+    img = 0.4 + 0.2 * x + 0.1 * y  # smooth shading: not noise
+    texture = rng.uniform(-1, 1, (h // 4 + 1, w // 4 + 1)).repeat(4, 0).repeat(4, 1)[:h, :w]
+    dark = (slice(10, 60), slice(10, 70))
+    img[dark] = 0.04 + 0.02 * texture[dark]  # dark, low contrast: std ~0.012
+    img[65:, 5:80] = 0.5  # a uniform wall
+    sigma = 0.004
+    noisy = img + rng.normal(0, sigma, img.shape)
+    noisy[70:, 90:] = 1.0  # saturated: clipped, no noise left
+    gray = torch.tensor(noisy, dtype=torch.float32)[None, None]
+    est = noise_sigma(gray)
+    assert abs(est - sigma) < 0.25 * sigma, est
+    flat = flat_windows(gray, 5).numpy()
+    assert flat[72:, 92:].all()  # the clipped area, away from its border
+    assert flat[dark][2:-2, 2:-2].mean() < 0.01  # dark texture keeps its windows
+    wall = flat[67:-2, 7:78]  # noise only: about half of its windows' spread falls under sigma
+    assert 0.3 < wall.mean() < 0.8, wall.mean()
+    # Relative, not absolute: the same scene (unclipped) exposed half as bright, texture and noise
+    # halved, gets the same flat windows.
+    unclipped = torch.tensor(img + rng.normal(0, sigma, img.shape), dtype=torch.float32)[None, None]
+    assert (flat_windows(unclipped * 0.5, 5) == flat_windows(unclipped, 5)).float().mean() > 0.98

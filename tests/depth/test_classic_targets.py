@@ -8,7 +8,7 @@ precision 0.985 at 4 cm) and far above the previous method there (0.57, F 0.17 /
 do not reach the issue's targets, which this method does not meet (see /work/notes/d12.md).
 
 DTU scan 24 with masks (../shared, skipped when absent): the fused cloud must stay inside the object
-masks and cover most of them, at half resolution (400x300); floors below the measured figures."""
+masks and cover most of them, at half resolution (400x300); floors just below the measured figures."""
 
 from __future__ import annotations
 
@@ -121,6 +121,7 @@ def test_dtu_scan24_masks(shared_dir, tmp_path):
     meta = json.loads((data / "meta.json").read_text())
     assert len(meta["views"]) == 20
     precision, coverage = inside.mean(), hit / total
-    # measured at 400x300: precision 0.927, coverage 0.955 (the issue asks 0.99 / 0.95; the previous
-    # method had > 0.99 / 0.67 at full size): coverage is met, precision is not (background speckle)
-    assert precision > 0.9 and coverage > 0.93, (precision, coverage)
+    # measured at 400x300: precision 0.945, coverage 0.946 (0.927 / 0.955 before confidence ignored
+    # windows flatter than the image's noise; pass 1 alone, the previous method: 0.960 / 0.771).
+    # The issue asks 0.99 / 0.95: not met (edge fattening and the table beside the model's base).
+    assert precision > 0.94 and coverage > 0.94, (precision, coverage)

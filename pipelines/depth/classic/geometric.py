@@ -15,7 +15,12 @@ knowing its sources' pass-1 depths:
    (or the reference's own pass-1 depth) that agrees with the final depth, except the one whose
    candidate won (it agrees with itself trivially). It means
    "the other views saw the same surface here", so correct depth on dark, low-contrast surfaces
-   keeps it and a photometrically good but wrong depth (repetitive texture) loses it.
+   keeps it and a photometrically good but wrong depth (repetitive texture) loses it;
+5. except where the reference window holds no signal above the image's noise (`flat_windows`):
+   there a ZNCC is meaningless and views "agree" only by sharing a prior or a neighbour's depth
+   (on real DTU photos, 50-95 % of the confident pixels outside the object masks lay on a
+   saturated or flat background). The test is relative to each image's own noise, so a dark or
+   low-contrast surface whose texture stands above its noise keeps its depth.
 
 Every step is a pure function of (sample, source depth maps): deterministic, no random numbers.
 Shapes: S sources, N candidates, h x w the reference resolution (all maps at the sample's size).
@@ -116,6 +121,37 @@ def splat(src_depth: torch.Tensor, K_src: torch.Tensor, E_src: torch.Tensor, K_r
     return torch.where(buf < big, buf, torch.zeros_like(buf)).view(h, w)
 
 
+# 8-bit quantisation alone leaves noise of one step / sqrt(12): no image is cleaner than that.
+_QUANT_SIGMA = 1.0 / (255.0 * 12.0 ** 0.5)
+
+
+def noise_sigma(gray: torch.Tensor, valid_hw: tuple[int, int] | None = None) -> float:
+    """Robust noise standard deviation of one luma image [1,1,h,w] (intensities in [0,1]).
+
+    The separable second difference [1,-2,1] x [1,-2,1] (Immerkaer's kernel, gain 6 on white
+    noise) cancels smooth shading; the median absolute response (x 1.4826, Gaussian MAD) ignores
+    the minority of pixels on texture edges. Clipped pixels (black or saturated, whose noise the
+    sensor cut off) are left out, else a large saturated background would pull the median to 0;
+    so is the stage's padding (``valid_hw``). Floored at 8-bit quantisation noise.
+    """
+    if valid_hw is not None:
+        gray = gray[..., : valid_hw[0], : valid_hw[1]]
+    k = gray.new_tensor([1.0, -2.0, 1.0])
+    r = torch.nn.functional.conv2d(gray, (k[:, None] * k[None, :]).view(1, 1, 3, 3)) / 6.0
+    clipped = ((gray >= 1.0 - 0.5 / 255) | (gray <= 0.5 / 255)).float()
+    clipped = torch.nn.functional.max_pool2d(clipped, 3, stride=1) > 0  # the response's 3x3 support
+    r = r[~clipped]
+    return max(float(1.4826 * r.abs().median()) if r.numel() else 0.0, _QUANT_SIGMA)
+
+
+def flat_windows(gray: torch.Tensor, window: int, valid_hw: tuple[int, int] | None = None) -> torch.Tensor:
+    """[h,w] bool: the reference's window (side ``window``) has a standard deviation under the
+    image's noise sigma, i.e. nothing a ZNCC could match (a pure-noise window reaches sigma;
+    clipped or quantised-flat windows stay below it). gray [1,1,h,w]."""
+    _, var = C.ref_stats(gray, window)
+    return var < noise_sigma(gray, valid_hw) ** 2
+
+
 def photometric(gray: torch.Tensor, K: torch.Tensor, E: torch.Tensor, hyp: torch.Tensor, window: int,
                 var_floor: float, topk: int) -> torch.Tensor:
     """ZNCC of candidate depths hyp [N,h,w] (fronto-parallel windows, best-k sources): [N,h,w]."""
@@ -126,12 +162,13 @@ def photometric(gray: torch.Tensor, K: torch.Tensor, E: torch.Tensor, hyp: torch
 
 @torch.inference_mode()
 def refine(imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth1: torch.Tensor,
-           src_depths: list[torch.Tensor | None], conf) -> dict:
+           src_depths: list[torch.Tensor | None], conf, valid_hw: tuple[int, int] | None = None) -> dict:
     """Pass 2 for one reference view.
 
     imgs [V,3,h,w] in [0,1] (reference first), K [V,3,3], E [V,4,4], depth1 [h,w] the reference's
     pass-1 depth, src_depths per source [h,w] or None; conf: ClassicConf (geo_* fields, window,
-    var_floor, topk). Returns depth [h,w], confidence [h,w] in [0,1] and diagnostics.
+    var_floor, topk); valid_hw (h, w) of the real pixels (the rest is padding) or None.
+    Returns depth [h,w], confidence [h,w] in [0,1] and diagnostics.
     """
     V, _, h, w = imgs.shape
     gray = C.to_gray(imgs.float())
@@ -167,6 +204,7 @@ def refine(imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth1: torch.T
     n_agree = (voters & (ids != proposer)).sum(0)
     avail = sum(d is not None for d in src_depths)
     need = max(1, min(conf.geo_views, avail))
-    confidence = (n_agree.clamp(max=need).float() / need) * (depth > 0)
+    flat = flat_windows(gray[:1], win, valid_hw)
+    confidence = (n_agree.clamp(max=need).float() / need) * (depth > 0) * ~flat
     return {"depth": depth, "confidence": confidence, "agree": n_agree, "choice": best[0],
-            "photo": photo_best}
+            "photo": photo_best, "flat": flat}

@@ -298,7 +298,8 @@ def refine(sample: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicCo
     with _threads(conf.threads):
         out = geometric.refine(torch.as_tensor(sample["imgs"]), torch.as_tensor(sample["intrinsics"]).float(),
                                torch.as_tensor(sample["extrinsics"]).float(), depth1.float(),
-                               [None if d is None else d.float() for d in src_depths], conf)
+                               [None if d is None else d.float() for d in src_depths], conf,
+                               sample.get("valid_hw"))
     out = _mask_padding({"depth": out["depth"], "confidence": out["confidence"], "confidence_stages": []}, sample)
     return out
 
