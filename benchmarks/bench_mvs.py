@@ -22,11 +22,14 @@ Real sets (../shared/data; skipped when absent):
                      against each view's own map) only drops views (0.960 -> 0.967 on the same cloud).
                      The test is strict at the silhouette: a point 1-2 px outside one view's mask
                      counts as out (the same cloud with masks grown by 2 px: 0.960 -> 0.991);
-  hololens-office-video  20 video frames with sensor depth: share of GT pixels with a confident depth,
-                     median relative error and share within 5 % over those.
+  hololens-office-video  20 video frames with sensor depth: share of GT pixels with a confident depth
+                     (confidence above the method's fusion threshold), median relative error and
+                     share within 5 % over those. The recorded poses are used as given (import keeps
+                     them: this scores depth, not SfM), with the cams' generic 0.25-10 m range.
 
   python benchmarks/bench_mvs.py                              # 3 kinds x looks, both methods, real sets
   python benchmarks/bench_mvs.py --kinds object --looks dark --size 320 240 --no-real   # quick look
+  python benchmarks/bench_mvs.py --no-synth --real hololens   # one real set
 Rendered scenes and workspaces are cached under --cache; a workspace whose depth stage is a cache hit
 reuses its recorded timing. Seeds default to ones the method was not developed on.
 """
@@ -193,8 +196,9 @@ def _resample(g: np.ndarray, shape) -> np.ndarray:
 
 def real_rows(args, methods) -> list[dict]:
     rows = []
+    sets = args.real.split(",")
     dtu = SHARED / "dtu-scan24-masks"
-    if dtu.is_dir():
+    if dtu.is_dir() and "dtu" in sets:
         for method in methods:
             ws = Path(args.cache) / f"ws-dtu24masks-{method}"
             fig = run_chain(dtu, ws, method)
@@ -204,7 +208,7 @@ def real_rows(args, methods) -> list[dict]:
             rows.append(r)
             _print_row(r)
     holo = SHARED / "hololens-office-video"
-    if holo.is_dir():
+    if holo.is_dir() and "hololens" in sets:
         for method in methods:
             ws = Path(args.cache) / f"ws-hololens-{method}"
             fig = run_chain(holo, ws, method, fuse=False)
@@ -249,6 +253,7 @@ def main():
     ap.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
     ap.add_argument("--no-real", action="store_true", help="skip the real sets")
     ap.add_argument("--no-synth", action="store_true", help="only the real sets")
+    ap.add_argument("--real", default="dtu,hololens", help="which real sets: dtu, hololens or both")
     ap.add_argument("--cache", default="/tmp/bench_mvs")
     ap.add_argument("--json", help="also write the rows here")
     ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
