@@ -12,7 +12,7 @@ RSS of that process (load average printed beside it: the machine is shared).
 
     python benchmarks/bench_mesh.py --scenes object:21 street:22 room:23 --size 640 480 --views 12
     python benchmarks/bench_mesh.py --workspaces ws=scene ...   # remesh existing chains of synth scenes
-    python benchmarks/bench_mesh.py --points 5000000 --repeat 3
+    python benchmarks/bench_mesh.py --points 5000000 --repeat 3 --modes default single-d10
     python benchmarks/bench_mesh.py --screenshot /tmp/report.png --scenes object:5   # + report.html in Chromium
 """
 
@@ -85,40 +85,66 @@ def score_workspace(ws: Path, scene: Path) -> dict:
                 depth=res.manifest["stats"]["depth"], ws=str(ws))
 
 
-def _scale_child(n: int, out: str) -> None:
-    """In a fresh process: N noisy surface points -> surface(); writes time and peak RSS as JSON."""
+MODES = {
+    # the method as it ships: depth from the scale within the cell budget, threaded solve in a child
+    "default": (dict(), None),
+    # as landed before: no cell budget (depth 10 at 5 M points), Poisson on one thread in-process
+    "single-d10": (dict(max_cells=10 ** 12), 1),
+}
+
+
+def _scale_child(n: int, out: str, mode: str) -> None:
+    """In a fresh process: N noisy surface points -> surface(); writes time, CPU time, peak RSS
+    and the mesh's scores against the exact GT as JSON."""
+    from pipelines.mesh import metrics
     from pipelines.mesh.poisson import SurfaceParams, surface
     from pipelines.synth import make_scene, sample_surface
 
     scene = make_scene("object", 3)
     xyz, nrm, rgb = sample_surface(scene, n, seed=3)
     xyz += nrm * np.random.default_rng(3).normal(0, 0.003, (n, 1))
+    xyz, nrm = xyz.astype(np.float32), nrm.astype(np.float32)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    t = time.perf_counter()
-    m = surface(xyz.astype(np.float32), nrm.astype(np.float32), rgb, SurfaceParams())
-    sec = time.perf_counter() - t
-    Path(out).write_text(json.dumps(dict(points=n, seconds=sec, peak_rss_mb=resource.getrusage(
-        resource.RUSAGE_SELF).ru_maxrss / 1024, rss_before_mb=base, stats=m["stats"])))
+    params, threads = MODES[mode]
+    t, c = time.perf_counter(), time.process_time()
+    m = surface(xyz, nrm, rgb, SurfaceParams(**params), threads=threads)
+    sec, cpu = time.perf_counter() - t, time.process_time() - c
+    child = resource.getrusage(resource.RUSAGE_CHILDREN)
+    gt = sample_surface(scene, 200_000, seed=4)[0]
+    pick = np.random.default_rng(0).choice(n, 200_000, replace=False)
+    Path(out).write_text(json.dumps(dict(
+        points=n, mode=mode, seconds=sec, cpu_seconds=cpu + child.ru_utime + child.ru_stime,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, child_peak_rss_mb=child.ru_maxrss / 1024,
+        rss_before_mb=base, stats=m["stats"],
+        mesh=metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, TOL, 100_000),
+        cloud=metrics.cloud_scores(xyz[pick], scene.vertices, scene.triangles, gt, TOL))))
 
 
-def scale(n: int, repeat: int) -> None:
-    runs = []
+def scale(n: int, repeat: int, modes: list[str]) -> None:
+    runs = {k: [] for k in modes}
     for i in range(repeat):
-        out = Path(f"/tmp/bench_mesh_scale_{os.getpid()}_{i}.json")
-        load = _loadavg()
-        subprocess.run([sys.executable, __file__, "--_child", str(n), str(out)], check=True)
-        r = json.loads(out.read_text())
-        out.unlink()
-        r["load"] = load
-        runs.append(r)
-        s = r["stats"]
-        print(f"  run {i + 1}: {r['points']:,} points -> {s['triangles']:,} triangles, depth {s['depth']}, "
-              f"{s['points_used']:,} used; {r['seconds']:.1f} s, peak RSS {r['peak_rss_mb']:.0f} MB "
-              f"(input arrays {r['rss_before_mb']:.0f} MB); steps {s['seconds']}; loadavg {load}", flush=True)
-    t = np.median([r["seconds"] for r in runs])
-    m = np.median([r["peak_rss_mb"] for r in runs])
-    print(f"scale: median {t:.1f} s, peak RSS {m:.0f} MB over {repeat} run(s) "
-          f"(targets: <= 60 s, <= 4096 MB on a 2-core machine)")
+        for mode in modes:  # alternated, so both see the same machine load
+            out = Path(f"/tmp/bench_mesh_scale_{os.getpid()}_{mode}_{i}.json")
+            load = _loadavg()
+            subprocess.run([sys.executable, __file__, "--_child", str(n), str(out), mode], check=True)
+            r = json.loads(out.read_text())
+            out.unlink()
+            r["load"] = load
+            runs[mode].append(r)
+            s, me, cl = r["stats"], r["mesh"], r["cloud"]
+            print(f"  {mode} run {i + 1}: {r['points']:,} points -> {s['points_used']:,} cells at depth {s['depth']} "
+                  f"(scale asked {s['depth_from_scale']}) -> {s['triangles']:,} triangles; {r['seconds']:.1f} s wall, "
+                  f"{r['cpu_seconds']:.1f} s CPU, peak RSS {max(r['peak_rss_mb'], r['child_peak_rss_mb']):.0f} MB "
+                  f"(input arrays {r['rss_before_mb']:.0f} MB); steps {s['seconds']}; loadavg {load}", flush=True)
+            print(f"     accuracy mesh {1000 * me['accuracy_median']:.2f} mm vs points {1000 * cl['accuracy_median']:.2f}"
+                  f" mm, far area {100 * me['far_area']:.2f} %, completeness mesh {100 * me['completeness']:.1f} % vs "
+                  f"points {100 * cl['completeness']:.1f} %", flush=True)
+    for mode, rs in runs.items():
+        t = np.median([r["seconds"] for r in rs])
+        c = np.median([r["cpu_seconds"] for r in rs])
+        m = np.median([max(r["peak_rss_mb"], r["child_peak_rss_mb"]) for r in rs])
+        print(f"scale {mode}: median {t:.1f} s wall ({c:.1f} s CPU), peak RSS {m:.0f} MB over {len(rs)} run(s) "
+              f"(targets: <= 60 s, <= 4096 MB on a 2-core machine)")
 
 
 def screenshot(ws: Path, png: Path) -> None:
@@ -138,8 +164,8 @@ def screenshot(ws: Path, png: Path) -> None:
 
 
 def main() -> None:
-    if len(sys.argv) == 4 and sys.argv[1] == "--_child":
-        return _scale_child(int(sys.argv[2]), sys.argv[3])
+    if len(sys.argv) == 5 and sys.argv[1] == "--_child":
+        return _scale_child(int(sys.argv[2]), sys.argv[3], sys.argv[4])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", nargs="*", default=[], help="kind:seed, e.g. object:21 street:22 room:23")
     ap.add_argument("--workspaces", nargs="*", default=[],
@@ -149,6 +175,8 @@ def main() -> None:
     ap.add_argument("--root", type=Path, default=Path("/tmp/bench_mesh"), help="scenes and workspaces (reused)")
     ap.add_argument("--points", type=int, default=0, help="scale test: number of points (e.g. 5000000)")
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--modes", nargs="*", default=["default"], choices=sorted(MODES),
+                    help="scale test: configurations, alternated per repeat (single-d10 = the earlier method)")
     ap.add_argument("--screenshot", type=Path, default=None, help="report.html of the first scene in Chromium")
     a = ap.parse_args()
     from pipelines import log
@@ -174,7 +202,7 @@ def main() -> None:
         print(f"median mesh/cloud accuracy ratio {ratio:.2f} (target <= 1), median completeness gain "
               f"{100 * comp:+.1f} points (target >= 0), worst far area {100 * far:.2f} % (target <= 2 %)")
     if a.points:
-        scale(a.points, a.repeat)
+        scale(a.points, a.repeat, a.modes)
     if a.screenshot and rows:
         screenshot(Path(rows[0]["ws"]), a.screenshot)
 

@@ -36,8 +36,11 @@ class SurfaceParams:
     min_depth: int = 5
     max_depth: int = 10
     """Bounds on the automatic depth (10: 1024 cells across; memory grows ~4x per level)."""
-    cell_spacings: float = 2.0
-    """Finest Poisson cell in point spacings (automatic depth)."""
+    max_cells: int = 1_000_000
+    """Budget of occupied finest cells (the solve's time and memory follow them): a cloud that
+    fills more at the depth its scale asks for is meshed one level coarser, and so on."""
+    cell_spacings: float = 1.0
+    """Finest Poisson cell at most this many sample spacings (automatic depth): ~1 sample per cell."""
     density_drop: float = 2.0
     """Drop vertices whose Poisson density is this many octree levels below the median (support
     ~4x sparser than typical); 0 = no density trim."""
@@ -49,12 +52,18 @@ class SurfaceParams:
     """Triangle budget (quadric decimation); None = keep Poisson's resolution."""
 
 
-def point_spacing(xyz: np.ndarray, tree, samples: int = 20_000, seed: int = 0) -> float:
-    """Median distance from a point to its nearest neighbour (over a random sample of points)."""
+def point_spacing(xyz: np.ndarray, tree, samples: int = 20_000, k: int = 8, seed: int = 0) -> float:
+    """Typical distance between surface samples, 1/sqrt(density), from the median distance r_k to
+    the k-th neighbour: a surface with density rho holds k = rho * pi * r_k^2 points within r_k.
+
+    Not the nearest-neighbour distance: fused clouds come in clumps (each view that agrees on a
+    patch emits nearly the same averaged point), so the nearest neighbour is often a twin and its
+    distance says little about how far apart the patches are."""
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(xyz), min(samples, len(xyz)), replace=False)
-    d, _ = tree.query(xyz[pick], k=2)
-    return float(np.median(d[:, 1]))
+    kk = min(k, len(xyz) - 1)
+    d, _ = tree.query(xyz[pick], k=kk + 1, workers=-1)
+    return float(np.median(d[:, kk]) * np.sqrt(np.pi / kk))
 
 
 def robust_box(xyz: np.ndarray, q: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
@@ -66,22 +75,51 @@ def robust_box(xyz: np.ndarray, q: float = 0.001) -> tuple[np.ndarray, np.ndarra
 
 
 def octree_depth(extent: float, spacing: float, p: SurfaceParams) -> int:
-    """Depth whose finest cell (Open3D pads the box by scale 1.1) is ~cell_spacings spacings."""
+    """The coarsest depth whose finest cell (Open3D pads the box by scale 1.1) is at most
+    ``cell_spacings`` sample spacings."""
     if p.depth is not None:
         return int(p.depth)
     want = 1.1 * extent / max(p.cell_spacings * spacing, 1e-12)
     return int(np.clip(np.ceil(np.log2(max(want, 2.0))), p.min_depth, p.max_depth))
 
 
-def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: SurfaceParams) -> dict:
+def voxel_average(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, lo: np.ndarray, cell: float,
+                  weight: np.ndarray | None = None):
+    """Points averaged per cubic voxel of side ``cell`` (grid anchored at ``lo``).
+
+    xyz [N,3] f64, normals [N,3], rgb [N,3] or None, weight [N] (points each input stands for) or
+    None. Returns (xyz [M,3] f64, normals [M,3] f64 unit, rgb [M,3] f64 0..255 or None, count [M]
+    f64 = the summed weight per voxel). numpy, not Open3D's voxel_down_sample: one sort instead of
+    a hash map of per-voxel lists (5 M points: ~2 s of CPU instead of ~20), and it keeps the counts.
+    """
+    q = np.floor((xyz - lo) / cell).astype(np.int64)
+    q -= q.min(0)
+    dims = q.max(0) + 1
+    key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    _, inv, n = np.unique(key, return_inverse=True, return_counts=True)
+    w = np.ones(len(xyz)) if weight is None else np.asarray(weight, np.float64)
+    count = np.bincount(inv, w, len(n))
+
+    def mean(a):
+        return np.stack([np.bincount(inv, w * a[:, i], len(n)) for i in range(a.shape[1])], 1) / count[:, None]
+
+    nrm = mean(np.asarray(normals, np.float64))
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    return mean(xyz), nrm, (mean(np.asarray(rgb, np.float64)) if rgb is not None else None), count
+
+
+def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: SurfaceParams,
+            threads: int | None = None) -> dict:
     """Screened Poisson surface of an oriented cloud, trimmed to where the points are.
 
     xyz [N,3] float, normals [N,3] (unit, any orientation consistent with the outside), rgb [N,3]
-    uint8 or None. Returns dict(vertices [V,3] f32, triangles [T,3] i32, colors [V,3] u8 or None,
+    uint8 or None; threads for the solve (None = every core; not part of the result's definition).
+    Returns dict(vertices [V,3] f32, triangles [T,3] i32, colors [V,3] u8 or None,
     vertex_normals [V,3] f32, stats) where stats holds the scale, depth and what each trim removed.
     """
-    import open3d as o3d
     from scipy.spatial import cKDTree
+
+    from .solve import SCALE, poisson
 
     timer = log.Timer()
     seconds: dict[str, float] = {}
@@ -94,37 +132,37 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     inside = np.all((xyz >= lo) & (xyz <= hi), axis=1)
     keep = (lambda a: a) if inside.all() else (lambda a: a[inside])  # copy only when there are outliers
     pts = keep(xyz)
-    tree = cKDTree(pts)
-    spacing = point_spacing(pts, tree)
-    del tree  # rebuilt for the trim: at 5 M points it is ~0.4 GB that Poisson's octree need not sit beside
+    step = max(1, len(pts) // 500_000)  # a tree of every step-th point: sqrt(step) times the spacing
+    sub = pts[::step]
+    spacing = point_spacing(sub, cKDTree(sub)) / np.sqrt(len(pts) / len(sub))
     extent = float((hi - lo).max())
-    depth = octree_depth(extent, spacing, p)
-    cell = 1.1 * extent / 2 ** depth
+    depth = wanted = octree_depth(extent, spacing, p)
     lap("scale")
 
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    pcd.normals = o3d.utility.Vector3dVector(np.asarray(keep(normals), np.float64))
-    if rgb is not None:
-        pcd.colors = o3d.utility.Vector3dVector(np.asarray(keep(rgb), np.float64) / 255.0)
-    if spacing < cell / 2:
-        pcd = pcd.voxel_down_sample(cell)
-    n_used = len(pcd.points)
+    # Occupied finest cells; while there are more than the budget, go one level coarser (4x fewer
+    # cells on a surface; the solve's time and memory follow them). Points are averaged per cell
+    # only where the cloud is denser than the cell (> ~4 per cell): Poisson resolves nothing finer,
+    # and the average lowers the noise; a sparser cloud goes in as it is (averaging its ~1 point
+    # per cell across corners would only blur them).
+    cell = SCALE * extent / 2 ** depth
+    tx, tn, tc, count = voxel_average(pts, keep(normals), keep(rgb) if rgb is not None else None, lo, cell)
+    while p.depth is None and len(tx) > p.max_cells and depth > p.min_depth:
+        depth -= 1
+        cell = SCALE * extent / 2 ** depth
+        tx, tn, tc, count = voxel_average(tx, tn, tc, lo, cell, weight=count)
+    if spacing >= cell / 2:
+        tx, tn, tc = pts, np.asarray(keep(normals), np.float64), keep(rgb) if rgb is not None else None
     lap("thin")
 
-    # One thread: Open3D's multi-threaded Poisson segfaults at random (isl-org/Open3D#6828; seen
-    # here too), and a crash would cost the user the whole stage.
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            pcd, depth=depth, scale=1.1, linear_fit=False, n_threads=1)
-    del pcd
-    dens = np.asarray(dens)
-    v_poisson, t_poisson = len(mesh.vertices), len(mesh.triangles)
+    verts, tris, vcol, dens = poisson(tx, tn, tc / 255.0 if tc is not None else None, depth, threads)
+    v_poisson, t_poisson = len(verts), len(tris)
     lap("poisson")
 
-    tree = cKDTree(pts)  # distances to the real points, not the thinned ones
-    verts = np.asarray(mesh.vertices)
-    far = tree.query(verts, k=1, distance_upper_bound=p.trim_cells * cell)[0] > p.trim_cells * cell
+    # Trim against what Poisson was given: the points, or their per-cell averages (each within a
+    # cell's diagonal of the points it stands for; a k-d tree of all 5 M points would cost more).
+    far = cKDTree(tx).query(verts, k=1, distance_upper_bound=p.trim_cells * cell, workers=-1)[0] > p.trim_cells * cell
     sparse = dens < np.median(dens) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)
+    mesh = _o3d_mesh(verts, tris, vcol)
     mesh.remove_vertices_by_mask(far | sparse)
     if p.min_piece > 0 and len(mesh.triangles):
         piece, size, _ = mesh.cluster_connected_triangles()
@@ -149,9 +187,18 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
         vertex_normals=np.asarray(mesh.vertex_normals, np.float32),
     )
     out["stats"] = dict(
-        points=int(len(xyz)), points_outside_box=int((~inside).sum()), points_used=int(n_used),
-        spacing=spacing, extent=extent, depth=depth, cell=cell,
+        points=int(len(xyz)), points_outside_box=int((~inside).sum()), points_used=int(len(tx)),
+        spacing=spacing, extent=extent, depth=depth, depth_from_scale=wanted, cell=cell,
         poisson_vertices=v_poisson, poisson_triangles=t_poisson,
         trimmed_far=int(far.sum()), trimmed_sparse=int((sparse & ~far).sum()), triangles_after_trim=t_trimmed,
         vertices=len(out["vertices"]), triangles=len(out["triangles"]), seconds=seconds)
     return out
+
+
+def _o3d_mesh(verts: np.ndarray, tris: np.ndarray, colors: np.ndarray | None):
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(tris))
+    if colors is not None:
+        mesh.vertex_colors = o3d.utility.Vector3dVector(colors)
+    return mesh

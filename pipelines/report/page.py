@@ -9,8 +9,10 @@ the full-size file beside the page.
 from __future__ import annotations
 
 import base64
+import hashlib
 import html
 import json
+import re
 import shlex
 from pathlib import Path
 
@@ -21,6 +23,7 @@ from ..workspace import Workspace
 from . import collect
 from .topview import top_view
 
+VERSION = 2  # of the page's layout: a page written by another version is made again
 MAX_VIEWS = 24  # previews shown per kind; the rest are listed by name (all are beside the page)
 THUMB = 224  # thumbnail width, px
 
@@ -221,8 +224,39 @@ def _eval_section(ws: Workspace) -> str:
     return "<section><h2>Evaluation</h2>" + "".join(parts) + "</section>"
 
 
-def build(ws: Workspace) -> str:
-    """The page's HTML (reads manifests and files; writes nothing)."""
+def _pictures(ws: Workspace, rows: list[dict]) -> str:
+    """The sections made of pictures (the costly part: every thumbnail is decoded and re-encoded)."""
+    return _results_section(ws, rows) + _sfm_section(ws, rows) + _views_section(ws) + _eval_section(ws)
+
+
+def inputs_signature(ws: Workspace) -> str:
+    """A digest of what the picture sections are made from: every stage manifest and `gomvs eval`
+    report (contents, not times: a manifest is rewritten whenever its stage runs, and whatever a
+    stage writes beside it comes with a new manifest)."""
+    h = hashlib.sha1(f"report-v{VERSION}".encode())
+    files = sorted({*ws.root.glob("*/manifest.json"), *ws.root.glob("*_eval/report.json"),
+                    *ws.root.glob("eval_*/report.json")})
+    for f in files:
+        try:
+            h.update(f.relative_to(ws.root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+        except OSError:
+            h.update(b"?")
+    return h.hexdigest()[:16]
+
+
+def _reuse(ws: Workspace, sig: str) -> str | None:
+    """The picture sections of the page already written, when it was made from the same inputs."""
+    try:
+        old = ws.path("report.html").read_text()
+    except (OSError, UnicodeDecodeError):
+        return None
+    m = re.search(r"<!--pictures (\w+)-->(.*)<!--/pictures-->", old, re.S)
+    return m.group(2) if m and m.group(1) == sig else None
+
+
+def build(ws: Workspace, pictures: str | None = None, sig: str = "") -> str:
+    """The page's HTML (reads manifests and files; writes nothing). ``pictures``: the picture
+    sections to use instead of making them again (see :func:`write`)."""
     hist = collect.history(ws)
     last = hist[-1] if hist else None
     rows = collect.stages(ws, last.get("started_unix") if last else None)
@@ -241,9 +275,10 @@ def build(ws: Workspace) -> str:
                    f"{_fmt_s(total)}; largest peak memory {_fmt_mb(peak or None)}. <i>cached</i>: reused from an "
                    "earlier run with the same key; <i>stale</i>: a stage it reads has changed since, rerun it.</p>"
                    f"{_options_block(rows)}</section>")
+    if pictures is None:
+        pictures = _pictures(ws, rows)
     body = (f"<section><h2>Command</h2>{cmd or '<p class=muted>no command recorded</p>'}</section>"
-            + stages_html + _results_section(ws, rows) + _sfm_section(ws, rows) + _views_section(ws)
-            + _eval_section(ws))
+            + stages_html + f"<!--pictures {sig or 'none'}-->{pictures}<!--/pictures-->")
     title = f"gomvs report: {ws.root.name}"
     return (f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<meta name='viewport' content='width=device-width,initial-scale=1'><style>{CSS}</style></head><body>"
@@ -252,11 +287,16 @@ def build(ws: Workspace) -> str:
 
 
 def write(ws: Workspace | Path) -> Path:
-    """Write WS/report.html from the workspace as it stands; returns its path."""
+    """Write WS/report.html from the workspace as it stands; returns its path.
+
+    The command and the stage table (cheap, and they change with every command: the last command,
+    ran/cached) are always made again; the picture sections only when a manifest or eval report
+    changed since the page was written, so a fully cached rerun does not re-encode every thumbnail."""
     ws = ws if isinstance(ws, Workspace) else Workspace(ws)
     out = ws.path("report.html")
-    atomic_write_bytes(out, build(ws).encode())
+    sig = inputs_signature(ws)
+    atomic_write_bytes(out, build(ws, _reuse(ws, sig), sig).encode())
     return out
 
 
-__all__ = ["build", "write"]
+__all__ = ["build", "inputs_signature", "write"]

@@ -29,7 +29,7 @@ TOL = 0.02  # 2 cm, the issue's tolerance (scenes in metres)
 def test_surface_is_closer_than_points_and_invents_nothing(kind, seed, n):
     """Points on the true surface with 4 mm noise along the normal and a slab of the scene cut away.
 
-    Tolerance: the issue's 2 cm, or twice the point spacing where the test's sparse sample is
+    Tolerance: the issue's 2 cm, or the sample spacing (1/sqrt(density)) where the test's sparse sample is
     coarser than that (the claim is about the method, at the density it is given)."""
     from scipy.spatial import cKDTree
 
@@ -45,7 +45,7 @@ def test_surface_is_closer_than_points_and_invents_nothing(kind, seed, n):
     V, T = m["vertices"], m["triangles"]
     assert len(T) > 1000 and m["colors"] is not None and m["colors"].shape == V.shape
 
-    tol = max(TOL, 2 * m["stats"]["spacing"])
+    tol = max(TOL, m["stats"]["spacing"])
     gt = sample_surface(scene, 20_000, seed=seed + 1)[0]  # independent GT samples, where points were
     gt = gt[(gt[:, 0] < a - tol) | (gt[:, 0] > b + tol)]
     mesh = metrics.mesh_scores(V, T, scene.vertices, scene.triangles, gt, tol, samples=50_000)

@@ -136,3 +136,30 @@ def test_report_in_headless_chromium(ws, tmp_path):
     assert img is not None and img.shape[:2] == (2000, 1280)
     # A rendered page, not a blank one: the dark header band on top and embedded pictures below.
     assert img[:40].mean() < 90 and img[40:].std() > 20
+
+
+def test_cached_rerun_reuses_the_pictures_and_a_changed_manifest_remakes_them(ws, monkeypatch):
+    """A fully cached command rewrites only the command and stage table (the pictures come from
+    the page already written); a command that rewrites a manifest makes the pictures again."""
+    from pipelines.report import page as page_mod
+
+    made = []
+    embed = page_mod._embed
+    monkeypatch.setattr(page_mod, "_embed", lambda *a, **k: made.append(a[0]) or embed(*a, **k))
+    report.write(ws)  # the page as the current code writes it
+    before = (ws / "report.html").read_text()
+    made.clear()
+    r = CliRunner().invoke(cli, ["fuse", "-w", str(ws)])  # every stage a cache hit
+    assert r.exit_code == 0, r.output
+    text = (ws / "report.html").read_text()
+    assert made == [] and "gomvs fuse -w" in text and "every stage was a cache hit" in text
+    pictures = re.compile(r"<!--pictures \w+-->.*<!--/pictures-->", re.S)
+    assert pictures.search(text).group(0) == pictures.search(before).group(0)
+    assert len(_parse(ws / "report.html").imgs) >= 6 * 3 + 3
+
+    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000"])  # a new mesh manifest and preview
+    assert r.exit_code == 0, r.output
+    text = (ws / "report.html").read_text()
+    assert any(str(p).endswith("mesh/preview.png") for p in made)
+    tris = json.loads((ws / "mesh" / "manifest.json").read_text())["stats"]["triangles"]
+    assert f"Mesh: {tris:,} triangles" in text and pictures.search(text).group(0) != pictures.search(before).group(0)
