@@ -130,3 +130,32 @@ def test_cloud_without_normals_says_what_to_run(mesh_chain, tmp_path):
     line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(ws2)]))
     assert "normals" in line and "gomvs fuse" in line
     assert ws_digest(ws2) == before
+
+
+def test_threaded_poisson_crash_falls_back_to_one_thread(monkeypatch):
+    """The threaded solve runs in a child; when it dies (Open3D's random segfault) the solve is
+    redone on one thread in-process, and that surface is a sphere of the right radius."""
+    import subprocess
+
+    from pipelines.mesh import solve
+
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(3000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    died = []
+
+    def segfault(cmd, **kw):
+        died.append(cmd)
+        return subprocess.CompletedProcess(cmd, -11, "", "Segmentation fault")
+
+    warned = []
+    monkeypatch.setattr(solve.subprocess, "run", segfault)
+    monkeypatch.setattr(solve.log, "warn", warned.append)
+    v, t, c, dens = solve.poisson(n * 2.0, n, None, depth=6, threads=2)
+    assert died and c is None and len(t) > 500 and len(dens) == len(v)
+    r = np.linalg.norm(v, axis=1)
+    assert abs(np.median(r) - 2.0) < 0.05, np.median(r)
+    assert len(warned) == 1 and "threaded Poisson died (signal 11" in warned[0]
+    monkeypatch.undo()
+    v2, t2, _, _ = solve.poisson(n * 2.0, n, None, depth=6, threads=2)  # the real child process
+    assert len(t2) > 500 and abs(np.median(np.linalg.norm(v2, axis=1)) - 2.0) < 0.05
