@@ -24,8 +24,9 @@ from pipelines.synth.geometry import KINDS
               help="Number of GT surface samples written to gt/points.ply.")
 @click.option("--noise", "noise", type=float, default=0.0, show_default=True,
               help="Gaussian image noise, standard deviation in 8-bit grey levels.")
-@click.option("--path", "path", type=click.Choice(["orbit", "forward"]), default="orbit", show_default=True,
-              help="Camera path: orbit (around / along the scene) or forward (a hand-held video walking towards it).")
+@click.option("--path", "path", default="orbit", show_default=True, metavar="orbit|forward[:KEY=V,...]",
+              help="Camera path: orbit (around / along the scene) or forward (a hand-held video walking towards it); "
+                   "forward:travel=0.5,turn=30,pan=20,dist=2 sets its speed, curve, gaze sweep and distance.")
 def command(out: Path, kind: str, views: int, size: tuple[int, int], seed: int, textureless: bool,
             points: int, noise: float, path: str) -> None:
     """Render a synthetic scene into OUT: images/, cams/, pair.txt and exact GT in gt/.

@@ -6,14 +6,13 @@ log to a file, and turns a child that dies into a one-line error that names the 
 
 Jobs (module-level functions taking keyword arguments, returning a small picklable dict):
 ``features_job`` (extraction), ``matching_job`` (exhaustive / sequential / retrieval pairs),
-``mapping_job`` (incremental or global), ``undistort_job`` (to PINHOLE).
+``mapping_job`` (incremental or global, :mod:`pipelines.cameras.mapping`), ``undistort_job`` (to PINHOLE).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import shutil
 import signal
 import sys
 import threading
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import GomvsError
+from .mapping import decide_distortion, mapping_job  # noqa: F401  (jobs are looked up in this module)
 
 
 # ----------------------------------------------------------------------------------------- isolation
@@ -275,109 +275,6 @@ def retrieval_pairs(database: str, k: int, overlap: int, seed: int, words: int =
         for j in range(i + 1, min(i + 1 + overlap, len(names))):
             pairs.add((i, j))
     return [(names[i], names[j]) for i, j in sorted(pairs)]
-
-
-def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_intrinsics: bool,
-                num_threads: int, seed: int) -> dict:
-    """Map, keep the model with the most registered images, write it to ``output`` (binary).
-
-    If incremental mapping leaves images out, it is retried once with relaxed registration
-    thresholds (weakly linked views, e.g. a sparse ring) and the better model is kept.
-
-    Lens distortion is decided after mapping, not during it (:func:`decide_distortion`): with the
-    distortion held at zero the mapper refines the focal length only; a final bundle adjustment
-    then frees the distortion and keeps it only if it explains the observations clearly better.
-    Refining both from the start lets a forward-moving video trade focal length against radial
-    distortion (both only scale the radial image flow): a hand-held HoloLens video came out with
-    k1 = 0.26 and f 33 % too long, and every undistorted depth map 0.8x the true depth.
-    """
-    import pycolmap
-
-    def incremental(relaxed: bool, hold_distortion: bool = True):
-        pycolmap.set_random_seed(seed)
-        o = pycolmap.IncrementalPipelineOptions()
-        o.num_threads = num_threads
-        o.random_seed = seed
-        if fixed_intrinsics:
-            o.ba_refine_focal_length = o.ba_refine_principal_point = o.ba_refine_extra_params = False
-        elif hold_distortion:
-            o.ba_refine_extra_params = False
-        if relaxed:
-            o.mapper.abs_pose_min_num_inliers = 15
-            o.mapper.abs_pose_min_inlier_ratio = 0.1
-        return pycolmap.incremental_mapping(database, image_dir, str(out_try), options=o)
-
-    def global_():
-        pycolmap.set_random_seed(seed)
-        o = pycolmap.GlobalPipelineOptions()
-        o.num_threads = num_threads
-        o.random_seed = seed
-        if fixed_intrinsics:
-            ba = o.mapper.bundle_adjustment
-            ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
-        return pycolmap.global_mapping(database, image_dir, str(out_try), options=o)
-
-    db = pycolmap.Database.open(database)
-    n_images = db.num_images()
-    _, geoms = db.read_two_view_geometries()
-    verified = sum(len(g.inlier_matches) >= 15 for g in geoms)
-    db.close()
-    out = Path(output)
-    out_try = out.parent / (out.name + ".try")
-    out_try.mkdir(parents=True, exist_ok=True)
-    recs = global_() if mapper == "global" else incremental(False)
-    best = max(recs.values(), key=lambda r: r.num_reg_images(), default=None)
-    relaxed = False
-    if mapper == "incremental" and (best is None or best.num_reg_images() < n_images):
-        retry = max(incremental(True).values(), key=lambda r: r.num_reg_images(), default=None)
-        if retry is not None and (best is None or retry.num_reg_images() > best.num_reg_images()):
-            best, relaxed = retry, True
-    distortion = None
-    if mapper == "incremental" and not fixed_intrinsics and best is not None:
-        if best.num_reg_images() < n_images:  # held distortion may be what stops a strongly distorted lens
-            free = max(incremental(relaxed, hold_distortion=False).values(), key=lambda r: r.num_reg_images(),
-                       default=None)
-            if free is not None and free.num_reg_images() > best.num_reg_images():
-                best = free
-        best, distortion = decide_distortion(best)
-    if best is None or best.num_reg_images() < 2:
-        got = 0 if best is None else best.num_reg_images()
-        if verified:  # the photos do overlap: the geometry, not the content, is the problem
-            raise GomvsError(f"SfM registered {got} of {n_images} images although {verified} image pair(s) match: "
-                             "COLMAP found no pair of photos with enough baseline to start from (viewpoints too "
-                             "close together, or too few photos); add photos taken from further apart")
-        raise GomvsError(f"SfM registered {got} of {n_images} images: no image pair shares enough features "
-                         "(different scenes, no overlap or no texture); take overlapping photos of one scene")
-    out.mkdir(parents=True, exist_ok=True)
-    best.write(str(out))
-    shutil.rmtree(out_try, ignore_errors=True)
-    return {"registered": best.num_reg_images(), "images": n_images, "points": best.num_points3D(),
-            "reprojection_error": float(best.compute_mean_reprojection_error()), "relaxed_retry": relaxed,
-            "models": len(recs), "distortion": distortion}
-
-
-def decide_distortion(rec, min_gain: float = 0.1):
-    """Free the distortion parameters of a model mapped with them held at zero, in one global
-    bundle adjustment, and keep them only if they lower the mean reprojection error by at least
-    ``min_gain`` (10 %): a real lens distortion explains a clear share of the residual, a
-    distortion that only trades against the focal length (forward motion) does not.
-    Returns (model, {"kept", "error_held", "error_free", "params"})."""
-    import pycolmap
-
-    if not any(len(c.extra_params_idxs()) for c in rec.cameras.values()):
-        return rec, None
-    held = float(rec.compute_mean_reprojection_error())
-    free = pycolmap.Reconstruction(rec)
-    o = pycolmap.BundleAdjustmentOptions()
-    o.refine_extra_params = True
-    o.refine_focal_length = True
-    o.refine_principal_point = False
-    pycolmap.bundle_adjustment(free, o)
-    err = float(free.compute_mean_reprojection_error())
-    keep = err < (1 - min_gain) * held
-    out = free if keep else rec
-    return out, {"kept": bool(keep), "error_held": held, "error_free": err,
-                 "params": [list(map(float, c.params)) for c in free.cameras.values()]}
 
 
 def undistort_job(model: str, image_dir: str, output: str, max_image_size: int, num_threads: int) -> dict:

@@ -5,7 +5,8 @@ Steps (pycolmap, CPU, each in a child process: :mod:`pipelines.cameras.colmap_wo
                 intrinsics (``intrinsics``) make a fixed PINHOLE camera.
   2. matches    exhaustive up to ``exhaustive_max`` images, else retrieval (visual words + name
                 order neighbours); ``matcher`` overrides.
-  3. mapping    incremental (default) or global (GLOMAP); the largest model is kept.
+  3. mapping    incremental (default) or global (GLOMAP); the largest model is kept; a video-like
+                model (little parallax) is mapped again from other focal lengths (:mod:`.mapping`).
   4. undistort  to PINHOLE, images renamed XXXXXXXX.jpg|png (``sfm/names.json`` maps them back).
   5. select     source views and depth ranges from the sparse points (:mod:`pipelines.cameras.view_selection`).
 
@@ -122,7 +123,7 @@ def step_keys(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dic
     feat = _h("features", inputs, conf.camera_model, camera_mode, conf.intrinsics, conf.max_features,
               conf.peak_threshold, conf.max_image_size, conf.seed)
     match = _h("matches", feat, matcher, conf.overlap, conf.retrieval_k)
-    mapping = _h("mapping", match, conf.mapper, "distortion decided after mapping")
+    mapping = _h("mapping", match, conf.mapper, "distortion decided after mapping", "focal starts")
     undist = _h("undistort", mapping, conf.max_size)
     return {"features": feat, "matches": match, "mapping": mapping, "undistort": undist}
 
@@ -186,10 +187,11 @@ def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict
     d = asdict(conf)
     d.pop("num_threads")
     d.pop("images")
-    # "distortion": lens distortion is decided after mapping (colmap_worker.decide_distortion);
-    # recorded so that workspaces mapped by the older rule are mapped again
+    # "distortion": lens distortion is decided after mapping (mapping.decide_distortion), "focal
+    # starts": weak-parallax models are mapped again from other focal lengths (mapping.focal_starts);
+    # recorded so that workspaces mapped by the older rules are mapped again
     return {**d, "source": "sfm", "inputs": inputs, "camera_mode": camera_mode, "matcher": matcher,
-            "distortion": "decided after mapping"}
+            "distortion": "decided after mapping", "focal_starts": "below 16 deg parallax"}
 
 
 def _check_conf(conf: SfmConf) -> None:

@@ -24,6 +24,7 @@ from pipelines.io import read_cam, read_pfm
 
 
 def umeyama(src, dst):
+    """s, R, t minimising |dst - (s R src + t)|^2 (a similarity, with scale) over [N,3] sets."""
     ms, md = src.mean(0), dst.mean(0)
     U, D, Vt = np.linalg.svd((dst - md).T @ (src - ms) / len(src))
     E = np.eye(3)
@@ -33,48 +34,111 @@ def umeyama(src, dst):
     return s, R, md - s * R @ ms
 
 
-def depth_scale(ws: Path, scene: Path, gt_depth) -> tuple[np.ndarray, float]:
-    """Per-view median of (aligned SfM depth / true depth) at the sparse points, and f_est / f_true."""
-    names = json.loads((ws / "sfm" / "names.json").read_text())
-    rec = pycolmap.Reconstruction(str(ws / "sfm" / "undistorted" / "sparse"))
-    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
-    views = sorted(names.items())
-    est = [read_cam(ws / "cams" / f"{v}_cam.txt") for v, _ in views]
-    gt = [read_cam(scene / "cams" / f"{Path(n).stem}_cam.txt") for _, n in views]
-    s, R, t = umeyama(np.array([c.center for c in est]), np.array([c.center for c in gt]))
-    ratios = []
-    for (_, n), g in zip(views, gt):
-        im = by_name[n]
-        P = np.array([rec.points3D[p.point3D_id].xyz for p in im.points2D if p.has_point3D()])
-        pc = ((s * (R @ P.T)).T + t) @ g.extrinsic[:3, :3].T + g.extrinsic[:3, 3]
+def depth_scale(ws: Path, scene: Path, gt_depth) -> dict:
+    """SfM's focal length / the true one, and per view the median of (SfM depth of a sparse point,
+    scaled by the similarity that aligns SfM's camera centres on the true ones) / (true depth at the
+    pixel where the view observed it): the scale the view's depth map will have. ``depth_gt_k``:
+    the older measure (aligned point projected with the TRUE camera, depth compared there), which
+    mixes a focal error into where it looks. ``gt_depth(stem)`` gives a true depth map (0 = none)."""
+    rec = pycolmap.Reconstruction(str(ws / "sfm" / "sparse_raw"))  # keypoints in the photos' own pixels
+    ims = sorted((rec.image(i) for i in rec.reg_image_ids()), key=lambda im: im.name)
+    gt = [read_cam(scene / "cams" / f"{Path(im.name).stem}_cam.txt") for im in ims]
+    s, R, t = umeyama(np.array([im.projection_center() for im in ims]), np.array([g.center for g in gt]))
+    own, with_gt_k = [], []
+    for im, g in zip(ims, gt):
+        d = gt_depth(Path(im.name).stem)
+        obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in im.points2D if p.has_point3D()]
+        xy, X = np.array([o[0] for o in obs]), np.array([o[1] for o in obs])
+        T = im.cam_from_world()
+        z = X @ np.asarray(T.rotation.matrix())[2] + np.asarray(T.translation)[2]
+        u, v = np.round(xy[:, 0] - 0.5).astype(int), np.round(xy[:, 1] - 0.5).astype(int)  # COLMAP: centres at .5
+        ok = (u >= 0) & (v >= 0) & (u < d.shape[1]) & (v < d.shape[0])
+        true = d[v[ok], u[ok]]
+        own.append(np.median(s * z[ok][true > 0] / true[true > 0]) if (true > 0).any() else np.nan)
+        pc = ((s * (R @ X.T)).T + t) @ g.extrinsic[:3, :3].T + g.extrinsic[:3, 3]
         uv = pc @ g.K.T
-        u, w = np.round(uv[:, 0] / uv[:, 2]).astype(int), np.round(uv[:, 1] / uv[:, 2]).astype(int)
-        d = gt_depth(Path(n).stem)
-        ok = (pc[:, 2] > 0) & (u >= 0) & (w >= 0) & (u < d.shape[1]) & (w < d.shape[0])
-        true = d[w[ok], u[ok]]
-        seen = true > 0  # a view whose points all fall outside the true depth gives nan
-        ratios.append(np.median(pc[ok, 2][seen] / true[seen]) if seen.any() else np.nan)
-    return np.array(ratios), est[0].K[0, 0] / gt[0].K[0, 0]
+        u, v = np.round(uv[:, 0] / uv[:, 2]).astype(int), np.round(uv[:, 1] / uv[:, 2]).astype(int)
+        ok = (pc[:, 2] > 0) & (u >= 0) & (v >= 0) & (u < d.shape[1]) & (v < d.shape[0])
+        true = d[v[ok], u[ok]]
+        with_gt_k.append(np.median(pc[ok, 2][true > 0] / true[true > 0]) if (true > 0).any() else np.nan)
+    cam = rec.cameras[ims[0].camera_id]
+    return {"views": np.array(own), "depth_gt_k": np.array(with_gt_k), "error": rec.compute_mean_reprojection_error(),
+            "f_ratio": float(cam.params[cam.focal_length_idxs()[0]] / gt[0].K[0, 0])}
 
 
-def test_forward_video_with_known_camera_keeps_the_depth_scale(tmp_path):
-    """A forward walk, matched sequentially, with the camera given: every view's depth within 3 %
-    after aligning the centres (conventions of undistortion, alignment and depth are right).
-    Without --intrinsics this sequence is ill-posed (focal length and depth trade off, 1.29x f and
-    0.66-0.79x depth measured); the README says so."""
+@pytest.fixture(scope="module")
+def forward_walk(tmp_path_factory):
+    """The straight walk on which COLMAP, left alone, made f 1.29x and every depth 0.68-0.81x:
+    12 frames 400x300 of the object scene, seed 1 (little rotation: the hard case)."""
     from pipelines.synth import render_scene
 
-    scene = render_scene(tmp_path / "scene", kind="object", views=12, size=(400, 300), seed=1, path="forward",
-                         points=1000)
-    K = read_cam(scene / "cams" / "00000000_cam.txt").K
-    r = CliRunner().invoke(cli, ["-q", "sfm", str(scene / "images"), "-w", str(tmp_path / "ws"), "--threads", "2",
-                                 "--matcher", "sequential", "--overlap", "5",
-                                 "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"])
+    return render_scene(tmp_path_factory.mktemp("walk") / "scene", kind="object", views=12, size=(400, 300), seed=1,
+                        path="forward", points=1000)
+
+
+def _sfm(scene: Path, ws: Path, *extra: str) -> None:
+    r = CliRunner().invoke(cli, ["-q", "sfm", str(scene / "images"), "-w", str(ws), "--threads", "2",
+                                 "--matcher", "sequential", "--overlap", "5", *extra])
     assert r.exit_code == 0, r.output
-    ratios, f_ratio = depth_scale(tmp_path / "ws", scene, lambda stem: read_pfm(scene / "gt" / "depth" / f"{stem}.pfm"))
-    assert len(ratios) == 12
-    assert np.all(np.abs(ratios - 1) < 0.03), ratios
-    assert abs(f_ratio - 1) < 1e-6
+
+
+def test_forward_video_with_known_camera_keeps_the_depth_scale(forward_walk, tmp_path):
+    """The forward walk, matched sequentially, with the camera given: every view's depth within 3 %
+    after aligning the centres (conventions of undistortion, alignment and depth are right)."""
+    K = read_cam(forward_walk / "cams" / "00000000_cam.txt").K
+    _sfm(forward_walk, tmp_path / "ws", "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}")
+    m = depth_scale(tmp_path / "ws", forward_walk, lambda stem: read_pfm(forward_walk / "gt" / "depth" / f"{stem}.pfm"))
+    assert len(m["views"]) == 12
+    assert np.all(np.abs(m["views"] - 1) < 0.03), m["views"]
+    assert abs(m["f_ratio"] - 1) < 1e-6
+
+
+def test_forward_video_without_camera_finds_focal_and_depth_scale(forward_walk, tmp_path):
+    """The same walk WITHOUT the camera. Before: mapping from COLMAP's start (f = 1.2 x 400 px)
+    ended in a wrong model (f 1.29x, 0.615 px, depth 0.68-0.81x) that refining cannot leave; now
+    the little parallax makes mapping start again from other focal lengths and keep the model
+    with the lowest error: the focal length within 3 % and every view's depth within 4 %."""
+    _sfm(forward_walk, tmp_path / "ws")
+    m = depth_scale(tmp_path / "ws", forward_walk, lambda stem: read_pfm(forward_walk / "gt" / "depth" / f"{stem}.pfm"))
+    assert len(m["views"]) == 12
+    assert abs(m["f_ratio"] - 1) < 0.03, m["f_ratio"]
+    assert np.all(np.abs(m["views"] - 1) < 0.04), m["views"]
+    mapping = json.loads((tmp_path / "ws" / "sfm" / "manifest.json").read_text())["steps"]["mapping"]
+    starts = mapping["focal_starts"]
+    assert starts["parallax_deg"] < 16 and len(starts["tried"]) == 4, starts
+
+
+def test_forward_paths_move_as_asked():
+    """``forward:...`` options: the plain walk is unchanged by them existing, ``turn`` curves the
+    walk (an arc, still looking at the scene), ``pan`` turns the gaze by that many degrees,
+    ``travel`` sets how far it goes; a bad option is one clear error."""
+    from pipelines.errors import GomvsError
+    from pipelines.synth.cameras import sample_cameras
+    from pipelines.synth.geometry import make_scene
+
+    scene = make_scene("object", 3, False)
+
+    def walk(path):
+        cams = sample_cameras(scene, 15, (320, 240), 3, path)
+        return np.array([c.center for c in cams]), np.array([c.R[2] for c in cams])
+
+    C0, z0 = walk("forward")
+    C, z = walk("forward:turn=0,pan=0")
+    assert np.allclose(C, C0, atol=1e-12) and np.allclose(z, z0, atol=1e-12)
+    C, z = walk("forward:turn=60")
+    steps = np.diff(C, axis=0)
+    heading = [np.degrees(np.arctan2(s[1], s[0])) for s in (C[3] - C[0], C[-1] - C[-4])]
+    turned = (heading[1] - heading[0] + 180) % 360 - 180
+    assert 35 < abs(turned) < 85, turned  # about 60 - 12 deg between the two chords' mid-points, plus jitter
+    assert np.degrees(np.arccos(np.clip(z[0] @ z[-1], -1, 1))) < 15  # still facing the scene
+    assert len(steps) == 14
+    _, z = walk("forward:pan=40")
+    assert 33 < np.degrees(np.arccos(np.clip(z[0] @ z[-1], -1, 1))) < 47
+    near, _ = walk("forward:travel=0.05")
+    far, _ = walk("forward:travel=0.5")
+    assert 8 < np.linalg.norm(far[-1] - far[0]) / np.linalg.norm(near[-1] - near[0]) < 12
+    with pytest.raises(GomvsError, match="pan=0..60"):
+        walk("forward:pan=90")
 
 
 def _synthetic_model(k1: float, seed: int):
@@ -123,7 +187,7 @@ def test_hololens_video_depth_scale(tmp_path):
     def sensor(stem):
         return cv2.imread(str(HOLO / "gt_depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED).astype(float) / 1000
 
-    ratios, f_ratio = depth_scale(tmp_path / "ws", HOLO, sensor)
-    ratios = ratios[np.isfinite(ratios)]
+    m = depth_scale(tmp_path / "ws", HOLO, sensor)
+    ratios = m["views"][np.isfinite(m["views"])]
     assert len(ratios) >= 10 and abs(np.median(ratios) - 1) < 0.15, ratios
-    assert abs(f_ratio - 1) < 0.08, f_ratio
+    assert abs(m["f_ratio"] - 1) < 0.08, m["f_ratio"]

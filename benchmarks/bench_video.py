@@ -1,0 +1,128 @@
+"""Cameras from a forward-moving video (issue 14.5): focal length and depth scale of `gomvs sfm`
+without known intrinsics, on synthetic walks whose truth is known and on the HoloLens video.
+
+    python benchmarks/bench_video.py [--keep DIR] [--cases straight curved ...] [--matcher sequential exhaustive]
+                                     [--code /work/main --code .]
+
+Each case renders a synthetic forward walk (``gomvs synth --path forward:...``; 12 frames at
+400x300 unless --views/--size say otherwise) or takes ../shared/data/hololens-office-video (20 real
+frames with sensor depth), runs ``gomvs sfm`` in a fresh process (synthetic: --matcher sequential
+--overlap 5 unless --matcher says otherwise; HoloLens: the default matcher) and prints per case:
+
+- f ratio: SfM's focal length / the true one;
+- depth: after a similarity alignment (Umeyama, with scale) of SfM's camera centres on the true
+  ones, each view's median of (aligned SfM depth of a sparse point / true depth at the pixel where
+  that view observed it): the scale of the depth maps MVS will make. Median over views, and the
+  lowest and highest view (a spread means the scale drifts along the sequence);
+- depth (GT K): the older measure (the aligned point projected with the TRUE camera and compared
+  with the true depth there), which mixes a focal error into where it looks;
+- reprojection error, parallax (median widest ray angle), the focal start mapping kept.
+
+``--code DIR`` (repeatable) runs the command with another checkout's code on the same frames, so
+before and after are one invocation. Scenes are rendered once (by this checkout) and kept in --keep.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from pipelines import log  # noqa: E402
+from pipelines.io import read_pfm  # noqa: E402
+from tests.cameras.test_video import depth_scale  # noqa: E402  (the measure the tests assert)
+
+HOLO = Path(__file__).resolve().parents[2] / "shared" / "data" / "hololens-office-video"
+CASES = {  # name: (scene kind, camera path, seed)
+    "straight": ("object", "forward", 1),
+    "straight-s2": ("object", "forward", 2),
+    "straight-s3": ("object", "forward", 3),
+    "slow": ("object", "forward:travel=0.08", 1),
+    "fast": ("object", "forward:travel=0.5", 1),
+    "curved": ("object", "forward:turn=45", 1),
+    "pan": ("object", "forward:pan=25", 1),
+    "far": ("object", "forward:dist=2", 1),
+    "street": ("street", "forward", 1),
+    "room": ("room", "forward", 1),
+    "hololens": None,
+}
+
+
+def gt_depth_loader(scene: Path):
+    if (scene / "gt_depth").is_dir():  # the HoloLens sensor: 16-bit PNG in mm, 0 = none
+        return lambda stem: cv2.imread(str(scene / "gt_depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED) / 1000.0
+    return lambda stem: read_pfm(scene / "gt" / "depth" / f"{stem}.pfm")
+
+
+def run_sfm(code: Path, images: Path, ws: Path, extra: list[str], threads: int) -> float:
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    cmd = [sys.executable, "-c", "from gomvs_cli.main import cli; cli()", "-q", "sfm", str(images), "-w", str(ws),
+           "--threads", str(threads), *extra]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, env=env, cwd=code, capture_output=True, text=True)  # cwd: "-c" puts it first on sys.path
+    if r.returncode:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{r.stdout}{r.stderr}")
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--code", type=Path, action="append", help="checkout(s) whose code runs gomvs sfm (default: this one)")
+    ap.add_argument("--views", type=int, default=12)
+    ap.add_argument("--size", type=int, nargs=2, default=[400, 300])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--keep", type=Path, help="keep scenes and workspaces here (scenes are reused)")
+    ap.add_argument("--matcher", nargs="+", default=["sequential"], help="synthetic cases: matcher(s) to run")
+    args = ap.parse_args()
+    codes = [c.resolve() for c in (args.code or [Path(__file__).resolve().parents[1]])]
+    log.setup(quiet=True)
+    from pipelines.synth import render_scene
+
+    root = args.keep or Path(tempfile.mkdtemp(prefix="bench_video-"))
+    print(f"load average before: {open('/proc/loadavg').read().split()[:3]}")
+    head = ("case", "path", "matcher", "code", "reg", "f ratio", "depth med", "depth lo-hi", "depth (GT K)",
+            "reproj px", "parallax deg", "start kept", "sfm s")
+    print(" | ".join(head))
+    print(" | ".join("---" for _ in head))
+    for name in args.cases:
+        if CASES[name] is None:
+            if not HOLO.is_dir():
+                print(f"{name} | skipped: {HOLO} absent")
+                continue
+            scene, runs, path = HOLO, {"auto": []}, "real, 20 frames 540x360"
+        else:
+            kind, path, seed = CASES[name]
+            scene = root / f"scene-{name}"
+            if not (scene / "gt" / "scene.json").exists():
+                render_scene(scene, kind=kind, views=args.views, size=tuple(args.size), seed=seed, path=path,
+                             points=1000)
+            runs = {m: ["--matcher", m, *(["--overlap", "5"] if m == "sequential" else [])] for m in args.matcher}
+            path = f"{kind} {path} s{seed}"
+        for matcher, extra in runs.items():
+            for code in codes:
+                ws = root / f"ws-{name}-{matcher}-{code.name}"
+                seconds = run_sfm(code, scene / "images", ws, [*extra, "--force"], args.threads)
+                m = depth_scale(ws, scene, gt_depth_loader(scene))
+                v = m["views"][np.isfinite(m["views"])]
+                mapping = json.loads((ws / "sfm" / "manifest.json").read_text()).get("steps", {}).get("mapping", {})
+                starts = mapping.get("focal_starts") or {}
+                print(" | ".join([name, path, matcher, code.name, f"{len(m['views'])}", f"{m['f_ratio']:.3f}",
+                                  f"{np.median(v):.3f}", f"{v.min():.3f}-{v.max():.3f}",
+                                  f"{np.nanmedian(m['depth_gt_k']):.3f}", f"{m['error']:.3f}",
+                                  f"{starts.get('parallax_deg', '-')}", f"{starts.get('chosen', '-')}",
+                                  f"{seconds:.0f}"]), flush=True)
+    print(f"load average after: {open('/proc/loadavg').read().split()[:3]}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,205 @@
+"""COLMAP mapping (run in the child process of :mod:`pipelines.cameras.colmap_worker`).
+
+Incremental mapping is a local search: the model it reaches depends on the first image pair and
+on the focal length it starts from. With wide baselines every start ends in the same model; on a
+forward-moving video it does not. Measured on a synthetic straight walk (12 frames, object 6 m
+away, true f 323 px, COLMAP's start 1.2 x 400 = 480 px): starts at 320, 400 and 480 px all
+reached f = 416 px (1.29x) at 0.615 px mean reprojection error, with every depth 0.68-0.81x the
+truth after aligning the camera centres; starts at 240 and 600 px reached f = 322 px at 0.208 px
+and the true depth (the known camera gives 0.212 px). The error surface around the wrong model is
+flat (f held at 1.0-1.4x and re-adjusted: 0.613-0.623 px), so refining, or a focal-length
+covariance taken there, cannot tell; only another start does. Hence :func:`focal_starts`: when
+the model has little parallax (a video-like sequence), map again from a spread of focal lengths
+and keep the model that explains the images best.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import GomvsError
+
+FOCAL_STARTS = (0.6, 0.87, 1.7)
+"""Focal lengths (x the longest image side) mapping also starts from on a weak-parallax sequence,
+beside COLMAP's 1.2: horizontal fields of view of about 80, 60 and 33 degrees on a landscape frame."""
+
+
+def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_intrinsics: bool,
+                num_threads: int, seed: int) -> dict:
+    """Map, keep the model with the most registered images, write it to ``output`` (binary).
+
+    If incremental mapping leaves images out, it is retried once with relaxed registration
+    thresholds (weakly linked views, e.g. a sparse ring) and the better model is kept. A model
+    with little parallax is mapped again from other focal lengths (:func:`focal_starts`).
+
+    Lens distortion is decided after mapping, not during it (:func:`decide_distortion`): with the
+    distortion held at zero the mapper refines the focal length only; a final bundle adjustment
+    then frees the distortion and keeps it only if it explains the observations clearly better.
+    Refining both from the start lets a forward-moving video trade focal length against radial
+    distortion (both only scale the radial image flow): a hand-held HoloLens video came out with
+    k1 = 0.26 and f 33 % too long, and every undistorted depth map 0.8x the true depth.
+    """
+    import pycolmap
+
+    def options(relaxed: bool, hold_distortion: bool = True):
+        o = pycolmap.IncrementalPipelineOptions()
+        o.num_threads = num_threads
+        o.random_seed = seed
+        if fixed_intrinsics:
+            o.ba_refine_focal_length = o.ba_refine_principal_point = o.ba_refine_extra_params = False
+        elif hold_distortion:
+            o.ba_refine_extra_params = False
+        if relaxed:
+            o.mapper.abs_pose_min_num_inliers = 15
+            o.mapper.abs_pose_min_inlier_ratio = 0.1
+        return o
+
+    def incremental(relaxed: bool, hold_distortion: bool = True, db: str = database):
+        pycolmap.set_random_seed(seed)
+        recs = pycolmap.incremental_mapping(db, image_dir, str(out_try), options=options(relaxed, hold_distortion))
+        return max(recs.values(), key=lambda r: r.num_reg_images(), default=None), len(recs)
+
+    def global_():
+        pycolmap.set_random_seed(seed)
+        o = pycolmap.GlobalPipelineOptions()
+        o.num_threads = num_threads
+        o.random_seed = seed
+        if fixed_intrinsics:
+            ba = o.mapper.bundle_adjustment
+            ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+        recs = pycolmap.global_mapping(database, image_dir, str(out_try), options=o)
+        return max(recs.values(), key=lambda r: r.num_reg_images(), default=None), len(recs)
+
+    db = pycolmap.Database.open(database)
+    n_images = db.num_images()
+    _, geoms = db.read_two_view_geometries()
+    verified = sum(len(g.inlier_matches) >= 15 for g in geoms)
+    db.close()
+    out = Path(output)
+    out_try = out.parent / (out.name + ".try")
+    out_try.mkdir(parents=True, exist_ok=True)
+    best, models = global_() if mapper == "global" else incremental(False)
+    relaxed = False
+    if mapper == "incremental" and (best is None or best.num_reg_images() < n_images):
+        retry, _ = incremental(True)
+        if retry is not None and (best is None or retry.num_reg_images() > best.num_reg_images()):
+            best, relaxed = retry, True
+    distortion = starts = None
+    if mapper == "incremental" and not fixed_intrinsics and best is not None:
+        if best.num_reg_images() < n_images:  # held distortion may be what stops a strongly distorted lens
+            free, _ = incremental(relaxed, hold_distortion=False)
+            if free is not None and free.num_reg_images() > best.num_reg_images():
+                best = free
+        best, starts = focal_starts(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
+                                    lambda copy: incremental(relaxed, db=copy)[0])
+        best, distortion = decide_distortion(best)
+    if best is None or best.num_reg_images() < 2:
+        got = 0 if best is None else best.num_reg_images()
+        if verified:  # the photos do overlap: the geometry, not the content, is the problem
+            raise GomvsError(f"SfM registered {got} of {n_images} images although {verified} image pair(s) match: "
+                             "COLMAP found no pair of photos with enough baseline to start from (viewpoints too "
+                             "close together, or too few photos); add photos taken from further apart")
+        raise GomvsError(f"SfM registered {got} of {n_images} images: no image pair shares enough features "
+                         "(different scenes, no overlap or no texture); take overlapping photos of one scene")
+    out.mkdir(parents=True, exist_ok=True)
+    best.write(str(out))
+    shutil.rmtree(out_try, ignore_errors=True)
+    return {"registered": best.num_reg_images(), "images": n_images, "points": best.num_points3D(),
+            "reprojection_error": float(best.compute_mean_reprojection_error()), "relaxed_retry": relaxed,
+            "models": models, "distortion": distortion, "focal_starts": starts}
+
+
+def parallax(rec) -> float:
+    """Median over the model's points of the widest angle between two of the rays that see it
+    (degrees): what the camera path lets triangulation work with."""
+    centres = {i: np.asarray(rec.image(i).projection_center()) for i in rec.reg_image_ids()}
+    angles = []
+    for p in rec.points3D.values():
+        ids = sorted({e.image_id for e in p.track.elements})
+        if len(ids) < 2:
+            continue
+        rays = np.array([centres[i] for i in ids]) - p.xyz
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        angles.append(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
+    return float(np.median(angles)) if angles else 0.0
+
+
+def focal_starts(rec, database: str, folder: Path, min_angle: float, remap):
+    """Map a weak-parallax model again from each focal length in FOCAL_STARTS and keep the best:
+    most registered images, then lowest mean reprojection error (a wrong basin left 3x the error
+    of the right one in every case measured; the error of the same basin varies by < 2 %).
+
+    Weak parallax = the model's median widest ray angle (:func:`parallax`) below ``min_angle``,
+    COLMAP's own minimum for the first image pair (16 deg): a video or a short, forward baseline.
+    Only cameras without a focal-length prior (EXIF) are started elsewhere; ``remap(db)`` maps
+    from a copy of the database. Returns (model, record of the starts or None when not tried)."""
+    import pycolmap
+
+    angle = parallax(rec)
+    db = pycolmap.Database.open(database)
+    try:
+        cameras = db.read_all_cameras()
+        sizes = {c.camera_id: max(c.width, c.height) for c in cameras if not c.has_prior_focal_length}
+    finally:
+        db.close()
+    if angle >= min_angle or not sizes:
+        return rec, None
+
+    def summary(r, start):
+        f = [float(c.params[c.focal_length_idxs()[0]]) / sizes.get(i, max(c.width, c.height))
+             for i, c in r.cameras.items()]
+        return {"start": start, "focal": round(float(np.median(f)), 4), "registered": r.num_reg_images(),
+                "error": round(float(r.compute_mean_reprojection_error()), 4)}
+
+    tried = [summary(rec, "colmap")]
+    best, best_key = rec, (rec.num_reg_images(), -tried[0]["error"])
+    for start in FOCAL_STARTS:
+        copy = folder / f"focal-{start}.db"
+        shutil.copy2(database, copy)
+        db = pycolmap.Database.open(str(copy))
+        try:
+            for cam in db.read_all_cameras():
+                if cam.camera_id in sizes:
+                    p = np.array(cam.params)
+                    p[cam.focal_length_idxs()] = start * sizes[cam.camera_id]
+                    cam.params = p
+                    db.update_camera(cam)
+        finally:
+            db.close()
+        r = remap(str(copy))
+        copy.unlink(missing_ok=True)
+        if r is None:
+            continue
+        tried.append(summary(r, start))
+        key = (r.num_reg_images(), -tried[-1]["error"])
+        if key > best_key:
+            best, best_key = r, key
+    chosen = next(t["start"] for t in tried if t["error"] == -best_key[1] and t["registered"] == best_key[0])
+    return best, {"parallax_deg": round(angle, 2), "chosen": chosen, "tried": tried}
+
+
+def decide_distortion(rec, min_gain: float = 0.1):
+    """Free the distortion parameters of a model mapped with them held at zero, in one global
+    bundle adjustment, and keep them only if they lower the mean reprojection error by at least
+    ``min_gain`` (10 %): a real lens distortion explains a clear share of the residual, a
+    distortion that only trades against the focal length (forward motion) does not.
+    Returns (model, {"kept", "error_held", "error_free", "params"})."""
+    import pycolmap
+
+    if not any(len(c.extra_params_idxs()) for c in rec.cameras.values()):
+        return rec, None
+    held = float(rec.compute_mean_reprojection_error())
+    free = pycolmap.Reconstruction(rec)
+    o = pycolmap.BundleAdjustmentOptions()
+    o.refine_extra_params = True
+    o.refine_focal_length = True
+    o.refine_principal_point = False
+    pycolmap.bundle_adjustment(free, o)
+    err = float(free.compute_mean_reprojection_error())
+    keep = err < (1 - min_gain) * held
+    out = free if keep else rec
+    return out, {"kept": bool(keep), "error_held": held, "error_free": err,
+                 "params": [list(map(float, c.params)) for c in free.cameras.values()]}
