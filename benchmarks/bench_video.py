@@ -16,7 +16,9 @@ frames with sensor depth), runs ``gomvs sfm`` in a fresh process (synthetic: --m
   lowest and highest view (a spread means the scale drifts along the sequence);
 - depth (GT K): the older measure (the aligned point projected with the TRUE camera and compared
   with the true depth there), which mixes a focal error into where it looks;
-- reprojection error, parallax (median widest ray angle), the focal start mapping kept.
+- reprojection error, parallax (median widest ray angle), the focal start mapping kept, and the
+  f ratio and error of the model mapping reached from COLMAP's own start (what the code before
+  the focal starts kept; its depth is not measured, the model is not kept).
 
 ``--code DIR`` (repeatable) runs the command with another checkout's code on the same frames, so
 before and after are one invocation. Scenes are rendered once (by this checkout) and kept in --keep.
@@ -91,7 +93,7 @@ def main() -> None:
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench_video-"))
     print(f"load average before: {open('/proc/loadavg').read().split()[:3]}")
     head = ("case", "path", "matcher", "code", "reg", "f ratio", "depth med", "depth lo-hi", "depth (GT K)",
-            "reproj px", "parallax deg", "start kept", "sfm s")
+            "reproj px", "parallax deg", "start kept", "COLMAP start: f ratio, px", "sfm s")
     print(" | ".join(head))
     print(" | ".join("---" for _ in head))
     for name in args.cases:
@@ -116,10 +118,13 @@ def main() -> None:
                 v = m["views"][np.isfinite(m["views"])]
                 mapping = json.loads((ws / "sfm" / "manifest.json").read_text()).get("steps", {}).get("mapping", {})
                 starts = mapping.get("focal_starts") or {}
+                first = (starts.get("tried") or [None])[0]  # the model the mapper reached from COLMAP's own start
+                colmap = "-" if first is None else (f"{first['focal'] * m['max_side'] / m['f_true']:.3f}, "
+                                                    f"{first['error']:.3f}")
                 print(" | ".join([name, path, matcher, code.name, f"{len(m['views'])}", f"{m['f_ratio']:.3f}",
                                   f"{np.median(v):.3f}", f"{v.min():.3f}-{v.max():.3f}",
                                   f"{np.nanmedian(m['depth_gt_k']):.3f}", f"{m['error']:.3f}",
-                                  f"{starts.get('parallax_deg', '-')}", f"{starts.get('chosen', '-')}",
+                                  f"{starts.get('parallax_deg', '-')}", f"{starts.get('chosen', '-')}", colmap,
                                   f"{seconds:.0f}"]), flush=True)
     print(f"load average after: {open('/proc/loadavg').read().split()[:3]}")
 

@@ -63,7 +63,8 @@ def depth_scale(ws: Path, scene: Path, gt_depth) -> dict:
         with_gt_k.append(np.median(pc[ok, 2][true > 0] / true[true > 0]) if (true > 0).any() else np.nan)
     cam = rec.cameras[ims[0].camera_id]
     return {"views": np.array(own), "depth_gt_k": np.array(with_gt_k), "error": rec.compute_mean_reprojection_error(),
-            "f_ratio": float(cam.params[cam.focal_length_idxs()[0]] / gt[0].K[0, 0])}
+            "f_ratio": float(cam.params[cam.focal_length_idxs()[0]] / gt[0].K[0, 0]), "f_true": float(gt[0].K[0, 0]),
+            "max_side": max(cam.width, cam.height)}
 
 
 @pytest.fixture(scope="module")
@@ -175,8 +176,10 @@ HOLO = Path(__file__).resolve().parents[3] / "shared" / "data" / "hololens-offic
 @pytest.mark.shared
 @pytest.mark.slow
 def test_hololens_video_depth_scale(tmp_path):
-    """The real hand-held video: before, SfM made f 33 % too long with k1 = 0.26 and every depth
-    0.8x the sensor's; now the focal length is within 8 % and the median depth within 15 %."""
+    """The real hand-held video: first SfM made f 33 % too long with k1 = 0.26 and every depth
+    0.8x the sensor's; with the distortion held, f +3.7 % at 0.86 px (the model from COLMAP's
+    start); with the focal starts f -3.4 % at 0.65 px and the views' depth 0.94-0.98x. Asserted:
+    the focal length within 6 %, the median view's depth within 8 %, every view's within 12 %."""
     if not HOLO.is_dir():
         pytest.skip("../shared/data/hololens-office-video absent")
     images = tmp_path / "images"
@@ -189,5 +192,5 @@ def test_hololens_video_depth_scale(tmp_path):
 
     m = depth_scale(tmp_path / "ws", HOLO, sensor)
     ratios = m["views"][np.isfinite(m["views"])]
-    assert len(ratios) >= 10 and abs(np.median(ratios) - 1) < 0.15, ratios
-    assert abs(m["f_ratio"] - 1) < 0.08, m["f_ratio"]
+    assert len(ratios) >= 10 and abs(np.median(ratios) - 1) < 0.08 and np.all(np.abs(ratios - 1) < 0.12), ratios
+    assert abs(m["f_ratio"] - 1) < 0.06, m["f_ratio"]
