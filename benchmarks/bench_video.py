@@ -71,8 +71,8 @@ def run_sfm(code: Path, images: Path, ws: Path, extra: list[str], threads: int) 
            "--threads", str(threads), *extra]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, env=env, cwd=code, capture_output=True, text=True)  # cwd: "-c" puts it first on sys.path
-    if r.returncode:
-        raise SystemExit(f"{' '.join(cmd)} failed:\n{r.stdout}{r.stderr}")
+    if r.returncode:  # a row that says so; the other cases still run
+        raise RuntimeError((r.stdout + r.stderr).strip().splitlines()[-1][:160])
     return time.perf_counter() - t0
 
 
@@ -113,7 +113,11 @@ def main() -> None:
         for matcher, extra in runs.items():
             for code in codes:
                 ws = root / f"ws-{name}-{matcher}-{code.name}"
-                seconds = run_sfm(code, scene / "images", ws, [*extra, "--force"], args.threads)
+                try:
+                    seconds = run_sfm(code, scene / "images", ws, [*extra, "--force"], args.threads)
+                except RuntimeError as e:
+                    print(" | ".join([name, path, matcher, code.name, f"sfm failed: {e}"]), flush=True)
+                    continue
                 m = depth_scale(ws, scene, gt_depth_loader(scene))
                 v = m["views"][np.isfinite(m["views"])]
                 mapping = json.loads((ws / "sfm" / "manifest.json").read_text()).get("steps", {}).get("mapping", {})
