@@ -8,8 +8,8 @@ process), ``--workers N`` (local processes) and ``--ray`` on a local cluster of 
 CPU each (``ray.cluster_utils.Cluster``, started once, outside the timings), every run from an
 empty depth stage. Ray's workers run at niceness 0 here (``RAY_worker_niceness``, Ray's default is
 15), like the local ones. Prints the median wall time of each, views/s, the ratios the issue asks for,
-CPU seconds per view (the work itself, which a busy machine does not inflate the way it does
-wall time), peak RSS per worker (from the manifest; for workers 1 it is this process), whether every run's files equal the serial run's bit for
+CPU seconds per view (the work itself, both passes, which a busy machine does not inflate the
+way it does wall time) and the driver's own CPU per view beside it, peak RSS per worker (from the manifest; for workers 1 it is this process), whether every run's files equal the serial run's bit for
 bit, and the load average before and after (the machine is shared: compare within one run).
 """
 
@@ -40,13 +40,18 @@ def files(ws: Path) -> dict[str, bytes]:
     return {str(p.relative_to(ws)): p.read_bytes() for d in ("depth", "confidence") for p in (ws / d).glob("*.pfm")}
 
 
-def timed(base: Path, work: Path, par: ParallelConf) -> tuple[float, dict, dict]:
+def timed(base: Path, work: Path, par: ParallelConf) -> tuple[float, float, list[dict], dict]:
+    """One depth run from an empty stage: wall s, this (driver) process's CPU s, the workers of
+    every pass (from the manifest) and the files."""
     shutil.rmtree(work, ignore_errors=True)
     shutil.copytree(base, work)
     ws = Workspace(work)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     depth_stage.run(ws, depth_stage.DepthConf(parallel=par))
-    return time.perf_counter() - t0, ws.manifest("depth")["workers"], files(work)
+    wall, driver = time.perf_counter() - t0, time.process_time() - c0
+    m = ws.manifest("depth")
+    workers = [*m.get("workers_pass1", {}).values(), *m["workers"].values()]  # a two-pass method has both
+    return wall, driver, workers, files(work)
 
 
 def main() -> None:
@@ -82,14 +87,18 @@ def main() -> None:
         times: dict[str, list[float]] = {k: [] for k in runs}
         mem: dict[str, list[float]] = {k: [] for k in runs}
         cpu: dict[str, list[float]] = {k: [] for k in runs}
+        driver: dict[str, list[float]] = {k: [] for k in runs}
         ref, same = None, {k: True for k in runs}
         try:
             for rep in range(args.repeats):
                 for name, par in runs.items():
-                    t, workers, out = timed(base.root, tmp / "ws", par)
+                    t, own, workers, out = timed(base.root, tmp / "ws", par)
                     times[name].append(t)
-                    mem[name] += [w["peak_rss_mb"] for w in workers.values()]
-                    cpu[name].append(sum(w["cpu_seconds"] for w in workers.values()) / args.views)
+                    mem[name] += [w["peak_rss_mb"] for w in workers]
+                    work = sum(w["cpu_seconds"] for w in workers)
+                    cpu[name].append(work / args.views)
+                    # The driver's CPU beside the views' (for workers 1 the views run in the driver)
+                    driver[name].append((own - (work if name == "workers 1" else 0.0)) / args.views)
                     ref = ref if ref is not None else out
                     same[name] &= out == ref
                     print(f"repeat {rep + 1}: {name}: {t:.1f} s ({args.views / t:.3f} views/s), "
@@ -101,11 +110,12 @@ def main() -> None:
     print(f"\n{args.views} views {args.size[0]}x{args.size[1]}, training-free method, {args.repeats} repeats, "
           f"{os.cpu_count()} cores; load average before {load0[0]:.1f}/{load0[1]:.1f}, after "
           f"{os.getloadavg()[0]:.1f}/{os.getloadavg()[1]:.1f}")
-    print("run | median s | views/s | CPU s per view | peak RSS per worker MB | same files as serial")
-    print("--- | --- | --- | --- | --- | ---")
+    print("run | median s | views/s | CPU s per view (views) | driver CPU s per view | peak RSS per worker MB | "
+          "same files as serial")
+    print("--- | --- | --- | --- | --- | --- | ---")
     for k in runs:
         print(f"{k} | {med[k]:.1f} | {args.views / med[k]:.3f} | {statistics.median(cpu[k]):.2f} | "
-              f"{max(mem[k]):.0f} | {same[k]}")
+              f"{statistics.median(driver[k]):.3f} | {max(mem[k]):.0f} | {same[k]}")
     one, many = med["workers 1"], med[f"workers {args.workers}"]
     print(f"throughput workers {args.workers} / workers 1: {one / many:.2f}x (target >= 1.8x)")
     if cluster is not None:

@@ -35,16 +35,22 @@ def main() -> None:
     ap.add_argument("--matcher", default="retrieval")
     ap.add_argument("--mapper", default="global")
     ap.add_argument("--threads", type=int, default=-1)
-    ap.add_argument("--keep", type=Path, default=None, help="keep the scene and workspace here")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="keep the scene and workspace here; a rerun with the same --keep reuses the rendered "
+                         "scene and resumes the COLMAP steps an interrupted run finished")
     args = ap.parse_args()
     log.setup(quiet=True)
     with tempfile.TemporaryDirectory() as tmp:
         root = args.keep or Path(tmp)
         t0 = time.perf_counter()
-        scene = render_scene(root / "scene", kind=args.kind, views=args.views, size=tuple(args.size), seed=0,
-                             points=20_000)
-        render_s = time.perf_counter() - t0
-        print(f"rendered {args.views} views {args.size[0]}x{args.size[1]} in {render_s:.0f} s", flush=True)
+        scene = root / "scene"
+        if len(list((scene / "images").glob("*"))) == args.views:  # --keep: rendered by an earlier run
+            print(f"reusing the {args.views} views rendered in {scene}", flush=True)
+        else:
+            scene = render_scene(scene, kind=args.kind, views=args.views, size=tuple(args.size), seed=0,
+                                 points=20_000)
+            render_s = time.perf_counter() - t0
+            print(f"rendered {args.views} views {args.size[0]}x{args.size[1]} in {render_s:.0f} s", flush=True)
         ws = Workspace(root / "ws")
         t1 = time.perf_counter()
         run(ws, SfmConf(images=scene / "images", matcher=args.matcher, mapper=args.mapper,

@@ -46,6 +46,7 @@ from .errors import GomvsError
 
 TOKEN_NAME = ".gomvs-shared-token"
 RAY_PIN = "ray==2.61.0"
+PRELOAD = ("numpy", "torch", "cv2")  # what every per-view job uses; a missing one is skipped
 INSTALL_RAY = f"pip install -e \".[ray]\" (or pip install '{RAY_PIN}')"
 
 
@@ -110,14 +111,14 @@ def validate(conf: ParallelConf) -> None:
         import_ray()
 
 
-def resolve(conf: ParallelConf, n_items: int | None = None) -> Plan:
-    """Pick the back-end and sizes; never more workers than items."""
+def resolve(conf: ParallelConf, n_items: int | None = None, quiet: bool = False) -> Plan:
+    """Pick the back-end and sizes; never more workers than items. quiet: no warnings (a second look)."""
     if conf.threads < 0:
         raise GomvsError(f"--threads {conf.threads}: must be >= 1 (or 0 = auto)")
     workers = parse_workers(conf.workers)
     cores = cpu_count()
     if conf.ray is not None:
-        if workers not in (1, "auto"):
+        if workers not in (1, "auto") and not quiet:
             log.warn(f"--workers {workers} is ignored with --ray: the cluster's resources decide")
         return Plan("ray", 0, conf.threads or 1)
     if workers == "auto":
@@ -127,7 +128,7 @@ def resolve(conf: ParallelConf, n_items: int | None = None) -> Plan:
         threads = conf.threads or (max(1, cores // workers) if workers > 1 else None)
     if n_items is not None:
         workers = max(1, min(workers, n_items))
-    if workers * (threads or 1) > cores:
+    if workers * (threads or 1) > cores and not quiet:
         log.warn(f"{workers} workers x {threads or 1} threads is more than the {cores} cores here; "
                  "they will compete (lower --workers or --threads)")
     return Plan("processes" if workers > 1 else "serial", workers, threads)
@@ -166,9 +167,10 @@ class Task:
         check_token(self.token_path, self.token, self.version)
 
     def __call__(self, item: Any) -> tuple[Any, dict]:
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, start = time.perf_counter(), time.process_time(), time.time()
         result = self.job(item)
-        return result, {"host": socket.gethostname(), "pid": os.getpid(), "seconds": time.perf_counter() - t0,
+        return result, {"host": socket.gethostname(), "pid": os.getpid(), "start": start,
+                        "seconds": time.perf_counter() - t0,
                         "cpu_seconds": time.process_time() - c0, "peak_rss_mb": peak_rss_mb(),
                         "nice": os.nice(0)}
 
@@ -281,6 +283,29 @@ def _context():
     return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
 
 
+def _preload(module: str) -> list[str]:
+    """What the fork server imports once for all workers, so that no worker imports it itself.
+
+    Named for real: a stage module's ``lazy_import("torch")`` is only a stub until first use, so
+    preloading the stage module alone left every worker to import torch for itself, 2-6 s per
+    worker and per pass (a two-pass method starts its pool twice).
+    """
+    return [*PRELOAD, module]
+
+
+def prestart(conf: ParallelConf, n_items: int, module: str) -> None:
+    """Start the fork server now if this run will use local workers, so that it imports torch while
+    the driver is still planning and loading torch itself (on two cores the two overlap)."""
+    if resolve(conf, n_items, quiet=True).backend != "processes":
+        return
+    ctx = _context()
+    if ctx.get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        ctx.set_forkserver_preload(_preload(module))
+        forkserver.ensure_running()  # returns at once: the server imports in the background
+
+
 def _stop(pool: ProcessPoolExecutor) -> None:
     """Stop a pool now: cancel what has not started and end the workers (their current item is lost)."""
     procs = list((getattr(pool, "_processes", None) or {}).values())
@@ -295,8 +320,7 @@ def _stop(pool: ProcessPoolExecutor) -> None:
 def _processes(task: Task, items: list, workers: int, retries: int) -> Iterator[tuple[Any, Any, dict]]:
     ctx = _context()
     if ctx.get_start_method() == "forkserver":
-        # Import the job's module (torch and friends) once in the fork server, not in every worker.
-        ctx.set_forkserver_preload([type(task.job).__module__])
+        ctx.set_forkserver_preload(_preload(type(task.job).__module__))  # no-op once it runs (prestart)
     todo = dict(enumerate(items))
     breaks = 0
     while todo:

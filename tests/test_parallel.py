@@ -12,6 +12,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -260,6 +261,52 @@ def test_ray_two_nodes_match_serial(scene, tmp_path, ray_cluster):
     nodes = {w["node"] for w in m["workers"].values()}
     assert len(nodes) == 2, m["workers"]  # both nodes computed views
     assert sum(w["items"] for w in m["workers"].values()) == VIEWS
+
+
+def _ray_tasks() -> list[int]:
+    """This test's Ray worker processes that are running one of our tasks now (Ray titles them
+    after the function: ray::_ray_entry; an idle worker is ray::IDLE)."""
+    out = []
+    for pid in _descendants(os.getpid()):
+        try:
+            if Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::_ray_entry"):
+                out.append(pid)
+        except OSError:
+            pass
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_ray_killed_worker_is_retried_and_finished_views_are_kept(scene, tmp_path, ray_cluster):
+    """SIGKILL a Ray worker while it computes a view: Ray retries that task on a fresh worker, the
+    views already finished are neither recomputed nor lost, and the result equals the serial run."""
+    ws = fresh(scene, tmp_path)
+    errors: list[BaseException] = []
+
+    def drive():
+        try:
+            depth_stage.run(ws, depth_stage.DepthConf(parallel=ParallelConf(ray=ray_cluster.address)))
+        except BaseException as e:  # noqa: BLE001 - re-raised in the test's thread
+            errors.append(e)
+
+    driver = threading.Thread(target=drive)
+    driver.start()
+    _wait_for(lambda: _staged(ws.root), "the first view of pass 2")
+    kept = {p.name: p.stat().st_mtime_ns for p in _staged(ws.root)}
+    victim = _wait_for(_ray_tasks, "a Ray worker computing a view")[0]
+    os.kill(victim, signal.SIGKILL)
+    driver.join(300)
+    assert not driver.is_alive() and not errors, errors
+    assert not Path(f"/proc/{victim}").exists() or _state(victim) == "Z"
+    m = ws.manifest("depth")
+    for section in ("workers_pass1", "workers"):  # every view delivered once: none redone, none lost
+        assert sum(w["items"] for w in m[section].values()) == VIEWS, m[section]
+    assert len(kept) < VIEWS, "the run ended before the kill: nothing was tested"
+    # Views finished before the kill keep their files. The one exception a kill can cause: the
+    # victim's own view when its file landed just before the kill (Ray then reruns that task).
+    changed = [n for n, t in kept.items() if (ws.root / "depth" / n).stat().st_mtime_ns != t]
+    assert len(changed) <= 1, changed
+    assert_same(scene, ws)
 
 
 def test_ray_honours_ray_address_and_runs_normals(scene, tmp_path, ray_cluster, monkeypatch):

@@ -250,7 +250,9 @@ class DepthJob:
             spec = "cuda" if torch.cuda.is_available() else "cpu"
         device = torch.device(spec)
         predict = self.backend(device)
-        ws, out = Workspace(self.root), parallel.StagingDir(self.staging)
+        if getattr(self, "_ws", None) is None:  # one per worker: it caches the sfm manifest's layout
+            self._ws = Workspace(self.root)
+        ws, out = self._ws, parallel.StagingDir(self.staging)
         if self.phase is not None:
             for p in batch:
                 self._two_pass(ws, out, predict, p, device)
@@ -365,6 +367,7 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
         return ws.hit("depth")
     todo_ids = set(stage.pending([p.view for p in plans], _files))
     todo = [p for p in plans if p.view in todo_ids]
+    parallel.prestart(conf.parallel, -(-len(todo) // conf.batch_size), __name__)  # overlaps the driver's torch import
     device = device or resolve_device(conf.device)
     infos: list[dict] = []
     infos1: list[dict] = []  # pass 1 of a two-pass method (its own workers)
