@@ -40,9 +40,10 @@ def files(ws: Path) -> dict[str, bytes]:
     return {str(p.relative_to(ws)): p.read_bytes() for d in ("depth", "confidence") for p in (ws / d).glob("*.pfm")}
 
 
-def timed(base: Path, work: Path, par: ParallelConf) -> tuple[float, float, list[dict], dict]:
+def timed(base: Path, work: Path, par: ParallelConf) -> tuple[float, float, list[dict], float, dict]:
     """One depth run from an empty stage: wall s, this (driver) process's CPU s, the workers of
-    every pass (from the manifest) and the files."""
+    every pass (from the manifest), the busiest worker's CPU s summed over the passes (each pass
+    ends at a barrier) and the files."""
     shutil.rmtree(work, ignore_errors=True)
     shutil.copytree(base, work)
     ws = Workspace(work)
@@ -50,8 +51,9 @@ def timed(base: Path, work: Path, par: ParallelConf) -> tuple[float, float, list
     depth_stage.run(ws, depth_stage.DepthConf(parallel=par))
     wall, driver = time.perf_counter() - t0, time.process_time() - c0
     m = ws.manifest("depth")
-    workers = [*m.get("workers_pass1", {}).values(), *m["workers"].values()]  # a two-pass method has both
-    return wall, driver, workers, files(work)
+    passes = [m[k] for k in ("workers_pass1", "workers") if m.get(k)]  # a two-pass method has both
+    busiest = sum(max(w["cpu_seconds"] for w in p.values()) for p in passes)
+    return wall, driver, [w for p in passes for w in p.values()], busiest, files(work)
 
 
 def main() -> None:
@@ -71,6 +73,10 @@ def main() -> None:
         base = Workspace(tmp / "base")
         import_scene.run(base, import_scene.ImportConf(scene=scene))
         normals_stage.run(base, normals_stage.NormalsConf())
+        import cv2  # noqa: F401 - loaded before any timing, so that no run pays for the driver's imports
+        import torch  # noqa: F401
+
+        from pipelines.depth.classic import mvs  # noqa: F401
         cluster = None
         if not args.no_ray:
             from ray.cluster_utils import Cluster
@@ -88,17 +94,21 @@ def main() -> None:
         mem: dict[str, list[float]] = {k: [] for k in runs}
         cpu: dict[str, list[float]] = {k: [] for k in runs}
         driver: dict[str, list[float]] = {k: [] for k in runs}
+        bound: dict[str, list[float]] = {k: [] for k in runs}
         ref, same = None, {k: True for k in runs}
         try:
             for rep in range(args.repeats):
                 for name, par in runs.items():
-                    t, own, workers, out = timed(base.root, tmp / "ws", par)
+                    t, own, workers, busiest, out = timed(base.root, tmp / "ws", par)
                     times[name].append(t)
                     mem[name] += [w["peak_rss_mb"] for w in workers]
                     work = sum(w["cpu_seconds"] for w in workers)
                     cpu[name].append(work / args.views)
                     # The driver's CPU beside the views' (for workers 1 the views run in the driver)
                     driver[name].append((own - (work if name == "workers 1" else 0.0)) / args.views)
+                    # Wall time if every process had a core to itself: the driver's CPU plus the
+                    # busiest worker's per pass (a loaded machine's wall time says little)
+                    bound[name].append(own + (busiest if name != "workers 1" else 0.0))
                     ref = ref if ref is not None else out
                     same[name] &= out == ref
                     print(f"repeat {rep + 1}: {name}: {t:.1f} s ({args.views / t:.3f} views/s), "
@@ -118,6 +128,9 @@ def main() -> None:
               f"{statistics.median(driver[k]):.3f} | {max(mem[k]):.0f} | {same[k]}")
     one, many = med["workers 1"], med[f"workers {args.workers}"]
     print(f"throughput workers {args.workers} / workers 1: {one / many:.2f}x (target >= 1.8x)")
+    b1, bn = statistics.median(bound["workers 1"]), statistics.median(bound[f"workers {args.workers}"])
+    print(f"CPU-bound estimate (driver CPU + busiest worker's CPU per pass; worker start-up and idle at "
+          f"the pass barrier not counted): workers 1 {b1:.1f} s, workers {args.workers} {bn:.1f} s, {b1 / bn:.2f}x")
     if cluster is not None:
         r = med["ray 2 nodes x 1 cpu"]
         print(f"ray overhead vs workers {args.workers}: {100 * (r / many - 1):+.1f} % (target <= 10 %)")
