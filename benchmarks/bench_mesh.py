@@ -13,6 +13,7 @@ RSS of that process (load average printed beside it: the machine is shared).
     python benchmarks/bench_mesh.py --scenes object:21 street:22 room:23 --size 640 480 --views 12
     python benchmarks/bench_mesh.py --workspaces ws=scene ...   # remesh existing chains of synth scenes
     python benchmarks/bench_mesh.py --points 5000000 --repeat 3 --modes default single-d10
+    python benchmarks/bench_mesh.py --report WS --repeat 5   # report.html from scratch vs reused pictures
     python benchmarks/bench_mesh.py --screenshot /tmp/report.png --scenes object:5   # + report.html in Chromium
 """
 
@@ -147,6 +148,29 @@ def scale(n: int, repeat: int, modes: list[str]) -> None:
               f"(targets: <= 60 s, <= 4096 MB on a 2-core machine)")
 
 
+def report_time(ws: Path, repeat: int) -> None:
+    """WS/report.html made from scratch vs with its picture sections reused (nothing changed).
+    Works on a copy: the workspace given is not written."""
+    from pipelines import report
+
+    tmp = Path(f"/tmp/bench_mesh_report_{os.getpid()}")
+    shutil.copytree(ws, tmp, ignore=shutil.ignore_patterns("*.pfm", "fused.ply", "mesh.ply"))
+    full, reused = [], []
+    try:
+        for _ in range(max(repeat, 3)):
+            (tmp / "report.html").unlink(missing_ok=True)
+            t = time.perf_counter()
+            report.write(tmp)
+            full.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            report.write(tmp)
+            reused.append(time.perf_counter() - t)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(f"report: made from scratch median {np.median(full):.3f} s, pictures reused median {np.median(reused):.3f} s "
+          f"({np.median(full) / np.median(reused):.1f}x) over {len(full)} runs; loadavg {_loadavg()}")
+
+
 def screenshot(ws: Path, png: Path) -> None:
     from pipelines import report
 
@@ -177,6 +201,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--modes", nargs="*", default=["default"], choices=sorted(MODES),
                     help="scale test: configurations, alternated per repeat (single-d10 = the earlier method)")
+    ap.add_argument("--report", type=Path, default=None, help="time WS/report.html of this workspace (on a copy)")
     ap.add_argument("--screenshot", type=Path, default=None, help="report.html of the first scene in Chromium")
     a = ap.parse_args()
     from pipelines import log
@@ -203,6 +228,8 @@ def main() -> None:
               f"{100 * comp:+.1f} points (target >= 0), worst far area {100 * far:.2f} % (target <= 2 %)")
     if a.points:
         scale(a.points, a.repeat, a.modes)
+    if a.report:
+        report_time(a.report, a.repeat)
     if a.screenshot and rows:
         screenshot(Path(rows[0]["ws"]), a.screenshot)
 
