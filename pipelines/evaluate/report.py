@@ -8,8 +8,11 @@ arrays goes into report.json.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
+import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -132,7 +135,28 @@ def _markdown(rep: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+@contextmanager
+def _unloaded_modules_hidden(*names: str):
+    """Hide modules that are in sys.modules but not loaded yet (pipelines/lazy.py) for the duration.
+
+    matplotlib asks ``sys.modules["torch"].Tensor`` about every value it plots, to unpack tensors;
+    a lazily imported torch then loads in full (2-6 s CPU, most of a `gomvs eval`) only to answer
+    "no". A loaded module stays visible."""
+    lazy = getattr(importlib.util, "_LazyModule", ())  # the class of a lazy module until its first use
+    hidden = {n: sys.modules.pop(n) for n in names if isinstance(sys.modules.get(n), lazy)}
+    try:
+        yield
+    finally:
+        for n, m in hidden.items():
+            sys.modules.setdefault(n, m)
+
+
 def _plot(spec: dict, path: Path) -> bool:
+    with _unloaded_modules_hidden("torch"):
+        return _plot_now(spec, path)
+
+
+def _plot_now(spec: dict, path: Path) -> bool:
     try:
         import matplotlib
 
