@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 from .. import io, log
 from ..errors import GomvsError
 from . import eth3d_float as f32
+from . import native
 from .points import cell_ids, spatial_order
 
 SHIFTS = (0.0, 0.5)
@@ -114,6 +115,9 @@ def _beam_hits(p_s: np.ndarray, scan: dict, r0: float, tan_div: np.float32,
     beam = f32.beam_radius(r, r0, tan_div)
     beam2 = beam * beam
     box = f32.grid_box(p_s, beam)
+    fast = native.beam_hits(p_s, beam2, ok, box, scan)  # the official per-point loop, in C
+    if fast is not None:
+        return fast
     q, qdir, qn = scan["q"], scan["qdir"], scan["qn"]
 
     def test(i, j, check_box):

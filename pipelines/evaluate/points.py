@@ -13,6 +13,7 @@ from scipy.spatial import cKDTree
 
 from .. import io, log
 from ..errors import GomvsError
+from . import native
 
 
 # ------------------------------------------------------------------------------------------ loading
@@ -149,11 +150,15 @@ def reduce_points(pts: np.ndarray, dst: float = 0.2, seed: int | None = 0,
     earlier batch is removed at once (a k=1 query: removal needs one kept neighbour, and only kept
     points ever remove points); the survivors are resolved among themselves by
     :func:`_greedy_rounds`. That is the sequential greedy exactly. Work happens in a spatially
-    sorted copy so that every query runs in a coherent order.
+    sorted copy so that every query runs in a coherent order. Where the C kernels build
+    (:mod:`.native`) the sequential loop runs as written instead, over a hash of kept points.
     """
     n = len(pts)
     if order is None:
         order = np.random.default_rng(seed).permutation(n)
+    fast = native.greedy_thin(pts, order, dst)  # the sequential loop itself, in C (~10x faster)
+    if fast is not None:
+        return fast
     srt = spatial_order(np.asarray(pts, np.float64), 1.0)
     p = np.asarray(pts, np.float64)[srt]
     rank = np.empty(n, np.int64)

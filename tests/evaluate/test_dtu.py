@@ -149,8 +149,21 @@ def _eval(args):
 
 
 # ------------------------------------------------------------------------------ tests
+@pytest.fixture(params=["c", "numpy"])
+def kernels(request, monkeypatch):
+    """Both implementations of the per-point loops: the C kernels and the numpy fallback."""
+    from pipelines.evaluate import native
+
+    monkeypatch.setenv("GOMVS_NATIVE", "1" if request.param == "c" else "0")
+    native.reset()
+    if request.param == "c" and native.lib() is None:
+        pytest.skip("no C compiler: only the numpy path exists here")
+    yield request.param
+    native.reset()
+
+
 @pytest.mark.parametrize("dst,grid", [(0.2, False), (0.25, True)])
-def test_reduction_equals_sequential_greedy(dst, grid):
+def test_reduction_equals_sequential_greedy(dst, grid, kernels):
     rng = np.random.default_rng(7)
     if grid:  # exact binary coordinates: neighbours at exactly dst test the "<=" boundary
         g = np.arange(0, 10, 0.25)
@@ -168,6 +181,17 @@ def test_reduction_equals_sequential_greedy(dst, grid):
         assert cKDTree(kept).query(kept, k=2)[0][:, 1].min() > dst  # pairwise > dst
         assert cKDTree(kept).query(pts)[0].max() <= dst  # maximal: every point is covered
     assert np.array_equal(reduce_points(pts, dst, seed=5), reduce_points(pts, dst, seed=5))
+
+
+def test_reduction_of_a_wide_cloud_with_far_points(kernels):
+    """Points 1e5 x the radius apart and clusters far from the origin: the C kernel's cells (side
+    just above dst, offset by the cloud's minimum) must not lose a neighbour to rounding."""
+    rng = np.random.default_rng(3)
+    base = np.array([1e4, -2e4, 3e3])
+    blob = base + rng.uniform(0, 3, (20000, 3))
+    pts = np.concatenate([blob, blob[:3000] + rng.normal(0, 0.05, (3000, 3)), rng.uniform(-1e5, 1e5, (200, 3))])
+    order = np.random.default_rng(9).permutation(len(pts))
+    assert np.array_equal(reduce_points(pts, 0.2, order=order), reduce_reference(pts, 0.2, order))
 
 
 def test_mask_uses_matlab_rounding_at_ties():

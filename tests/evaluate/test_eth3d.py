@@ -383,10 +383,11 @@ def test_mlp_numbers_are_read_straight_to_float32():
     assert parse_float32("0.1") == np.float32(0.1) and parse_float32("-1.2") == np.float32(-1.2)
 
 
-def test_grid_and_tree_candidates_agree(scene):
-    """The beam test's two candidate searches (the official grid cells; a KD-tree over ray
-    directions for boxes spanning many cells) give the same flags on points of every kind."""
-    from pipelines.evaluate import eth3d, eth3d_float
+def test_grid_and_tree_candidates_agree(scene, monkeypatch):
+    """The beam test's three candidate searches (the official grid cells, as a C loop and as numpy
+    candidate arrays; a KD-tree over ray directions for boxes spanning many cells) give the same
+    flags on points of every kind."""
+    from pipelines.evaluate import eth3d, eth3d_float, native
 
     rng = np.random.default_rng(11)
     (s1, T1), _ = scene["scans"]
@@ -395,8 +396,17 @@ def test_grid_and_tree_candidates_agree(scene):
                           rng.normal(0, 0.05, (200, 3))])  # surface, clutter, right at the scanner
     prep = eth3d.prepare_scan(s1)
     tan = eth3d_float.tan_divergence(0.011)
+    monkeypatch.setenv("GOMVS_NATIVE", "0")
+    native.reset()
     grid = eth3d._beam_hits(pts.astype(np.float32), prep, 0.001125, tan, big_box=10**9)
     tree = eth3d._beam_hits(pts.astype(np.float32), prep, 0.001125, tan, big_box=0)
     assert np.isfinite(grid[0]).sum() > 1000 and grid[1].sum() > 100
     np.testing.assert_array_equal(grid[0], tree[0])
     np.testing.assert_array_equal(grid[1], tree[1])
+    monkeypatch.setenv("GOMVS_NATIVE", "1")
+    native.reset()
+    if native.lib() is not None:
+        c = eth3d._beam_hits(pts.astype(np.float32), prep, 0.001125, tan)
+        np.testing.assert_array_equal(c[0], grid[0])
+        np.testing.assert_array_equal(c[1], grid[1])
+    native.reset()
