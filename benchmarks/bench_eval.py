@@ -7,9 +7,17 @@ reconstruction of N random surface points (dome with a missing cap, floor beyond
 noise, outliers). ETH3D: a 8 x 6 m room seen by two laser scans (scanner frames + scan_alignment.mlp,
 1.2 M GT points) and N reconstruction points (noisy surface samples, free-space and occluded clutter).
 Each run is the real command in a fresh process. ``--code DIR`` (repeatable) runs the command with
-another checkout's code on the same data, so a before/after comparison is one invocation:
+another checkout's code on the same data, so a before/after comparison is one invocation.
 
-    python benchmarks/bench_eval.py [--points 2000000] [--keep DIR] [--bench dtu eth3d] [--code /work/main --code .]
+The reference (on by default, ``--no-reference`` skips it): the official procedures restated, timed
+in fresh processes on the same files in the same invocation: DTU by benchmarks/ref_dtueval.py
+(DTUeval-python's eval.py: sklearn + the per-point Python loop; needs scikit-learn), ETH3D by
+benchmarks/ref_eth3d.cc (ETH3DMultiViewEvaluation's loops and hash maps in C++, -O3, OpenMP as the
+official; built here with g++ and Debian's libnanoflann-dev). The last table gives reference time /
+gomvs time ("x faster"), for wall and CPU seconds, medians over --repeat runs.
+
+    python benchmarks/bench_eval.py [--points 2000000] [--keep DIR] [--bench dtu eth3d] [--repeat 3]
+                                    [--code /work/main --code .] [--no-reference]
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -108,19 +117,69 @@ def make_eth3d(root: Path, rng, n: int) -> None:
     io.write_ply(root / "eth3d_cloud.ply", np.concatenate([surf, free, behind]).astype(np.float32))
 
 
+def timed(cmd: list[str], env: dict | None = None, cwd: Path | None = None) -> tuple[dict, subprocess.CompletedProcess]:
+    """Run ``cmd`` in a fresh process: wall, CPU (user + sys), peak RSS (MiB), and the process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=cwd)
+    wall = time.perf_counter() - t0
+    if proc.returncode:
+        sys.exit(f"{' '.join(cmd[:3])} ... failed:\n{proc.stderr}")
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (ru.ru_utime - before.ru_utime) + (ru.ru_stime - before.ru_stime)
+    return {"wall": wall, "cpu": cpu, "peak": ru.ru_maxrss / 1024}, proc
+
+
 def run_cli(code: Path, args: list[str]) -> dict:
     """One `gomvs ...` in a fresh process with ``code`` first on the path: wall, CPU, peak RSS."""
     env = {**os.environ, "PYTHONPATH": str(code)}
     cmd = [sys.executable, "-c", "from gomvs_cli.main import cli; cli()", "-q", *args]
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=code)  # cwd: its own gomvs_cli
-    wall = time.perf_counter() - t0
+    return timed(cmd, env, cwd=code)[0]  # cwd: its own gomvs_cli
+
+
+HERE = Path(__file__).resolve().parent
+
+
+def build_eth3d_reference(root: Path) -> Path | None:
+    """Compile ref_eth3d.cc (not timed); None with the reason printed when it cannot be built."""
+    exe = root / "ref_eth3d"
+    cxx = shutil.which("g++") or shutil.which("c++")
+    if cxx is None:
+        print("ETH3D reference skipped: no C++ compiler")
+        return None
+    proc = subprocess.run([cxx, "-O3", "-DNDEBUG", "-fopenmp", "-o", str(exe), str(HERE / "ref_eth3d.cc")],
+                          capture_output=True, text=True)
     if proc.returncode:
-        sys.exit(f"gomvs failed ({code}):\n{proc.stderr}")
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (ru.ru_utime - before.ru_utime) + (ru.ru_stime - before.ru_stime)
-    return {"wall": wall, "cpu": cpu, "peak": ru.ru_maxrss / 1024}
+        print("ETH3D reference skipped: it did not build (needs nanoflann.hpp: apt-get install libnanoflann-dev):\n"
+              + proc.stderr.strip().splitlines()[0])
+        return None
+    return exe
+
+
+def run_reference(bench: str, root: Path, k: int, exe: Path | None) -> dict | None:
+    """One run of the restated official procedure on the benchmark's files (see the module doc)."""
+    if bench == "dtu":
+        try:
+            import sklearn  # noqa: F401
+        except ImportError:
+            print("DTU reference skipped: scikit-learn is missing (pip install scikit-learn==1.9.1)")
+            return None
+        vis = root / f"ref_dtu_{k}"
+        vis.mkdir(exist_ok=True)
+        r, proc = timed([sys.executable, str(HERE / "ref_dtueval.py"), "--data", str(root / "cloud.ply"), "--scan", "1",
+                         "--dataset_dir", str(root / "gt"), "--vis_out_dir", str(vis), "--seed", "0"])
+        acc, comp, _ = map(float, proc.stdout.split()[-3:])
+        r["scores"] = f"acc {acc:.5f} comp {comp:.5f} mm"
+    else:
+        if exe is None:
+            return None
+        r, proc = timed([str(exe), str(root / "eth3d" / "eth3d_cloud.ply"),
+                         str(root / "eth3d" / "gt" / "dslr_scan_eval" / "scan_alignment.mlp"), "0.01,0.02,0.05,0.1,0.2,0.5"])
+        lines = {ln.split(":")[0]: ln.split(":")[1].split() for ln in proc.stdout.splitlines() if ":" in ln}
+        r["scores"] = (f"acc/comp/F1 @2cm {float(lines['Accuracies'][1]):.4f} {float(lines['Completenesses'][1]):.4f} "
+                       f"{float(lines['F1-scores'][1]):.4f}")
+    r["steps"] = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else ""
+    return r
 
 
 def main() -> None:
@@ -130,6 +189,8 @@ def main() -> None:
     ap.add_argument("--bench", nargs="+", default=["dtu", "eth3d"], choices=["dtu", "eth3d"])
     ap.add_argument("--code", type=Path, action="append", help="checkout whose code runs (repeatable; default: this one)")
     ap.add_argument("--repeat", type=int, default=1, help="runs per checkout; the table gives medians")
+    ap.add_argument("--no-reference", action="store_true", help="skip the restated official programs")
+    ap.add_argument("--reference-repeat", type=int, help="runs of each reference (default: --repeat)")
     args = ap.parse_args()
     codes = [c.resolve() for c in (args.code or [Path(__file__).resolve().parents[1]])]
     rng = np.random.default_rng(0)
@@ -144,7 +205,24 @@ def main() -> None:
             make_eth3d(root / "eth3d", rng, args.points)
         print("| benchmark | code | points | scores | scoring (s) | total wall (s) | total CPU (s) | load avg | peak RSS (MiB) |")
         print("|---|---|---|---|---|---|---|---|---|")
+        exe = build_eth3d_reference(root) if "eth3d" in args.bench and not args.no_reference else None
+        meds: dict = {}
         for bench in args.bench:
+            if not args.no_reference:
+                refs = []
+                for k in range(args.reference_repeat or args.repeat):
+                    load = os.getloadavg()[0]
+                    r = run_reference(bench, root, k, exe)
+                    if r is None:
+                        break
+                    refs.append({**r, "load": load})
+                if refs:
+                    med = {k: float(np.median([x[k] for x in refs])) for k in ("wall", "cpu", "load", "peak")}
+                    meds[(bench, "reference")] = med
+                    name = "DTUeval-python (restated)" if bench == "dtu" else "ETH3D C++ (restated)"
+                    print(f"| {bench} | {name} | {args.points} | {refs[0]['scores']} | - | {med['wall']:.2f} | "
+                          f"{med['cpu']:.2f} | {med['load']:.1f} | {med['peak']:.0f} |", flush=True)
+                    print(f"|  | reference steps: {refs[0]['steps']} |  |  |  |  |  |  |  |", flush=True)
             for code in codes:
                 runs = []
                 for k in range(args.repeat):
@@ -164,8 +242,15 @@ def main() -> None:
                         r["scores"] = f"acc/comp/F1 @2cm {s['accuracy'][1]:.4f} {s['completeness'][1]:.4f} {s['f1'][1]:.4f}"
                     runs.append({**r, "load": load, "seconds": rep["seconds"], "n": s["n_points"]})
                 med = {k: float(np.median([x[k] for x in runs])) for k in ("seconds", "wall", "cpu", "load", "peak")}
+                meds[(bench, str(code))] = med
                 print(f"| {bench} | {code} | {runs[0]['n']} | {runs[0]['scores']} | {med['seconds']:.2f} | {med['wall']:.2f} | "
                       f"{med['cpu']:.2f} | {med['load']:.1f} | {med['peak']:.0f} |", flush=True)
+        if any(key[1] == "reference" for key in meds):
+            print("\n| benchmark | code | reference / gomvs, wall | reference / gomvs, CPU |\n|---|---|---|---|")
+            for (bench, code), med in meds.items():
+                ref = meds.get((bench, "reference"))
+                if ref and code != "reference":
+                    print(f"| {bench} | {code} | {ref['wall'] / med['wall']:.2f}x | {ref['cpu'] / med['cpu']:.2f}x |")
         print("scoring = the benchmark's evaluate() inside the process (reading GT, reduction / beam tests, "
               "distances, colours); total = the whole `gomvs eval` process: imports, PLY reading, scoring, coloured "
               "clouds, plots; CPU = user + sys of that process; medians over --repeat runs")
