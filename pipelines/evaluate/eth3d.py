@@ -227,14 +227,21 @@ def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolera
     float (positions, transforms, squared distances and tolerances, cells) is done in float32."""
     tols = np.array(sorted(tolerances), np.float64)
     tols2 = np.float32(tols) * np.float32(tols)  # float tolerances squared in float
-    rec = np.asarray(rec, np.float32)
+    rec_in = np.asarray(rec, np.float32)
+    # work on a spatially sorted copy: KD-tree build and queries, the beam loop's scan-grid reads and
+    # the cell-id hashing all run in coherent memory order (per-point results are put back at the end)
+    perm = spatial_order(rec_in, 0.1)
+    rec = rec_in[perm]
     grid_t = np.unique(np.concatenate([tols, np.geomspace(tols[0] / 5, tols[-1], curve_points)]))
     # completeness: GT points in the global frame (PCL's float transform), nearest reconstruction point
     gt = np.concatenate([f32.scan_to_global(s, T) for s, T in scans]) if scans else np.zeros((0, 3), np.float32)
     gt = gt[spatial_order(gt, 0.1)]
     d2_gt = np.full(len(gt), np.inf, np.float32)
     if len(rec):
-        d, j = cKDTree(rec).query(gt, k=1, distance_upper_bound=tols[-1] * (1 + 1e-5), workers=-1)
+        # sliding-midpoint tree without shrunk node boxes: builds 4x faster, the same nearest distances
+        tree = cKDTree(rec, balanced_tree=False, compact_nodes=False)
+        d, j = tree.query(gt, k=1, distance_upper_bound=tols[-1] * (1 + 1e-5), workers=-1)
+        del tree
         hit = np.isfinite(d)
         diff = gt[hit] - rec[j[hit]]
         # FLANN's L2_Simple: ((dx^2 + dy^2) + dz^2) in float
@@ -258,6 +265,9 @@ def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolera
     else:
         at = np.zeros((len(every), 3))
     table, curve = at[np.searchsorted(every, tols2)], at[np.searchsorted(every, grid_t2)]
+    d2_rec, front_rec = np.empty_like(d2min), np.empty_like(front)
+    d2_rec[perm], front_rec[perm] = d2min, front  # back to the input order
+    d2min, front = d2_rec, front_rec
     return {"tolerances": tols, "tolerances_squared": tols2, "table": table, "curve_t": grid_t, "curve": curve,
             "gt": gt, "d2_gt": d2_gt, "d2_rec": d2min, "front": front, "n_gt_cells": n_gt_cells}
 

@@ -175,3 +175,36 @@ void beam_hits(int64_t lo, int64_t hi, const float *p, const float *beam2, const
         front[i] = fr;
     }
 }
+
+/* ------------------------------------------------------------------------------------------------
+ * Dense ids of int64 keys in first-seen order: ids[i] = index of keys[i] among the distinct keys,
+ * uniq[0 .. m) the distinct keys in that order; returns m, or -1 when memory runs out. (The caller
+ * ranks the m distinct keys to get np.unique's sorted ids: a sort of m keys instead of n.)
+ */
+int64_t dense_ids(const int64_t *keys, int64_t n, int64_t *ids, int64_t *uniq) {
+    uint64_t size = 1024;
+    while (size < 2 * (uint64_t)n) size <<= 1;
+    int64_t *slot_key = malloc(size * sizeof(int64_t));
+    int64_t *slot_id = malloc(size * sizeof(int64_t));
+    if (!slot_key || !slot_id) {
+        free(slot_key);
+        free(slot_id);
+        return -1;
+    }
+    for (uint64_t k = 0; k < size; k++) slot_id[k] = -1;
+    int64_t m = 0;
+    for (int64_t i = 0; i < n; i++) {
+        uint64_t h = (uint64_t)keys[i] * 0x9E3779B97F4A7C15ull;
+        uint64_t k = (h ^ (h >> 29)) & (size - 1);
+        while (slot_id[k] >= 0 && slot_key[k] != keys[i]) k = (k + 1) & (size - 1);
+        if (slot_id[k] < 0) {
+            slot_key[k] = keys[i];
+            slot_id[k] = m;
+            uniq[m++] = keys[i];
+        }
+        ids[i] = slot_id[k];
+    }
+    free(slot_key);
+    free(slot_id);
+    return m;
+}

@@ -63,6 +63,8 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.greedy_thin.restype = i64
     lib.beam_hits.argtypes = [i64, i64] + [p] * 14
     lib.beam_hits.restype = None
+    lib.dense_ids.argtypes = [p, i64, p, p]
+    lib.dense_ids.restype = i64
     return lib
 
 
@@ -139,3 +141,20 @@ def beam_hits(p: np.ndarray, beam2: np.ndarray, ok: np.ndarray, box: tuple, scan
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as ex:
         list(ex.map(lambda ab: k.beam_hits(int(ab[0]), int(ab[1]), *args), zip(bounds[:-1], bounds[1:])))
     return d2min, front.view(bool)
+
+
+def unique_inverse(keys: np.ndarray) -> np.ndarray | None:
+    """``np.unique(keys, return_inverse=True)[1]`` for int64 keys [N]: a hash pass, then a sort of the
+    distinct keys only; None without the library."""
+    k = lib()
+    if k is None:
+        return None
+    keys = np.ascontiguousarray(keys, np.int64)
+    ids = np.empty(len(keys), np.int64)
+    uniq = np.empty(len(keys), np.int64)
+    m = k.dense_ids(_ptr(keys), len(keys), _ptr(ids), _ptr(uniq))
+    if m < 0:
+        return None
+    rank = np.empty(m, np.int64)
+    rank[np.argsort(uniq[:m])] = np.arange(m)
+    return rank[ids]

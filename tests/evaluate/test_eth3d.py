@@ -410,3 +410,23 @@ def test_grid_and_tree_candidates_agree(scene, monkeypatch):
         np.testing.assert_array_equal(c[0], grid[0])
         np.testing.assert_array_equal(c[1], grid[1])
     native.reset()
+
+
+def test_cell_ids_equal_numpys_unique(monkeypatch):
+    """The C hash pass behind cell_ids gives np.unique's sorted inverse, on a cloud with negative,
+    far and duplicate points."""
+    from pipelines.evaluate import native
+    from pipelines.evaluate.points import cell_ids
+
+    rng = np.random.default_rng(4)
+    pts = np.concatenate([rng.normal(0, 2, (50000, 3)), rng.uniform(-500, 500, (300, 3))]).astype(np.float32)
+    pts = np.concatenate([pts, pts[:1000]])
+    out = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("GOMVS_NATIVE", flag)
+        native.reset()
+        out[flag] = [cell_ids(pts, 0.01, s) for s in (0.0, 0.5)]
+    native.reset()
+    for a, b in zip(out["0"], out["1"]):
+        np.testing.assert_array_equal(a, b)
+    assert out["0"][0].max() > 10000
