@@ -205,6 +205,9 @@ def main() -> None:
             make_eth3d(root / "eth3d", rng, args.points)
         print("| benchmark | code | points | scores | scoring (s) | total wall (s) | total CPU (s) | load avg | peak RSS (MiB) |")
         print("|---|---|---|---|---|---|---|---|---|")
+        for code in codes:  # a checkout with C kernels builds them on first use: not part of the timing
+            subprocess.run([sys.executable, "-c", "try:\n from pipelines.evaluate import native; native.lib()\n"
+                            "except ImportError: pass"], env={**os.environ, "PYTHONPATH": str(code)}, cwd=code)
         exe = build_eth3d_reference(root) if "eth3d" in args.bench and not args.no_reference else None
         meds: dict = {}
         for bench in args.bench:
