@@ -188,6 +188,11 @@ def accuracy_sweep(d2: np.ndarray, front: np.ndarray, rec_ids: list[np.ndarray],
     K = len(t2)
     first_acc = np.searchsorted(t2, d2, side="left")  # K: accurate at no tolerance
     first_valid = np.where(front, 0, first_acc)
+    fast = native.accuracy_sweep(first_acc, first_valid, rec_ids, K)  # the same sweep as a C loop
+    if fast is not None:
+        total, cells = fast
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(cells > 0, total / np.maximum(cells, 1), 0.0)
     total, cells = np.zeros(K), np.zeros(K)
     for c in rec_ids:
         n = int(c.max()) + 1 if len(c) else 0

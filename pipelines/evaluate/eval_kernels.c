@@ -208,3 +208,92 @@ int64_t dense_ids(const int64_t *keys, int64_t n, int64_t *ids, int64_t *uniq) {
     free(slot_id);
     return m;
 }
+
+/* ------------------------------------------------------------------------------------------------
+ * ETH3D accuracy at K ascending tolerances for one voxel grid (see eth3d.accuracy_sweep): point i
+ * lies in cell[i] in [0, n_cells), is accurate from tolerance first_acc[i] on and valid from
+ * first_valid[i] on (K: never). Adds to total[k] the sum over cells with valid points of
+ * float(accurate) / float(valid), and to cells[k] the number of such cells. The tolerances are
+ * swept upwards; only the cells of the points that change at k are updated. Returns -1 when memory
+ * runs out.
+ */
+int64_t accuracy_sweep(int64_t n, const int64_t *cell, int64_t n_cells, const int64_t *first_acc,
+                       const int64_t *first_valid, int64_t K, double *total, double *cells) {
+    int64_t *acc_start = calloc((size_t)K + 2, sizeof(int64_t)), *val_start = calloc((size_t)K + 2, sizeof(int64_t));
+    int64_t *acc_pts = malloc((size_t)(n + 1) * sizeof(int64_t)), *val_pts = malloc((size_t)(n + 1) * sizeof(int64_t));
+    int64_t *A = calloc((size_t)n_cells + 1, sizeof(int64_t)), *V = calloc((size_t)n_cells + 1, sizeof(int64_t));
+    int64_t *stamp = malloc((size_t)(n_cells + 1) * sizeof(int64_t)), *touched = malloc((size_t)(2 * n + 1) * sizeof(int64_t));
+    double *ratio = calloc((size_t)n_cells + 1, sizeof(double));
+    int64_t rc = 0;
+    if (!acc_start || !val_start || !acc_pts || !val_pts || !A || !V || !stamp || !touched || !ratio) {
+        rc = -1;
+        goto done;
+    }
+    /* counting sort of the points by their first index (buckets 0..K) */
+    for (int64_t i = 0; i < n; i++) {
+        acc_start[first_acc[i] + 1]++;
+        val_start[first_valid[i] + 1]++;
+    }
+    for (int64_t k = 0; k <= K; k++) {
+        acc_start[k + 1] += acc_start[k];
+        val_start[k + 1] += val_start[k];
+    }
+    {
+        int64_t *fa = malloc((size_t)(K + 1) * sizeof(int64_t)), *fv = malloc((size_t)(K + 1) * sizeof(int64_t));
+        if (!fa || !fv) {
+            free(fa);
+            free(fv);
+            rc = -1;
+            goto done;
+        }
+        memcpy(fa, acc_start, (size_t)(K + 1) * sizeof(int64_t));
+        memcpy(fv, val_start, (size_t)(K + 1) * sizeof(int64_t));
+        for (int64_t i = 0; i < n; i++) {
+            acc_pts[fa[first_acc[i]]++] = i;
+            val_pts[fv[first_valid[i]]++] = i;
+        }
+        free(fa);
+        free(fv);
+    }
+    for (int64_t c = 0; c < n_cells; c++) stamp[c] = -1;
+    double run_sum = 0.0;
+    int64_t run_cells = 0;
+    for (int64_t k = 0; k < K; k++) {
+        int64_t m = 0;
+        for (int64_t t = val_start[k]; t < val_start[k + 1]; t++) {
+            int64_t c = cell[val_pts[t]];
+            if (V[c]++ == 0) run_cells++;
+            if (stamp[c] != k) {
+                stamp[c] = k;
+                touched[m++] = c;
+            }
+        }
+        for (int64_t t = acc_start[k]; t < acc_start[k + 1]; t++) {
+            int64_t c = cell[acc_pts[t]];
+            A[c]++;
+            if (stamp[c] != k) {
+                stamp[c] = k;
+                touched[m++] = c;
+            }
+        }
+        for (int64_t t = 0; t < m; t++) {
+            int64_t c = touched[t];
+            double r = (double)((float)A[c] / (float)V[c]);
+            run_sum += r - ratio[c];
+            ratio[c] = r;
+        }
+        total[k] += run_sum;
+        cells[k] += (double)run_cells;
+    }
+done:
+    free(acc_start);
+    free(val_start);
+    free(acc_pts);
+    free(val_pts);
+    free(A);
+    free(V);
+    free(stamp);
+    free(touched);
+    free(ratio);
+    return rc;
+}

@@ -65,6 +65,8 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.beam_hits.restype = None
     lib.dense_ids.argtypes = [p, i64, p, p]
     lib.dense_ids.restype = i64
+    lib.accuracy_sweep.argtypes = [i64, p, i64, p, p, i64, p, p]
+    lib.accuracy_sweep.restype = i64
     return lib
 
 
@@ -158,3 +160,21 @@ def unique_inverse(keys: np.ndarray) -> np.ndarray | None:
     rank = np.empty(m, np.int64)
     rank[np.argsort(uniq[:m])] = np.arange(m)
     return rank[ids]
+
+
+def accuracy_sweep(first_acc: np.ndarray, first_valid: np.ndarray, rec_ids: list[np.ndarray], K: int
+                   ) -> tuple[np.ndarray, np.ndarray] | None:
+    """(sum of cell ratios [K], number of valid cells [K]) over the grids ``rec_ids`` (see
+    eval_kernels.c and eth3d.accuracy_sweep); None without the library."""
+    k = lib()
+    if k is None:
+        return None
+    fa = np.ascontiguousarray(first_acc, np.int64)
+    fv = np.ascontiguousarray(first_valid, np.int64)
+    total, cells = np.zeros(K), np.zeros(K)
+    for c in rec_ids:
+        c = np.ascontiguousarray(c, np.int64)
+        n_cells = int(c.max()) + 1 if len(c) else 0
+        if k.accuracy_sweep(len(c), _ptr(c), n_cells, _ptr(fa), _ptr(fv), K, _ptr(total), _ptr(cells)) < 0:
+            return None
+    return total, cells

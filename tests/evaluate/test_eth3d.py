@@ -430,3 +430,24 @@ def test_cell_ids_equal_numpys_unique(monkeypatch):
     for a, b in zip(out["0"], out["1"]):
         np.testing.assert_array_equal(a, b)
     assert out["0"][0].max() > 10000
+
+
+def test_accuracy_sweep_c_equals_numpy(monkeypatch):
+    """The C tolerance sweep and the numpy one give the same accuracies (cells of 1-40 points,
+    points never accurate, in front only, accurate from the first tolerance)."""
+    from pipelines.evaluate import eth3d, native
+
+    rng = np.random.default_rng(8)
+    n = 30000
+    d2 = np.where(rng.random(n) < 0.3, np.inf, rng.random(n) ** 4 * 0.3).astype(np.float32)
+    front = rng.random(n) < 0.2
+    ids = [np.unique(rng.integers(0, m, n), return_inverse=True)[1] for m in (8000, 700)]
+    t2 = np.unique(np.float32(np.geomspace(0.002, 0.5, 46)) ** 2)
+    out = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("GOMVS_NATIVE", flag)
+        native.reset()
+        out[flag] = eth3d.accuracy_sweep(d2, front, ids, t2)
+    native.reset()
+    assert 0.2 < out["0"][0] < out["0"][-1] < 1
+    np.testing.assert_array_equal(np.float32(out["0"]), np.float32(out["1"]))
