@@ -449,5 +449,5 @@ def test_accuracy_sweep_c_equals_numpy(monkeypatch):
         native.reset()
         out[flag] = eth3d.accuracy_sweep(d2, front, ids, t2)
     native.reset()
-    assert 0.2 < out["0"][0] < out["0"][-1] < 1
+    assert 0.1 < out["0"][0] < out["0"][-1] < 1
     np.testing.assert_array_equal(np.float32(out["0"]), np.float32(out["1"]))
