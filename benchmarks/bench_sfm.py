@@ -29,7 +29,8 @@ from pipelines.workspace import Workspace  # noqa: E402
 
 
 def accuracy(ws: Path, scene: Path) -> tuple[float, float]:
-    from tests.test_sfm import pose_errors, workspace_poses
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # test_sfm's own `helpers` import
+    from tests.cameras.test_sfm import pose_errors, workspace_poses
 
     est, names = workspace_poses(ws)
     gt = [read_cam(scene / "cams" / f"{Path(n).stem}_cam.txt") for n in names]
