@@ -175,8 +175,8 @@ def synth_rows(args, methods) -> list[dict]:
             if not (root / "gt" / "scene.json").exists():
                 render_scene(root, kind=kind, views=args.views, size=tuple(args.size), seed=seed, look=look)
             for method in methods:
-                ws = Path(args.cache) / f"ws-{root.name}-{method}"
-                fig = run_chain(root, ws, method)
+                ws = Path(args.cache) / f"ws-{root.name}-{method.replace('=', '')}"
+                fig = run_chain(root, ws, *method_spec(method))
                 views = sorted(int(p.name[:8]) for p in (root / "cams").glob("*_cam.txt"))
                 gt = lambda v, shape, root=root: _resample(io.read_pfm(root / "gt" / "depth" / f"{v:08d}.pfm"), shape)  # noqa: E731
                 r = pixel_metrics(ws, gt, views, conf_thresh(ws))
@@ -186,6 +186,16 @@ def synth_rows(args, methods) -> list[dict]:
                 rows.append(r)
                 _print_row(r)
     return rows
+
+
+def method_spec(spec: str) -> tuple[str, dict]:
+    """'classic' or 'classic:planar=0,geo_views=1' -> (method, method options); values parse as JSON."""
+    name, _, rest = spec.partition(":")
+    opts = {}
+    for kv in filter(None, rest.split(",")):
+        k, _, v = kv.partition("=")
+        opts[k] = json.loads(v)
+    return name, opts
 
 
 def _resample(g: np.ndarray, shape) -> np.ndarray:
@@ -200,8 +210,8 @@ def real_rows(args, methods) -> list[dict]:
     dtu = SHARED / "dtu-scan24-masks"
     if dtu.is_dir() and "dtu" in sets:
         for method in methods:
-            ws = Path(args.cache) / f"ws-dtu24masks-{method}"
-            fig = run_chain(dtu, ws, method)
+            ws = Path(args.cache) / f"ws-dtu24masks-{method.replace('=', '')}"
+            fig = run_chain(dtu, ws, *method_spec(method))
             r = mask_metrics(ws, dtu)
             r.update(scene="dtu-scan24-masks", method=method, spv=fig["wall"] / max(fig["views"], 1),
                      mb=fig["maxrss_mb"], load=fig["load"])
@@ -210,8 +220,8 @@ def real_rows(args, methods) -> list[dict]:
     holo = SHARED / "hololens-office-video"
     if holo.is_dir() and "hololens" in sets:
         for method in methods:
-            ws = Path(args.cache) / f"ws-hololens-{method}"
-            fig = run_chain(holo, ws, method, fuse=False)
+            ws = Path(args.cache) / f"ws-hololens-{method.replace('=', '')}"
+            fig = run_chain(holo, ws, *method_spec(method), fuse=False)
             views = sorted(int(p.name[:8]) for p in (holo / "cams").glob("*_cam.txt"))
 
             def gt(v, shape):
@@ -247,7 +257,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--kinds", default="object,street,room")
     ap.add_argument("--looks", default="plain,hard", help="synth looks (pipelines.synth.look.LOOKS)")
-    ap.add_argument("--methods", default="classic,classic-sweep")
+    ap.add_argument("--methods", default="classic,classic-sweep",
+                    help="method specs, comma-separated, or ';'-separated when a spec has options "
+                         "(method:key=json,...), e.g. 'classic;classic:planar=false;classic-sweep'")
     ap.add_argument("--seed", type=int, default=9100, help="first seed (held out from development)")
     ap.add_argument("--views", type=int, default=16)
     ap.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
@@ -261,7 +273,7 @@ def main():
     if args.child:
         depth_child(*args.child)
         return
-    methods = args.methods.split(",")
+    methods = args.methods.split(";") if ";" in args.methods else args.methods.split(",")
     print(f"load average at start {os.getloadavg()[0]:.1f} (2-core machine shared with others)")
     print(HEADER)
     print("-" * len(HEADER))

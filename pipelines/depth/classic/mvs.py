@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from pipelines.errors import GomvsError
 
 from . import cost as C
-from . import geometric
+from . import geometric, planar
 from .propagate import aggregate, normals
 
 
@@ -70,13 +70,34 @@ class ClassicConf:
     geo_step: float = 0.0
     """Pass 2 local sweep: +-this fraction of the depth around the winning candidate (0 = none: on
     the development scene it changed no figure and costs a third of pass 2)."""
+    planar: bool = True
+    """Pass 2: complete the pixels no source agrees with from planes through the confident ones
+    (planar.py, ACMP-style), where the plane is photometrically no worse than the current depth."""
+    planar_cells: int = 40
+    """Anchor cells along the image's shorter side (one confident anchor per cell)."""
+    planar_edge: float = 0.25
+    """Longest triangle side, as a share of the image's larger side (planar.plane_depth max_edge).
+    0.6 gave the same figures on 6 development scenes but bridged a synthetic 2 m -> 6 m step
+    (tests/depth/test_classic_planar.py) that 0.25 leaves open."""
+    planar_window: int = 9
+    """ZNCC window comparing the plane's depth with the current one (wider than the sweep's:
+    weak texture needs more pixels to say anything)."""
+    planar_margin: float = 0.05
+    """The plane wins where its ZNCC is at least the current depth's minus this."""
+    planar_conf: float = 0.0
+    """Confidence of a plane depth no source agrees with. 0: confidence keeps meaning "a source
+    agrees" (a plane a source confirms gets the geometric confidence). On 6 development scenes
+    0.5 raised the confident coverage 0.74 -> 0.84 but changed no fused F-score (fusion's
+    multi-view check drops them), so the honest 0 is the default."""
     fusion_threshold: float | None = None
     """Confidence threshold fusion defaults to (None: 0.3 for the photometric confidence of passes=1,
     0.4 for the geometric one of passes=2, i.e. at least one agreeing source of two)."""
     threads: int = 1
     """torch intra-op threads while `predict` runs (0 = leave torch's setting). The method is many
     small memory-bound ops: on the shared 2-core box 1 thread ran a view in ~3 s where 2 threads
-    took ~20 s (thread spinning under contention). Restored afterwards."""
+    took ~20 s (thread spinning under contention; remeasured at load 29, 640x480, 4 sources: pass 1
+    3.6 CPU-s / 13 s wall with 1 thread, 21.8 CPU-s / 131 s wall with 2). Both cores: `--workers 2`
+    (one thread each). Restored afterwards."""
 
     @property
     def fusion_thresh(self) -> float:
@@ -291,6 +312,45 @@ def _mask_padding(out: dict, sample: dict) -> dict:
     return out
 
 
+@torch.inference_mode()
+def complete_planar(sample: dict, out: dict, src_depths: list, conf: ClassicConf) -> dict:
+    """Replace pass 2's unconfirmed depths by the plane of the confirmed ones around them (planar.py)
+    where the plane is photometrically no worse, or a source agrees with it. out: geometric.refine's
+    dict (depth, confidence [H,W]); returns it with both updated and "planar" [H,W] bool added."""
+    depth, confidence = out["depth"], out["confidence"]
+    imgs = torch.as_tensor(sample["imgs"]).float()
+    K, E = torch.as_tensor(sample["intrinsics"]).float(), torch.as_tensor(sample["extrinsics"]).float()
+    H, W = depth.shape
+    valid = torch.zeros(H, W, dtype=torch.bool, device=depth.device)
+    vh, vw = sample.get("valid_hw") or (H, W)
+    valid[:vh, :vw] = True
+    trusted = valid & (confidence >= 0.5) & (depth > 0)
+    low = valid & ~trusted
+    cell = max(3, round(min(vh, vw) / conf.planar_cells))
+    dp = planar.plane_depth(depth, trusted, K[0], low, cell, conf.planar_edge)
+    cand = dp > 0
+    if not bool(cand.any()):
+        out["planar"] = cand
+        return out
+    gray = C.to_gray(imgs)
+    win = conf.windows[-1]
+    if conf.planar_window == win and "photo" in out:  # pass 2 scored its winner already: no second warp
+        hyp, ph_cur = dp[None], out["photo"]
+    else:
+        hyp, ph_cur = torch.stack([torch.where(cand, depth, torch.zeros_like(depth)), dp]), None
+    ph = geometric.photometric(gray, K, E, hyp, conf.planar_window, conf.var_floor, conf.topk)
+    ph_cur, ph_plane = (ph[0], ph[1]) if ph_cur is None else (ph_cur, ph[0])
+    votes = geometric.consistency(dp[None], K, E, src_depths, conf.geo_px, conf.geo_rel)[:, 0].sum(0)
+    take = cand & ((votes > 0) | (ph_plane >= ph_cur - conf.planar_margin))
+    need = max(1, min(conf.geo_views, sum(d is not None for d in src_depths)))
+    c_new = torch.where(votes > 0, votes.clamp(max=need).float() / need,
+                        torch.full_like(confidence, conf.planar_conf))
+    out["depth"] = torch.where(take, dp, depth)
+    out["confidence"] = torch.where(take, torch.maximum(c_new, confidence), confidence)
+    out["planar"] = take
+    return out
+
+
 def refine(sample: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicConf | None = None) -> dict:
     """Pass 2 of one prepared sample (geometric.refine): depth1 [H,W] the reference's pass-1 depth,
     src_depths per source [H,W] pass-1 depth at the sample's size (0 = none) or None."""
@@ -300,6 +360,8 @@ def refine(sample: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicCo
                                torch.as_tensor(sample["extrinsics"]).float(), depth1.float(),
                                [None if d is None else d.float() for d in src_depths], conf,
                                sample.get("valid_hw"))
+        if conf.planar:
+            out = complete_planar(sample, out, [None if d is None else d.float() for d in src_depths], conf)
     out = _mask_padding({"depth": out["depth"], "confidence": out["confidence"], "confidence_stages": []}, sample)
     return out
 
