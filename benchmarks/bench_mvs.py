@@ -9,9 +9,11 @@ the depth stage in a fresh child process (so its peak RSS is its own). Printed p
   px<1%      share of ALL GT pixels (every view) whose written depth is within 1 % (no estimate = miss)
   med%       median relative error over all GT pixels (a missing depth counts as an infinite error)
   cover      share of GT pixels whose confidence passes the fusion threshold of the method's manifest
-  s/view     depth-stage wall seconds per view (torch threads as the method sets them), and the
-             load average at the end of the stage (the machine is shared: compare rows of one run)
-  MB         peak RSS of the depth process
+  s/view     depth-stage wall seconds per view (torch threads as the method sets them; --workers N
+             runs N depth processes), and the load average at the end of the stage (the machine is
+             shared: compare rows of one run)
+  cpu/v      CPU seconds per view of the depth stage, its worker processes included
+  MB         peak RSS of the depth process (with --workers: the largest of it and its workers)
 
 Real sets (../shared/data; skipped when absent):
   dtu-scan24-masks   20 DTU views at 800x600: mask precision (share of fused points inside the object
@@ -60,22 +62,28 @@ if not SHARED.is_dir():
 
 
 # ----------------------------------------------------------------------------- the chain
-def depth_child(ws: str, method: str, options: str) -> None:
+def depth_child(ws: str, method: str, options: str, workers: str = "1") -> None:
     """Run inside a fresh process: the depth stage, then print its figures as one JSON line."""
     import resource
 
-    from pipelines import log
+    from pipelines import log, parallel
     from pipelines.depth import DepthConf
     from pipelines.depth.stage import run
     from pipelines.workspace import Workspace
 
     log.setup(quiet=True)
     t0 = time.perf_counter()
-    res = run(Workspace(ws), DepthConf(method=method, method_options=json.loads(options)))
+    res = run(Workspace(ws), DepthConf(method=method, method_options=json.loads(options),
+                                       parallel=parallel.ParallelConf(workers=parallel.parse_workers(workers))))
     wall = time.perf_counter() - t0
+    usage = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     print(json.dumps({"ran": res.ran, "wall": wall, "views": len(res.manifest.get("views", [])),
-                      "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "maxrss_mb": max(u.ru_maxrss for u in usage) / 1024,
+                      "cpu": sum(u.ru_utime + u.ru_stime for u in usage),
                       "load": os.getloadavg()[0]}))
+
+
+WORKERS = "1"  # --workers of the depth stage (main() sets it)
 
 
 def run_chain(scene: Path, ws: Path, method: str, options: dict | None = None, fuse: bool = True) -> dict:
@@ -89,7 +97,7 @@ def run_chain(scene: Path, ws: Path, method: str, options: dict | None = None, f
     log.setup(quiet=True)
     w = Workspace(ws)
     import_scene.run(w, import_scene.ImportConf(scene=scene))
-    out = subprocess.run([sys.executable, __file__, "--child", str(ws), method, json.dumps(options or {})],
+    out = subprocess.run([sys.executable, __file__, "--child", str(ws), method, json.dumps(options or {}), WORKERS],
                          capture_output=True, text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
     if out.returncode != 0:
         raise RuntimeError(f"depth ({method}) failed on {scene}:\n{out.stderr[-3000:]}")
@@ -182,7 +190,8 @@ def synth_rows(args, methods) -> list[dict]:
                 r = pixel_metrics(ws, gt, views, conf_thresh(ws))
                 f = fscore(io.read_ply(ws / "fused.ply")["xyz"], root)
                 r.update(scene=name, method=method, f1=f[0][3], f2=f[1][3], f5=f[2][3], p2=f[1][1],
-                         spv=fig["wall"] / max(fig["views"], 1), mb=fig["maxrss_mb"], load=fig["load"])
+                         spv=fig["wall"] / max(fig["views"], 1), cpv=fig.get("cpu", float("nan")) / max(fig["views"], 1),
+                         mb=fig["maxrss_mb"], load=fig["load"])
                 rows.append(r)
                 _print_row(r)
     return rows
@@ -239,7 +248,7 @@ def real_rows(args, methods) -> list[dict]:
 
 
 HEADER = (f"{'scene':<24}{'method':<15}{'F@1':>6}{'F@2':>6}{'F@5':>6}{'P@2':>6}{'px<1%':>7}{'med%':>7}"
-          f"{'cover':>7}{'cmed%':>7}{'c<5%':>6}{'mPrec':>7}{'mCov':>6}{'s/view':>7}{'load':>6}{'MB':>6}")
+          f"{'cover':>7}{'cmed%':>7}{'c<5%':>6}{'mPrec':>7}{'mCov':>6}{'s/view':>7}{'cpu/v':>6}{'load':>6}{'MB':>6}")
 
 
 def _print_row(r: dict) -> None:
@@ -249,7 +258,7 @@ def _print_row(r: dict) -> None:
 
     print(f"{r['scene']:<24}{r['method']:<15}{g('f1', '6.3f')}{g('f2', '6.3f')}{g('f5', '6.3f')}{g('p2', '6.3f')}"
           f"{g('px1', '7.3f')}{g('med', '7.3f')}{g('cover', '7.3f')}{g('conf_med', '7.2f')}{g('conf5', '6.3f')}"
-          f"{g('mask_prec', '7.3f')}{g('mask_cover', '6.3f')}{g('spv', '7.2f')}{g('load', '6.1f')}{g('mb', '6.0f')}",
+          f"{g('mask_prec', '7.3f')}{g('mask_cover', '6.3f')}{g('spv', '7.2f')}{g('cpv', '6.2f')}{g('load', '6.1f')}{g('mb', '6.0f')}",
           flush=True)
 
 
@@ -268,11 +277,15 @@ def main():
     ap.add_argument("--real", default="dtu,hololens", help="which real sets: dtu, hololens or both")
     ap.add_argument("--cache", default="/tmp/bench_mvs")
     ap.add_argument("--json", help="also write the rows here")
-    ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--workers", default="1", help="depth-stage worker processes (2 = both cores of this box, "
+                    "one torch thread each)")
+    ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         depth_child(*args.child)
         return
+    global WORKERS
+    WORKERS = args.workers
     methods = args.methods.split(";") if ";" in args.methods else args.methods.split(",")
     print(f"load average at start {os.getloadavg()[0]:.1f} (2-core machine shared with others)")
     print(HEADER)

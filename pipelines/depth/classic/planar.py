@@ -10,7 +10,8 @@ triangle as a prior for the pixels inside it. Here the prior is a candidate:
 2. Delaunay triangulation of the anchors in the image (scipy.spatial, the well-kept implementation);
    the plane of a triangle through its three 3-D points gives, at each pixel inside it, a depth
    that is exact for a planar surface: inverse depth is affine in the pixel coordinates on a plane,
-   so barycentric interpolation of 1/d is the ray-plane intersection;
+   so the affine 1/d through the three vertices is the ray-plane intersection; the triangles are
+   rasterised into a triangle-id image to find each pixel's plane;
 3. triangles that cannot be one surface are dropped: longer than `max_edge` of the image's larger
    side, or seen at a grazing angle (|cos| of the plane normal against the viewing ray under
    `min_cos`: a triangle bridging a depth step stands nearly along the rays).
@@ -76,18 +77,26 @@ def plane_depth(depth: torch.Tensor, mask: torch.Tensor, K: torch.Tensor, want: 
     cos = np.abs((n * centre).sum(1)) / (np.linalg.norm(centre, axis=1) + 1e-30)
     q = xy[simp]  # [T,3,2]
     edge = np.max(np.linalg.norm(q - np.roll(q, 1, axis=1), axis=2), axis=1)
-    good = (cos >= min_cos) & (edge <= max_edge * max(h, w))
-    wy, wx = torch.nonzero(want, as_tuple=True)
-    pix = np.c_[wx.cpu().numpy(), wy.cpu().numpy()].astype(np.float64)
-    s = tri.find_simplex(pix)
-    inside = s >= 0
-    inside[inside] = good[s[inside]]
-    s_in, p_in = s[inside], pix[inside]
-    T = tri.transform[s_in]  # [M,3,2]: barycentric coordinates = T[:2] (p - T[2])
-    bary = np.einsum("mij,mj->mi", T[:, :2], p_in - T[:, 2])
-    bary = np.c_[bary, 1 - bary.sum(1)]
-    inv = (bary * (1.0 / d[simp[s_in]])).sum(1)
-    vals = np.where(inv > 0, 1.0 / np.maximum(inv, 1e-12), 0.0)
-    sel = torch.from_numpy(inside).to(want.device)
-    out[wy[sel], wx[sel]] = torch.from_numpy(vals).to(out.dtype).to(out.device)
-    return out
+    e1, e2 = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]
+    area2 = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    good = (cos >= min_cos) & (edge <= max_edge * max(h, w)) & (area2 >= 1.0)  # no slivers: solvable
+    if not good.any():
+        return out
+    # On a plane 1/d is affine in the pixel: 1/d = a x + b y + c per triangle, from its 3 vertices.
+    A = np.concatenate([q, np.ones((len(simp), 3, 1))], 2)[good]  # [G,3,3]
+    coef = np.linalg.solve(A, (1.0 / d[simp[good]])[..., None])[..., 0]  # [G,3]
+    # Which triangle covers each pixel: rasterised (OpenCV, one small fill per triangle: far
+    # cheaper than a point-location query per pixel); shared edges go to either neighbour, whose
+    # planes meet there.
+    import cv2
+
+    ids = np.full((h, w), -1, np.int32)
+    for t, tri_xy in enumerate(q[good].round().astype(np.int32)):
+        cv2.fillConvexPoly(ids, tri_xy, t)
+    tid = torch.from_numpy(ids).to(depth.device).long()
+    hit = want & (tid >= 0)
+    c = torch.from_numpy(coef).to(depth.device, depth.dtype)[tid.clamp(min=0)]  # [h,w,3]
+    ys, xs = torch.meshgrid(torch.arange(h, device=depth.device, dtype=depth.dtype),
+                            torch.arange(w, device=depth.device, dtype=depth.dtype), indexing="ij")
+    inv = c[..., 0] * xs + c[..., 1] * ys + c[..., 2]
+    return torch.where(hit & (inv > 0), 1.0 / inv.clamp(min=1e-12), out)
