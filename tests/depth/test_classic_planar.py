@@ -98,7 +98,8 @@ def test_walls_room_is_completed_end_to_end(tmp_path):
     assert p4 > P4_FLOOR and f4 > F4_FLOOR and f10 > F10_FLOOR, figures
 
 
-# Measured on seed 7311 with the defaults: px1 0.475, median 1.35 %, P@4 0.971, F@2/4/10 0.306 / 0.429 /
-# 0.541; with planar=False: px1 0.440, median 2.38 %, P@4 0.982, F 0.286 / 0.406 / 0.526 (fails the px1
-# and median floors). The targets (0.80 / 0.88 / 0.93, 80 % within 1 %) are NOT met on this look.
+# Measured on seed 7311 with the defaults (on main after the flat-window confidence): px1 0.478, median
+# 1.29 %, P@4 0.981, F@2/4/10 0.304 / 0.425 / 0.538; with planar=False (measured before that change):
+# px1 0.440, median 2.38 %, P@4 0.982, F 0.286 / 0.406 / 0.526, which fails the px1 and median floors.
+# The targets (0.80 / 0.88 / 0.93, 80 % within 1 %) are NOT met on this look.
 PX1_FLOOR, MED_CEIL, P4_FLOOR, F4_FLOOR, F10_FLOOR = 0.45, 0.016, 0.95, 0.40, 0.50

@@ -345,6 +345,12 @@ def complete_planar(sample: dict, out: dict, src_depths: list, conf: ClassicConf
     need = max(1, min(conf.geo_views, sum(d is not None for d in src_depths)))
     c_new = torch.where(votes > 0, votes.clamp(max=need).float() / need,
                         torch.full_like(confidence, conf.planar_conf))
+    flat = out.get("flat")
+    if flat is not None:
+        # geometric.py gives no confidence where the reference window holds nothing above the
+        # image's noise (a saturated background must not fuse): the plane may fill such pixels'
+        # depth, but not their confidence.
+        c_new = torch.where(flat, torch.zeros_like(c_new), c_new)
     out["depth"] = torch.where(take, dp, depth)
     out["confidence"] = torch.where(take, torch.maximum(c_new, confidence), confidence)
     out["planar"] = take
