@@ -7,6 +7,9 @@ Implementations (all compute the same operator, gomvs.md 1.7):
 - ``reference``: official formulation, one 5-D grid_sample + conv3d on the materialised 9x tensor.
 - ``gather``: the earlier banded path (gcp.gcp_conv: row gather + conv3d in 64M-element bands).
 - ``fast``: gcp_fast.gcp_conv_fast (pixel-major pair-row gather, cache-sized bands, GEMM).
+- ``native``: gcp_fast.gcp_conv_native, what the network runs on CPU: the C gather
+  (native/gcp_kernels.c) + torch GEMM per band on one worker per thread (thin layers, C = 1 or
+  one output channel, multiplied inside the gather); "-" where the C kernels did not build.
 
 Timings on a shared CPU are noisy: run it on an idle machine, and compare rows of one run only.
 Under CPU contention set OMP_WAIT_POLICY=PASSIVE (the fast path runs many short parallel regions).
@@ -30,6 +33,7 @@ from pipelines.depth.gomvs_net import gcp, gcp_fast  # noqa: E402
 
 # (name, C_in, C_out, D, h, w, stride): U-Net layers of the 640x512 forward pass.
 LAYERS = [
+    ("stage3 conv0 (C=1)", 1, 8, 8, 512, 640, 1),
     ("stage2 conv2 (s1)", 16, 16, 32, 128, 160, 1),
     ("stage2 C8 D32 128x160", 8, 8, 32, 128, 160, 1),
     ("stage2 conv1 (s2)", 8, 16, 32, 256, 320, 2),
@@ -66,9 +70,9 @@ def main() -> None:
     a = ap.parse_args()
     print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"cpu capability {torch.backends.cpu.get_cpu_capability()}")
-    print("| layer | dtype | reference s | gather s | fast s | fast vs reference | fast vs gather "
-          "| max abs(fast - gather) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| layer | dtype | reference s | gather s | fast s | native s | fast vs reference | native vs reference "
+          "| native vs gather | max abs(fast - gather) | max abs(native - gather) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, c, co, d, h, w, s in LAYERS:
         for dtype in (torch.float32, torch.bfloat16):
             print(row(name, c, co, d, h, w, s, dtype, a.repeat, not a.no_reference), flush=True)
@@ -89,11 +93,18 @@ def row(name: str, c: int, co: int, d: int, h: int, w: int, s: int, dtype: torch
         def fast():
             return gcp_fast.to_logical(gcp_fast.gcp_conv_fast(x, hyp, n, K, weight, s))
 
+        def c_path():
+            return gcp_fast.to_logical(gcp_fast.gcp_conv_native(x, hyp, n, K, weight, s))
+
         t_ref = best(ref, repeat) if with_reference else float("nan")
         t_gather, t_fast = best(gather, repeat), best(fast, repeat)
-        err = (fast().float() - gather().float()).abs().max().item()
+        want = gather().float()
+        err = (fast().float() - want).abs().max().item()
+        has_c = gcp_fast.native_applies(x, weight)
+        t_c = best(c_path, repeat) if has_c else float("nan")
+        err_c = (c_path() - want).abs().max().item() if has_c else float("nan")
     return (f"| {name} | {str(dtype).replace('torch.', '')} | {t_ref:.3f} | {t_gather:.3f} | {t_fast:.3f} | "
-            f"{t_ref / t_fast:.2f}x | {t_gather / t_fast:.2f}x | {err:.1e} |")
+            f"{t_c:.3f} | {t_ref / t_fast:.2f}x | {t_ref / t_c:.2f}x | {t_gather / t_c:.2f}x | {err:.1e} | {err_c:.1e} |")
 
 if __name__ == "__main__":
     main()

@@ -111,10 +111,14 @@ needs_native = pytest.mark.skipif(native.lib() is None, reason="no C compiler: t
 @pytest.mark.parametrize("stride", [1, 2])
 @pytest.mark.parametrize("inverse", [False, True])
 @pytest.mark.parametrize("max_elems", [None, 3000])
-def test_native_conv_equals_reference(stride, inverse, max_elems):
+# (C, C_out): a GEMM layer, and the thin layers the gather multiplies itself (C = 1, C_out = 1;
+# C = 8 -> 1 is the U-Net's logits layer, 72 products per output summed in 16 partial sums; C = 1 -> 12
+# takes the one-channel gather into a GEMM).
+@pytest.mark.parametrize("c, co", [(3, 5), (1, 8), (8, 1), (1, 1), (1, 12)])
+def test_native_conv_equals_reference(stride, inverse, max_elems, c, co):
     """The C gather + epilogue (native/gcp_kernels.c), one band and bands of one row, several workers."""
-    x, hyp, n, K = _inputs(inverse=inverse)
-    weight = _weight(5, x.shape[1])
+    x, hyp, n, K = _inputs(c=c, inverse=inverse)
+    weight = _weight(co, c)
     want = F.conv3d(gcp.gcp_sample_reference(x, hyp, n, K, stride, inverse), weight, padding=(1, 0, 0))
     with torch.inference_mode():
         got = gcp_fast.to_logical(gcp_fast.gcp_conv_native(x, hyp, n, K, weight, stride, inverse, max_elems))
@@ -135,6 +139,11 @@ def test_native_epilogue_bn_relu_shuffle_skip_and_bf16():
         res = torch.randn(want.shape, generator=g)
         got = gcp_fast.gcp_conv_native(x, hyp, n, K, weight, scale=scale, shift=shift, relu=True, shuffle=True, res=res)
         torch.testing.assert_close(got, want + res, atol=1e-5, rtol=0)
+        # The U-Net's skips: the sum written over the skip's own storage, same values.
+        res2 = res.clone()
+        over = gcp_fast.gcp_conv_native(x, hyp, n, K, weight, scale=scale, shift=shift, relu=True, shuffle=True,
+                                        res=res2, res_inplace=True)
+        assert over.data_ptr() == res2.data_ptr() and torch.equal(over, got)
         assert (want == 0).float().mean() > 0.2  # the ReLU clipped something
         low = gcp_fast.gcp_conv_native(x, hyp, n, K, weight.bfloat16(), scale=scale, shift=shift, relu=True)
     assert low.dtype == torch.float32

@@ -175,12 +175,14 @@ def native_applies(x: Tensor, weight: Tensor) -> bool:
 def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: Tensor, stride: int = 1,
                     inverse: bool = False, max_elems: int | None = None, scale: Tensor | None = None,
                     shift: Tensor | None = None, relu: bool = False, shuffle: bool = False,
-                    res: Tensor | None = None) -> Tensor:
+                    res: Tensor | None = None, res_inplace: bool = False) -> Tensor:
     """:func:`gcp_conv_fast` with the gather and the epilogue in C (native/gcp_kernels.c), per band:
     gather [M, 9C] -> GEMM [M, 3 C_out] (torch) -> depth taps, BN affine, ReLU, pixel shuffle
     (``shuffle``: physical output [B,2h',2w',D,C_out/4]) and skip addition (``res``, physical like the
     output) straight into the output. Physical [B,h',w',D,C_out] (or shuffled), float32; the GEMM runs
-    in weight's dtype.
+    in weight's dtype. ``res_inplace``: the sum is written over ``res`` (when it is a contiguous
+    float32 tensor), which the caller no longer needs; the U-Net's skips at full resolution are its
+    largest volumes, so this saves one of them at the memory peak.
     """
     lib = native.lib()
     b, c, d, h, w = x.shape
@@ -200,10 +202,12 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
     shape = (b, 2 * ho, 2 * wo, d, co // 4) if shuffle else (b, ho, wo, d, co)
     # Volumes stay float32 also for bf16 layers: only the GEMM's operands are bf16. The gather then
     # reads float32 (its fast path), and the U-Net carries no bf16 rounding from layer to layer.
-    out = torch.empty(shape, dtype=torch.float32)
     if res is not None:
+        # Each element of res is read once, by the thread that then writes the same element of out.
+        assert res.shape == shape, (res.shape, shape)
+        inplace = res_inplace and res.dtype == torch.float32 and res.is_contiguous()
         res = res.float().contiguous()
-        assert res.shape == out.shape, (res.shape, out.shape)
+    out = res if res is not None and inplace else torch.empty(shape, dtype=torch.float32)
     sc = None if scale is None else scale.float().contiguous()
     sh = None if shift is None else shift.float().contiguous()
     budget = FAST_ELEMS if max_elems is None else min(FAST_ELEMS, max_elems)
@@ -211,24 +215,40 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
     geo = [(hyp[i].data_ptr(), normal[i].data_ptr(), kf[i][0][0], kf[i][1][1], kf[i][0][2], kf[i][1][2])
            for i in range(b)]
     tasks = [(i, r0, min(ho, r0 + band)) for i in range(b) for r0 in range(0, ho, band)]
+    # Thin GEMMs (C = 1: K = 9, or one output channel: N = 3; the U-Net's first and last layers, at
+    # full resolution) run at a few GFLOP/s in a BLAS and mostly move the 9C-wide band: the gather
+    # multiplies them itself (float32 weights, also for bf16 layers) and writes y directly.
+    direct = K2 * c * 3 * co <= 256 and d * K2 * c <= native.MAX_DIRECT
+    wd = wdt = None
+    if direct:  # zero columns up to a multiple of 16: the kernel's accumulators are 16 wide
+        wdt = wm.float().t().contiguous()
+        wd = torch.zeros(wm.shape[0], (wm.shape[1] + 15) // 16 * 16)
+        wd[:, :wm.shape[1]] = wm
+    ydt = torch.float32 if direct else dt
 
     prof = profile.enabled()
     spent = []  # per band: worker seconds in gather, GEMM, epilogue (profiling only)
 
     def work(next_task) -> None:
-        g = torch.empty(band * wo * d, K2 * c, dtype=dt)
-        y = torch.empty(band * wo * d, 3 * co, dtype=dt)
+        g = None if direct else torch.empty(band * wo * d, K2 * c, dtype=dt)
+        y = torch.empty(band * wo * d, 3 * co, dtype=ydt)
         clock = time.perf_counter if prof else (lambda: 0.0)
         for i, r0, r1 in iter(next_task, None):
             m = (r1 - r0) * wo * d
             t0 = clock()
-            lib.gcp_gather(xm[i].data_ptr(), xbf, h, w, d, c, *geo[i], wo, stride,
-                           int(inverse), r0, r1, g.data_ptr(), bf, 1)
-            t1 = clock()
-            torch.mm(g[:m], wm, out=y[:m])
-            t2 = clock()
-            lib.gcp_epilogue(y.data_ptr(), bf, wo, d, co, r0, r1, _ptr(sc), _ptr(sh), int(relu), int(shuffle),
-                             None if res is None else res[i].data_ptr(), out[i].data_ptr(), 0, 1)
+            if direct:
+                lib.gcp_gather(xm[i].data_ptr(), xbf, h, w, d, c, *geo[i], wo, stride, int(inverse), r0, r1,
+                               y.data_ptr(), 0, 1, wd.data_ptr(), wdt.data_ptr(), 3 * co)
+                t1 = t2 = clock()
+            else:
+                lib.gcp_gather(xm[i].data_ptr(), xbf, h, w, d, c, *geo[i], wo, stride, int(inverse), r0, r1,
+                               g.data_ptr(), bf, 1, None, None, 0)
+                t1 = clock()
+                torch.mm(g[:m], wm, out=y[:m])
+                t2 = clock()
+            lib.gcp_epilogue(y.data_ptr(), int(ydt == torch.bfloat16), wo, d, co, r0, r1, _ptr(sc), _ptr(sh),
+                             int(relu), int(shuffle), None if res is None else res[i].data_ptr(), out[i].data_ptr(),
+                             0, 1)
             t3 = clock()
             if prof:
                 spent.append((t1 - t0, t2 - t1, t3 - t2))  # list.append is atomic across threads
@@ -241,7 +261,8 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
         tot = max(sum(parts), 1e-12)
         mtot, esz = b * ho * wo * d, xm.element_size()
         profile.add("gathers", wall * parts[0] / tot, nbytes=3.0 * mtot * K2 * c * esz)
-        profile.add("convs", wall * parts[1] / tot, flops=2.0 * mtot * K2 * c * 3 * co)
+        # Direct layers: the product is inside the gather's time (its FLOPs are not credited to convs).
+        profile.add("convs", wall * parts[1] / tot, flops=0.0 if direct else 2.0 * mtot * K2 * c * 3 * co)
         # The U-Net's section holds all of it: leave it the epilogue's share only.
         profile.add("regularisation", wall * parts[2] / tot - wall, nbytes=mtot * 4 * co * out.element_size())
     return out

@@ -60,6 +60,10 @@ class FeatureNet(nn.Module):
         self.out3 = nn.Conv2d(4 * b, b, 3, padding=1, bias=False)
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
+        if x.device.type == "cpu":
+            # oneDNN's channels-last convolutions are ~1.4x (fp32) to ~2.3x (bf16) faster here than
+            # NCHW for these few-channel layers; outputs are channels-last views of the same shapes.
+            x = x.contiguous(memory_format=torch.channels_last)
         c0 = self.conv0(x)
         c1 = self.conv1(c0)
         c2 = self.conv2(c1)
@@ -170,10 +174,11 @@ class GoConv3D(nn.Module):
         return scale.repeat_interleave(repeat), shift.repeat_interleave(repeat)
 
     def fast_forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, repeat: int = 1,
-                     shuffle: bool = False, res: Tensor | None = None) -> Tensor | None:
+                     shuffle: bool = False, res: Tensor | None = None, consume_res: bool = False) -> Tensor | None:
         """The "banded" path in eval mode with BN + ReLU (+ pixel shuffle, + skip ``res``, logical
         [B,C,D,H,W]) fused into each band: physical [B,h',w',D,C_out*repeat] (shuffled: [B,2h',2w',D,C_out]);
-        None where it does not apply (training, other impls)."""
+        None where it does not apply (training, other impls). ``consume_res``: the C path may write
+        the result over res's storage."""
         scale, shift = self.bn_affine(repeat)
         if self.opts.impl != "banded" or (self.bn is not None and scale is None):
             return None
@@ -182,7 +187,7 @@ class GoConv3D(nn.Module):
         # ReLU commutes with the pixel shuffle, so the up-conv can fuse it too.
         if gcp_fast.native_applies(x, w):
             return gcp_fast.gcp_conv_native(x, hyp, normal, K, w, self.stride, o.inverse, o.max_elems, scale, shift,
-                                            self.relu, shuffle, res_pm)
+                                            self.relu, shuffle, res_pm, consume_res)
         y = gcp_fast.gcp_conv_fast(x, hyp, normal, K, w, self.stride, o.inverse, o.max_elems, scale, shift, self.relu)
         if shuffle:
             y = gcp_fast.pixel_shuffle_pixel_major(y)
@@ -214,10 +219,12 @@ class GoUpConv3D(GoConv3D):
     def __init__(self, cin: int, cout: int):
         super().__init__(cin, cout, stride=1, out_mult=4)
 
-    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, res: Tensor | None = None) -> Tensor:
-        """Up-conv of x, then ``+ res`` (the U-Net's skip connection, after the ReLU) if given."""
+    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, res: Tensor | None = None,
+                consume_res: bool = False) -> Tensor:
+        """Up-conv of x, then ``+ res`` (the U-Net's skip connection, after the ReLU) if given.
+        ``consume_res``: res is not used afterwards, so the sum may be written over it (eval, C path)."""
         # BN after the shuffle = BN of pre-shuffle channels (c, r_y, r_x) with channel c's statistics.
-        y = self.fast_forward(x, hyp, normal, K, repeat=4, shuffle=True, res=res)
+        y = self.fast_forward(x, hyp, normal, K, repeat=4, shuffle=True, res=res, consume_res=consume_res)
         if y is not None:  # shuffled in the pixel-major layout, so the output stays in it
             return gcp_fast.to_logical(y)
         if self.opts.impl == "banded":  # training: BN needs batch statistics after the shuffle
@@ -269,10 +276,11 @@ class GCACostRegNet(nn.Module):
         c2 = self.conv2(self.conv1(c0, *g[0]), *g[1])
         c4 = self.conv4(self.conv3(c2, *g[1]), *g[2])
         x = self.conv6(self.conv5(c4, *g[2]), *g[3])
-        x = self.conv7(x, *g[3], res=c4)
+        # The skips are dropped right after: the sums may overwrite them (one full-size volume less).
+        x = self.conv7(x, *g[3], res=c4, consume_res=True)
         del c4
-        x = self.conv9(x, *g[2], res=c2)
+        x = self.conv9(x, *g[2], res=c2, consume_res=True)
         del c2
-        x = self.conv11(x, *g[1], res=c0)
+        x = self.conv11(x, *g[1], res=c0, consume_res=True)
         del c0
         return self.prob(x, *g[0])

@@ -204,9 +204,13 @@ class GoMVS(nn.Module):
         ref = feats[0].float()
         cost = wsum = None
         new_weights = []
+        # On CPU the similarity, view weights and weighted mean stay float32 also under bf16: they are
+        # cheap elementwise passes, and a bf16 cost volume (8-bit mantissa) rounded the U-Net's input
+        # enough to flip near-tied depths (golden vector, stage 3: 96.6 % -> 97.0 % same depth as fp32).
+        cdt = torch.float32 if ref.device.type == "cpu" else self.compute_dtype
         for i in range(1, len(feats)):
             sim = homo_warp_similarity(feats[i].float(), ref, proj[:, i], proj[:, 0], hyp,
-                                       self.warp_max_elems).to(self.compute_dtype)
+                                       self.warp_max_elems).to(cdt)
             if view_weights is None:
                 wgt = self.DepthNet.pixel_wise_net(sim).detach()  # [B,1,h,w]
                 new_weights.append(wgt)

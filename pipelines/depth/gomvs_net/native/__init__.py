@@ -26,11 +26,15 @@ from .... import log
 
 SOURCE = Path(__file__).with_name("gcp_kernels.c")
 # -ffp-contract=off: no FMA contraction, so every rounding is the torch path's (the GCP index divides
-# by the hypothesis step and amplifies differences). -march=native: built on the machine that runs it.
-FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fopenmp", "-fPIC", "-shared"]
+# by the hypothesis step and amplifies differences). -fno-trapping-math: lets the index loop's selects
+# and floorf vectorise (no FP traps are ever enabled; every value stays the same). -march=native: built
+# on the machine that runs it.
+FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-fopenmp",
+         "-fPIC", "-shared"]
 MAX_C = 256  # fixed-size per-thread rows in the kernels
 MAX_CO = 1024
 MAX_D = 1024
+MAX_DIRECT = 8192  # D*9*C of a layer the gather multiplies itself (direct mode)
 
 _lib: ctypes.CDLL | None = None
 _tried = False
@@ -60,7 +64,7 @@ def _build(cc: str, out: Path) -> None:
 def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     i, p = ctypes.c_int, ctypes.c_void_p
     f = ctypes.c_float
-    lib.gcp_gather.argtypes = [p, i, i, i, i, i, p, p, f, f, f, f, i, i, i, i, i, p, i, i]
+    lib.gcp_gather.argtypes = [p, i, i, i, i, i, p, p, f, f, f, f, i, i, i, i, i, p, i, i, p, p, i]
     lib.gcp_gather.restype = None
     lib.gcp_epilogue.argtypes = [p, i, i, i, i, i, i, p, p, i, i, p, p, i, i]
     lib.gcp_epilogue.restype = None

@@ -36,21 +36,35 @@ static inline uint16_t f32_to_bf16(float f) {  /* round to nearest even, as torc
 
 static inline int clampi(int v, int lo, int hi) { return v < lo ? lo : (v > hi ? hi : v); }
 
-/* The GCP index of one propagated hypothesis (gcp.index_taps_): floor tap and fraction. */
-static inline float gcp_index(float rho, float hc, float a0, float a1, int inverse, int d, int *tap) {
-    float idx = rho * hc;
+/* The GCP indices of one neighbour for all D centre hypotheses (gcp.index_taps_): floor tap and
+ * fraction. Separate loops per mode with no early exit, so the compiler vectorises them over k
+ * (same IEEE operations per element, hence the same roundings as the scalar form). */
+static void gcp_index_row(float rho, const float *hc, float a0, float a1, int inverse, int d, int *tap,
+                          float *frac) {
+    const float lim = (float)d;
     if (inverse) {
-        float i0 = 1.0f / a0;
-        idx = (1.0f / idx - i0) / (1.0f / a1 - i0);
+        const float i0 = 1.0f / a0, den = 1.0f / a1 - i0;
+        for (int k = 0; k < d; k++) {
+            float idx = (1.0f / (rho * hc[k]) - i0) / den;
+            idx = isnan(idx) ? -1.0f : idx;
+            idx = idx < -1.0f ? -1.0f : idx; /* also -inf */
+            idx = idx > lim ? lim : idx;     /* also +inf */
+            const float f = floorf(idx);
+            tap[k] = (int)f;
+            frac[k] = idx - f;
+        }
     } else {
-        idx = (idx - a0) / (a1 - a0);
+        const float den = a1 - a0;
+        for (int k = 0; k < d; k++) {
+            float idx = (rho * hc[k] - a0) / den;
+            idx = isnan(idx) ? -1.0f : idx;
+            idx = idx < -1.0f ? -1.0f : idx;
+            idx = idx > lim ? lim : idx;
+            const float f = floorf(idx);
+            tap[k] = (int)f;
+            frac[k] = idx - f;
+        }
     }
-    if (isnan(idx)) idx = -1.0f;
-    if (idx < -1.0f) idx = -1.0f;       /* also -inf */
-    if (idx > (float)d) idx = (float)d; /* also +inf */
-    float f = floorf(idx);
-    *tap = (int)f;
-    return idx - f;
 }
 
 /* rho_j of gcp.depth_ratio for the centre (cy0, cx0) and neighbour (qy, qx), same operation order. */
@@ -67,16 +81,55 @@ static inline float depth_ratio(const float *normal, long hw, int w, int cy0, in
     return isfinite(r) ? r : 1.0f;  /* fronto-parallel fallback */
 }
 
+/* y[0:n] = row[0:k] @ w[k, n16] (w row-major, n16 = n rounded up to 16 with zero columns), float32.
+ * Two forms, both vectorised with register accumulators: n >= 8 adds rows of w into 16-wide blocks
+ * of y; small n takes dot products with wt = w^T [n, k] in 16 partial sums. Summation order differs
+ * from the GEMM's only by rounding (~1e-7 relative). */
+static inline void small_matvec(const float *row, int k, const float *w, const float *wt, int n, float *y) {
+    if (n >= 8) {
+        const int n16 = (n + 15) & ~15;
+        for (int o0 = 0; o0 < n; o0 += 16) {
+            float acc[16] = {0};
+            for (int i = 0; i < k; i++) {
+                const float v = row[i];
+                const float *wr = w + (long)i * n16 + o0;
+                for (int l = 0; l < 16; l++) acc[l] = acc[l] + v * wr[l];
+            }
+            const int m = n - o0 < 16 ? n - o0 : 16;
+            for (int l = 0; l < m; l++) y[o0 + l] = acc[l];
+        }
+        return;
+    }
+    for (int o = 0; o < n; o++) {
+        const float *wr = wt + (long)o * k;
+        float acc[16] = {0};
+        int i = 0;
+        for (; i + 16 <= k; i += 16)
+            for (int l = 0; l < 16; l++) acc[l] = acc[l] + row[i + l] * wr[i + l];
+        float s = 0.0f;
+        for (; i < k; i++) s = s + row[i] * wr[i];
+        for (int l = 0; l < 16; l++) s = s + acc[l];
+        y[o] = s;
+    }
+}
+
 /* g[row, j*C + c] = lerp(x[q_j, f, c], x[q_j, f+1, c], frac), taps outside [0, D) read zero.
- * hyp [D, h, w] and normal [3, h, w] (float32) at the input resolution, K's fx, fy, cx, cy there. */
+ * hyp [D, h, w] and normal [3, h, w] (float32) at the input resolution, K's fx, fy, cx, cy there.
+ *
+ * Direct mode (wd != NULL, float32 g): for layers whose GEMM is too thin for a BLAS to run well
+ * (C = 1: K = 9; one output channel: N = 3), the pixel's D gathered rows stay in a local buffer and
+ * g receives y[row, 0:nd] = row @ wd[9C, nd] (wdt = wd^T) instead, so no 9C-wide band is written
+ * or read again. Needs D*9*C <= 8192. */
 void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const float *hyp, const float *normal,
                 float fx, float fy, float cx, float cy, int wo, int stride, int inverse, int r0, int r1,
-                void *g, int g_bf16, int nthreads) {
+                void *g, int g_bf16, int nthreads, const float *wd, const float *wdt, int nd) {
     const long npix = (long)(r1 - r0) * wo;
     const long row_len = 9L * c, hw = (long)h * w;
 #pragma omp parallel if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
     {
-        float zero[256], a[256], b[256], out[256], hc[1024];  /* C <= 256, D <= 1024 (checked by the caller) */
+        /* C <= 256, D <= 1024 (checked by the caller) */
+        float zero[256], a[256], b[256], out[1024], hc[1024], frac[1024], local[8192];
+        int tap[1024];
         memset(zero, 0, sizeof zero);
 #pragma omp for schedule(dynamic, 16)
         for (long p = 0; p < npix; p++) {
@@ -89,9 +142,31 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
                 const long qbase = ((long)qy * w + qx) * d;  /* first depth row of neighbour q */
                 const float rho = depth_ratio(normal, hw, w, cy0, cx0, qy, qx, fx, fy, cx, cy);
                 const float a0 = hyp[(long)qy * w + qx], a1 = hyp[hw + (long)qy * w + qx];
+                gcp_index_row(rho, hc, a0, a1, inverse, d, tap, frac);
+                if (c == 1 && !x_bf16) {
+                    /* One channel (the U-Net's first layer reads the cost volume): the same lerp as
+                     * below, branch-free over k so it vectorises (masked loads for the zero taps). */
+                    const float *xs = (const float *)x + qbase;
+                    for (int k = 0; k < d; k++) {
+                        const int f = tap[k];
+                        const float t = frac[k];
+                        const float va = (f >= 0 && f < d) ? xs[f] : 0.0f;
+                        const float vb = (f + 1 >= 0 && f + 1 < d) ? xs[f + 1] : 0.0f;
+                        const int lo = t < 0.5f;
+                        out[k] = (lo ? va : vb) + (lo ? t : -(1.0f - t)) * (vb - va);
+                    }
+                    if (wd) {
+                        for (int k = 0; k < d; k++) local[k * 9 + j] = out[k];
+                    } else if (g_bf16) {
+                        for (int k = 0; k < d; k++) ((uint16_t *)g)[(p * d + k) * 9 + j] = f32_to_bf16(out[k]);
+                    } else {
+                        for (int k = 0; k < d; k++) ((float *)g)[(p * d + k) * 9 + j] = out[k];
+                    }
+                    continue;
+                }
                 for (int k = 0; k < d; k++) {
-                    int f;
-                    const float t = gcp_index(rho, hc[k], a0, a1, inverse, d, &f);
+                    const int f = tap[k];
+                    const float t = frac[k];
                     const float *va = zero, *vb = zero;
                     if (x_bf16) {
                         const uint16_t *xs = (const uint16_t *)x;
@@ -109,20 +184,24 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
                         if (f + 1 >= 0 && f + 1 < d) vb = xs + (qbase + f + 1) * c;
                     }
                     const long o = (p * d + k) * row_len + (long)j * c;
-                    float *dst = g_bf16 ? out : (float *)g + o;
-                    /* torch.lerp: start + t * (end - start) for |t| < 0.5, else end - (end - start) * (1 - t) */
-                    if (t < 0.5f) {
-                        for (int i = 0; i < c; i++) dst[i] = va[i] + t * (vb[i] - va[i]);
-                    } else {
-                        const float u = 1.0f - t;
-                        for (int i = 0; i < c; i++) dst[i] = vb[i] - (vb[i] - va[i]) * u;
-                    }
-                    if (g_bf16) {
+                    float *dst = wd ? local + (long)k * row_len + (long)j * c : (g_bf16 ? out : (float *)g + o);
+                    /* torch.lerp: start + t * (end - start) for |t| < 0.5, else end - (end - start) * (1 - t),
+                     * written as one branch-free form base + coef * (end - start) with (base, coef) =
+                     * (start, t) or (end, -(1 - t)): negating a factor and adding the negation are exact,
+                     * so the bits are torch's (the branch on t was a coin flip per sample). */
+                    const int lo = t < 0.5f;
+                    const float *base = lo ? va : vb;
+                    const float coef = lo ? t : -(1.0f - t);
+                    for (int i = 0; i < c; i++) dst[i] = base[i] + coef * (vb[i] - va[i]);
+                    if (g_bf16 && !wd) {
                         uint16_t *gs = (uint16_t *)g + o;
                         for (int i = 0; i < c; i++) gs[i] = f32_to_bf16(out[i]);
                     }
                 }
             }
+            if (wd)
+                for (int k = 0; k < d; k++)
+                    small_matvec(local + (long)k * row_len, (int)row_len, wd, wdt, nd, (float *)g + (p * d + k) * nd);
         }
     }
 }
