@@ -12,9 +12,9 @@ configs of one size are interleaved round by round and the median time is report
 - ``fp32``: our default fp32 path (C gather/epilogue + GEMM in cache-sized bands, fused warping).
 - ``bf16``: bf16 FPN, view weights and U-Net GEMMs (AMX), float32 volumes, geometry and logits.
 - ``fp16``: CUDA only.
-Each config also prints its per-part profile (pipelines/depth/gomvs_net/profile.py: time and
-achieved GFLOP/s or GB/s of the feature net, warping, GCP gathers, GCA GEMMs, the rest of the
-regularisation, upsampling), and its stage-3 agreement on the golden vector (shared/reference/golden).
+Each config also prints its per-part profile (pipelines/depth/gomvs_net/profile.py: wall and CPU
+seconds and achieved GFLOP/s or GB/s of the feature net, warping, GCP gathers, GCA GEMMs (the
+3-D aggregation convs), the rest of the regularisation, upsampling), and its stage-3 agreement on the golden vector (shared/reference/golden).
 On CUDA (auto-detected, or --device cuda) the same configs report GPU time and peak GPU memory.
 
 Weights: the golden random checkpoint (reference/golden) when present, else random init. The
@@ -210,15 +210,16 @@ def main() -> None:
         print(f"| {f['size']} | {f['config']} | {f['seconds']:.2f} | {f['cpu_seconds']:.2f} | {f['peak_rss_mb']:.0f} |{gpu} "
               f"{sp} | {mem} | {100 * f.get('same', float('nan')):.3f} % | {100 * f.get('within_step', float('nan')):.3f} % "
               f"| {gold} |")
-    print("\n## per-part profile (one forward; wall seconds, share, achieved rate)")
+    print("\n## per-part profile (one forward: wall s / CPU s of all threads, share of the CPU time, "
+          "rate per wall second and per CPU second)")
     for f in rows:
-        tot = sum(v["seconds"] for v in f["profile"].values()) or 1.0
+        tot = sum(v.get("cpu_seconds", 0.0) for v in f["profile"].values()) or 1.0
         cells = []
         for part, v in f["profile"].items():
-            sec = max(v["seconds"], 1e-9)
-            rate = (f"{v['flops'] / sec / 1e9:.1f} GFLOP/s" if v["flops"] else
-                    f"{v['bytes'] / sec / 1e9:.2f} GB/s" if v["bytes"] else "")
-            cells.append(f"{part} {v['seconds']:.2f} s ({100 * v['seconds'] / tot:.0f} %{', ' + rate if rate else ''})")
+            sec, cpu = max(v["seconds"], 1e-9), v.get("cpu_seconds", 0.0)
+            unit, work = ("GFLOP/s", v["flops"] / 1e9) if v["flops"] else ("GB/s", v["bytes"] / 1e9)
+            rate = f", {work / sec:.1f} / {work / max(cpu, 1e-9):.1f} {unit}" if work else ""
+            cells.append(f"{part} {v['seconds']:.2f} / {cpu:.2f} s ({100 * cpu / tot:.0f} %{rate})")
         print(f"- {f['size']} {f['config']}: " + "; ".join(cells))
 
 

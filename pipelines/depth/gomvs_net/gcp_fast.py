@@ -232,7 +232,7 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
     def work(next_task) -> None:
         g = None if direct else torch.empty(band * wo * d, K2 * c, dtype=dt)
         y = torch.empty(band * wo * d, 3 * co, dtype=ydt)
-        clock = time.perf_counter if prof else (lambda: 0.0)
+        clock = time.thread_time if prof else (lambda: 0.0)  # this worker's CPU time
         for i, r0, r1 in iter(next_task, None):
             m = (r1 - r0) * wo * d
             t0 = clock()
@@ -253,18 +253,21 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
             if prof:
                 spent.append((t1 - t0, t2 - t1, t3 - t2))  # list.append is atomic across threads
 
-    t = time.perf_counter()
+    t, tc = time.perf_counter(), time.process_time()
     run_tasks(tasks, work)
-    if prof:  # the band phase's wall time, split in proportion to the workers' time in each step
-        wall = time.perf_counter() - t
+    if prof:  # the band phase's wall and CPU time, split in proportion to the workers' CPU time in each step
+        wall, cpu = time.perf_counter() - t, time.process_time() - tc
         parts = [sum(x[k] for x in spent) for k in range(3)]
         tot = max(sum(parts), 1e-12)
+        share = [x / tot for x in parts]
         mtot, esz = b * ho * wo * d, xm.element_size()
-        profile.add("gathers", wall * parts[0] / tot, nbytes=3.0 * mtot * K2 * c * esz)
+        profile.add("gathers", wall * share[0], nbytes=3.0 * mtot * K2 * c * esz, cpu=cpu * share[0])
         # Direct layers: the product is inside the gather's time (its FLOPs are not credited to convs).
-        profile.add("convs", wall * parts[1] / tot, flops=0.0 if direct else 2.0 * mtot * K2 * c * 3 * co)
+        profile.add("convs", wall * share[1], flops=0.0 if direct else 2.0 * mtot * K2 * c * 3 * co,
+                    cpu=cpu * share[1])
         # The U-Net's section holds all of it: leave it the epilogue's share only.
-        profile.add("regularisation", wall * parts[2] / tot - wall, nbytes=mtot * 4 * co * out.element_size())
+        profile.add("regularisation", wall * share[2] - wall, nbytes=mtot * 4 * co * out.element_size(),
+                    cpu=cpu * share[2] - cpu)
     return out
 
 

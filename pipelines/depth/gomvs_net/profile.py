@@ -4,9 +4,10 @@ Parts: ``feature`` (FPN), ``warping`` (homography warping + similarity + view we
 ``gathers`` (GCP index + depth interpolation), ``convs`` (the aggregation GEMMs / 3-D convolutions),
 ``regularisation`` (the rest of the GCA U-Nets: geometry, epilogues, skips, softmax, WTA) and
 ``upsampling`` (next-stage hypotheses, normals and view weights resized). Each part accumulates
-wall seconds plus the work done (FLOPs or bytes moved), so a rate can be printed beside it.
-Within a GoConv3D the bands run on several workers; the layer's wall time is split between
-gathers, GEMMs and epilogue in proportion to the workers' time in each.
+wall seconds, CPU seconds (all threads of the process; on a shared machine the steadier figure)
+and the work done (FLOPs or bytes moved), so a rate can be printed beside it. Within a GoConv3D
+the bands run on several workers; the layer's wall and CPU time are split between gathers, GEMMs
+and epilogue in proportion to the workers' own CPU time in each.
 """
 
 from __future__ import annotations
@@ -16,31 +17,32 @@ from contextlib import contextmanager
 
 PARTS = ("feature", "warping", "gathers", "convs", "regularisation", "upsampling")
 
-_acc: dict[str, list[float]] | None = None  # part -> [seconds, flops, bytes]; None = off
+_acc: dict[str, list[float]] | None = None  # part -> [seconds, flops, bytes, cpu seconds]; None = off
 
 
 def start() -> None:
     global _acc
-    _acc = {p: [0.0, 0.0, 0.0] for p in PARTS}
+    _acc = {p: [0.0, 0.0, 0.0, 0.0] for p in PARTS}
 
 
 def stop() -> dict[str, dict[str, float]]:
-    """Stop and return {part: {"seconds", "flops", "bytes"}}."""
+    """Stop and return {part: {"seconds", "flops", "bytes", "cpu_seconds"}}."""
     global _acc
     acc, _acc = _acc or {}, None
-    return {p: {"seconds": v[0], "flops": v[1], "bytes": v[2]} for p, v in acc.items()}
+    return {p: {"seconds": v[0], "flops": v[1], "bytes": v[2], "cpu_seconds": v[3]} for p, v in acc.items()}
 
 
 def enabled() -> bool:
     return _acc is not None
 
 
-def add(part: str, seconds: float, flops: float = 0.0, nbytes: float = 0.0) -> None:
+def add(part: str, seconds: float, flops: float = 0.0, nbytes: float = 0.0, cpu: float = 0.0) -> None:
     if _acc is not None:
         v = _acc[part]
         v[0] += seconds
         v[1] += flops
         v[2] += nbytes
+        v[3] += cpu
 
 
 @contextmanager
@@ -50,14 +52,14 @@ def section(part: str, flops: float = 0.0, nbytes: float = 0.0, within: str | No
     if _acc is None:
         yield
         return
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     try:
         yield
     finally:
-        dt = time.perf_counter() - t
-        add(part, dt, flops, nbytes)
+        dt, dc = time.perf_counter() - t, time.process_time() - c
+        add(part, dt, flops, nbytes, dc)
         if within:
-            add(within, -dt)
+            add(within, -dt, cpu=-dc)
 
 
 @contextmanager
@@ -77,10 +79,10 @@ def conv_flops(module, part: str):
         flops[0] += 2.0 * out.numel() * (m.in_channels // m.groups) * k
 
     hooks = [m.register_forward_hook(hook) for m in module.modules() if isinstance(m, (nn.Conv2d, nn.Conv3d))]
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     try:
         yield
     finally:
         for h in hooks:
             h.remove()
-        add(part, time.perf_counter() - t, flops[0])
+        add(part, time.perf_counter() - t, flops[0], cpu=time.process_time() - c)

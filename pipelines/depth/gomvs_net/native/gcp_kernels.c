@@ -113,6 +113,11 @@ static inline void small_matvec(const float *row, int k, const float *w, const f
     }
 }
 
+static inline __attribute__((always_inline)) void lerp_row(float *restrict dst, const float *base, const float *va,
+                                                          const float *vb, float coef, int c) {
+    for (int i = 0; i < c; i++) dst[i] = base[i] + coef * (vb[i] - va[i]);
+}
+
 /* g[row, j*C + c] = lerp(x[q_j, f, c], x[q_j, f+1, c], frac), taps outside [0, D) read zero.
  * hyp [D, h, w] and normal [3, h, w] (float32) at the input resolution, K's fx, fy, cx, cy there.
  *
@@ -192,7 +197,13 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
                     const int lo = t < 0.5f;
                     const float *base = lo ? va : vb;
                     const float coef = lo ? t : -(1.0f - t);
-                    for (int i = 0; i < c; i++) dst[i] = base[i] + coef * (vb[i] - va[i]);
+                    switch (c) {  /* the U-Net's channel counts as constants: unrolled vector code */
+                        case 8: lerp_row(dst, base, va, vb, coef, 8); break;
+                        case 16: lerp_row(dst, base, va, vb, coef, 16); break;
+                        case 32: lerp_row(dst, base, va, vb, coef, 32); break;
+                        case 64: lerp_row(dst, base, va, vb, coef, 64); break;
+                        default: lerp_row(dst, base, va, vb, coef, c);
+                    }
                     if (g_bf16 && !wd) {
                         uint16_t *gs = (uint16_t *)g + o;
                         for (int i = 0; i < c; i++) gs[i] = f32_to_bf16(out[i]);
@@ -214,6 +225,14 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
  * out[2*row + ry, 2*col + rx, k, c] (out [2ho, 2wo, D, Co/4]). res (same layout as out, or NULL) is
  * added last (the U-Net's skip connections come after the ReLU).
  */
+/* Row o of y (bf16 or float32) as float32 into dst; vectorises (bf16: a 16-bit shift). */
+static inline const float *y_row(const void *y, int y_bf16, long off, int n, float *dst) {
+    if (!y_bf16) return (const float *)y + off;
+    const uint16_t *ys = (const uint16_t *)y + off;
+    for (int o = 0; o < n; o++) dst[o] = bf16_to_f32(ys[o]);
+    return dst;
+}
+
 void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int r1,
                   const float *scale, const float *shift, int relu, int shuffle,
                   const void *res, void *out, int out_bf16, int nthreads) {
@@ -221,48 +240,53 @@ void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int 
     const int cs = shuffle ? co / 4 : co;
 #pragma omp parallel if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
     {
-        float v[1024], t[1024];  /* Co <= 1024 (checked by the caller) */
+        float v[1024], b0[1024], b1[1024], b2[1024];  /* Co <= 1024 (checked by the caller) */
 #pragma omp for schedule(dynamic, 16)
         for (long p = 0; p < npix; p++) {
             const int r = r0 + (int)(p / wo), col = (int)(p % wo);
             for (int k = 0; k < d; k++) {
                 const long yrow = (p * d + k) * 3L * co;
-                for (int o = 0; o < co; o++) {
-                    float s;
-                    if (y_bf16) {
-                        const uint16_t *ys = (const uint16_t *)y;
-                        s = bf16_to_f32(ys[yrow + co + o]);
-                        if (k > 0) s = s + bf16_to_f32(ys[yrow - 3L * co + o]);
-                        if (k < d - 1) s = s + bf16_to_f32(ys[yrow + 3L * co + 2 * co + o]);
-                    } else {
-                        const float *ys = (const float *)y;
-                        s = ys[yrow + co + o];
-                        if (k > 0) s = s + ys[yrow - 3L * co + o];
-                        if (k < d - 1) s = s + ys[yrow + 3L * co + 2 * co + o];
-                    }
-                    t[o] = s;  /* float32 from here on, also for bf16 GEMM results */
+                /* (y[k, 1] + y[k-1, 0]) + y[k+1, 2], the terms outside [0, D) left out: the same
+                 * additions in the same order as before, with the edge tests out of the loop. */
+                const float *m = y_row(y, y_bf16, yrow + co, co, b1);
+                if (k > 0 && k < d - 1) {
+                    const float *l = y_row(y, y_bf16, yrow - 3L * co, co, b0);
+                    const float *u = y_row(y, y_bf16, yrow + 3L * co + 2 * co, co, b2);
+                    for (int o = 0; o < co; o++) v[o] = (m[o] + l[o]) + u[o];
+                } else if (k > 0) {
+                    const float *l = y_row(y, y_bf16, yrow - 3L * co, co, b0);
+                    for (int o = 0; o < co; o++) v[o] = m[o] + l[o];
+                } else if (k < d - 1) {
+                    const float *u = y_row(y, y_bf16, yrow + 3L * co + 2 * co, co, b2);
+                    for (int o = 0; o < co; o++) v[o] = m[o] + u[o];
+                } else {
+                    for (int o = 0; o < co; o++) v[o] = m[o];
                 }
-                for (int o = 0; o < co; o++) {
-                    float s = t[o];
-                    if (scale) {
-                        s = s * scale[o];
-                        s = s + shift[o];
-                    }
-                    if (relu && s < 0.0f) s = 0.0f;
-                    v[o] = s;
-                }
-                for (int o = 0; o < co; o++) {
-                    long dst;
-                    if (shuffle) {
-                        const int c = o / 4, ry = (o / 2) % 2, rx = o % 2;
-                        dst = (((long)(2 * r + ry) * (2 * wo) + 2 * col + rx) * d + k) * cs + c;
+                if (scale)
+                    for (int o = 0; o < co; o++) v[o] = v[o] * scale[o] + shift[o];
+                if (relu)
+                    for (int o = 0; o < co; o++) v[o] = v[o] < 0.0f ? 0.0f : v[o];
+                /* Output channel c of shuffle position (ry, rx) is pre-shuffle channel c*4 + ry*2 + rx. */
+                for (int q = 0; q < (shuffle ? 4 : 1); q++) {
+                    const int ry = q >> 1, rx = q & 1;
+                    const long dst = shuffle ? (((long)(2 * r + ry) * (2 * wo) + 2 * col + rx) * d + k) * cs
+                                             : (((long)r * wo + col) * d + k) * cs;
+                    const int step = shuffle ? 4 : 1;
+                    const float *vs = v + q;
+                    if (out_bf16) {
+                        uint16_t *os = (uint16_t *)out + dst;
+                        const uint16_t *rs = res ? (const uint16_t *)res + dst : 0;
+                        for (int c = 0; c < cs; c++)
+                            os[c] = f32_to_bf16(rs ? vs[c * step] + bf16_to_f32(rs[c]) : vs[c * step]);
                     } else {
-                        dst = (((long)r * wo + col) * d + k) * cs + o;
+                        float *os = (float *)out + dst;
+                        if (res) {
+                            const float *rs = (const float *)res + dst;
+                            for (int c = 0; c < cs; c++) os[c] = vs[c * step] + rs[c];
+                        } else {
+                            for (int c = 0; c < cs; c++) os[c] = vs[c * step];
+                        }
                     }
-                    float s = v[o];
-                    if (res) s = s + (out_bf16 ? bf16_to_f32(((const uint16_t *)res)[dst]) : ((const float *)res)[dst]);
-                    if (out_bf16) ((uint16_t *)out)[dst] = f32_to_bf16(s);
-                    else ((float *)out)[dst] = s;
                 }
             }
         }
