@@ -4,6 +4,12 @@ Reference = gcp.gcp_sample_reference (one 5-D grid_sample, gomvs.md 1.7) + F.con
 absolute in fp32 (only the summation order differs).
 """
 
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -164,3 +170,30 @@ def test_model_without_native_kernels_takes_the_torch_path(monkeypatch):
         layer.opts = GcpOptions(impl="banded", max_elems=2000)
         got = layer(x, hyp, n, K)
     torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+
+
+@pytest.mark.skipif(not Path("/proc/self/statm").exists() or platform.libc_ver()[0] != "glibc",
+                    reason="glibc heap policy, read through /proc")
+def test_heap_policy_returns_freed_volumes_to_the_os():
+    """gomvs_net.heap: with glibc's default (dynamic) threshold a freed 24 MB block, once a bigger one
+    was freed, stays resident in the heap; with the policy set it is unmapped at once."""
+    script = r'''
+import os, sys
+import torch
+from pipelines.depth.gomvs_net import heap
+def rss():
+    return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+if sys.argv[1] == "1":
+    assert heap.bound_heap() and not heap.bound_heap()  # set once per process
+big = torch.ones(40 << 18); del big  # 40 MB: raises glibc's dynamic threshold to 32 MB
+kept = []
+for _ in range(4):  # 24 MB blocks, each filled and freed
+    t = torch.ones(24 << 18); kept.append(t[:1].clone()); del t
+print(rss())
+'''
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    out = {}
+    for policy in ("0", "1"):
+        p = subprocess.run([sys.executable, "-c", script, policy], env=env, capture_output=True, text=True, check=True)
+        out[policy] = float(p.stdout.split()[-1])
+    assert out["0"] - out["1"] > 15, out  # the 24 MB block stayed resident only without the policy

@@ -16,7 +16,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from . import gcp, native, profile
+from . import gcp, heap, native, profile
 from .layers import FeatureNet, GCACostRegNet, GcpOptions, GoConv3D, PixelwiseNet
 
 STAGE_SCALES = (4, 2, 1)  # stage s works at 1/scale of the input
@@ -243,6 +243,8 @@ class GoMVS(nn.Module):
         b, v, _, H, W = imgs.shape
         if H % 32 or W % 32:
             raise ValueError(f"image size {W}x{H} must be a multiple of 32 (pad it)")
+        if imgs.device.type == "cpu":
+            heap.bound_heap()  # freed volumes go back to the OS (see heap.py)
         dt = self.compute_dtype
         dv = depth_values.to(torch.float32)
         dmin, dmax = dv[:, 0], dv[:, -1]
@@ -278,8 +280,9 @@ class GoMVS(nn.Module):
             # Bytes per sample and source view: 4 corners and the reference read, the warped value
             # written and read back, the similarity written (float32).
             with profile.section("warping", nbytes=4.0 * b * (v - 1) * d_s * h * w * (6 * c_s + 1)):
-                cost, view_weights = self._matching_cost([f[key] for f in feats], proj, hyp,
+                cost, view_weights = self._matching_cost([f.pop(key) for f in feats], proj, hyp,
                                                          None if s == 0 else view_weights)
+                # (pop: a stage's features are freed once its cost exists, before the U-Net's peak)
             with profile.section("regularisation"):  # less the gathers and convs it contains (bench)
                 logits = self.cost_regularization[s](cost, hyp, n_s, K).squeeze(1).float()
                 del cost
