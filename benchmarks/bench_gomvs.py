@@ -112,7 +112,11 @@ def golden_agreement(model, device: torch.device) -> float | None:
 
 def one(config: str, size: str, device: str, views: int, repeat: int, out: str | None, golden: bool) -> dict:
     """Run one config in this process and return its figures (peak RSS / GPU memory included)."""
-    from pipelines.depth.gomvs_net import profile, stage_projections
+    from pipelines.depth.gomvs_net import heap, profile, stage_projections
+
+    # The forward sets this heap policy itself at its first call; set before the scene is built, so
+    # the scene's own freed arrays do not stay resident in the peak of any config (official included).
+    heap.bound_heap()
 
     dev = torch.device(device)
     w, h = (int(v) for v in size.split("x"))
