@@ -201,13 +201,13 @@ def main() -> None:
         for p in busy:
             p.kill()
     print(f"\n# loadavg at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    print(f"| size | config | s (median) | cpu s | peak RSS MB |{' peak GPU MB |' if device == 'cuda' else ''} "
-          "speed-up vs official | memory vs official | depth same | within 1 step | golden stage-3 same |")
+    print(f"| size | config | wall s (median) | CPU s (median) | peak RSS MB |{' peak GPU MB |' if device == 'cuda' else ''} "
+          "speed-up vs official (wall / CPU) | memory vs official | depth same | within 1 step | golden stage-3 same |")
     print("|---|---|---|---|---|" + ("---|" if device == "cuda" else "") + "---|---|---|---|---|")
     for f in rows:
         base = next((r for r in rows if r["size"] == f["size"] and r["config"] == "official"), None)
         mem_key = "peak_gpu_mb" if device == "cuda" else "peak_rss_mb"
-        sp = f"{base['seconds'] / f['seconds']:.2f}x" if base else "-"
+        sp = f"{base['seconds'] / f['seconds']:.2f}x / {base['cpu_seconds'] / f['cpu_seconds']:.2f}x" if base else "-"
         mem = f"{f[mem_key] / base[mem_key]:.2f}" if base else "-"
         gpu = f" {f['peak_gpu_mb']:.0f} |" if device == "cuda" else ""
         gold = f"{100 * f['golden_same']:.3f} %" if f.get("golden_same") is not None else "-"
@@ -242,9 +242,11 @@ def _run_one(config: str, size: str, device: str, a, tmp: Path, golden: bool) ->
 
 
 def _median(runs: list[dict], ref: Path, out: Path) -> dict:
-    """The run with the median time (its profile and memory), agreement with the official's depth."""
+    """The run with the median wall time (its profile), the median CPU seconds of all runs (under load
+    the steadier figure), the highest peak memory, agreement with the official's depth."""
     runs = sorted(runs, key=lambda f: f["seconds"])
     fig = dict(runs[len(runs) // 2])
+    fig["cpu_seconds"] = float(np.median([f["cpu_seconds"] for f in runs]))
     fig["golden_same"] = next((f["golden_same"] for f in runs if f.get("golden_same") is not None), None)
     fig["peak_rss_mb"] = max(f["peak_rss_mb"] for f in runs)
     if ref.exists() and out.exists():
