@@ -27,6 +27,8 @@ Back-ends (:class:`ParallelConf`):
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import multiprocessing as mp
 import os
 import resource
@@ -190,8 +192,23 @@ def write_token(folder: Path) -> tuple[str, str]:
     return str(path), token
 
 
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """gomvs's version plus a digest of this process's own pipelines sources (.py and .c).
+
+    The version string alone is not enough: a driver run from a checkout (a script that puts the
+    tree on sys.path) and Ray workers that import an installed copy both say 0.1.0 while running
+    different code, and their maps then differ from a serial run without any error.
+    """
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(q for q in root.rglob("*") if q.suffix in (".py", ".c") and "__pycache__" not in q.parts):
+        h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return f"{__version__}+{h.hexdigest()[:12]}"
+
+
 def check_token(path: str, token: str, version: str) -> None:
-    """Fail with one line unless this process reads the driver's token (same storage, same gomvs)."""
+    """Fail with one line unless this process reads the driver's token (same storage, same gomvs code)."""
     host = socket.gethostname()
     try:
         seen = Path(path).read_text().strip()
@@ -200,9 +217,11 @@ def check_token(path: str, token: str, version: str) -> None:
     if seen != token:
         raise GomvsError(f"node {host} cannot see the workspace ({path} is missing or different there): put the "
                          "workspace on storage every node mounts at the same path (NFS, Lustre, ...)")
-    if version != __version__:
-        raise GomvsError(f"node {host} runs gomvs {__version__} but the driver runs {version}: install the same "
-                         "version on every node")
+    if version != code_version():
+        mine = Path(__file__).resolve().parents[1]
+        raise GomvsError(f"node {host} runs gomvs {code_version()} (from {mine}) but the driver runs {version}: "
+                         "install the same gomvs code on every node (a driver run from a checkout needs that "
+                         "checkout on the workers' PYTHONPATH)")
 
 
 # ----------------------------------------------------------------------------------- back-ends
@@ -220,7 +239,7 @@ def map_unordered(job: Callable[[Any], Any], items: Sequence[Any], conf: Paralle
         return
     plan = resolve(conf, len(items))
     path, token = write_token(shared_dir)
-    task = Task(job, path, token, __version__, plan.threads)
+    task = Task(job, path, token, code_version(), plan.threads)
     log.logger.debug(f"parallel: {len(items)} items, {plan.describe()}")
     if plan.backend == "serial":
         yield from _serial(task, items)

@@ -83,11 +83,29 @@ def test_resolve_sizes_workers_and_threads(monkeypatch):
 
 def test_token_check_names_the_node_and_the_fix(tmp_path):
     path, token = parallel.write_token(tmp_path)
-    parallel.check_token(path, token, parallel.__version__)  # the driver's own view passes
+    parallel.check_token(path, token, parallel.code_version())  # the driver's own view passes
     with pytest.raises(GomvsError, match="cannot see the workspace.*same path"):
-        parallel.check_token(str(tmp_path / "elsewhere" / parallel.TOKEN_NAME), token, parallel.__version__)
-    with pytest.raises(GomvsError, match="same version"):
+        parallel.check_token(str(tmp_path / "elsewhere" / parallel.TOKEN_NAME), token, parallel.code_version())
+    with pytest.raises(GomvsError, match="same gomvs code"):
         parallel.check_token(path, token, "0.0.0-other")
+    # Same version string, other sources (a checkout driving workers that import an installed copy)
+    with pytest.raises(GomvsError, match="same gomvs code"):
+        parallel.check_token(path, token, f"{parallel.__version__}+000000000000")
+
+
+def test_code_version_follows_the_sources(tmp_path):
+    """One changed byte in a copied tree gives another code version; an unchanged copy the same one."""
+    src = Path(parallel.__file__).resolve().parent
+    shutil.copytree(src, tmp_path / "a" / "pipelines", ignore=shutil.ignore_patterns("__pycache__", "*.so"))
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    geo = tmp_path / "b" / "pipelines" / "geometry.py"
+    geo.write_text(geo.read_text() + "\n# changed\n")
+    probe = "from pipelines import parallel; print(parallel.code_version())"
+    got = {k: subprocess.run([sys.executable, "-c", probe], cwd=tmp_path / k, capture_output=True, text=True,
+                             env={**os.environ, "PYTHONPATH": str(tmp_path / k)}, check=True).stdout.strip()
+           for k in ("a", "b")}
+    assert got["a"] == parallel.code_version()
+    assert got["b"] != got["a"] and got["b"].split("+")[0] == got["a"].split("+")[0]
 
 
 def test_incomplete_view_is_never_committed(scene, tmp_path):
