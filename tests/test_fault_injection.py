@@ -70,13 +70,16 @@ def test_sigkill_anywhere_then_rerun_gives_the_same_workspace(server, tmp_path):
     rng = random.Random(1313)
     hits: dict[str, int] = {}
     kills = chains = 0
-    while kills < KILLS:
+
+    def chain(aims: tuple[str, ...], budget: int) -> int:
+        """One fresh workspace, killed at each aim in turn (at most ``budget`` kills), then run to the
+        end and compared with the uninterrupted run; returns the kills that landed."""
+        nonlocal chains
         chains += 1
-        assert chains <= 3 * KILLS // len(CHAIN), hits
-        ws = tmp_path / f"ws{chains}"
-        for k, aim in enumerate(CHAIN):
+        ws, landed_here = tmp_path / f"ws{chains}", 0
+        for k, aim in enumerate(aims):
             now = landed(ws, keys)
-            if now == "done" or kills == KILLS:
+            if now == "done" or landed_here == budget:
                 break
             target = max(aim, now, key=STAGES.index)  # a stage done already is not run again
             log = tmp_path / f"run{chains}-{k}.log"
@@ -94,7 +97,7 @@ def test_sigkill_anywhere_then_rerun_gives_the_same_workspace(server, tmp_path):
             if p.exitcode == 0:  # it finished before the kill: a completed rerun, checked below
                 hits["finished first"] = hits.get("finished first", 0) + 1
                 break
-            kills += 1
+            landed_here += 1
             where = landed(ws, keys)
             hits[where] = hits.get(where, 0) + 1
         log = tmp_path / f"run{chains}-final.log"
@@ -104,6 +107,18 @@ def test_sigkill_anywhere_then_rerun_gives_the_same_workspace(server, tmp_path):
         assert outputs_digest(ws) == expect, f"chain {chains}: {log.read_text()}"
         left = [q.name for q in (ws / ".staging").iterdir() if not q.name.startswith(("lock", ".lock"))]
         assert left == [], left
+        return landed_here
+
+    while kills < KILLS:
+        assert chains <= 3 * KILLS // len(CHAIN), hits
+        kills += chain(CHAIN, KILLS - kills)
+    # A resumed depth run is shorter than the uninterrupted one, so a chain often finishes before
+    # its fuse kill (fast machines): aim a few more chains straight at a stage no kill landed in yet.
+    for stage in ("sfm", "depth", "fuse"):
+        for _ in range(6):
+            if stage in hits:
+                break
+            kills += chain((stage,), 1)
     print(f"{kills} SIGKILLs in {chains} chains; where the workspace stood after each (first stage not done):",
           hits)
     assert {"sfm", "depth", "fuse"} <= set(hits), hits
