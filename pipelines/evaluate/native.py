@@ -5,56 +5,26 @@ before it is within 0.2 mm); numpy can only reproduce it in rounds over all clos
 ~60 % of a DTU evaluation. ETH3D's beam test visits a few scan points per reconstruction point;
 numpy had to materialise every (point, candidate) pair first. As loops both run in one pass.
 
-Built like the depth kernels (pipelines/depth/gomvs_net/native): the system C compiler, into
-``$GOMVS_NATIVE_CACHE`` (default ``~/.cache/gomvs/native``) keyed by a hash of source, flags and
-CPU. No compiler, a failed build or ``GOMVS_NATIVE=0``: :func:`lib` returns None and the numpy
-paths run instead, with the same results (tests/evaluate run both).
+Built on first use like the depth kernels (pipelines/native_build.py: the system C compiler, into
+``$GOMVS_NATIVE_CACHE``, keyed by a hash of source, flags and CPU). No compiler, a failed build or
+``GOMVS_NATIVE=0``: :func:`lib` returns None and the numpy paths run instead, with the same results (tests/evaluate run both).
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import platform
-import shutil
-import subprocess
-import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from .. import log
+from ..native_build import CKernels
 
 SOURCE = Path(__file__).with_name("eval_kernels.c")
 # -ffp-contract=off: no FMA, every float operation rounded on its own as numpy (and the official SSE
 # code) round them; no -ffast-math for the same reason.
 FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared"]
-
-_lib: ctypes.CDLL | None = None
-_tried = False
-
-
-def _cpu_id() -> str:
-    try:
-        flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
-    except OSError:
-        flags = ""
-    return platform.machine() + platform.processor() + flags
-
-
-def _build(cc: str, out: Path) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
-    try:
-        subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], check=True, capture_output=True, text=True,
-                       timeout=120)
-        os.replace(tmp, out)  # atomic: a concurrent process sees no file or the whole new one
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
@@ -70,37 +40,17 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     return lib
 
 
+_kernels = CKernels(SOURCE, FLAGS, _declare, "eval kernels", "the numpy paths")
+
+
 def lib() -> ctypes.CDLL | None:
-    """The loaded kernel library, or None where it cannot be built (then use the numpy paths)."""
-    global _lib, _tried
-    if _tried:
-        return _lib
-    _tried = True
-    if os.environ.get("GOMVS_NATIVE", "1") == "0":
-        return None
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        log.logger.debug("gomvs eval kernels: no C compiler, using the numpy paths")
-        return None
-    key = hashlib.sha256((SOURCE.read_text() + " ".join(FLAGS) + cc + _cpu_id()).encode()).hexdigest()[:16]
-    cache = Path(os.environ.get("GOMVS_NATIVE_CACHE", Path.home() / ".cache" / "gomvs" / "native"))
-    so = cache / f"eval_kernels_{key}.so"
-    try:
-        if not so.exists():
-            _build(cc, so)
-        _lib = _declare(ctypes.CDLL(str(so)))
-    except (OSError, subprocess.SubprocessError) as e:
-        detail = getattr(e, "stderr", "") or str(e)
-        log.logger.warning("gomvs eval kernels did not build (%s); using the slower numpy paths",
-                           detail.strip().splitlines()[-1] if detail.strip() else type(e).__name__)
-        _lib = None
-    return _lib
+    """The loaded kernel library, or None where it cannot be built (then the numpy paths run)."""
+    return _kernels.lib()
 
 
 def reset() -> None:
     """Forget the loaded state (tests switch the path with GOMVS_NATIVE)."""
-    global _lib, _tried
-    _lib, _tried = None, False
+    _kernels.reset()
 
 
 def _ptr(a: np.ndarray) -> int:

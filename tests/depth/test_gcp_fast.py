@@ -164,8 +164,7 @@ def test_model_without_native_kernels_takes_the_torch_path(monkeypatch):
     with torch.inference_mode():
         layer.opts = GcpOptions(impl="reference", max_elems=None)
         want = layer(x, hyp, n, K)
-        monkeypatch.setattr(native, "_lib", None)
-        monkeypatch.setattr(native, "_tried", True)
+        monkeypatch.setattr(native, "lib", lambda: None)  # as lib() answers without a compiler
         assert not gcp_fast.native_applies(x, layer.conv3d.weight)
         layer.opts = GcpOptions(impl="banded", max_elems=2000)
         got = layer(x, hyp, n, K)
