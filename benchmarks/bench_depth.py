@@ -135,24 +135,14 @@ def evaluate(depth, conf, gt, thr, extra, slant):
 def fscore(cloud: np.ndarray, scene_root: Path, taus=(0.01, 0.02, 0.05)) -> list[tuple[float, float, float, float]]:
     """(tau, precision, recall, F) per threshold: precision = fused points within tau of the GT mesh,
     recall = GT surface points seen by >= 2 views within tau of a fused point."""
-    import open3d as o3d
-    from scipy.spatial import cKDTree
+    from pipelines.mesh.metrics import fscores
 
     mesh = io.read_ply(scene_root / "gt" / "mesh.ply")
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh["xyz"].astype(np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh["faces"], dtype=np.uint32)))
-    d_prec = scene.compute_distance(o3d.core.Tensor(cloud.astype(np.float32))).numpy()
     gt = io.read_ply(scene_root / "gt" / "points.ply")
     pts = gt["xyz"]
     if "n_views" in gt:
         pts = pts[np.asarray(gt["n_views"]) >= 2]
-    d_rec, _ = cKDTree(cloud).query(pts, k=1, distance_upper_bound=max(taus) * 2)
-    out = []
-    for t in taus:
-        p, r = float((d_prec < t).mean()), float((d_rec < t).mean())
-        out.append((t, p, r, 2 * p * r / max(p + r, 1e-12)))
-    return out
+    return [(t, *f) for t, f in zip(taus, fscores(cloud, mesh["xyz"], mesh["faces"], pts, taus))]
 
 
 def run_fscore(args):

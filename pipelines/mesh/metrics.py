@@ -69,3 +69,17 @@ def cloud_scores(xyz, gt_vertices, gt_triangles, gt_points, tol: float) -> dict:
     comp = cKDTree(xyz).query(gt_points, k=1, distance_upper_bound=tol)[0] <= tol
     return dict(accuracy_median=float(np.median(d)), accuracy_mean=float(d.mean()), far_points=float((d > tol).mean()),
                 completeness=float(comp.mean()), points=int(len(xyz)))
+
+
+def fscores(xyz, gt_vertices, gt_triangles, gt_points, taus) -> list[tuple[float, float, float]]:
+    """(precision, recall, F) per tolerance in ``taus``: precision = points [N,3] within tau of the GT
+    surface, recall = GT points [M,3] with a point within tau (the benchmarks' fused-cloud F-score)."""
+    from scipy.spatial import cKDTree
+
+    d_prec = distance_to_mesh(xyz, gt_vertices, gt_triangles)
+    d_rec = cKDTree(xyz).query(gt_points, k=1, distance_upper_bound=2 * max(taus))[0]
+    out = []
+    for t in taus:
+        p, r = float((d_prec < t).mean()), float((d_rec < t).mean())
+        out.append((p, r, 2 * p * r / max(p + r, 1e-12)))
+    return out

@@ -22,6 +22,7 @@ from pipelines import io, log
 from pipelines.cameras import import_scene
 from pipelines.depth import stage as depth_stage
 from pipelines.fusion import stage as fusion_stage
+from pipelines.mesh.metrics import fscores
 from pipelines.workspace import Workspace
 
 
@@ -37,22 +38,9 @@ def _chain(scene: Path, ws_root: Path, **depth) -> Workspace:
 def _fscore(cloud: np.ndarray, root: Path, taus) -> list[tuple[float, float, float]]:
     """(precision, recall, F) per tolerance: fused points within tau of the GT mesh; GT surface
     samples seen by >= 2 views within tau of a fused point."""
-    import open3d as o3d
-    from scipy.spatial import cKDTree
-
     mesh = io.read_ply(root / "gt" / "mesh.ply")
-    rc = o3d.t.geometry.RaycastingScene()
-    rc.add_triangles(o3d.core.Tensor(mesh["xyz"].astype(np.float32)),
-                     o3d.core.Tensor(np.asarray(mesh["faces"], dtype=np.uint32)))
-    d_prec = rc.compute_distance(o3d.core.Tensor(cloud.astype(np.float32))).numpy()
     gt = io.read_ply(root / "gt" / "points.ply")
-    pts = gt["xyz"][np.asarray(gt["n_views"]) >= 2]
-    d_rec, _ = cKDTree(cloud).query(pts, k=1, distance_upper_bound=2 * max(taus))
-    out = []
-    for t in taus:
-        p, r = float((d_prec < t).mean()), float((d_rec < t).mean())
-        out.append((p, r, 2 * p * r / max(p + r, 1e-12)))
-    return out
+    return fscores(cloud, mesh["xyz"], mesh["faces"], gt["xyz"][np.asarray(gt["n_views"]) >= 2], taus)
 
 
 @pytest.fixture(scope="module")
