@@ -155,7 +155,7 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap):
                 "error": round(float(r.compute_mean_reprojection_error()), 4)}
 
     tried = [summary(rec, "colmap")]
-    best, best_key = rec, (rec.num_reg_images(), -tried[0]["error"])
+    best, best_try = rec, tried[0]
     for start in FOCAL_STARTS:
         copy = folder / f"focal-{start}.db"
         shutil.copy2(database, copy)
@@ -174,11 +174,9 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap):
         if r is None:
             continue
         tried.append(summary(r, start))
-        key = (r.num_reg_images(), -tried[-1]["error"])
-        if key > best_key:
-            best, best_key = r, key
-    chosen = next(t["start"] for t in tried if t["error"] == -best_key[1] and t["registered"] == best_key[0])
-    return best, {"parallax_deg": round(angle, 2), "chosen": chosen, "tried": tried}
+        if (tried[-1]["registered"], -tried[-1]["error"]) > (best_try["registered"], -best_try["error"]):
+            best, best_try = r, tried[-1]
+    return best, {"parallax_deg": round(angle, 2), "chosen": best_try["start"], "tried": tried}
 
 
 def decide_distortion(rec, min_gain: float = 0.1):
