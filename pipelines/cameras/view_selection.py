@@ -66,27 +66,45 @@ def track_pairs(point_index: np.ndarray, view_index: np.ndarray) -> tuple[np.nda
     return pt[first], vw[first], vw[second]
 
 
+PAIR_CHUNK = 2_000_000
+"""Track pairs scored at a time. A 500-view model has 45 M of them (tracks of 35 views on average
+share L (L - 1) / 2 pairs each); held at once with their rays they took 5.7 GB, in chunks ~0.3 GB."""
+
+
 def pair_scores(centers: np.ndarray, points: np.ndarray, point_index: np.ndarray, view_index: np.ndarray,
-                conf: SelectionConf = SelectionConf()) -> np.ndarray:
+                conf: SelectionConf = SelectionConf(), chunk: int = PAIR_CHUNK) -> np.ndarray:
     """Symmetric score matrix [N, N] (zero diagonal) from shared sparse points.
 
     Args:
         centers: [N, 3] camera centres (world).
         points: [P, 3] sparse points (world).
         point_index, view_index: [M] observations (point p seen by view v), indices into the above.
+        chunk: about how many track pairs are scored at once (whole points per chunk). Chunks follow
+            the points in order, so the sums are added in the same order and the result is the same
+            to the last bit for any chunk size.
     """
     n = len(centers)
     scores = np.zeros((n, n), dtype=np.float64)
     if len(point_index) == 0:
         return scores
-    p, a, b = track_pairs(np.asarray(point_index), np.asarray(view_index))
-    ra = centers[a] - points[p]
-    rb = centers[b] - points[p]
-    cos = (ra * rb).sum(1) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
-    theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    sigma = np.where(theta <= conf.theta0, conf.sigma1, conf.sigma2)
-    w = np.exp(-((theta - conf.theta0) ** 2) / (2.0 * sigma**2))
-    np.add.at(scores, (a, b), w)
+    point_index, view_index = np.asarray(point_index), np.asarray(view_index)
+    order = np.lexsort((view_index, point_index))
+    point_index, view_index = point_index[order], view_index[order]
+    starts = np.flatnonzero(np.r_[True, point_index[1:] != point_index[:-1]])
+    length = np.diff(np.r_[starts, len(point_index)])
+    ends = np.cumsum(length * (length - 1) // 2)
+    # Cut between points where the running pair count crosses a multiple of `chunk`.
+    cuts = np.unique(np.searchsorted(ends, np.arange(chunk, ends[-1], chunk), side="left") + 1)
+    bounds = np.r_[0, starts[cuts[cuts < len(starts)]], len(point_index)]
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        p, a, b = track_pairs(point_index[lo:hi], view_index[lo:hi])
+        ra = centers[a] - points[p]
+        rb = centers[b] - points[p]
+        cos = (ra * rb).sum(1) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
+        del ra, rb
+        theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        sigma = np.where(theta <= conf.theta0, conf.sigma1, conf.sigma2)
+        np.add.at(scores, (a, b), np.exp(-((theta - conf.theta0) ** 2) / (2.0 * sigma**2)))
     return scores + scores.T
 
 

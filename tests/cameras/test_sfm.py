@@ -113,6 +113,28 @@ def test_pair_scores_follow_the_colmap2mvsnet_kernel():
     assert [v for v, _ in pairs[10]] == [11, 12]  # best first, ids mapped
 
 
+def test_pair_scores_in_chunks_equal_one_pass_and_a_brute_force_sum():
+    # Long, uneven tracks (as a many-view model has), observations shuffled: any chunk size must give
+    # the one-pass matrix to the last bit, and that matrix the kernel summed pair by pair.
+    rng = np.random.default_rng(3)
+    centers, points = rng.normal(size=(15, 3)) * 5, rng.normal(size=(40, 3))
+    obs = np.array([(p, v) for p in range(40) for v in rng.choice(15, rng.integers(1, 16), replace=False)])
+    obs = obs[rng.permutation(len(obs))]
+    whole = pair_scores(centers, points, obs[:, 0], obs[:, 1], chunk=10**9)
+    for chunk in (1, 7, 50, 333):
+        assert np.array_equal(pair_scores(centers, points, obs[:, 0], obs[:, 1], chunk=chunk), whole)
+    brute = np.zeros((15, 15))
+    for p in range(40):
+        seen = sorted(obs[obs[:, 0] == p, 1])
+        for i, a in enumerate(seen):
+            for b in seen[i + 1:]:
+                ra, rb = centers[a] - points[p], centers[b] - points[p]
+                theta = np.degrees(np.arccos(np.clip(ra @ rb / np.linalg.norm(ra) / np.linalg.norm(rb), -1, 1)))
+                sigma = 1.0 if theta <= 5.0 else 10.0
+                brute[a, b] += np.exp(-((theta - 5.0) ** 2) / (2 * sigma**2))
+    assert np.allclose(whole, brute + brute.T, rtol=1e-12, atol=1e-12)
+
+
 def test_depth_ranges_percentiles_and_margin():
     K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
     E = np.eye(4)
