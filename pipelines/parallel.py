@@ -39,7 +39,7 @@ import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
@@ -92,6 +92,30 @@ def cpu_count() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+AUTO_WORKER_MB = 2048
+"""Memory kept per worker when --workers is auto. A training-free view at 640x480 peaks at about
+0.8 GB in its worker and GoMVS or the normal model at DTU size at about 1.5 GB: on a machine with many
+cores and little memory, auto starts fewer workers rather than swap."""
+
+
+def memory_workers() -> int:
+    """How many AUTO_WORKER_MB workers the memory available now holds (Linux; elsewhere no limit)."""
+    try:
+        with open("/proc/meminfo") as f:
+            avail_kb = next(int(line.split()[1]) for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError):
+        return 1 << 30
+    return max(1, avail_kb // 1024 // AUTO_WORKER_MB)
+
+
+def for_device(conf: ParallelConf, device_type: str) -> ParallelConf:
+    """``auto`` on a local GPU means one process: the GPU does the work, and more processes would
+    only split its memory. Explicit counts and Ray are left as given."""
+    if conf.ray is None and device_type == "cuda" and parse_workers(conf.workers) == "auto":
+        return replace(conf, workers=1)
+    return conf
+
+
 def parse_workers(spec: str | int) -> int | str:
     """CLI value of --workers: a positive integer or "auto"."""
     if isinstance(spec, int) or str(spec).strip().isdigit():
@@ -125,7 +149,7 @@ def resolve(conf: ParallelConf, n_items: int | None = None, quiet: bool = False)
         return Plan("ray", 0, conf.threads or 1)
     if workers == "auto":
         threads = conf.threads or 1
-        workers = max(1, cores // threads)
+        workers = max(1, min(cores // threads, memory_workers()))
     else:
         threads = conf.threads or (max(1, cores // workers) if workers > 1 else None)
     if n_items is not None:

@@ -158,7 +158,8 @@ def test_full_disk_mid_stage_is_one_line_and_keeps_the_results(done_ws, monkeypa
             return FullFile(os.fdopen(fd, mode))
 
     monkeypatch.setattr(io.atomic, "os", FullDiskOs())
-    r = CliRunner().invoke(cli, ["-q", "depth", "-w", str(ws), "--force", "--max-size", "96x80"])
+    # --workers 1: the patched `os` exists only in this process, so the views must be written here.
+    r = CliRunner().invoke(cli, ["-q", "depth", "-w", str(ws), "--force", "--max-size", "96x80", "--workers", "1"])
     assert r.exit_code == 1, r.output
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
     assert len(lines) == 1, r.output

@@ -70,6 +70,7 @@ def assert_same(scene, ws: Workspace) -> None:
 # ------------------------------------------------------------------------------------ unit
 def test_resolve_sizes_workers_and_threads(monkeypatch):
     monkeypatch.setattr(parallel, "cpu_count", lambda: 8)
+    monkeypatch.setattr(parallel, "memory_workers", lambda: 64)
     assert parallel.resolve(ParallelConf(workers=1)) == parallel.Plan("serial", 1, None)
     assert parallel.resolve(ParallelConf(workers="auto")) == parallel.Plan("processes", 8, 1)
     assert parallel.resolve(ParallelConf(workers="auto", threads=3)) == parallel.Plan("processes", 2, 3)
@@ -79,6 +80,23 @@ def test_resolve_sizes_workers_and_threads(monkeypatch):
     for bad in ("0", "many", "-2"):
         with pytest.raises(GomvsError, match="--workers"):
             parallel.parse_workers(bad)
+
+
+def test_auto_is_the_cli_default_and_bounded_by_memory_and_a_gpu(monkeypatch):
+    from gomvs_cli.commands.common import parallel_options
+
+    opts = {p.name: p.default for p in parallel_options(lambda **kw: None).__click_params__}
+    assert opts["workers"] == "auto"  # every local core unless asked otherwise
+    monkeypatch.setattr(parallel, "cpu_count", lambda: 16)
+    meminfo = "MemTotal: 8000000 kB\nMemAvailable: 6400000 kB\n"  # 6,250 MiB free: three 2 GiB workers
+    monkeypatch.setattr("builtins.open", lambda *a, **k: __import__("io").StringIO(meminfo))
+    assert parallel.memory_workers() == 3
+    assert parallel.resolve(ParallelConf(workers="auto")) == parallel.Plan("processes", 3, 1)
+    assert parallel.resolve(ParallelConf(workers=5)).workers == 5  # an explicit count is obeyed
+    auto = ParallelConf(workers="auto")
+    assert parallel.for_device(auto, "cuda").workers == 1 and parallel.for_device(auto, "cpu") == auto
+    assert parallel.for_device(ParallelConf(workers=4), "cuda").workers == 4
+    assert parallel.for_device(ParallelConf(workers="auto", ray="auto"), "cuda").workers == "auto"
 
 
 def test_token_check_names_the_node_and_the_fix(tmp_path):

@@ -229,7 +229,8 @@ def test_failing_run_keeps_another_runs_resumable_views(ws, monkeypatch, tmp_pat
         real(run, sample, result)
 
     monkeypatch.setattr(depth_stage, "write_result", interrupted_after_two)
-    r = gomvs("depth", "-w", ws, *ARGS, "--num-views", "4")
+    # --workers 1: the patched writer exists only in this process, so the views must be written here.
+    r = gomvs("depth", "-w", ws, *ARGS, "--num-views", "4", "--workers", "1")
     assert r.exit_code == 130, r.output
     monkeypatch.setattr(depth_stage, "write_result", real)
     staged = sorted((ws / ".staging").glob("depth-*"))

@@ -82,9 +82,10 @@ def parallel_options(f):
                           "same path. Needs the ray extra: pip install -e \".[ray]\".")(f)
     f = click.option("--threads", type=int, default=0, show_default=True,
                      help="torch threads per worker (0 = the cores divided among the workers).")(f)
-    f = click.option("--workers", default="1", show_default=True, metavar="N|auto",
+    f = click.option("--workers", default="auto", show_default=True, metavar="N|auto",
                      help="Local worker processes computing views in parallel (auto = one per core at "
-                          "--threads each). Results are the same as with 1.")(f)
+                          "--threads each, as many as the free memory holds at 2 GB each, 1 on a GPU). "
+                          "Results are the same as with 1.")(f)
     return f
 
 

@@ -367,8 +367,10 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
         return ws.hit("depth")
     todo_ids = set(stage.pending([p.view for p in plans], _files))
     todo = [p for p in plans if p.view in todo_ids]
-    parallel.prestart(conf.parallel, -(-len(todo) // conf.batch_size), __name__)  # overlaps the driver's torch import
     device = device or resolve_device(conf.device)
+    if not remote_cuda:
+        conf = replace(conf, parallel=parallel.for_device(conf.parallel, device.type))
+    parallel.prestart(conf.parallel, -(-len(todo) // conf.batch_size), __name__)  # overlaps the driver's torch import
     infos: list[dict] = []
     infos1: list[dict] = []  # pass 1 of a two-pass method (its own workers)
     if todo:

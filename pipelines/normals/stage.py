@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -213,6 +213,8 @@ class NormalsJob:
 def _fan_out(ws: Workspace, conf: NormalsConf, run, views: list[int], source: str,
              depth_files: dict[int, Path]) -> dict:
     """Every view through a NormalsJob on the configured back-end; per-worker figures for the manifest."""
+    if conf.parallel.ray is None and source != "depth":
+        conf = replace(conf, parallel=parallel.for_device(conf.parallel, _device(conf.device).type))
     plan = parallel.resolve(conf.parallel, len(views))
     on_ray_auto = plan.backend == "ray" and conf.device == "auto"
     if on_ray_auto:
