@@ -21,11 +21,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .. import io, log
+from .. import log
 from ..errors import GomvsError
 from . import eth3d_float as f32
 from . import native
-from .points import cell_ids, spatial_order
+from .points import cell_ids, read_xyz, spatial_order
 
 SHIFTS = (0.0, 0.5)
 GREEN, RED, BLUE = (0, 255, 0), (255, 0, 0), (0, 0, 255)
@@ -115,9 +115,6 @@ def _beam_hits(p_s: np.ndarray, scan: dict, r0: float, tan_div: np.float32,
     beam = f32.beam_radius(r, r0, tan_div)
     beam2 = beam * beam
     box = f32.grid_box(p_s, beam)
-    fast = native.beam_hits(p_s, beam2, ok, box, scan)  # the official per-point loop, in C
-    if fast is not None:
-        return fast
     q, qdir, qn = scan["q"], scan["qdir"], scan["qn"]
 
     def test(i, j, check_box):
@@ -149,6 +146,18 @@ def _beam_hits(p_s: np.ndarray, scan: dict, r0: float, tan_div: np.float32,
                 pairs = cKDTree(pdir[sub]).sparse_distance_matrix(tree, float(chord[sub].max()), output_type="ndarray")
                 test(big[sub[pairs["i"]]], pairs["j"], True)
     return d2min, front
+
+
+def _classify_native(rec: np.ndarray, q: np.ndarray, T: np.ndarray, r0: float, tan_div: np.float32,
+                     d2min: np.ndarray, front: np.ndarray) -> bool:
+    """The whole per-scan step (scan grid, transform, box, beam test) as C loops, updating d2min /
+    front in place; False where the kernels do not build (then the numpy path runs)."""
+    if native.scan_lib() is None or not len(rec):
+        return False
+    Rt, Tt = f32.to_scan_matrix(T)
+    grid = native.ScanGrid(q, f32.EXTENT_AZIMUTH, f32.EXTENT_INCLINATION)
+    consts = (f32.EXTENT_AZIMUTH, f32.EXTENT_INCLINATION, f32.PI)
+    return native.classify(rec, np.r_[Rt.ravel(), Tt], grid, np.float32(r0), tan_div, consts, d2min, front)
 
 
 def prepare_scan(q: np.ndarray) -> dict:
@@ -259,9 +268,10 @@ def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolera
     front = np.zeros(len(rec), bool)
     tan_div = f32.tan_divergence(div_deg)
     for s, T in scans:
-        d2, fr = _beam_hits(f32.global_to_scan(rec, T), prepare_scan(s), r0, tan_div)
-        d2min = np.minimum(d2min, d2)
-        front |= fr
+        if not _classify_native(rec, s, T, r0, tan_div, d2min, front):
+            d2, fr = _beam_hits(f32.global_to_scan(rec, T), prepare_scan(s), r0, tan_div)
+            d2min = np.minimum(d2min, d2)
+            front |= fr
     rec_ids = [cell_ids(rec, voxel, s) for s in SHIFTS]
     grid_t2 = np.float32(grid_t) * np.float32(grid_t)
     every = np.unique(np.concatenate([tols2, grid_t2]))  # one sweep for the table and the curve
@@ -282,14 +292,12 @@ def evaluate_file(cloud: Path, conf) -> dict:
     timer = log.Timer()
     mlp = find_mlp(conf.eth3d)
     entries = parse_mlp(mlp)
-    scans = []
-    for ply, T in entries:
-        pts = io.read_ply(ply)["xyz"]
-        scans.append((pts, T))
-    data = io.read_ply(cloud)
-    rec = data["xyz"][np.isfinite(data["xyz"]).all(1)]
+    scans = [(read_xyz(ply), T) for ply, T in entries]
+    xyz = read_xyz(cloud)
+    finite = np.isfinite(xyz).all(1)
+    rec = xyz if finite.all() else xyz[finite]
     if len(rec) == 0:
-        raise GomvsError(f"{cloud}: the cloud has no points with finite coordinates ({len(data['xyz'])} vertices); "
+        raise GomvsError(f"{cloud}: the cloud has no points with finite coordinates ({len(xyz)} vertices); "
                          "nothing to score (did fusion keep any points?)")
     notes = []
     if double_coordinates(cloud):
@@ -315,12 +323,14 @@ def evaluate_file(cloud: Path, conf) -> dict:
               "series": {"accuracy": res["curve"][:, 0].tolist(), "completeness": res["curve"][:, 1].tolist(),
                          "F1": res["curve"][:, 2].tolist()}}]
     vis = []
+    front = res["front"].view(np.uint8)
     for t, t2 in zip(res["tolerances"], res["tolerances_squared"]):
-        comp_rgb = np.where((res["d2_gt"] <= t2)[:, None], GREEN, RED).astype(np.uint8)
-        acc = res["d2_rec"] <= t2
-        acc_rgb = np.where(acc[:, None], GREEN, np.where(res["front"][:, None], RED, BLUE)).astype(np.uint8)
-        vis += [{"file": f"completeness.tolerance_{t:g}.ply", "xyz": res["gt"], "rgb": comp_rgb},
-                {"file": f"accuracy.tolerance_{t:g}.ply", "xyz": rec, "rgb": acc_rgb}]
+        missed = (res["d2_gt"] > t2).view(np.uint8)  # 0 complete (green), 1 not (red)
+        inacc = (res["d2_rec"] > t2).view(np.uint8)  # 0 accurate (green), 1 in front (red), 2 unobserved (blue)
+        vis += [{"file": f"completeness.tolerance_{t:g}.ply", "xyz": res["gt"], "classes": missed,
+                 "palette": [GREEN, RED]},
+                {"file": f"accuracy.tolerance_{t:g}.ply", "xyz": rec, "classes": inacc * (np.uint8(2) - front),
+                 "palette": [GREEN, RED, BLUE]}]
     return {"benchmark": "eth3d", "name": name, "source": str(cloud), "scores": scores, "plots": plots, "vis": vis,
             "notes": notes, "seconds": timer.elapsed, "input": {"mlp": str(mlp), "scans": [str(p) for p, _ in entries]},
             "options": {"voxel_size": conf.voxel_size, "beam_start_radius": conf.beam_start_radius,

@@ -49,14 +49,19 @@ def scan_to_global(q: np.ndarray, T: np.ndarray) -> np.ndarray:
     return x * T[:3, 0] + (y * T[:3, 1] + (z * T[:3, 2] + T[:3, 3]))
 
 
+def to_scan_matrix(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(scans_R_global = R^T [3,3], scans_T_global = R^T (-1 * t) [3]) of global_T_mesh, in float32."""
+    T = np.asarray(T, F)
+    Rt = np.ascontiguousarray(T[:3, :3].T)
+    nt = -T[:3, 3]
+    return Rt, sum3(Rt[:, 0] * nt[0], Rt[:, 1] * nt[1], Rt[:, 2] * nt[2])
+
+
 def global_to_scan(p: np.ndarray, T: np.ndarray) -> np.ndarray:
     """ComputeAccuracy's ``scans_R_global * p + scans_T_global`` with scans_R_global = R^T and
     scans_T_global = R^T (-1 * t), in float32."""
     p = np.asarray(p, F)
-    T = np.asarray(T, F)
-    Rt = np.ascontiguousarray(T[:3, :3].T)
-    nt = -T[:3, 3]
-    Tt = sum3(Rt[:, 0] * nt[0], Rt[:, 1] * nt[1], Rt[:, 2] * nt[2])
+    Rt, Tt = to_scan_matrix(T)
     return sum3(p[:, 0:1] * Rt[:, 0], p[:, 1:2] * Rt[:, 1], p[:, 2:3] * Rt[:, 2]) + Tt
 
 

@@ -2,7 +2,8 @@
  *
  * Built by pipelines/evaluate/native.py with -ffp-contract=off: no fused multiply-adds, so every
  * float product and sum is rounded on its own, exactly as the numpy float32 / float64 paths (and
- * the official SSE code) round them. Both functions give the numpy fallback's results bit for bit.
+ * the official SSE code) round them. Each gives the numpy fallback's results bit for bit (the sorts:
+ * np.argsort(kind="stable") and np.unique's ids).
  */
 #include <math.h>
 #include <stdint.h>
@@ -131,82 +132,129 @@ int64_t greedy_thin(const double *p, int64_t n, const int64_t *order, double dst
 }
 
 /* ------------------------------------------------------------------------------------------------
- * ETH3D ClassifyPoint for points [lo, hi) of one scan, in float32 as the official code: for each
- * point p (scan frame) visit every scan point q in the grid cells of the point's box (azimuth cells
- * a0..a1 wrapped to [0, 2048), at most 2048 of them; inclination cells c0..c1), and for the relevant
- * ones (u.p >= 0 and |p - (u.p) u|^2 <= beam^2, u = q's direction) keep the smallest |q - p|^2 and
- * whether some relevant q has u.p < |q|. Three-term sums are Eigen's a0 + (a1 + a2).
- * Scan points of cell k are order[start[k] .. start[k+1]).
+ * Stable LSD radix argsort of n uint64 keys (np.argsort(kind="stable")): order[0 .. n). Passes of 8
+ * bits over the bits the largest key uses, on (key, index) pairs so every pass streams through
+ * memory. Returns 0, or -1 when memory runs out.
  */
-#define CELLS_AZ 2048
-
-static inline float dot3(const float *a, const float *b) { return a[0] * b[0] + (a[1] * b[1] + a[2] * b[2]); }
-
-void beam_hits(int64_t lo, int64_t hi, const float *p, const float *beam2, const uint8_t *ok, const int64_t *a0,
-               const int64_t *a1, const int64_t *c0, const int64_t *c1, const float *q, const float *qdir,
-               const float *qn, const int64_t *order, const int64_t *start, float *d2min, uint8_t *front) {
-    for (int64_t i = lo; i < hi; i++) {
-        if (!ok[i]) continue;
-        const float *pi = p + 3 * i;
-        float b2 = beam2[i], best = d2min[i];
-        uint8_t fr = front[i];
-        int64_t na = a1[i] - a0[i] + 1;
-        if (na > CELLS_AZ) na = CELLS_AZ;
-        for (int64_t inc = c0[i]; inc <= c1[i]; inc++)
-            for (int64_t k = 0; k < na; k++) {
-                int64_t az = (a0[i] + k) % CELLS_AZ;
-                if (az < 0) az += CELLS_AZ;
-                int64_t cell = az + CELLS_AZ * inc;
-                for (int64_t t = start[cell]; t < start[cell + 1]; t++) {
-                    int64_t j = order[t];
-                    const float *u = qdir + 3 * j;
-                    float d = dot3(u, pi);
-                    if (!(d >= 0)) continue;
-                    float e[3] = {pi[0] - d * u[0], pi[1] - d * u[1], pi[2] - d * u[2]};
-                    if (!(dot3(e, e) <= b2)) continue;
-                    const float *qj = q + 3 * j;
-                    float g[3] = {qj[0] - pi[0], qj[1] - pi[1], qj[2] - pi[2]};
-                    float d2 = dot3(g, g);
-                    if (d2 < best) best = d2;
-                    if (d < qn[j]) fr = 1;
-                }
-            }
-        d2min[i] = best;
-        front[i] = fr;
+int64_t radix_argsort(const uint64_t *keys, int64_t n, int64_t *order) {
+    uint64_t top = 0;
+    for (int64_t i = 0; i < n; i++) top |= keys[i];
+    int bits = 0;
+    while (bits < 64 && (top >> bits)) bits++;
+    for (int64_t i = 0; i < n; i++) order[i] = i;
+    if (bits == 0 || n < 2) return 0;
+    uint64_t *ka = malloc((size_t)n * sizeof(uint64_t)), *kb = malloc((size_t)n * sizeof(uint64_t));
+    int64_t *ib = malloc((size_t)n * sizeof(int64_t));
+    int64_t *count = malloc(257 * sizeof(int64_t));
+    if (!ka || !kb || !ib || !count) {
+        free(ka), free(kb), free(ib), free(count);
+        return -1;
     }
+    memcpy(ka, keys, (size_t)n * sizeof(uint64_t));
+    uint64_t *kin = ka, *kout = kb;
+    int64_t *iin = order, *iout = ib;
+    for (int shift = 0; shift < bits; shift += 8) {
+        memset(count, 0, 257 * sizeof(int64_t));
+        for (int64_t i = 0; i < n; i++) count[((kin[i] >> shift) & 255) + 1]++;
+        for (int d = 0; d < 256; d++) count[d + 1] += count[d];
+        for (int64_t i = 0; i < n; i++) {
+            int64_t t = count[(kin[i] >> shift) & 255]++;
+            kout[t] = kin[i];
+            iout[t] = iin[i];
+        }
+        uint64_t *kt = kin;
+        kin = kout, kout = kt;
+        int64_t *it = iin;
+        iin = iout, iout = it;
+    }
+    if (iin != order) memcpy(order, iin, (size_t)n * sizeof(int64_t));
+    free(ka), free(kb), free(ib), free(count);
+    return 0;
 }
 
 /* ------------------------------------------------------------------------------------------------
- * Dense ids of int64 keys in first-seen order: ids[i] = index of keys[i] among the distinct keys,
- * uniq[0 .. m) the distinct keys in that order; returns m, or -1 when memory runs out. (The caller
- * ranks the m distinct keys to get np.unique's sorted ids: a sort of m keys instead of n.)
+ * A spatial order of float points p [n,3]: by cubes of side `cell`, row-major (x, then y, then z),
+ * points of one cube in input order. Returns 0, -1 (memory) or -2 (too wide a cloud for 64-bit keys,
+ * or coordinates that are not finite: the numpy path decides).
  */
-int64_t dense_ids(const int64_t *keys, int64_t n, int64_t *ids, int64_t *uniq) {
-    uint64_t size = 1024;
-    while (size < 2 * (uint64_t)n) size <<= 1;
-    int64_t *slot_key = malloc(size * sizeof(int64_t));
-    int64_t *slot_id = malloc(size * sizeof(int64_t));
-    if (!slot_key || !slot_id) {
-        free(slot_key);
-        free(slot_id);
+int64_t spatial_order32(const float *p, int64_t n, double cell, int64_t *order) {
+    if (n <= 0) return 0;
+    double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+    for (int64_t i = 0; i < 3 * n; i++) {
+        double v = p[i];
+        int a = (int)(i % 3);
+        if (!(v == v) || isinf(v)) return -2;
+        if (v < lo[a]) lo[a] = v;
+        if (v > hi[a]) hi[a] = v;
+    }
+    double cells = 1;
+    uint64_t dim[3];
+    for (int a = 0; a < 3; a++) {
+        dim[a] = (uint64_t)floor((hi[a] - lo[a]) / cell) + 1;
+        cells *= (double)dim[a];
+    }
+    if (!(cell > 0) || cells > 4e18) return -2;
+    uint64_t *key = malloc((size_t)n * sizeof(uint64_t));
+    if (!key) return -1;
+    for (int64_t i = 0; i < n; i++) {
+        uint64_t c[3];
+        for (int a = 0; a < 3; a++) {
+            c[a] = (uint64_t)floor(((double)p[3 * i + a] - lo[a]) / cell);
+            if (c[a] >= dim[a]) c[a] = dim[a] - 1;
+        }
+        key[i] = (c[0] * dim[1] + c[1]) * dim[2] + c[2];
+    }
+    int64_t rc = radix_argsort(key, n, order);
+    free(key);
+    return rc;
+}
+
+/* ------------------------------------------------------------------------------------------------
+ * ETH3D voxel cells of float points p [n,3]: floor(p * inv + shift), two float roundings as
+ * CalcCellCoordinates, and ids[i] = the rank of point i's cell among the distinct cells in
+ * lexicographic (x, y, z) order: np.unique's inverse of the cell keys. Returns the number of cells,
+ * or -1 (memory) / -2 (a coordinate too large or not finite for 64-bit keys: the numpy path decides).
+ */
+int64_t cell_ids(const float *p, int64_t n, float inv, float shift, int64_t *ids) {
+    if (n <= 0) return 0;
+    int64_t lo[3], hi[3];
+    for (int a = 0; a < 3; a++) lo[a] = INT64_MAX, hi[a] = INT64_MIN;
+    for (int64_t i = 0; i < 3 * n; i++) {
+        float v = floorf(p[i] * inv + shift);
+        if (!(v > -1e15f && v < 1e15f)) return -2;
+        int64_t c = (int64_t)v;
+        int a = (int)(i % 3);
+        if (c < lo[a]) lo[a] = c;
+        if (c > hi[a]) hi[a] = c;
+    }
+    double cells = 1;
+    for (int a = 0; a < 3; a++) cells *= (double)(hi[a] - lo[a] + 1);
+    if (cells > 4e18) return -2;
+    uint64_t dy = (uint64_t)(hi[1] - lo[1] + 1), dz = (uint64_t)(hi[2] - lo[2] + 1);
+    uint64_t *key = malloc((size_t)n * sizeof(uint64_t));
+    int64_t *order = malloc((size_t)n * sizeof(int64_t));
+    if (!key || !order) {
+        free(key), free(order);
         return -1;
     }
-    for (uint64_t k = 0; k < size; k++) slot_id[k] = -1;
-    int64_t m = 0;
     for (int64_t i = 0; i < n; i++) {
-        uint64_t h = (uint64_t)keys[i] * 0x9E3779B97F4A7C15ull;
-        uint64_t k = (h ^ (h >> 29)) & (size - 1);
-        while (slot_id[k] >= 0 && slot_key[k] != keys[i]) k = (k + 1) & (size - 1);
-        if (slot_id[k] < 0) {
-            slot_key[k] = keys[i];
-            slot_id[k] = m;
-            uniq[m++] = keys[i];
-        }
-        ids[i] = slot_id[k];
+        const float *q = p + 3 * i;
+        uint64_t c0 = (uint64_t)((int64_t)floorf(q[0] * inv + shift) - lo[0]);
+        uint64_t c1 = (uint64_t)((int64_t)floorf(q[1] * inv + shift) - lo[1]);
+        uint64_t c2 = (uint64_t)((int64_t)floorf(q[2] * inv + shift) - lo[2]);
+        key[i] = (c0 * dy + c1) * dz + c2;
     }
-    free(slot_key);
-    free(slot_id);
-    return m;
+    if (radix_argsort(key, n, order) < 0) {
+        free(key), free(order);
+        return -1;
+    }
+    int64_t m = 0;
+    for (int64_t t = 0; t < n; t++) {
+        if (t && key[order[t]] != key[order[t - 1]]) m++;
+        ids[order[t]] = m;
+    }
+    free(key), free(order);
+    return m + 1;
 }
 
 /* ------------------------------------------------------------------------------------------------

@@ -22,25 +22,38 @@ import numpy as np
 from ..native_build import CKernels
 
 SOURCE = Path(__file__).with_name("eval_kernels.c")
+SCAN_SOURCE = Path(__file__).with_name("eth3d_kernels.c")
 # -ffp-contract=off: no FMA, every float operation rounded on its own as numpy (and the official SSE
 # code) round them; no -ffast-math for the same reason.
 FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared"]
 
 
 def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
-    i64, p, d = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double
+    i64, p, d, f = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double, ctypes.c_float
     lib.greedy_thin.argtypes = [p, i64, p, d, p]
     lib.greedy_thin.restype = i64
-    lib.beam_hits.argtypes = [i64, i64] + [p] * 14
-    lib.beam_hits.restype = None
-    lib.dense_ids.argtypes = [p, i64, p, p]
-    lib.dense_ids.restype = i64
+    lib.radix_argsort.argtypes = [p, i64, p]
+    lib.radix_argsort.restype = i64
+    lib.spatial_order32.argtypes = [p, i64, d, p]
+    lib.spatial_order32.restype = i64
+    lib.cell_ids.argtypes = [p, i64, f, f, p]
+    lib.cell_ids.restype = i64
     lib.accuracy_sweep.argtypes = [i64, p, i64, p, p, i64, p, p]
     lib.accuracy_sweep.restype = i64
     return lib
 
 
+def _declare_scan(lib: ctypes.CDLL) -> ctypes.CDLL:
+    i64, p, f = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float
+    lib.scan_grid.argtypes = [p, i64, f, f, p, p]
+    lib.scan_grid.restype = i64
+    lib.classify.argtypes = [i64, i64, p, p, f, f, f, f, f, p, p, p, p]
+    lib.classify.restype = None
+    return lib
+
+
 _kernels = CKernels(SOURCE, FLAGS, _declare, "eval kernels", "the numpy paths")
+_scan_kernels = CKernels(SCAN_SOURCE, FLAGS, _declare_scan, "ETH3D scan kernels", "the numpy paths")
 
 
 def lib() -> ctypes.CDLL | None:
@@ -48,9 +61,15 @@ def lib() -> ctypes.CDLL | None:
     return _kernels.lib()
 
 
+def scan_lib() -> ctypes.CDLL | None:
+    """The ETH3D scan kernels (eth3d_kernels.c), or None where they cannot be built."""
+    return _scan_kernels.lib() if lib() is not None else None
+
+
 def reset() -> None:
     """Forget the loaded state (tests switch the path with GOMVS_NATIVE)."""
     _kernels.reset()
+    _scan_kernels.reset()
 
 
 def _ptr(a: np.ndarray) -> int:
@@ -72,44 +91,78 @@ def greedy_thin(points: np.ndarray, order: np.ndarray, dst: float) -> np.ndarray
     return keep.view(bool)
 
 
-def beam_hits(p: np.ndarray, beam2: np.ndarray, ok: np.ndarray, box: tuple, scan: dict) -> tuple | None:
-    """ClassifyPoint over the grid cells of each point's box (see eval_kernels.c): (d2min [N] float32,
-    front [N] bool), or None without the library. Runs on every core: ctypes releases the GIL."""
-    k = lib()
+class ScanGrid:
+    """A scan filed by its 2048 x 1024 azimuth / inclination cells (eth3d_kernels.c scan_grid):
+    ``pack`` [M,8] float32 records (point, direction, norm) a cell's points contiguous, ``start``
+    [2048*1024+1]."""
+
+    def __init__(self, q: np.ndarray, ext_az: np.float32, ext_inc: np.float32):
+        k = scan_lib()
+        q = np.ascontiguousarray(q, np.float32)
+        self.pack = np.empty((len(q), 8), np.float32)
+        self.start = np.empty(2048 * 1024 + 1, np.int64)
+        m = k.scan_grid(_ptr(q), len(q), float(ext_az), float(ext_inc), _ptr(self.pack), _ptr(self.start))
+        if m < 0:
+            raise MemoryError("ETH3D scan grid")
+        self.pack = self.pack[:m]
+
+
+def classify(rec: np.ndarray, M: np.ndarray, grid: ScanGrid, r0: np.float32, tan_div: np.float32,
+             consts: tuple, d2min: np.ndarray, front: np.ndarray) -> bool:
+    """ClassifyPoint of every point of ``rec`` [N,3] float32 (global frame) against one scan, in
+    place: d2min [N] float32 lowered, front [N] bool raised (see eth3d_kernels.c). ``M`` [12]
+    float32: R^T row-major, then R^T (-t); consts: (ext_az, ext_inc, pi) float32. False without the
+    library. Runs on every core in small parts (ctypes releases the GIL; the per-point work is
+    uneven)."""
+    k = scan_lib()
     if k is None:
-        return None
-    n = len(p)
-    p = np.ascontiguousarray(p, np.float32)
-    beam2 = np.ascontiguousarray(beam2, np.float32)
-    ok = np.ascontiguousarray(ok, np.uint8)
-    box = [np.ascontiguousarray(b, np.int64) for b in box]
-    arrays = [np.ascontiguousarray(scan[key], dt) for key, dt in
-              (("q", np.float32), ("qdir", np.float32), ("qn", np.float32), ("order", np.int64), ("start", np.int64))]
-    d2min = np.full(n, np.inf, np.float32)
-    front = np.zeros(n, np.uint8)
-    args = [_ptr(a) for a in (p, beam2, ok, *box, *arrays, d2min, front)]
-    parts = max(1, min(os.cpu_count() or 1, 8)) * 4  # small parts even out the uneven per-point work
+        return False
+    assert rec.dtype == np.float32 and d2min.dtype == np.float32 and front.dtype == np.bool_
+    M = np.ascontiguousarray(M, np.float32)
+    args = [_ptr(rec), _ptr(M), float(r0), float(tan_div), *map(float, consts), _ptr(grid.pack), _ptr(grid.start),
+            _ptr(d2min), _ptr(front)]
+    n = len(rec)
+    parts = max(1, min(os.cpu_count() or 1, 8)) * 4
     bounds = np.linspace(0, n, parts + 1).astype(np.int64)
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as ex:
-        list(ex.map(lambda ab: k.beam_hits(int(ab[0]), int(ab[1]), *args), zip(bounds[:-1], bounds[1:])))
-    return d2min, front.view(bool)
+        list(ex.map(lambda ab: k.classify(int(ab[0]), int(ab[1]), *args), zip(bounds[:-1], bounds[1:])))
+    return True
 
 
-def unique_inverse(keys: np.ndarray) -> np.ndarray | None:
-    """``np.unique(keys, return_inverse=True)[1]`` for int64 keys [N]: a hash pass, then a sort of the
-    distinct keys only; None without the library."""
+def radix_argsort(keys: np.ndarray) -> np.ndarray | None:
+    """``np.argsort(keys, kind="stable")`` for non-negative int64 keys [N]; None without the library."""
     k = lib()
     if k is None:
         return None
     keys = np.ascontiguousarray(keys, np.int64)
-    ids = np.empty(len(keys), np.int64)
-    uniq = np.empty(len(keys), np.int64)
-    m = k.dense_ids(_ptr(keys), len(keys), _ptr(ids), _ptr(uniq))
-    if m < 0:
+    order = np.empty(len(keys), np.int64)
+    if k.radix_argsort(_ptr(keys), len(keys), _ptr(order)) < 0:
         return None
-    rank = np.empty(m, np.int64)
-    rank[np.argsort(uniq[:m])] = np.arange(m)
-    return rank[ids]
+    return order
+
+
+def spatial_order32(points: np.ndarray, cell: float) -> np.ndarray | None:
+    """A permutation grouping float32 points [N,3] by cubes of side ``cell`` (row-major cube order);
+    None without the library or for a cloud too wide for 64-bit cube keys."""
+    k = lib()
+    if k is None:
+        return None
+    p = np.ascontiguousarray(points, np.float32)
+    order = np.empty(len(p), np.int64)
+    return order if k.spatial_order32(_ptr(p), len(p), float(cell), _ptr(order)) == 0 else None
+
+
+def cell_ids(points: np.ndarray, inv: np.float32, shift: np.float32) -> np.ndarray | None:
+    """ETH3D cell ids [N] of float32 points [N,3]: np.unique's inverse of the cells floor(p * inv +
+    shift) (eval_kernels.c); None without the library or for coordinates beyond 64-bit keys."""
+    k = lib()
+    if k is None:
+        return None
+    p = np.ascontiguousarray(points, np.float32)
+    ids = np.empty(len(p), np.int64)
+    if k.cell_ids(_ptr(p), len(p), float(inv), float(shift), _ptr(ids)) < 0:
+        return None
+    return ids
 
 
 def accuracy_sweep(first_acc: np.ndarray, first_valid: np.ndarray, rec_ids: list[np.ndarray], K: int

@@ -15,8 +15,55 @@ from .. import io, log
 from ..errors import GomvsError
 from . import native
 
-
 # ------------------------------------------------------------------------------------------ loading
+_PLY_SCALARS = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+                "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+                "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def read_xyz(path: Path) -> np.ndarray:
+    """The vertices' x, y, z [N,3] of a PLY, in the file's own float type (float32 stays float32).
+
+    A binary PLY whose first element is the vertex list with scalar properties only (what scanners
+    and MVS tools write) is read with one np.fromfile: 20x faster than plyfile's parse, which
+    matters for the 2 M-point clouds of a benchmark. Anything else goes through io.read_ply."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(65536)
+    except OSError:
+        return io.read_ply(path)["xyz"]
+    end = head.find(b"end_header")
+    lines = head[:max(end, 0)].decode("latin-1").split("\n")
+    fmt = [ln.split() for ln in lines if ln.startswith("format ")]
+    elements = [ln.split() for ln in lines if ln.startswith("element ")]
+    order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt[0][1] if fmt and len(fmt[0]) > 1 else "")
+    if end < 0 or order is None or not elements or elements[0][1:2] != ["vertex"] or len(elements[0]) != 3:
+        return io.read_ply(path)["xyz"]
+    fields = []
+    for ln in lines[[i for i, ln in enumerate(lines) if ln.startswith("element ")][0] + 1:]:
+        words = ln.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] != "property":
+            break
+        if len(words) != 3 or words[1] not in _PLY_SCALARS:
+            return io.read_ply(path)["xyz"]  # a list property: plyfile parses it
+        fields.append((words[2], order + _PLY_SCALARS[words[1]]))
+    names = [n for n, _ in fields]
+    if not {"x", "y", "z"} <= set(names) or len(set(names)) != len(names) or not elements[0][2].isdigit():
+        return io.read_ply(path)["xyz"]
+    offset = end + len(b"end_header")
+    offset += 2 if head[offset:offset + 2] == b"\r\n" else 1
+    n = int(elements[0][2])
+    data = np.fromfile(path, np.dtype(fields), count=n, offset=offset)
+    if len(data) < n:
+        return io.read_ply(path)["xyz"]  # truncated: plyfile's error names it
+    kind = np.result_type(*(data.dtype[c] for c in "xyz"))
+    kind = kind if kind.kind == "f" else np.float64
+    return np.stack([data[c] for c in "xyz"], 1).astype(kind.newbyteorder("="), copy=False)
+
+
 def load_cloud(path: Path, mode: str = "auto", dst: float = 0.2) -> tuple[np.ndarray, dict]:
     """Read a PLY into float64 [N,3] points; a mesh is up-sampled with :func:`mesh_supsamp`.
 
@@ -103,9 +150,15 @@ def spatial_order(points: np.ndarray, cell: float) -> np.ndarray:
     """
     if len(points) == 0:
         return np.zeros(0, np.int64)
+    if points.dtype == np.float32:
+        fast = native.spatial_order32(points, cell)  # one pass and a radix sort, in C
+        if fast is not None:
+            return fast
     c = np.floor((points - points.min(0)) / cell).astype(np.int64)
     dims = c.max(0) + 1
-    return np.argsort((c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2])  # any order within a cell will do
+    key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
+    fast = native.radix_argsort(key)  # 3-4x faster than numpy's sort of int64 keys
+    return fast if fast is not None else np.argsort(key, kind="stable")
 
 
 def _greedy_rounds(p: np.ndarray, prio: np.ndarray, dst: float) -> np.ndarray:
@@ -201,12 +254,15 @@ def cell_coords(points: np.ndarray, voxel: float, shift: float) -> np.ndarray:
 
 
 def cell_ids(points: np.ndarray, voxel: float, shift: float) -> np.ndarray:
-    """Dense ids [N] of the ETH3D voxel cells of :func:`cell_coords`."""
+    """Dense ids [N] of the ETH3D voxel cells of :func:`cell_coords`, numbered in sorted cell order
+    (np.unique's inverse)."""
+    fast = native.cell_ids(points, voxel_inverse(voxel), np.float32(shift))  # one pass and a radix sort, in C
+    if fast is not None:
+        return fast
     c = cell_coords(points, voxel, shift)
     if len(c) == 0:
         return np.zeros(0, np.int64)
     c -= c.min(0)
     dims = c.max(0) + 1
     key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
-    fast = native.unique_inverse(key)  # the same ids, 5-10x faster than sorting every key
-    return fast if fast is not None else np.unique(key, return_inverse=True)[1].ravel()
+    return np.unique(key, return_inverse=True)[1].ravel()

@@ -2,7 +2,8 @@
 
 A benchmark result is a dict: {"benchmark", "name", "source", "scores", "plots", "vis", ...}.
 ``plots`` is a list of {"file", "title", "xlabel", "ylabel", "x", "series": {label: ys}, "logx"?,
-"vlines"?}; ``vis`` a list of {"file", "xyz" [N,3], "rgb" uint8 [N,3]}. Everything except the vis
+"vlines"?}; ``vis`` a list of {"file", "xyz" [N,3], "rgb" uint8 [N,3]} or, for clouds coloured by
+class, {"file", "xyz", "classes" uint8 [N], "palette" [[r, g, b], ...]}. Everything except the vis
 arrays goes into report.json.
 """
 
@@ -182,14 +183,48 @@ def _plot_now(spec: dict, path: Path) -> bool:
     return True
 
 
+_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+
+
+def _write_coloured(path: Path, records: np.ndarray) -> None:
+    """A binary PLY of ``records`` [N] (_VERTEX): the header, then the records as they lie in memory."""
+    head = ("ply\nformat binary_little_endian 1.0\n"
+            f"element vertex {len(records)}\n"
+            + "".join(f"property {'uchar' if _VERTEX[name] == np.uint8 else 'float'} {name}\n" for name in _VERTEX.names)
+            + "end_header\n").encode()
+
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            f.write(head)
+            records.tofile(f)
+
+    io.atomic_save(path, save)
+
+
 def write_vis(result: dict, out: Path, clouds: bool = True) -> None:
-    """Write (if ``clouds``) and drop the result's coloured clouds, recording their file names."""
+    """Write (if ``clouds``) and drop the result's coloured clouds, recording their file names.
+
+    Clouds that share one coordinate array (ETH3D: the same points at six tolerances) share one
+    record buffer: the coordinates are copied in once and only the colour bytes change per file."""
     result.setdefault("files", [])
+    buffers: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for v in result.pop("vis", []):
-        if clouds:
-            out.mkdir(parents=True, exist_ok=True)
-            io.write_ply(out / v["file"], v["xyz"], v["rgb"])
-            result["files"].append(v["file"])
+        if not clouds:
+            continue
+        out.mkdir(parents=True, exist_ok=True)
+        xyz = v["xyz"]
+        if id(xyz) not in buffers:
+            records = np.empty(len(xyz), _VERTEX)
+            raw = records.view(np.uint8).reshape(len(xyz), _VERTEX.itemsize)
+            raw[:, :12] = np.ascontiguousarray(xyz, "<f4").view(np.uint8).reshape(len(xyz), 12)
+            buffers = {id(xyz): (records, raw[:, 12:])}  # one buffer alive at a time
+        records, rgb = buffers[id(xyz)]
+        if "classes" in v:
+            rgb[:] = np.asarray(v["palette"], np.uint8)[v["classes"]]
+        else:
+            rgb[:] = np.clip(np.asarray(v["rgb"]), 0, 255)
+        _write_coloured(out / v["file"], records)
+        result["files"].append(v["file"])
 
 
 def build(results: list[dict], out: Path, kind: str) -> dict:

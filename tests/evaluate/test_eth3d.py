@@ -282,6 +282,61 @@ def test_noisy_mixture_matches_brute_force(scene, tmp_path):
     assert any("double" in n for n in res["notes"])  # read correctly, and the official pitfall is flagged
 
 
+def test_coloured_clouds_show_each_points_class(scene, tmp_path):
+    """The error-coloured PLYs (written from one shared record buffer per cloud) hold the input
+    points in input order, green / red / blue exactly where evaluate() finds them accurate / in
+    front of a measured point / unobserved, and the GT complete (green) or not (red)."""
+    from pipelines.evaluate import eth3d
+
+    s1, T1 = scene["scans"][0]
+    rng = np.random.default_rng(2)
+    pick = s1[rng.choice(len(s1), 1500, replace=False)]
+    rec = glob(np.concatenate([along_ray(s1[::2], rng.normal(0, 0.01, len(s1[::2]))),
+                               pick / np.linalg.norm(pick, axis=1, keepdims=True) * 1.5, -pick * 0.5]), T1)
+    _, res, out = run_eval(rec, scene["scene"], tmp_path, "vis", ["--no-plots"])
+    want = eth3d.evaluate(rec, scene["scans"][:1], TOLS)
+    green, red, blue = [0, 255, 0], [255, 0, 0], [0, 0, 255]
+    for t, t2 in zip(TOLS, want["tolerances_squared"]):
+        acc = io.read_ply(out / f"accuracy.tolerance_{t:g}.ply")
+        np.testing.assert_array_equal(acc["xyz"], rec.astype(np.float32))
+        ok, fr = want["d2_rec"] <= t2, want["front"]
+        expect = np.where(ok[:, None], green, np.where(fr[:, None], red, blue))
+        np.testing.assert_array_equal(acc["rgb"], expect)
+        comp = io.read_ply(out / f"completeness.tolerance_{t:g}.ply")
+        np.testing.assert_array_equal(comp["xyz"], want["gt"])
+        np.testing.assert_array_equal(comp["rgb"], np.where((want["d2_gt"] <= t2)[:, None], green, red))
+    first = io.read_ply(out / "accuracy.tolerance_0.01.ply")["rgb"]
+    assert all((first == c).all(1).sum() > 500 for c in (green, red, blue))  # all three classes occur
+
+
+def test_fast_ply_reader_reads_what_plyfile_reads(tmp_path):
+    """points.read_xyz (one np.fromfile for plain binary vertex lists) returns plyfile's numbers, in
+    the stored float type, for little / big endian, float / double, extra properties and faces;
+    other files (ascii, truncated) go through io.read_ply and its one-line errors."""
+    from pipelines.errors import GomvsError
+    from pipelines.evaluate.points import read_xyz
+
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(0, 3, (1000, 3))
+    faces = np.array([(np.array([0, 1, 2]),), (np.array([3, 4, 5]),)], [("vertex_indices", "i4", (3,))])
+    for k, (typ, order, extra, text) in enumerate([("f4", "<", False, False), ("f8", "<", True, False),
+                                                    ("f4", ">", True, False), ("f4", "<", False, True)]):
+        fields = [("x", typ), ("y", typ), ("z", typ)] + ([("red", "u1"), ("quality", "f8")] if extra else [])
+        v = np.zeros(len(xyz), fields)
+        v["x"], v["y"], v["z"] = xyz.T
+        elements = [PlyElement.describe(v, "vertex")] + ([PlyElement.describe(faces, "face")] if extra else [])
+        path = tmp_path / f"c{k}.ply"
+        PlyData(elements, text=text, byte_order=order).write(str(path))
+        got = read_xyz(path)
+        assert got.dtype == (np.float32 if typ == "f4" and not text else np.float64)  # ascii: through plyfile
+        np.testing.assert_array_equal(got, np.stack([v["x"], v["y"], v["z"]], 1))
+    path = tmp_path / "c0.ply"
+    cut = tmp_path / "cut.ply"
+    cut.write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(GomvsError, match="cut.ply"):
+        read_xyz(cut)
+
+
 def test_bad_ground_truth_is_one_line(scene, tmp_path):
     s1, T1 = scene["scans"][0]
     io.write_ply(tmp_path / "r.ply", glob(s1, T1))
@@ -384,9 +439,10 @@ def test_mlp_numbers_are_read_straight_to_float32():
 
 
 def test_grid_and_tree_candidates_agree(scene, monkeypatch):
-    """The beam test's three candidate searches (the official grid cells, as a C loop and as numpy
-    candidate arrays; a KD-tree over ray directions for boxes spanning many cells) give the same
-    flags on points of every kind."""
+    """The beam test's three candidate searches (the official grid cells, as numpy candidate arrays;
+    a KD-tree over ray directions for boxes spanning many cells; the C loop over the packed scan
+    grid, which also does the transform to the scan frame) give the same flags on points of every
+    kind."""
     from pipelines.evaluate import eth3d, eth3d_float, native
 
     rng = np.random.default_rng(11)
@@ -394,21 +450,25 @@ def test_grid_and_tree_candidates_agree(scene, monkeypatch):
     q = s1[rng.random(len(s1)) < 0.3]
     pts = np.concatenate([along_ray(q, rng.normal(0, 0.01, len(q))), rng.uniform(-3, 3, (3000, 3)),
                           rng.normal(0, 0.05, (200, 3))])  # surface, clutter, right at the scanner
+    pts = glob(pts, T1).astype(np.float32)  # global frame, as evaluate() gets them
     prep = eth3d.prepare_scan(s1)
     tan = eth3d_float.tan_divergence(0.011)
     monkeypatch.setenv("GOMVS_NATIVE", "0")
     native.reset()
-    grid = eth3d._beam_hits(pts.astype(np.float32), prep, 0.001125, tan, big_box=10**9)
-    tree = eth3d._beam_hits(pts.astype(np.float32), prep, 0.001125, tan, big_box=0)
+    p_s = eth3d_float.global_to_scan(pts, T1)
+    grid = eth3d._beam_hits(p_s, prep, 0.001125, tan, big_box=10**9)
+    tree = eth3d._beam_hits(p_s, prep, 0.001125, tan, big_box=0)
     assert np.isfinite(grid[0]).sum() > 1000 and grid[1].sum() > 100
     np.testing.assert_array_equal(grid[0], tree[0])
     np.testing.assert_array_equal(grid[1], tree[1])
+    assert not eth3d._classify_native(pts, s1, T1, 0.001125, tan, grid[0].copy(), grid[1].copy())
     monkeypatch.setenv("GOMVS_NATIVE", "1")
     native.reset()
-    if native.lib() is not None:
-        c = eth3d._beam_hits(pts.astype(np.float32), prep, 0.001125, tan)
-        np.testing.assert_array_equal(c[0], grid[0])
-        np.testing.assert_array_equal(c[1], grid[1])
+    if native.scan_lib() is not None:
+        d2, front = np.full(len(pts), np.inf, np.float32), np.zeros(len(pts), bool)
+        assert eth3d._classify_native(pts, s1, T1, 0.001125, tan, d2, front)
+        np.testing.assert_array_equal(d2, grid[0])
+        np.testing.assert_array_equal(front, grid[1])
     native.reset()
 
 
@@ -430,6 +490,29 @@ def test_cell_ids_equal_numpys_unique(monkeypatch):
     for a, b in zip(out["0"], out["1"]):
         np.testing.assert_array_equal(a, b)
     assert out["0"][0].max() > 10000
+
+
+def test_radix_sort_and_spatial_order(monkeypatch):
+    """The C radix argsort is numpy's stable argsort (ties in input order, keys of 3 to 62 bits);
+    spatial_order, on both paths, groups points by cubes in row-major cube order."""
+    from pipelines.evaluate import native
+    from pipelines.evaluate.points import spatial_order
+
+    rng = np.random.default_rng(9)
+    if native.lib() is not None:
+        for top in (8, 1 << 20, 1 << 62):
+            keys = rng.integers(0, top, 20000)
+            np.testing.assert_array_equal(native.radix_argsort(keys), np.argsort(keys, kind="stable"))
+    pts = np.concatenate([rng.normal(0, 1, (20000, 3)), rng.uniform(-50, 50, (100, 3))]).astype(np.float32)
+    for flag in ("0", "1"):
+        monkeypatch.setenv("GOMVS_NATIVE", flag)
+        native.reset()
+        order = spatial_order(pts, 0.25)
+        assert np.array_equal(np.sort(order), np.arange(len(pts)))
+        c = np.floor((pts[order].astype(float) - pts.min(0)) / 0.25).astype(np.int64)
+        key = (c[:, 0] * (c[:, 1].max() + 1) + c[:, 1]) * (c[:, 2].max() + 1) + c[:, 2]
+        assert (np.diff(key) >= 0).mean() > 0.999  # a cube boundary may round either way in float32
+    native.reset()
 
 
 def test_accuracy_sweep_c_equals_numpy(monkeypatch):
