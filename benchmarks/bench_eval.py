@@ -206,7 +206,7 @@ def main() -> None:
         print("| benchmark | code | points | scores | scoring (s) | total wall (s) | total CPU (s) | load avg | peak RSS (MiB) |")
         print("|---|---|---|---|---|---|---|---|---|")
         for code in codes:  # a checkout with C kernels builds them on first use: not part of the timing
-            subprocess.run([sys.executable, "-c", "try:\n from pipelines.evaluate import native; native.lib()\n"
+            subprocess.run([sys.executable, "-c", "try:\n from pipelines.evaluate import native; native.lib(); getattr(native, \"scan_lib\", list)()\n"
                             "except ImportError: pass"], env={**os.environ, "PYTHONPATH": str(code)}, cwd=code)
         exe = build_eth3d_reference(root) if "eth3d" in args.bench and not args.no_reference else None
         meds: dict = {}
