@@ -7,6 +7,8 @@ terminal table, report.json / report.md, PNG plots and error-coloured PLYs.
 
 from __future__ import annotations
 
+from concurrent import futures
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -107,6 +109,7 @@ def run(conf: EvalConfig) -> dict:
             res.pop("vis", None)
             failed.append(e)
 
+    writing = None
     if kind == "dtu":
         results, out = _run_dtu(conf, save_vis)
     else:
@@ -124,14 +127,24 @@ def run(conf: EvalConfig) -> dict:
             from . import depth_metrics
 
             res = depth_metrics.evaluate_workspace(first, conf)
-        save_vis(res, out)
         results = [res]
+        if conf.clouds and res.get("vis"):
+            # the coloured clouds (ETH3D: 12 files, 290 MB at 2 M points) are written while the table
+            # prints and the plots draw: the writes wait on the disk, the plots on the interpreter
+            res.setdefault("files", [])
+            pool = ThreadPoolExecutor(1)
+            writing = pool.submit(report.write_vis, res, out, True, res.pop("vis"))
+            pool.shutdown(wait=False)
+        else:
+            save_vis(res, out)
     report.print_table(report.build(results, out, kind))
     if not failed:
         try:
-            rep = report.write(results, out, kind, plots=conf.plots)
+            rep = report.write(results, out, kind, plots=conf.plots, wait=writing.result if writing else None)
         except OSError as e:
             failed.append(e)
+            if writing is not None:
+                futures.wait([writing])  # the clouds are done (or failed) before the error is told
     if failed:
         e = failed[0]
         where = e.filename or out

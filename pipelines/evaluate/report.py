@@ -201,14 +201,16 @@ def _write_coloured(path: Path, records: np.ndarray) -> None:
     io.atomic_save(path, save)
 
 
-def write_vis(result: dict, out: Path, clouds: bool = True) -> None:
-    """Write (if ``clouds``) and drop the result's coloured clouds, recording their file names.
+def write_vis(result: dict, out: Path, clouds: bool = True, vis: list[dict] | None = None) -> None:
+    """Write (if ``clouds``) and drop the result's coloured clouds (or ``vis``, taken from it
+    before), recording their file names.
 
     Clouds that share one coordinate array (ETH3D: the same points at six tolerances) share one
     record buffer: the coordinates are copied in once and only the colour bytes change per file."""
-    result.setdefault("files", [])
+    files = result.setdefault("files", [])
+    written: list[str] = []
     buffers: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for v in result.pop("vis", []):
+    for v in result.pop("vis", []) if vis is None else vis:
         if not clouds:
             continue
         out.mkdir(parents=True, exist_ok=True)
@@ -224,7 +226,8 @@ def write_vis(result: dict, out: Path, clouds: bool = True) -> None:
         else:
             rgb[:] = np.clip(np.asarray(v["rgb"]), 0, 255)
         _write_coloured(out / v["file"], records)
-        result["files"].append(v["file"])
+        written.append(v["file"])
+    files[:0] = written  # first, before any plot drawn meanwhile (one list operation: thread-safe)
 
 
 def build(results: list[dict], out: Path, kind: str) -> dict:
@@ -236,9 +239,10 @@ def build(results: list[dict], out: Path, kind: str) -> dict:
     return rep
 
 
-def write(results: list[dict], out: Path, kind: str, plots: bool = True) -> dict:
+def write(results: list[dict], out: Path, kind: str, plots: bool = True, wait=None) -> dict:
     """Write plots, report.json and report.md to ``out`` and return the JSON-able report
-    (coloured clouds are written before, per result, by :func:`write_vis`)."""
+    (coloured clouds are written before, per result, by :func:`write_vis`; or meanwhile, and
+    ``wait()`` then returns when they are done, raising what their writing raised)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     missing_mpl = False
@@ -250,6 +254,8 @@ def write(results: list[dict], out: Path, kind: str, plots: bool = True) -> dict
                     r["files"].append(p["file"])
                 else:
                     missing_mpl = True
+    if wait is not None:
+        wait()
     if missing_mpl:
         log.warn("matplotlib is not installed: no PNG plots (pip install matplotlib==3.10.8); the curves are in "
                  "report.json")

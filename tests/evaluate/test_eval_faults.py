@@ -64,3 +64,25 @@ def test_cloud_without_points_is_an_error(eth3d, xyz):
     assert r.exit_code == 1, r.output
     assert "no points" in r.output and "empty.ply" in r.output, r.output
     assert not (eth3d / "rep_empty" / "report.json").exists()
+
+
+def test_full_disk_while_writing_the_coloured_clouds(eth3d, monkeypatch):
+    """The clouds are written on a second thread while the plots draw: its error still ends the
+    command with one line, after the table, and no report.json claims files that are not there."""
+    from pipelines.evaluate import report
+
+    real = report.io.atomic_save
+
+    def full(path, writer):
+        if str(path).endswith(".ply"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        real(path, writer)
+
+    monkeypatch.setattr(report.io, "atomic_save", full)
+    out = eth3d / "rep_clouds"
+    r = CliRunner().invoke(cli, ["eval", str(eth3d / "rec.ply"), "--eth3d", str(eth3d / "scene"), "-o", str(out)])
+    assert r.exit_code == 1, r.output
+    assert r.output.index("accuracy") < r.output.index("error: ")
+    last = r.output.strip().splitlines()[-1]
+    assert ".ply" in last and "No space left" in last and "Traceback" not in r.output, last
+    assert not (out / "report.json").exists()
