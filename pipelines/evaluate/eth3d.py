@@ -174,6 +174,46 @@ def prepare_scan(q: np.ndarray) -> dict:
     return {"q": q, "qn": qn, "qdir": qdir, "cell_az": cell_az, "cell_inc": cell_inc, "order": order, "start": start}
 
 
+def nearest_d2(rec: np.ndarray, gt: np.ndarray, radius: float) -> np.ndarray:
+    """[M] float32: for each GT point (gt [M,3] float32) the squared distance to its nearest
+    reconstruction point (rec [N,3] float32) as FLANN's L2_Simple sums it, ((dx^2 + dy^2) + dz^2) in
+    float; exact within ``radius``, inf or larger beyond.
+
+    Where the C kernels build, a hash grid of cubes answers every GT point with a reconstruction
+    point among its 27 cubes (2-3x faster than a KD-tree: the build is a radix sort, a query reads
+    the few cubes nearer than its best point so far); only GT points in holes of the reconstruction
+    go to a KD-tree."""
+    d2 = np.full(len(gt), np.inf, np.float32)
+    if not len(rec) or not len(gt):
+        return d2
+    far = np.ones(len(gt), bool)
+    finite = np.isfinite(gt).all(1)
+    if native.scan_lib() is not None and finite.any():
+        box = gt if finite.all() else gt[finite]
+        lo, hi = box.min(0).astype(np.float64) - radius, box.max(0).astype(np.float64) + radius
+        # cubes of radius / 6 (8 cm at ETH3D's 0.5 m), or smaller where they would hold more than 64
+        # reconstruction points around GT points (then about 16, scaled as for points on a surface):
+        # a query reads a few cache-hot cubes. At most ~2^40 cubes, so that the keys stay small
+        floor_h = float(np.prod(hi - lo)) ** (1 / 3) / 2.0**13
+        h = max(radius / 6, floor_h)
+        grid = native.NearestGrid(rec, h, lo, hi)
+        seen = grid.counts(gt[finite][:: max(1, int(finite.sum()) // 4096)])
+        per_cube = float(seen.mean()) if seen.any() else 1.0
+        if per_cube > 64:
+            grid = native.NearestGrid(rec, max(h * float(np.sqrt(16 / per_cube)), floor_h), lo, hi)
+        d2, far = grid.query(gt, radius)  # (reconstruction points farther than radius from the GT box: left out)
+    if far.any():
+        # sliding-midpoint tree without shrunk node boxes: builds 4x faster, the same nearest distances
+        tree = cKDTree(rec, balanced_tree=False, compact_nodes=False)
+        idx = np.flatnonzero(far & finite)  # a GT point with NaN coordinates is never complete
+        d, j = tree.query(gt[idx], k=1, distance_upper_bound=radius, workers=-1)
+        hit = np.isfinite(d)
+        idx, diff = idx[hit], gt[idx[hit]] - rec[j[hit]]
+        d2[far] = np.inf
+        d2[idx] = (diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1]) + diff[:, 2] * diff[:, 2]
+    return d2
+
+
 def completeness_sweep(d2_gt: np.ndarray, gt_ids: list[np.ndarray], t2: np.ndarray) -> np.ndarray:
     """Completeness at every squared tolerance of ``t2`` (ascending) at once: the sum over cells of
     complete/points equals the sum over complete points of 1/points-of-their-cell, so one sort of
@@ -250,17 +290,8 @@ def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolera
     # completeness: GT points in the global frame (PCL's float transform), nearest reconstruction point
     gt = np.concatenate([f32.scan_to_global(s, T) for s, T in scans]) if scans else np.zeros((0, 3), np.float32)
     gt = gt[spatial_order(gt, 0.1)]
-    d2_gt = np.full(len(gt), np.inf, np.float32)
-    if len(rec):
-        # sliding-midpoint tree without shrunk node boxes: builds 4x faster, the same nearest distances
-        tree = cKDTree(rec, balanced_tree=False, compact_nodes=False)
-        d, j = tree.query(gt, k=1, distance_upper_bound=tols[-1] * (1 + 1e-5), workers=-1)
-        del tree
-        hit = np.isfinite(d)
-        diff = gt[hit] - rec[j[hit]]
-        # FLANN's L2_Simple: ((dx^2 + dy^2) + dz^2) in float
-        d2_gt[hit] = (diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1]) + diff[:, 2] * diff[:, 2]
-        d2_gt[d2_gt > tols2[-1]] = np.inf
+    d2_gt = nearest_d2(rec, gt, tols[-1] * (1 + 1e-5))
+    d2_gt[d2_gt > tols2[-1]] = np.inf
     gt_ids = [cell_ids(gt, voxel, s) for s in SHIFTS]
     n_gt_cells = sum(int(c.max()) + 1 for c in gt_ids) if len(gt) else 0
     # accuracy: laser-beam visibility against every scan

@@ -134,3 +134,127 @@ void classify(int64_t lo, int64_t hi, const float *p, const float *M, float r0, 
         front[i] = fr;
     }
 }
+
+/* ------------------------------------------------------------------------------------------------
+ * Completeness: the nearest reconstruction point of each GT point, exactly (the smallest float
+ * ((dx*dx + dy*dy) + dz*dz), FLANN's L2_Simple), from a hash grid of cubes of side h.
+ *
+ * nn_build files the reference points r [n,3] by cube (coordinates floor((r - origin) / h), in
+ * [0, dim) per axis; points outside that box are left out): sorted [n,3] the points cube
+ * by cube, key [u] the cube keys ascending, start [u+1] their runs, tab [size] (a power of two, at
+ * least 2u) an open-addressing table of cube indices (-1 empty).
+ */
+static inline uint64_t nn_key(uint64_t x, uint64_t y, uint64_t z, const uint64_t *dim) {
+    return (x * dim[1] + y) * dim[2] + z; /* row-major: few key bits, so the radix sort takes few passes */
+}
+
+static inline uint64_t nn_slot(uint64_t key, uint64_t mask) {
+    uint64_t h = key * 0x9E3779B97F4A7C15ull;
+    return (h ^ (h >> 31)) & mask;
+}
+
+/* The cube keys [n] of r [n,3] (the caller sorts them: eval_kernels.c radix_argsort); points
+ * outside the box get the key dim0 * dim1 * dim2, one past every cube, and so sort last. */
+void nn_keys(const float *r, int64_t n, double h, const double *origin, const uint64_t *dim, uint64_t *k) {
+    const uint64_t outside = dim[0] * dim[1] * dim[2];
+    for (int64_t i = 0; i < n; i++) {
+        uint64_t c[3];
+        int in = 1;
+        for (int a = 0; a < 3; a++) {
+            double f = floor(((double)r[3 * i + a] - origin[a]) / h);
+            in &= (f >= 0) & (f < (double)dim[a]); /* false for NaN too */
+            c[a] = in ? (uint64_t)f : 0;
+        }
+        k[i] = in ? nn_key(c[0], c[1], c[2], dim) : outside;
+    }
+}
+
+/* The grid from the keys k [n] and their stable ascending order; returns u. */
+int64_t nn_build(const float *r, int64_t n, const uint64_t *k, const int64_t *order, const uint64_t *dim,
+                 float *sorted, uint64_t *key, int64_t *start, int64_t *tab, int64_t size) {
+    const uint64_t outside = dim[0] * dim[1] * dim[2];
+    int64_t u = 0;
+    for (int64_t t = 0; t < n; t++) {
+        int64_t i = order[t];
+        if (k[i] == outside) { /* the points outside the box, last in the order: not filed */
+            n = t;
+            break;
+        }
+        if (t == 0 || k[i] != key[u - 1]) {
+            key[u] = k[i];
+            start[u++] = t;
+        }
+        memcpy(sorted + 3 * t, r + 3 * i, 3 * sizeof(float));
+    }
+    start[u] = n;
+    for (int64_t s = 0; s < size; s++) tab[s] = -1;
+    for (int64_t c = 0; c < u; c++) {
+        uint64_t s = nn_slot(key[c], (uint64_t)size - 1);
+        while (tab[s] >= 0) s = (s + 1) & ((uint64_t)size - 1);
+        tab[s] = c;
+    }
+    return u;
+}
+
+/* For the queries [lo, hi) of q [m,3]: d2[i] = the smallest float squared distance to a reference
+ * point, found by visiting cube rings of growing Chebyshev distance around q's cube (skipping cubes
+ * whose nearest face is farther than the best point so far). After ring k
+ * every unvisited point is at least k*h + margin away (margin: q's distance to its cube's nearest
+ * face), so the search stops once the best d2 is below that (with a 1e-5 relative margin for the
+ * float rounding of d2) or that bound exceeds radius (farther points do not count). A query with no
+ * point in its own and the 26 neighbouring cubes is left to the caller: far[i] = 1 (holes in the
+ * reconstruction; the caller asks a KD-tree). */
+void nn_query(int64_t lo, int64_t hi, const float *q, const float *sorted, const uint64_t *key, const int64_t *start,
+              const int64_t *tab, int64_t size, double h, const double *origin, const uint64_t *dim, double radius,
+              float *d2, uint8_t *far) {
+    const uint64_t mask = (uint64_t)size - 1;
+    for (int64_t i = lo; i < hi; i++) {
+        const float *p = q + 3 * i;
+        int64_t c[3];
+        double lo_gap[3], hi_gap[3], margin = h; /* distances to the cube's lower / upper faces */
+        for (int a = 0; a < 3; a++) {
+            double f = ((double)p[a] - origin[a]) / h;
+            c[a] = (int64_t)floor(f);
+            lo_gap[a] = (f - (double)c[a]) * h;
+            hi_gap[a] = h - lo_gap[a];
+            double m = lo_gap[a] < hi_gap[a] ? lo_gap[a] : hi_gap[a];
+            if (m < margin) margin = m;
+        }
+        float best = INFINITY;
+        int done = 0;
+        for (int64_t k = 0; k <= 4 && !done; k++) {
+            for (int64_t dx = -k; dx <= k; dx++)
+                for (int64_t dy = -k; dy <= k; dy++) {
+                    int edge = (dx == -k || dx == k || dy == -k || dy == k);
+                    for (int64_t dz = -k; dz <= k; dz += (edge || k == 0) ? 1 : 2 * k) {
+                        /* a cube no nearer than the best point so far cannot hold a nearer one */
+                        int64_t d[3] = {dx, dy, dz};
+                        double lb = 0;
+                        for (int a = 0; a < 3; a++) {
+                            double g = d[a] > 0 ? (double)(d[a] - 1) * h + hi_gap[a]
+                                                : (d[a] < 0 ? (double)(-d[a] - 1) * h + lo_gap[a] : 0);
+                            lb += g * g;
+                        }
+                        if (lb > (double)best * (1 + 1e-5)) continue;
+                        uint64_t x = (uint64_t)(c[0] + dx), y = (uint64_t)(c[1] + dy), z = (uint64_t)(c[2] + dz);
+                        if (x >= dim[0] || y >= dim[1] || z >= dim[2]) continue; /* negative wraps to huge */
+                        uint64_t want = nn_key(x, y, z, dim);
+                        uint64_t s = nn_slot(want, mask);
+                        while (tab[s] >= 0 && key[tab[s]] != want) s = (s + 1) & mask;
+                        if (tab[s] < 0) continue;
+                        const float *e = sorted + 3 * start[tab[s] + 1];
+                        for (const float *o = sorted + 3 * start[tab[s]]; o < e; o += 3) {
+                            float ex = p[0] - o[0], ey = p[1] - o[1], ez = p[2] - o[2];
+                            float v = (ex * ex + ey * ey) + ez * ez;
+                            if (v < best) best = v;
+                        }
+                    }
+                }
+            double bound = (double)k * h + margin;
+            if (bound > radius || (double)best * (1 + 1e-5) <= bound * bound) done = 1;
+            else if (k >= 1 && best == INFINITY) break;
+        }
+        d2[i] = best;
+        far[i] = !done;
+    }
+}

@@ -49,6 +49,13 @@ def _declare_scan(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.scan_grid.restype = i64
     lib.classify.argtypes = [i64, i64, p, p, f, f, f, f, f, p, p, p, p]
     lib.classify.restype = None
+    d = ctypes.c_double
+    lib.nn_keys.argtypes = [p, i64, d, p, p, p]
+    lib.nn_keys.restype = None
+    lib.nn_build.argtypes = [p, i64, p, p, p, p, p, p, p, i64]
+    lib.nn_build.restype = i64
+    lib.nn_query.argtypes = [i64, i64, p, p, p, p, p, i64, d, p, p, d, p, p]
+    lib.nn_query.restype = None
     return lib
 
 
@@ -121,12 +128,70 @@ def classify(rec: np.ndarray, M: np.ndarray, grid: ScanGrid, r0: np.float32, tan
     M = np.ascontiguousarray(M, np.float32)
     args = [_ptr(rec), _ptr(M), float(r0), float(tan_div), *map(float, consts), _ptr(grid.pack), _ptr(grid.start),
             _ptr(d2min), _ptr(front)]
-    n = len(rec)
+    _in_parts(len(rec), lambda lo, hi: k.classify(lo, hi, *args))
+    return True
+
+
+def _in_parts(n: int, call) -> None:
+    """call(lo, hi) over [0, n) in small parts on every core (ctypes releases the GIL)."""
     parts = max(1, min(os.cpu_count() or 1, 8)) * 4
     bounds = np.linspace(0, n, parts + 1).astype(np.int64)
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as ex:
-        list(ex.map(lambda ab: k.classify(int(ab[0]), int(ab[1]), *args), zip(bounds[:-1], bounds[1:])))
-    return True
+        list(ex.map(lambda ab: call(int(ab[0]), int(ab[1])), zip(bounds[:-1], bounds[1:])))
+
+
+class NearestGrid:
+    """Exact nearest-neighbour search among float32 points ``ref`` [N,3] from a hash grid of cubes
+    of side ``h`` (eth3d_kernels.c nn_build / nn_query) over the box ``lo`` .. ``hi`` [3]: points
+    outside it are left out (the caller's queries cannot reach them); queries may lie anywhere."""
+
+    def __init__(self, ref: np.ndarray, h: float, lo: np.ndarray, hi: np.ndarray):
+        k = scan_lib()
+        self.h, self.origin = float(h), np.ascontiguousarray(lo, np.float64)
+        self.dim = (np.floor((np.asarray(hi, np.float64) - self.origin) / self.h) + 1).astype(np.uint64)
+        ref = np.ascontiguousarray(ref, np.float32)
+        keys, order = self._keys(ref)
+        self.cubes = self._distinct(keys[order])
+        self.sorted = np.empty_like(ref)
+        self.key = np.empty(self.cubes, np.uint64)
+        self.start = np.empty(self.cubes + 1, np.int64)
+        self.size = 1 << max(4, int(2 * self.cubes).bit_length())  # at most half full
+        self.tab = np.empty(self.size, np.int64)
+        k.nn_build(_ptr(ref), len(ref), _ptr(keys), _ptr(order), _ptr(self.dim), _ptr(self.sorted), _ptr(self.key),
+                   _ptr(self.start), _ptr(self.tab), self.size)
+
+    def _distinct(self, sorted_keys: np.ndarray) -> int:
+        """Occupied cubes among ascending keys (the outside key, one past the last cube, not counted)."""
+        inside = sorted_keys[:np.searchsorted(sorted_keys, np.prod(self.dim))]
+        return 1 + int(np.count_nonzero(np.diff(inside))) if len(inside) else 0
+
+    def _keys(self, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        keys = np.empty(len(ref), np.uint64)
+        scan_lib().nn_keys(_ptr(ref), len(ref), self.h, _ptr(self.origin), _ptr(self.dim), _ptr(keys))
+        return keys, radix_argsort(keys.view(np.int64))
+
+    def counts(self, q: np.ndarray) -> np.ndarray:
+        """[M]: how many points share each query's cube (0 for queries outside the box)."""
+        q = np.ascontiguousarray(q, np.float32)
+        inside = ((q >= self.origin) & (q < self.origin + self.dim * self.h)).all(1)
+        keys, _ = self._keys(q[inside])
+        at = np.minimum(np.searchsorted(self.key, keys), max(self.cubes - 1, 0))
+        out = np.zeros(len(q), np.int64)
+        out[inside] = np.where(self.key[at] == keys, self.start[at + 1] - self.start[at], 0)
+        return out
+
+    def query(self, q: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """(d2 [M] float32: the smallest ((dx^2 + dy^2) + dz^2) in float to a point, exact wherever
+        a point lies within ``radius``; far [M] bool: queries with no point in the 27 cubes around
+        them, which the caller must search otherwise)."""
+        k = scan_lib()
+        q = np.ascontiguousarray(q, np.float32)
+        d2 = np.full(len(q), np.inf, np.float32)
+        far = np.zeros(len(q), np.uint8)
+        args = [_ptr(q), _ptr(self.sorted), _ptr(self.key), _ptr(self.start), _ptr(self.tab), self.size, self.h,
+                _ptr(self.origin), _ptr(self.dim), float(radius), _ptr(d2), _ptr(far)]
+        _in_parts(len(q), lambda lo, hi: k.nn_query(lo, hi, *args))
+        return d2, far.view(bool)
 
 
 def radix_argsort(keys: np.ndarray) -> np.ndarray | None:

@@ -515,6 +515,37 @@ def test_radix_sort_and_spatial_order(monkeypatch):
     native.reset()
 
 
+def test_nearest_distances_grid_equals_brute_force(monkeypatch):
+    """Completeness's nearest distances: the C cube grid (with a KD-tree for GT points in holes)
+    and the KD-tree path both give the brute-force smallest float ((dx^2 + dy^2) + dz^2), on a
+    cloud with dense and sparse parts, a hole, far points and GT points beyond the radius."""
+    from pipelines.evaluate import eth3d, native
+
+    rng = np.random.default_rng(12)
+    gt = np.concatenate([rng.uniform([0, 0, 0], [1, 1, 0.01], (3000, 3)), rng.uniform(-1, 2, (300, 3)),
+                         [[10, 10, 10]]]).astype(np.float32)
+    dense = rng.uniform([0, 0, 0.002], [0.2, 0.2, 0.003], (12000, 3))  # ~30 points per 1 cm cube
+    sparse = rng.uniform([0.4, 0, -0.05], [1, 1, 0.05], (3000, 3))  # x in (0.2, 0.4): a hole
+    far = rng.uniform(-20, 20, (300, 3))
+    radius = 0.5 * (1 + 1e-5)
+    # mixed; dense only (the grid makes its cubes finer); sparse only (coarser)
+    for rec in (np.concatenate([dense, sparse, far]), dense, np.concatenate([sparse[::3], far])):
+        rec = rec.astype(np.float32)
+        want = np.empty(len(gt), np.float32)
+        for a in range(0, len(gt), 250):
+            dv = gt[a:a + 250, None, :] - rec[None]
+            want[a:a + 250] = ((dv[..., 0] * dv[..., 0] + dv[..., 1] * dv[..., 1]) + dv[..., 2] * dv[..., 2]).min(1)
+        within = want <= np.float32(0.5) ** 2
+        assert within.sum() > 1000 and (~within).sum() > 50
+        for flag in ("0", "1"):
+            monkeypatch.setenv("GOMVS_NATIVE", flag)
+            native.reset()
+            got = eth3d.nearest_d2(rec, gt, radius)
+            np.testing.assert_array_equal(got[within], want[within])
+            assert (got[~within] > np.float32(0.5) ** 2).all()
+    native.reset()
+
+
 def test_accuracy_sweep_c_equals_numpy(monkeypatch):
     """The C tolerance sweep and the numpy one give the same accuracies (cells of 1-40 points,
     points never accurate, in front only, accurate from the first tolerance)."""
