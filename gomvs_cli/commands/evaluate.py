@@ -70,13 +70,17 @@ def command(inputs, dtu, scan, mode, seed, unseeded, eth3d, tolerances, voxel_si
     Writes report.json, report.md, PNG plots and error-coloured clouds to the report folder.
     """
     from pipelines import evaluate
-    from pipelines.evaluate.dtu import parse_scans
 
+    scans = None
+    if scan:  # (the DTU module loads scipy's I/O and KD-trees: 0.3-1 s that --eth3d does not need)
+        from pipelines.evaluate.dtu import parse_scans
+
+        scans = parse_scans(scan)
     tols = _floats(tolerances, "--tolerances")
     if eth3d is not None and not tols:
         raise GomvsError("--tolerances: give at least one tolerance")
     conf = evaluate.EvalConfig(
-        inputs=list(inputs), dtu=dtu, scans=parse_scans(scan) if scan else None, eth3d=eth3d,
+        inputs=list(inputs), dtu=dtu, scans=scans, eth3d=eth3d,
         tolerances=tuple(sorted(tols)), voxel_size=voxel_size, tnt=tnt, tnt_frame=tnt_frame, tnt_icp=tnt_icp,
         tnt_tau=tau, gt_depth=gt_depth, depth_rel=_floats(depth_rel, "--depth-rel"),
         depth_abs=_floats(depth_abs, "--depth-abs"), mode=mode, seed=None if unseeded else seed, out=out,

@@ -19,7 +19,6 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .. import log
 from ..errors import GomvsError
@@ -133,6 +132,8 @@ def _beam_hits(p_s: np.ndarray, scan: dict, r0: float, tan_div: np.float32,
         test(*f32.box_candidates(box, scan["order"], scan["start"], small[a:a + chunk]), False)
     big = np.flatnonzero(ok & (cells > big_box))
     if len(big):
+        from scipy.spatial import cKDTree  # (imported on use: 0.2 s, which the C paths never need)
+
         r64 = r[big].astype(np.float64)
         sin_t = np.minimum(1.0, beam[big].astype(np.float64) / r64)
         chord = 2 * np.sin(np.arcsin(sin_t) / 2) * (1 + 1e-4) + 1e-9
@@ -203,6 +204,8 @@ def nearest_d2(rec: np.ndarray, gt: np.ndarray, radius: float) -> np.ndarray:
             grid = native.NearestGrid(rec, max(h * float(np.sqrt(16 / per_cube)), floor_h), lo, hi)
         d2, far = grid.query(gt, radius)  # (reconstruction points farther than radius from the GT box: left out)
     if far.any():
+        from scipy.spatial import cKDTree  # (imported on use: 0.2 s, which the grid alone never needs)
+
         # sliding-midpoint tree without shrunk node boxes: builds 4x faster, the same nearest distances
         tree = cKDTree(rec, balanced_tree=False, compact_nodes=False)
         idx = np.flatnonzero(far & finite)  # a GT point with NaN coordinates is never complete

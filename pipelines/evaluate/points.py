@@ -9,7 +9,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .. import io, log
 from ..errors import GomvsError
@@ -170,6 +169,8 @@ def _greedy_rounds(p: np.ndarray, prio: np.ndarray, dst: float) -> np.ndarray:
     higher-priority neighbours of the points just kept. By induction on the priority this is
     exactly the sequential result; with random priorities the rounds are few (O(log^2 n)).
     """
+    from scipy.spatial import cKDTree  # (imported on use: only the numpy path needs it)
+
     m = len(p)
     state = np.zeros(m, np.int8)  # 0 undecided, 1 kept, 2 removed
     if m == 0:
@@ -212,6 +213,8 @@ def reduce_points(pts: np.ndarray, dst: float = 0.2, seed: int | None = 0,
     fast = native.greedy_thin(pts, order, dst)  # the sequential loop itself, in C (~10x faster)
     if fast is not None:
         return fast
+    from scipy.spatial import cKDTree
+
     srt = spatial_order(np.asarray(pts, np.float64), 1.0)
     p = np.asarray(pts, np.float64)[srt]
     rank = np.empty(n, np.int64)
