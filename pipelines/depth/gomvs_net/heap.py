@@ -8,6 +8,11 @@ stops the adjustment) returns each freed volume to the OS. Results are unchanged
 page fault per fresh page of a large block.
 
 ``GOMVS_MMAP_THRESHOLD`` (bytes) overrides the threshold; 0 leaves glibc's default policy.
+
+Blocks under the threshold (band buffers, per-layer geometry, the small stages' volumes) still come
+from the heap and its per-thread arenas, where freed pages stay resident: after one forward at
+640x512 about 70 MB of free heap was resident. :func:`trim` hands those pages back
+(``malloc_trim``); the forward calls it between stages, before each stage's U-Net peak.
 """
 
 from __future__ import annotations
@@ -20,11 +25,27 @@ DEFAULT_THRESHOLD = 4 << 20
 M_MMAP_THRESHOLD = -3  # mallopt parameter (malloc.h)
 
 _done = False
+_on = False  # the policy was set (glibc, threshold > 0)
+_libc = None
+
+
+def _glibc():
+    """glibc via ctypes, or None (musl, macOS: keep the platform's policy)."""
+    global _libc
+    if _libc is None:
+        try:
+            lib = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            lib.mallopt.argtypes, lib.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+            lib.malloc_trim.argtypes, lib.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
+            _libc = lib
+        except (OSError, AttributeError):
+            _libc = False
+    return _libc or None
 
 
 def bound_heap() -> bool:
     """Set the mmap threshold once per process (glibc only); True when it was set."""
-    global _done
+    global _done, _on
     if _done:
         return False
     _done = True
@@ -34,10 +55,12 @@ def bound_heap() -> bool:
         threshold = DEFAULT_THRESHOLD
     if threshold <= 0:
         return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # not glibc (musl, macOS): keep the platform's policy
-        return False
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    return bool(mallopt(M_MMAP_THRESHOLD, threshold))
+    libc = _glibc()
+    _on = libc is not None and bool(libc.mallopt(M_MMAP_THRESHOLD, threshold))
+    return _on
+
+
+def trim() -> bool:
+    """Return the heap's free pages to the OS (all arenas; a few ms); True when glibc released some.
+    A no-op where the heap policy is off (``GOMVS_MMAP_THRESHOLD=0``) or the libc is not glibc."""
+    return _on and bool(_glibc().malloc_trim(0))

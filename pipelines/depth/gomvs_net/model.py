@@ -283,6 +283,8 @@ class GoMVS(nn.Module):
                 cost, view_weights = self._matching_cost([f.pop(key) for f in feats], proj, hyp,
                                                          None if s == 0 else view_weights)
                 # (pop: a stage's features are freed once its cost exists, before the U-Net's peak)
+            if imgs.device.type == "cpu":  # the free heap pages of the last stage go back before the peak
+                heap.trim()
             with profile.section("regularisation"):  # less the gathers and convs it contains (bench)
                 logits = self.cost_regularization[s](cost, hyp, n_s, K).squeeze(1).float()
                 del cost
