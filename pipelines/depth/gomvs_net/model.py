@@ -21,6 +21,15 @@ from .layers import FeatureNet, GCACostRegNet, GcpOptions, GoConv3D, PixelwiseNe
 
 STAGE_SCALES = (4, 2, 1)  # stage s works at 1/scale of the input
 
+# Under bf16 these U-Net layers keep float32 weights and GEMMs: the last up-conv (conv11, whose sum
+# with the skip is the logits layer's input) and the logits layer (prob; bf16 logits tie under
+# winner-take-all). Where bf16 loses the near-tied depths (benchmarks/bench_gomvs_bf16.py): with
+# every other GEMM in bf16, 96.8 % of pixels keep the fp32 depth on the 640x512 scene (golden
+# vector, stage 3: 97.0 %); conv11 in float32 gives 99.1 % (98.2 %) for ~19 % of the U-Nets' GEMM
+# FLOPs. The earlier layers' rounding barely shows (the layers after them smooth it): exact GEMM
+# inputs in conv1-conv6 gained nothing, in conv11 alone most of what all layers gained.
+BF16_FLOAT32_LAYERS = ("conv11", "prob")
+
 
 # ------------------------------------------------------------------------------------ geometry
 def homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: Tensor, hyp: Tensor,
@@ -173,14 +182,15 @@ class GoMVS(nn.Module):
 
     def configure(self, impl: str = "banded", max_elems: int | None = gcp.DEFAULT_MAX_ELEMS,
                   channels_last: bool = False, dtype: torch.dtype | None = None,
-                  gca_dtype: torch.dtype | None = None) -> "GoMVS":
+                  gca_dtype: torch.dtype | None = None,
+                  float32_layers: tuple[str, ...] | None = None) -> "GoMVS":
         """Choose the GCP implementation, the memory budget (elements; None = unbounded) and dtype.
 
         ``gca_dtype``: precision of the three GCA U-Nets' GEMMs (None = dtype); their volumes stay
-        float32 on CPU and the last layer (the logits) runs in float32 under bf16, since bf16 logits
-        tie under winner-take-all. bf16 U-Nets are ~3x faster in their GEMMs (AMX) and cost some
-        agreement with fp32 (golden vector, stage 3: 96.9 % same depth; 98.2 % with
-        ``gca_dtype=torch.float32``). The FPN, view weights and matching run in dtype.
+        float32 on CPU. ``float32_layers``: the U-Net layers that keep their float32 weights and
+        GEMMs under a bf16 ``gca_dtype`` (None = :data:`BF16_FLOAT32_LAYERS`; weights are taken as
+        they are at this call, so configure bf16 from a float32 model). The FPN, view weights and
+        matching run in dtype.
         """
         for m in self.modules():
             if isinstance(m, GoConv3D):
@@ -188,12 +198,17 @@ class GoMVS(nn.Module):
         self.warp_max_elems = max_elems
         if dtype is not None:
             self.compute_dtype = dtype
-            self.to(dtype)
             if gca_dtype is None:
                 gca_dtype = dtype
+            keep = BF16_FLOAT32_LAYERS if float32_layers is None else tuple(float32_layers)
+            keep = keep if gca_dtype == torch.bfloat16 else ()
+            saved = {(s, n): {k: v.detach().float().clone() for k, v in getattr(reg, n).state_dict().items()}
+                     for s, reg in enumerate(self.cost_regularization) for n in keep}
+            self.to(dtype)
             self.cost_regularization.to(gca_dtype)
-            for reg in self.cost_regularization:  # the logits' layer in float32: bf16 logits tie under WTA
-                reg.prob.to(torch.float32 if gca_dtype == torch.bfloat16 else gca_dtype)
+            for (s, n), state in saved.items():
+                layer = getattr(self.cost_regularization[s], n).to(torch.float32)
+                layer.load_state_dict(state)
         return self
 
     def _matching_cost(self, feats: list[Tensor], proj: Tensor, hyp: Tensor,
