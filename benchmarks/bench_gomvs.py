@@ -180,6 +180,7 @@ def main() -> None:
     rows = []
     cpu = torch.backends.cpu.get_cpu_capability()
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
+    t_busy = time.perf_counter()
     print(f"# device {device}  torch {torch.__version__}  cpu capability {cpu}  threads {torch.get_num_threads()}  "
           f"views {a.views}  weights {'golden random' if GOLDEN.exists() else 'random init'}  busy processes {a.busy}  "
           f"loadavg {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
@@ -198,8 +199,14 @@ def main() -> None:
                 if runs[config]:
                     rows.append(_median(runs[config], tmp / f"official_{size}.npz", tmp / f"{config}_{size}.npz"))
     finally:
-        for p in busy:
+        busy_cpu = 0.0
+        for p in busy:  # their own CPU seconds show the load was real (the scheduler gave them a core)
             p.kill()
+            busy_cpu += sum(os.wait4(p.pid, 0)[2][:2])
+    if busy:
+        wall = time.perf_counter() - t_busy
+        print(f"\n# busy processes: {len(busy)}, {busy_cpu:.0f} CPU s over {wall:.0f} s wall "
+              f"(on average {busy_cpu / wall:.2f} cores of {os.cpu_count()})")
     print(f"\n# loadavg at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"| size | config | wall s (median) | CPU s (median) | peak RSS MB |{' peak GPU MB |' if device == 'cuda' else ''} "
           "speed-up vs official (wall / CPU) | memory vs official | depth same | within 1 step | golden stage-3 same |")
