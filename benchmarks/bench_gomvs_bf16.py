@@ -7,12 +7,13 @@ Usage:
 Each variant is a bf16 forward (bench_gomvs.py's ``bf16`` config) whose listed GCA U-Net layers keep
 their float32 weights and GEMMs (``GoMVS.configure(float32_layers=...)``; the names are the U-Net's
 children: conv0 ... conv11, prob, in all three stages; ``s1``..``s3``: every layer of that stage's
-U-Net). ``prob`` alone is the previous rule (only the logits layer in float32). For each it prints:
+U-Net; ``default``: the shipped rule, model.BF16_FLOAT32_LAYERS). ``prob`` alone is close to the
+previous rule (only the logits layer in float32, then with bf16-rounded weights). For each it prints:
 - agreement as bench_gomvs.py counts it ("same" = depth within 1e-4 relative): on the golden
   vector's stage 3 against the official outputs (shared/reference/golden), per stage 1/2/3, and on
   the synthetic scene against our fp32 forward (which equals the official there at >= 99.99 %);
 - CPU seconds of one forward on the scene (all threads), the median of ``--repeat`` fresh processes,
-  interleaved with the fp32 and the all-bf16 runs, so the cost of each float32 layer is a ratio
+  interleaved with the other variants, so the cost of each float32 layer is a ratio
   measured under the same load.
 """
 
@@ -35,16 +36,19 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_gomvs as bg  # noqa: E402  (the scene, the configs and the golden vector)
 
-DEFAULT_VARIANTS = "fp32;prob;conv11,prob;conv11,conv9,prob"
+DEFAULT_VARIANTS = "fp32;prob;conv11,prob;default"
 
 
 def build_variant(variant: str):
-    """'fp32', or a bf16 model whose listed U-Net layers stay float32 ('s1'..'s3': that stage's whole U-Net)."""
+    """'fp32', 'default' (bf16 as shipped: model.BF16_FLOAT32_LAYERS), or a bf16 model whose listed
+    U-Net layers stay float32 ('s1'..'s3': that stage's whole U-Net)."""
     from pipelines.depth.gomvs_net import load_gomvs
 
     model = load_gomvs(bg.GOLDEN)
     if variant == "fp32":
         return model.configure(impl="banded", channels_last=False, dtype=torch.float32)
+    if variant == "default":
+        return model.configure(impl="banded", channels_last=True, dtype=torch.bfloat16)
     names = tuple(n for n in variant.split(",") if n)
     stages = [int(n[1]) - 1 for n in names if len(n) == 2 and n[0] == "s" and n[1].isdigit()]
     layers = tuple(n for n in names if not (len(n) == 2 and n[0] == "s"))

@@ -37,15 +37,15 @@ def test_golden_conformance(golden_run):
 
 
 def test_bf16_keeps_golden_depth_at_98_percent(shared_dir, golden_run):
-    """bf16 (AMX GEMMs) keeps the last up-conv and the logits layer in float32 (model.BF16_FLOAT32_LAYERS):
-    the golden vector's stage-3 depth stays the official one at >= 98 % of pixels (issue #17's bf16
-    target; with every other GEMM in bf16 it was 97.0 %, with conv11 in float32 98.2 %)."""
+    """bf16 (AMX GEMMs) keeps the first, the last up-conv and the logits layer in float32
+    (model.BF16_FLOAT32_LAYERS): the golden vector's stage-3 depth stays the official one at >= 98 %
+    of pixels (issue #17's bf16 target; measured 99.1 %; with only the logits layer in float32 97.0 %)."""
     _, out, args = golden_run
     m = load_gomvs(shared_dir / "reference" / "golden" / "gomvs_random.ckpt")
     fp32 = {n: p.clone() for n, p in m.named_parameters()}
     m.configure(channels_last=True, dtype=torch.bfloat16)
     for s, reg in enumerate(m.cost_regularization):
-        for layer in ("conv11", "prob"):  # float32, with the checkpoint's own weights (not bf16-rounded)
+        for layer in ("conv0", "conv11", "prob"):  # float32, the checkpoint's own weights (not bf16-rounded)
             w = getattr(reg, layer).conv3d.weight
             assert w.dtype == torch.float32 and torch.equal(w, fp32[f"cost_regularization.{s}.{layer}.conv3d.weight"])
         assert reg.conv9.conv3d.weight.dtype == torch.bfloat16 and m.feature.out1.weight.dtype == torch.bfloat16

@@ -21,14 +21,16 @@ from .layers import FeatureNet, GCACostRegNet, GcpOptions, GoConv3D, PixelwiseNe
 
 STAGE_SCALES = (4, 2, 1)  # stage s works at 1/scale of the input
 
-# Under bf16 these U-Net layers keep float32 weights and GEMMs: the last up-conv (conv11, whose sum
-# with the skip is the logits layer's input) and the logits layer (prob; bf16 logits tie under
-# winner-take-all). Where bf16 loses the near-tied depths (benchmarks/bench_gomvs_bf16.py): with
-# every other GEMM in bf16, 96.8 % of pixels keep the fp32 depth on the 640x512 scene (golden
-# vector, stage 3: 97.0 %); conv11 in float32 gives 99.1 % (98.2 %) for ~19 % of the U-Nets' GEMM
-# FLOPs. The earlier layers' rounding barely shows (the layers after them smooth it): exact GEMM
-# inputs in conv1-conv6 gained nothing, in conv11 alone most of what all layers gained.
-BF16_FLOAT32_LAYERS = ("conv11", "prob")
+# Under bf16 these U-Net layers keep their float32 weights and GEMMs. Where bf16 loses the near-tied
+# depths (benchmarks/bench_gomvs_bf16.py; flipped pixels have a fp32 top-2 probability gap ~20x
+# below the median): with every GEMM in bf16 but the logits layer (then with bf16-rounded weights),
+# 96.8 % of pixels kept the fp32 depth on the 640x512 scene and 97.0 % on the golden vector's
+# stage 3. Keeping the logits layer's own weights gives 97.6 % (golden); the last up-conv (conv11,
+# whose sum with the skip is the logits' input) in float32 98.8 % (scene 99.1 %) for ~19 % of the
+# U-Nets' GEMM FLOPs (+2-7 % bf16 CPU time); conv0's own weights 99.1 %, free (conv0 and prob are
+# multiplied in float32 inside the gather anyway). Exact GEMM inputs in conv1-conv6 gained nothing:
+# the layers after them smooth their rounding.
+BF16_FLOAT32_LAYERS = ("conv0", "conv11", "prob")
 
 
 # ------------------------------------------------------------------------------------ geometry
