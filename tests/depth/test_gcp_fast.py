@@ -201,8 +201,9 @@ print(rss())
 @pytest.mark.skipif(not Path("/proc/self/statm").exists() or platform.libc_ver()[0] != "glibc",
                     reason="glibc heap policy, read through /proc")
 def test_heap_trim_returns_free_heap_pages():
-    """gomvs_net.heap.trim: blocks under the mmap threshold come from the heap, whose freed pages stay
-    resident (small live blocks between them keep the heap from shrinking); trim hands them back."""
+    """gomvs_net.heap.trim: blocks under the mmap threshold come from the heap, where a freed block
+    between live ones stays resident (it can neither merge with the heap's top nor be unmapped);
+    trim hands its pages back."""
     script = r'''
 import os
 import torch
@@ -211,10 +212,8 @@ def rss():
     return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 assert not heap.trim()  # nothing to do before the policy is set
 assert heap.bound_heap()
-blocks, kept = [], []
-for _ in range(48):  # 1 MB blocks (under the 4 MB threshold), each followed by a small live one
-    blocks.append(torch.ones(1 << 18)); kept.append(torch.ones(64))
-del blocks
+blocks = [torch.ones(1 << 18) for _ in range(64)]  # 1 MB each (under the 4 MB threshold), written
+del blocks[::2]  # every other one freed: 32 MB of holes between live blocks
 before = rss()
 heap.trim()
 print(before, rss())
@@ -222,4 +221,4 @@ print(before, rss())
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
     p = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
     before, after = (float(x) for x in p.stdout.split()[-2:])
-    assert before - after > 30, (before, after)  # most of the 48 MB freed went back to the OS
+    assert before - after > 20, (before, after)  # most of the 32 MB of holes went back to the OS
