@@ -13,6 +13,27 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/mman.h>
+
+/* Large work arrays: 2 MiB-aligned and marked for transparent huge pages, so that first touching
+ * them costs one page fault per 2 MiB instead of per 4 KiB (at 2 M points the kernels' buffers
+ * come to ~600 MB, and 4 KiB faults were ~0.5 s of system time). free() releases them. */
+static void *big_alloc(size_t bytes) {
+    if (bytes < ((size_t)4 << 20)) return malloc(bytes ? bytes : 1);
+    size_t align = (size_t)2 << 20, size = (bytes + align - 1) & ~(align - 1);
+    void *p = NULL;
+    if (posix_memalign(&p, align, size)) return NULL;
+#ifdef MADV_HUGEPAGE
+    madvise(p, size, MADV_HUGEPAGE);
+#endif
+    return p;
+}
+
+static void *big_zeroed(size_t count, size_t item) {
+    void *p = big_alloc(count * item);
+    if (p) memset(p, 0, count * item);
+    return p;
+}
 
 #define CELLS_AZ 2048
 #define CELLS_INC 1024
@@ -45,7 +66,7 @@ static inline double clampd(double v, double lo, double hi) { return v < lo ? lo
 int64_t scan_grid(const float *q, int64_t n, float ext_az, float ext_inc, float *pack, int64_t *start) {
     const grid_t g = {ext_az, ext_inc, 0};
     int64_t ncell = (int64_t)CELLS_AZ * CELLS_INC;
-    int32_t *key = malloc((size_t)(n + 1) * sizeof(int32_t));
+    int32_t *key = big_alloc((size_t)(n + 1) * sizeof(int32_t));
     if (!key) return -1;
     memset(start, 0, (size_t)(ncell + 1) * sizeof(int64_t));
     for (int64_t i = 0; i < n; i++) {
@@ -63,7 +84,7 @@ int64_t scan_grid(const float *q, int64_t n, float ext_az, float ext_inc, float 
         start[key[i] + 1]++;
     }
     for (int64_t k = 0; k < ncell; k++) start[k + 1] += start[k];
-    int64_t *fill = malloc((size_t)ncell * sizeof(int64_t));
+    int64_t *fill = big_alloc((size_t)ncell * sizeof(int64_t));
     if (!fill) {
         free(key);
         return -1;

@@ -9,6 +9,27 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/mman.h>
+
+/* Large work arrays: 2 MiB-aligned and marked for transparent huge pages, so that first touching
+ * them costs one page fault per 2 MiB instead of per 4 KiB (at 2 M points the kernels' buffers
+ * come to ~600 MB, and 4 KiB faults were ~0.5 s of system time). free() releases them. */
+static void *big_alloc(size_t bytes) {
+    if (bytes < ((size_t)4 << 20)) return malloc(bytes ? bytes : 1);
+    size_t align = (size_t)2 << 20, size = (bytes + align - 1) & ~(align - 1);
+    void *p = NULL;
+    if (posix_memalign(&p, align, size)) return NULL;
+#ifdef MADV_HUGEPAGE
+    madvise(p, size, MADV_HUGEPAGE);
+#endif
+    return p;
+}
+
+static void *big_zeroed(size_t count, size_t item) {
+    void *p = big_alloc(count * item);
+    if (p) memset(p, 0, count * item);
+    return p;
+}
 
 /* ------------------------------------------------------------------------------------------------
  * DTU reducePts_haa: walk the points in `order`; a point is kept iff no point kept before it lies
@@ -60,7 +81,7 @@ int64_t greedy_thin(const double *p, int64_t n, const int64_t *order, double dst
     /* the table grows with the kept cells (kept at most half full): a small table stays in cache */
     uint64_t size = 1024, used = 0;
     cell_t *tab = malloc(size * sizeof(cell_t));
-    int32_t *next = malloc((size_t)n * sizeof(int32_t));
+    int32_t *next = big_alloc((size_t)n * sizeof(int32_t));
     if (!tab || !next) {
         free(tab);
         free(next);
@@ -143,8 +164,8 @@ int64_t radix_argsort(const uint64_t *keys, int64_t n, int64_t *order) {
     while (bits < 64 && (top >> bits)) bits++;
     for (int64_t i = 0; i < n; i++) order[i] = i;
     if (bits == 0 || n < 2) return 0;
-    uint64_t *ka = malloc((size_t)n * sizeof(uint64_t)), *kb = malloc((size_t)n * sizeof(uint64_t));
-    int64_t *ib = malloc((size_t)n * sizeof(int64_t));
+    uint64_t *ka = big_alloc((size_t)n * sizeof(uint64_t)), *kb = big_alloc((size_t)n * sizeof(uint64_t));
+    int64_t *ib = big_alloc((size_t)n * sizeof(int64_t));
     int64_t *count = malloc(257 * sizeof(int64_t));
     if (!ka || !kb || !ib || !count) {
         free(ka), free(kb), free(ib), free(count);
@@ -194,7 +215,7 @@ int64_t spatial_order32(const float *p, int64_t n, double cell, int64_t *order) 
         cells *= (double)dim[a];
     }
     if (!(cell > 0) || cells > 4e18) return -2;
-    uint64_t *key = malloc((size_t)n * sizeof(uint64_t));
+    uint64_t *key = big_alloc((size_t)n * sizeof(uint64_t));
     if (!key) return -1;
     for (int64_t i = 0; i < n; i++) {
         uint64_t c[3];
@@ -231,8 +252,8 @@ int64_t cell_ids(const float *p, int64_t n, float inv, float shift, int64_t *ids
     for (int a = 0; a < 3; a++) cells *= (double)(hi[a] - lo[a] + 1);
     if (cells > 4e18) return -2;
     uint64_t dy = (uint64_t)(hi[1] - lo[1] + 1), dz = (uint64_t)(hi[2] - lo[2] + 1);
-    uint64_t *key = malloc((size_t)n * sizeof(uint64_t));
-    int64_t *order = malloc((size_t)n * sizeof(int64_t));
+    uint64_t *key = big_alloc((size_t)n * sizeof(uint64_t));
+    int64_t *order = big_alloc((size_t)n * sizeof(int64_t));
     if (!key || !order) {
         free(key), free(order);
         return -1;
@@ -268,10 +289,10 @@ int64_t cell_ids(const float *p, int64_t n, float inv, float shift, int64_t *ids
 int64_t accuracy_sweep(int64_t n, const int64_t *cell, int64_t n_cells, const int64_t *first_acc,
                        const int64_t *first_valid, int64_t K, double *total, double *cells) {
     int64_t *acc_start = calloc((size_t)K + 2, sizeof(int64_t)), *val_start = calloc((size_t)K + 2, sizeof(int64_t));
-    int64_t *acc_pts = malloc((size_t)(n + 1) * sizeof(int64_t)), *val_pts = malloc((size_t)(n + 1) * sizeof(int64_t));
-    int64_t *A = calloc((size_t)n_cells + 1, sizeof(int64_t)), *V = calloc((size_t)n_cells + 1, sizeof(int64_t));
-    int64_t *stamp = malloc((size_t)(n_cells + 1) * sizeof(int64_t)), *touched = malloc((size_t)(2 * n + 1) * sizeof(int64_t));
-    double *ratio = calloc((size_t)n_cells + 1, sizeof(double));
+    int64_t *acc_pts = big_alloc((size_t)(n + 1) * sizeof(int64_t)), *val_pts = big_alloc((size_t)(n + 1) * sizeof(int64_t));
+    int64_t *A = big_zeroed((size_t)n_cells + 1, sizeof(int64_t)), *V = big_zeroed((size_t)n_cells + 1, sizeof(int64_t));
+    int64_t *stamp = big_alloc((size_t)(n_cells + 1) * sizeof(int64_t)), *touched = big_alloc((size_t)(2 * n + 1) * sizeof(int64_t));
+    double *ratio = big_zeroed((size_t)n_cells + 1, sizeof(double));
     int64_t rc = 0;
     if (!acc_start || !val_start || !acc_pts || !val_pts || !A || !V || !stamp || !touched || !ratio) {
         rc = -1;
