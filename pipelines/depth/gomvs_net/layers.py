@@ -38,7 +38,27 @@ class ConvBnReLU2d(nn.Module):
         self.bn = nn.BatchNorm2d(cout, momentum=0.1)
 
     def forward(self, x: Tensor) -> Tensor:
+        if not self.training and x.device.type == "cpu" and self.bn.running_var is not None:
+            # Eval BN folded into the convolution (weight * a, bias b, in float32 then the weight's
+            # dtype): one pass and one full-resolution map per layer less (the FPN's maps were half the
+            # forward's fresh pages); same values to float rounding (~1e-7 relative in fp32).
+            bn = self.bn
+            a = bn.weight.float() / torch.sqrt(bn.running_var.float() + bn.eps)
+            wt = (self.conv.weight.float() * a[:, None, None, None]).to(self.conv.weight.dtype)
+            b = (bn.bias.float() - bn.running_mean.float() * a).to(self.conv.weight.dtype)
+            return F.relu_(F.conv2d(x, wt, b, self.conv.stride, self.conv.padding))
         return F.relu(self.bn(self.conv(x)), inplace=True)
+
+
+def _add_up2(fine: Tensor, coarse: Tensor) -> Tensor:
+    """fine + nearest 2x upsampling of coarse, [B,C,2h,2w]: the upsampling as a broadcast view added
+    into fine's storage (same values as F.interpolate's nearest: source index = destination // 2, and
+    a + b == b + a), so neither the upsampled map nor the sum is a new full-resolution tensor."""
+    b, c, h, w = coarse.shape
+    if fine.requires_grad:  # training: keep the autograd-friendly form
+        return F.interpolate(coarse, scale_factor=2.0, mode="nearest") + fine
+    fine.unflatten(3, (w, 2)).unflatten(2, (h, 2)).add_(coarse[:, :, :, None, :, None])
+    return fine
 
 
 class FeatureNet(nn.Module):
@@ -68,9 +88,9 @@ class FeatureNet(nn.Module):
         c1 = self.conv1(c0)
         c2 = self.conv2(c1)
         out = {"stage1": self.out1(c2)}
-        intra = F.interpolate(c2, scale_factor=2.0, mode="nearest") + self.inner1(c1)
+        intra = _add_up2(self.inner1(c1), c2)
         out["stage2"] = self.out2(intra)
-        intra = F.interpolate(intra, scale_factor=2.0, mode="nearest") + self.inner2(c0)
+        intra = _add_up2(self.inner2(c0), intra)
         out["stage3"] = self.out3(intra)
         return out
 
