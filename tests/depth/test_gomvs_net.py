@@ -241,6 +241,28 @@ def test_native_warp_similarity_equals_grid_sample():
     torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
 
 
+def test_native_warp_cost_of_all_sources_equals_per_source_sum(random_model):
+    """Stages 2-3 on CPU warp all sources and take their weighted mean in one C pass: the same cost as
+    the per-source grid_sample similarities summed by _matching_cost (grad on: the torch path)."""
+    from pipelines.depth.gomvs_net import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler")
+    g = torch.Generator().manual_seed(3)
+    h, w, c, d = 24, 36, 16, 5
+    K = torch.tensor([[30.0, 0, 18], [0, 30, 12], [0, 0, 1]])
+    feats = [torch.rand(1, c, h, w, generator=g) for _ in range(4)]
+    proj = torch.stack([_pose(0.0, 0.0, K), _pose(0.3, 0.1, K), _pose(-0.5, -0.2, K), _pose(0.2, 0.6, K)], 1)
+    hyp = torch.linspace(0.5, 3, d).view(1, d, 1, 1) + 0.2 * torch.rand(1, 1, h, w, generator=g)
+    hyp[0, :, :2] = -0.5  # behind the sources
+    weights = [torch.rand(1, 1, h, w, generator=g) for _ in range(3)]
+    want, _ = random_model._matching_cost(feats, proj, hyp, weights)
+    with torch.no_grad():
+        got, wv = random_model._matching_cost(feats, proj, hyp, weights)
+    assert wv is weights and got.shape == (1, 1, d, h, w)
+    torch.testing.assert_close(got, want.detach(), atol=1e-6, rtol=0)
+
+
 def test_pixelwise_net_eval_equals_official_layers(random_model):
     """The per-voxel view-weight net (eval, C loop on CPU) equals conv3d -> BN -> ReLU ... -> max."""
     p = random_model.DepthNet.pixel_wise_net

@@ -9,6 +9,7 @@ inverse-depth hypotheses with a consistent GCP index, and a normals-from-depth f
 
 from __future__ import annotations
 
+import ctypes
 from typing import Callable
 
 import torch
@@ -50,11 +51,8 @@ def homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: T
                                      max_elems)
 
 
-def _homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: Tensor, hyp: Tensor,
-                          max_elems: int | None) -> Tensor:
-    b, c, h, w = src.shape
-    d = hyp.shape[1]
-
+def _rotated_rays(src_proj: Tensor, ref_proj: Tensor, h: int, w: int) -> tuple[Tensor, Tensor]:
+    """Reference pixel -> source frame: (rot_xyz [B,3,HW] = R [x, y, 1], trans [B,3,1]), float32."""
     def full(p: Tensor) -> Tensor:
         m = p[:, 0].clone()
         m[:, :3, :4] = p[:, 1, :3, :3] @ p[:, 0, :3, :4]
@@ -62,19 +60,51 @@ def _homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: 
 
     proj = full(src_proj) @ torch.inverse(full(ref_proj))
     rot, trans = proj[:, :3, :3], proj[:, :3, 3:4]
-    y, x = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=src.device),
-                          torch.arange(w, dtype=torch.float32, device=src.device), indexing="ij")
-    xyz = torch.stack([x.reshape(-1), y.reshape(-1), torch.ones(h * w, device=src.device)], 0)
-    rot_xyz = rot @ xyz  # [B,3,HW]
-    lib = native.lib() if src.device.type == "cpu" and not torch.is_grad_enabled() else None
-    if lib is not None:  # warping and correlation in one C loop, no warped volume
-        src_pm, ref_pm = src.permute(0, 2, 3, 1).contiguous(), ref.permute(0, 2, 3, 1).contiguous()
-        hyp, trans = hyp.contiguous(), trans.contiguous()
-        sim = torch.empty(b, 1, d, h, w, dtype=torch.float32, device=src.device)
-        for i in range(b):
-            lib.warp_similarity(src_pm[i].data_ptr(), ref_pm[i].data_ptr(), h, w, c, rot_xyz[i].contiguous().data_ptr(),
-                                trans[i].data_ptr(), hyp[i].data_ptr(), d, sim[i].data_ptr(), torch.get_num_threads())
-        return sim
+    y, x = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=src_proj.device),
+                          torch.arange(w, dtype=torch.float32, device=src_proj.device), indexing="ij")
+    xyz = torch.stack([x.reshape(-1), y.reshape(-1), torch.ones(h * w, device=src_proj.device)], 0)
+    return rot @ xyz, trans
+
+
+def _native_warp() -> bool:
+    return not torch.is_grad_enabled() and native.lib() is not None
+
+
+def warp_cost_native(srcs: list[Tensor], ref: Tensor, src_projs: list[Tensor], ref_proj: Tensor, hyp: Tensor,
+                     weights: list[Tensor] | None) -> Tensor:
+    """The C warping (native/gcp_kernels.c warp_cost) of all sources in one pass, float32 on CPU.
+
+    srcs, ref [B,C,H,W], src_projs [B,2,4,4] each, hyp [B,D,H,W]. weights None: the similarities
+    [B,V-1,D,H,W] (the view-weight net needs them whole); else the view weights [B,1,H,W] per
+    source, and the result is their weighted mean [B,1,D,H,W] with _matching_cost's operations in its
+    order, so no per-source similarity volume is written or read back.
+    """
+    lib = native.lib()
+    b, c, h, w = ref.shape
+    d, n = hyp.shape[1], len(srcs)
+    pm = [s.float().permute(0, 2, 3, 1).contiguous() for s in srcs]  # no copy for channels-last features
+    ref_pm = ref.float().permute(0, 2, 3, 1).contiguous()
+    rays = [_rotated_rays(p.float(), ref_proj.float(), h, w) for p in src_projs]
+    rot_xyz = torch.stack([r for r, _ in rays], 1).contiguous()  # [B,n,3,HW]
+    trans = torch.stack([t[:, :, 0] for _, t in rays], 1).contiguous()  # [B,n,3]
+    hyp = hyp.float().contiguous()
+    wgt = None if weights is None else torch.stack([x.float().reshape(b, h * w) for x in weights], 1).contiguous()
+    out = torch.empty((b, n, d, h, w) if weights is None else (b, 1, d, h, w), dtype=torch.float32)
+    for i in range(b):
+        ptrs = (ctypes.c_void_p * n)(*[x[i].data_ptr() for x in pm])
+        lib.warp_cost(ptrs, n, ref_pm[i].data_ptr(), h, w, c, rot_xyz[i].data_ptr(), trans[i].data_ptr(),
+                      hyp[i].data_ptr(), d, None if wgt is None else wgt[i].data_ptr(), out[i].data_ptr(),
+                      torch.get_num_threads())
+    return out
+
+
+def _homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: Tensor, hyp: Tensor,
+                          max_elems: int | None) -> Tensor:
+    b, c, h, w = src.shape
+    d = hyp.shape[1]
+    if src.device.type == "cpu" and c <= native.MAX_C and _native_warp():  # warping + correlation in C
+        return warp_cost_native([src], ref, [src_proj], ref_proj, hyp, None)
+    rot_xyz, trans = _rotated_rays(src_proj, ref_proj, h, w)
     chunk = d if max_elems is None else max(1, min(d, max_elems // max(b * c * h * w, 1)))
     sims = []
     for k0 in range(0, d, chunk):
@@ -225,6 +255,13 @@ class GoMVS(nn.Module):
         # cheap elementwise passes, and a bf16 cost volume (8-bit mantissa) rounded the U-Net's input
         # enough to flip near-tied depths (golden vector, stage 3: 96.6 % -> 97.0 % same depth as fp32).
         cdt = torch.float32 if ref.device.type == "cpu" else self.compute_dtype
+        if (view_weights is not None and ref.device.type == "cpu" and cdt == torch.float32
+                and ref.shape[1] <= native.MAX_C and _native_warp()):
+            # All sources warped and weighted in one C pass: the same cost, no per-source volumes.
+            with torch.autocast("cpu", enabled=False):
+                cost = warp_cost_native(feats[1:], ref, [proj[:, i] for i in range(1, len(feats))], proj[:, 0], hyp,
+                                        view_weights)
+            return cost, view_weights
         for i in range(1, len(feats)):
             sim = homo_warp_similarity(feats[i].float(), ref, proj[:, i], proj[:, 0], hyp,
                                        self.warp_max_elems).to(cdt)

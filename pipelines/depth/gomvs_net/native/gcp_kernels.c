@@ -16,6 +16,9 @@
  * step, which amplifies any rounding, and the lerp is torch.lerp's two-sided formula.
  */
 #include <math.h>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 #include <stdint.h>
 #include <string.h>
 
@@ -293,56 +296,178 @@ void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int 
     }
 }
 
-/* Homography warping fused with the matching cost (model._homo_warp_similarity), float32.
+/* Homography warping fused with the matching cost (model._homo_warp_similarity, _matching_cost), float32.
  *
- * sim[k, y, x] = mean_c(src(bilinear at the projection of pixel (x, y) at depth hyp[k, y, x]) * ref[y, x, c]),
- * with rot_xyz = R [x, y, 1] per pixel (computed by torch, [3, h*w]), p = rot_xyz * d + t, zero
- * padding, align_corners=True and points with z < 1e-6 sampling zero, as the official. src, ref are
- * pixel-major [h, w, C]; hyp, sim [D, h, w]. The bilinear weights and their sum follow torch's CPU
+ * sim_i[k, y, x] = mean_c(src_i(bilinear at the projection of pixel (x, y) at depth hyp[k, y, x]) * ref[y, x, c]),
+ * with rot_xyz_i = R_i [x, y, 1] per pixel (computed by torch, [3, h*w]), p = rot_xyz_i * d + t_i, zero
+ * padding, align_corners=True and points with z < 1e-6 sampling zero, as the official. srcs[i], ref are
+ * pixel-major [h, w, C]; hyp [D, h, w]. The bilinear weights and their sum follow torch's CPU
  * grid_sample kernel, so the warped values are the ones the official computes; the warped volume
  * itself is never written.
- */
-void warp_similarity(const float *src, const float *ref, int h, int w, int c, const float *rot_xyz,
-                     const float *trans, const float *hyp, int d, float *sim, int nthreads) {
-    const long hw = (long)h * w;
+ *
+ * wgt == NULL: out holds the nsrc similarity volumes [nsrc, D, h, w]. Else wgt [nsrc, h, w] are the
+ * view weights and out [D, h, w] receives the weighted mean of all sources in one pass, with
+ * _matching_cost's operations in its order: (((s0 w0 + s1 w1) + s2 w2) + ...) / ((((w0 + w1) + w2) + ...) + 1e-5).
+ *
+ * Per row (k, y) and per block of 16 pixels: (1) the projection and bilinear weights, branch-free so
+ * it vectorises over pixels (a corner outside the image reads a zero row with weight 0, adding the
+ * same +0 the scalar form added); (2) per pixel the C products bilinear * ref, vectorised over
+ * channels, into a tile; (3) the channel sum in its sequential order for 16 pixels at once. The
+ * per-pixel sequential channel sum was a chain of dependent scalar adds that bounded the loop. */
+#define WB 16
+static void warp_row_block(const float *src, const float *ref, int h, int w, int c, const float *rot_xyz,
+                           const float *trans, const float *dep, long hw, long y, int x0, int n, const float *zero,
+                           float *tile, float *sim) {
     const float sx = (float)(w - 1) / 2.0f, sy = (float)(h - 1) / 2.0f;  /* exact: (n - 1) / 2 */
-#pragma omp parallel for schedule(dynamic, 4) if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
-    for (long row = 0; row < (long)d * h; row++) {
-        const long k = row / h, y = row % h;
-        for (long x = 0; x < w; x++) {
-            const long q = y * w + x;
-            const float dep = hyp[k * hw + q];
-            const float pz = rot_xyz[2 * hw + q] * dep + trans[2];
-            float gx = -99.0f, gy = -99.0f;
-            if (!(pz < 1e-6f)) {
-                const float px = rot_xyz[q] * dep + trans[0], py = rot_xyz[hw + q] * dep + trans[1];
-                gx = px / pz / sx - 1.0f;
-                gy = py / pz / sy - 1.0f;
-            }
-            const float ix = (gx + 1.0f) * sx, iy = (gy + 1.0f) * sy;  /* grid_sample's unnormalize */
-            const float xw = floorf(ix), yn = floorf(iy);
-            const float fw = ix - xw, fe = 1.0f - fw, fn = iy - yn, fs = 1.0f - fn;
-            const float wt[4] = {fs * fe, fs * fw, fn * fe, fn * fw};  /* nw, ne, sw, se */
-            const float *corner[4] = {0, 0, 0, 0};
-            if (xw > -2.0f && xw < (float)w && yn > -2.0f && yn < (float)h) {  /* else all four outside */
-                const int x0 = (int)xw, y0 = (int)yn;
-                for (int i = 0; i < 4; i++) {
-                    const int cx = x0 + (i & 1), cy = y0 + (i >> 1);
-                    if (cx >= 0 && cx < w && cy >= 0 && cy < h) corner[i] = src + ((long)cy * w + cx) * c;
-                }
-            }
-            const float *rv = ref + q * c;
-            float acc = 0.0f;
-            for (int ch = 0; ch < c; ch++) {
-                float v = 0.0f;  /* (nw*a + ne*b) + sw*c) + se*d, zero for a corner outside */
-                v = v + (corner[0] ? wt[0] * corner[0][ch] : 0.0f);
-                v = v + (corner[1] ? wt[1] * corner[1][ch] : 0.0f);
-                v = v + (corner[2] ? wt[2] * corner[2][ch] : 0.0f);
-                v = v + (corner[3] ? wt[3] * corner[3][ch] : 0.0f);
-                acc = acc + v * rv[ch];
-            }
-            sim[k * hw + q] = acc / (float)c;
+    const float *rx = rot_xyz + y * w + x0, *ry = rot_xyz + hw + y * w + x0, *rz = rot_xyz + 2 * hw + y * w + x0;
+    float wt[4][WB];
+    int off[4][WB];
+#if defined(__AVX512F__)
+    {  /* the scalar loop below, 16 pixels per vector (same IEEE operations in the same order) */
+        const __mmask16 m = n >= WB ? (__mmask16)0xFFFF : (__mmask16)((1u << n) - 1u);
+        const __m512 one = _mm512_set1_ps(1.0f), vsx = _mm512_set1_ps(sx), vsy = _mm512_set1_ps(sy);
+        const __m512 d = _mm512_maskz_loadu_ps(m, dep);
+        const __m512 pz = _mm512_add_ps(_mm512_mul_ps(_mm512_maskz_loadu_ps(m, rz), d), _mm512_set1_ps(trans[2]));
+        const __mmask16 behind = _mm512_cmp_ps_mask(pz, _mm512_set1_ps(1e-6f), _CMP_LT_OQ);
+        const __m512 pzs = _mm512_mask_blend_ps(behind, pz, one);
+        const __m512 px = _mm512_add_ps(_mm512_mul_ps(_mm512_maskz_loadu_ps(m, rx), d), _mm512_set1_ps(trans[0]));
+        const __m512 py = _mm512_add_ps(_mm512_mul_ps(_mm512_maskz_loadu_ps(m, ry), d), _mm512_set1_ps(trans[1]));
+        __m512 gx = _mm512_sub_ps(_mm512_div_ps(_mm512_div_ps(px, pzs), vsx), one);
+        __m512 gy = _mm512_sub_ps(_mm512_div_ps(_mm512_div_ps(py, pzs), vsy), one);
+        gx = _mm512_mask_blend_ps(behind, gx, _mm512_set1_ps(-99.0f));
+        gy = _mm512_mask_blend_ps(behind, gy, _mm512_set1_ps(-99.0f));
+        const __m512 ix = _mm512_mul_ps(_mm512_add_ps(gx, one), vsx), iy = _mm512_mul_ps(_mm512_add_ps(gy, one), vsy);
+        const __m512 xw = _mm512_floor_ps(ix), yn = _mm512_floor_ps(iy);
+        const __m512 fw = _mm512_sub_ps(ix, xw), fe = _mm512_sub_ps(one, fw);
+        const __m512 fn = _mm512_sub_ps(iy, yn), fs = _mm512_sub_ps(one, fn);
+        const __mmask16 inside = _mm512_cmp_ps_mask(xw, _mm512_set1_ps(-2.0f), _CMP_GT_OQ)
+            & _mm512_cmp_ps_mask(xw, _mm512_set1_ps((float)w), _CMP_LT_OQ)
+            & _mm512_cmp_ps_mask(yn, _mm512_set1_ps(-2.0f), _CMP_GT_OQ)
+            & _mm512_cmp_ps_mask(yn, _mm512_set1_ps((float)h), _CMP_LT_OQ);
+        const __m512i xi = _mm512_cvttps_epi32(_mm512_maskz_mov_ps(inside, xw));
+        const __m512i yi = _mm512_cvttps_epi32(_mm512_maskz_mov_ps(inside, yn));
+        const __m512i vw = _mm512_set1_epi32(w), vh = _mm512_set1_epi32(h), z = _mm512_setzero_si512();
+        const __m512i xi1 = _mm512_add_epi32(xi, _mm512_set1_epi32(1)), yi1 = _mm512_add_epi32(yi, _mm512_set1_epi32(1));
+        const __mmask16 okx0 = _mm512_cmpge_epi32_mask(xi, z) & _mm512_cmplt_epi32_mask(xi, vw);
+        const __mmask16 okx1 = _mm512_cmpge_epi32_mask(xi1, z) & _mm512_cmplt_epi32_mask(xi1, vw);
+        const __mmask16 oky0 = inside & _mm512_cmpge_epi32_mask(yi, z) & _mm512_cmplt_epi32_mask(yi, vh);
+        const __mmask16 oky1 = inside & _mm512_cmpge_epi32_mask(yi1, z) & _mm512_cmplt_epi32_mask(yi1, vh);
+        const __m512i vc = _mm512_set1_epi32(c), neg = _mm512_set1_epi32(-1);
+        const __m512i o = _mm512_mullo_epi32(_mm512_add_epi32(_mm512_mullo_epi32(yi, vw), xi), vc);
+        const __m512i wc = _mm512_set1_epi32(w * c);
+        _mm512_storeu_si512(off[0], _mm512_mask_blend_epi32(oky0 & okx0, neg, o));
+        _mm512_storeu_si512(off[1], _mm512_mask_blend_epi32(oky0 & okx1, neg, _mm512_add_epi32(o, vc)));
+        _mm512_storeu_si512(off[2], _mm512_mask_blend_epi32(oky1 & okx0, neg, _mm512_add_epi32(o, wc)));
+        _mm512_storeu_si512(off[3], _mm512_mask_blend_epi32(oky1 & okx1, neg, _mm512_add_epi32(_mm512_add_epi32(o, wc), vc)));
+        _mm512_storeu_ps(wt[0], _mm512_maskz_mov_ps(oky0 & okx0, _mm512_mul_ps(fs, fe)));
+        _mm512_storeu_ps(wt[1], _mm512_maskz_mov_ps(oky0 & okx1, _mm512_mul_ps(fs, fw)));
+        _mm512_storeu_ps(wt[2], _mm512_maskz_mov_ps(oky1 & okx0, _mm512_mul_ps(fn, fe)));
+        _mm512_storeu_ps(wt[3], _mm512_maskz_mov_ps(oky1 & okx1, _mm512_mul_ps(fn, fw)));
+    }
+#else
+    for (int p = 0; p < n; p++) {
+        const float d = dep[p];
+        const float pz = rz[p] * d + trans[2];
+        const int behind = pz < 1e-6f;
+        const float pzs = behind ? 1.0f : pz;
+        const float px = rx[p] * d + trans[0], py = ry[p] * d + trans[1];
+        float gx = px / pzs / sx - 1.0f, gy = py / pzs / sy - 1.0f;
+        gx = behind ? -99.0f : gx;
+        gy = behind ? -99.0f : gy;
+        const float ix = (gx + 1.0f) * sx, iy = (gy + 1.0f) * sy;  /* grid_sample's unnormalize */
+        const float xw = floorf(ix), yn = floorf(iy);
+        const float fw = ix - xw, fe = 1.0f - fw, fn = iy - yn, fs = 1.0f - fn;
+        const int inside = (xw > -2.0f) & (xw < (float)w) & (yn > -2.0f) & (yn < (float)h);  /* 0 for NaN */
+        const int xi = (int)(inside ? xw : 0.0f), yi = (int)(inside ? yn : 0.0f);
+        const int okx0 = (xi >= 0) & (xi < w), okx1 = (xi + 1 >= 0) & (xi + 1 < w);
+        const int oky0 = inside & (yi >= 0) & (yi < h), oky1 = inside & (yi + 1 >= 0) & (yi + 1 < h);
+        const int o = (yi * w + xi) * c;
+        /* nw, ne, sw, se */
+        off[0][p] = oky0 & okx0 ? o : -1;
+        off[1][p] = oky0 & okx1 ? o + c : -1;
+        off[2][p] = oky1 & okx0 ? o + w * c : -1;
+        off[3][p] = oky1 & okx1 ? o + w * c + c : -1;
+        wt[0][p] = oky0 & okx0 ? fs * fe : 0.0f;
+        wt[1][p] = oky0 & okx1 ? fs * fw : 0.0f;
+        wt[2][p] = oky1 & okx0 ? fn * fe : 0.0f;
+        wt[3][p] = oky1 & okx1 ? fn * fw : 0.0f;
+    }
+#endif
+    const float *rv = ref + (y * w + x0) * (long)c;
+    for (int p = 0; p < n; p++) {
+        const float *a = off[0][p] >= 0 ? src + off[0][p] : zero, *b = off[1][p] >= 0 ? src + off[1][p] : zero;
+        const float *e = off[2][p] >= 0 ? src + off[2][p] : zero, *f = off[3][p] >= 0 ? src + off[3][p] : zero;
+        const float w0 = wt[0][p], w1 = wt[1][p], w2 = wt[2][p], w3 = wt[3][p];
+        float *t = tile + p * c;
+        const float *r = rv + (long)p * c;
+        /* ((((0 + nw*a) + ne*b) + sw*c) + se*d) * ref, as the scalar form */
+#define WARP_PROD(CC) for (int ch = 0; ch < (CC); ch++) \
+        t[ch] = ((((0.0f + w0 * a[ch]) + w1 * b[ch]) + w2 * e[ch]) + w3 * f[ch]) * r[ch]
+        switch (c) {
+            case 8: WARP_PROD(8); break;
+            case 16: WARP_PROD(16); break;
+            case 32: WARP_PROD(32); break;
+            default: WARP_PROD(c);
         }
+#undef WARP_PROD
+    }
+    /* acc[p] = acc[p] + prod[p, ch], ch in order, 16 pixels at once */
+#if defined(__AVX512F__)
+    const __m512i idx = _mm512_mullo_epi32(_mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+                                           _mm512_set1_epi32(c));
+    __m512 acc = _mm512_setzero_ps();
+    for (int ch = 0; ch < c; ch++) acc = _mm512_add_ps(acc, _mm512_i32gather_ps(idx, tile + ch, 4));
+    float accs[WB];
+    _mm512_storeu_ps(accs, acc);
+#else
+    float accs[WB] = {0};
+    for (int ch = 0; ch < c; ch++)
+        for (int p = 0; p < WB; p++) accs[p] = accs[p] + tile[p * c + ch];
+#endif
+    for (int p = 0; p < n; p++) sim[p] = accs[p] / (float)c;
+}
+
+void warp_cost(const float *const *srcs, int nsrc, const float *ref, int h, int w, int c, const float *rot_xyz,
+               const float *trans, const float *hyp, int d, const float *wgt, float *out, int nthreads) {
+    const long hw = (long)h * w;
+#pragma omp parallel if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
+    {
+        /* c <= 256 (checked by the caller); zero row for corners outside the image */
+        float zero[256], tile[WB * 256], sims[16][WB];
+        memset(zero, 0, sizeof zero);
+        memset(tile, 0, sizeof tile);
+        /* Depth innermost: a pixel's D projections lie close together on its epipolar line, so
+         * the source rows they read stay in cache across k (with k outermost, every depth slice
+         * streamed each source image through the cache again, latency-bound). */
+#pragma omp for schedule(dynamic, 1)
+        for (long y = 0; y < h; y++)
+            for (int x0 = 0; x0 < w; x0 += WB) {
+              for (long k = 0; k < d; k++) {
+                const int n = w - x0 < WB ? w - x0 : WB;
+                const long q0 = y * w + x0;
+                for (int i = 0; i < nsrc; i++) {
+                    float *sim = wgt ? sims[i % 16] : out + ((long)i * d + k) * hw + q0;
+                    warp_row_block(srcs[i], ref, h, w, c, rot_xyz + (long)i * 3 * hw, trans + 3 * i, hyp + k * hw + q0,
+                                   hw, y, x0, n, zero, tile, sim);
+                    if (wgt && (i % 16 == 15 || i == nsrc - 1)) {
+                        /* fold the finished sources into the running sum, in source order */
+                        float *o = out + k * hw + q0;
+                        for (int j = i - i % 16; j <= i; j++) {
+                            const float *wj = wgt + (long)j * hw + q0;
+                            for (int p = 0; p < n; p++) o[p] = j == 0 ? sims[0][p] * wj[p] : o[p] + sims[j % 16][p] * wj[p];
+                        }
+                    }
+                }
+                if (wgt) {
+                    float *o = out + k * hw + q0;
+                    for (int p = 0; p < n; p++) {
+                        float ws = wgt[q0 + p];
+                        for (int j = 1; j < nsrc; j++) ws = ws + wgt[(long)j * hw + q0 + p];
+                        o[p] = o[p] / (ws + 1e-5f);
+                    }
+                }
+              }
+            }
     }
 }
 
