@@ -11,7 +11,16 @@ import torch
 from planes import look_at, render_planes  # tests/planes.py
 
 from pipelines.depth.classic import ClassicConf
-from pipelines.depth.classic.geometric import consistency, flat_windows, noise_sigma, refine, splat
+from pipelines.depth.classic.geometric import (
+    agreement,
+    consistency,
+    flat_windows,
+    no_signal,
+    noise_sigma,
+    refine,
+    splat,
+    vote_confidence,
+)
 
 
 @pytest.fixture(scope="module")
@@ -69,11 +78,60 @@ def test_refine_recovers_a_broken_patch_and_confidence_means_agreement(scene):
     assert (out["confidence"][patch] >= 0.5).float().mean() > 0.9
     again = refine(scene["imgs"], K, E, broken, list(d[1:]), conf)
     assert torch.equal(out["depth"], again["depth"]) and torch.equal(out["confidence"], again["confidence"])
-    # Sources that disagree with the reference and with each other (each off by its own 5-7 %): no
-    # depth gets a vote, so no confidence, although the reference's own depth is right and
-    # photometrically perfect; a source's own proposal does not vote for itself.
-    liar = refine(scene["imgs"], K, E, d[0], [x * s for x, s in zip(d[1:], (0.93, 0.95, 1.05, 1.07))], conf)
+    # Sources that disagree with the reference and with each other (each off by its own 15-25 %, more
+    # than a pixel of parallax in every source): no depth gets a vote, so no confidence, although the
+    # reference's own depth is right and photometrically perfect; a source's own proposal does not
+    # vote for itself.
+    liar = refine(scene["imgs"], K, E, d[0], [x * s for x, s in zip(d[1:], (0.8, 0.85, 1.15, 1.25))], conf)
     assert (liar["confidence"] == 0).float().mean() > 0.98
+    # Off by 5-7 %: strictly (1 % of depth) nobody agrees. The two sources nearest the reference see
+    # that as under a pixel of parallax (pixel votes, half a vote each); counting strict votes only
+    # (geo_pixel_vote 0) gives no confidence at all.
+    near = [x * s for x, s in zip(d[1:], (0.93, 0.95, 1.05, 1.07))]
+    strict_only = refine(scene["imgs"], K, E, d[0], near, ClassicConf(windows=(5, 5, 5), geo_pixel_vote=0.0))
+    assert (strict_only["confidence"] == 0).float().mean() > 0.98
+    graded = refine(scene["imgs"], K, E, d[0], near, conf)
+    assert graded["confidence"].max() <= 0.5 + 1e-6  # never more than two half votes
+    assert (graded["confidence"] > 0).float().mean() > 0.2
+
+
+def test_pixel_votes_follow_each_source_parallax(scene):
+    """agreement(): a strict vote needs 1 px and 1 % of depth; a pixel vote only the pixel. Scaling
+    every source's depth by 4 % keeps the round trip within a pixel where the baseline is short
+    (0.3 m at 4 m, 160 px wide: ~0.5 px) but not 1 % of depth; at 20 % no source is within a pixel."""
+    d, K, E = scene["depth"], scene["K"], scene["E"]
+    strict, pixel = agreement(d[0], K, E, list(d[1:]), 1.0, 0.01)
+    assert (strict.float().mean((1, 2)) > 0.9).all() and torch.equal(strict & pixel, strict)
+    strict, pixel = agreement(d[0], K, E, [x * 1.04 for x in d[1:]], 1.0, 0.01)
+    assert int(strict.sum()) == 0
+    share = pixel.float().mean((1, 2))
+    assert share.max() > 0.9, share
+    strict, pixel = agreement(d[0], K, E, [x * 1.2 for x in d[1:]], 1.0, 0.01)
+    assert int(pixel.sum()) == 0
+    # confidence: a strict vote counts 1, a pixel-only vote its weight; need 2 for full confidence
+    s = torch.tensor([[[True]], [[False]], [[False]]])
+    p = torch.tensor([[[True]], [[True]], [[False]]])
+    assert float(vote_confidence(s, p, 2, 0.5)) == pytest.approx(0.75)
+    assert float(vote_confidence(s, p, 2, 0.0)) == pytest.approx(0.5)
+    assert float(vote_confidence(p, p, 2, 0.5)) == pytest.approx(1.0)
+
+
+def test_clipped_pixels_get_no_confidence_beside_texture(scene):
+    """A saturated region (a white background beside an object) whose border windows still hold
+    the neighbours' texture: the clipped pixels themselves get no confidence, textured ones keep it."""
+    d, K, E = scene["depth"], scene["K"], scene["E"]
+    imgs = scene["imgs"].clone()
+    imgs[0, :, 40:80, 60:100] = 1.0
+    gray = imgs[:1].float().mean(1, keepdim=True)
+    sig = no_signal(gray, 5)
+    flat = flat_windows(gray, 5)
+    assert sig[40:80, 60:100].all()
+    assert not flat[40:80, 60].any()  # the border column: a textured window, but clipped itself
+    out = refine(imgs, K, E, d[0], list(d[1:]), ClassicConf(windows=(5, 5, 5)))
+    assert (out["confidence"][40:80, 60:100] == 0).all()
+    outside = torch.ones_like(sig)
+    outside[36:84, 56:104] = False
+    assert (out["confidence"][outside] >= 0.5).float().mean() > 0.9
 
 
 def test_flat_windows_are_relative_to_the_image_noise():

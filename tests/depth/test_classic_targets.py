@@ -109,7 +109,8 @@ def test_dtu_scan24_masks(shared_dir, tmp_path):
     meta = json.loads((data / "meta.json").read_text())
     assert len(meta["views"]) == 20
     precision, coverage = inside.mean(), hit / total
-    # measured at 400x300: precision 0.945, coverage 0.946 (0.927 / 0.955 before confidence ignored
-    # windows flatter than the image's noise; pass 1 alone, the previous method: 0.960 / 0.771).
-    # The issue asks 0.99 / 0.95: not met (edge fattening and the table beside the model's base).
-    assert precision > 0.94 and coverage > 0.94, (precision, coverage)
+    # measured at 400x300: precision 0.949, coverage 0.952 (0.943 / 0.951 while clipped pixels still
+    # got confidence, 0.927 / 0.955 before flat windows lost it; pass 1 alone, the previous method:
+    # 0.960 / 0.771). The issue asks 0.99 / 0.95: precision not met (fattened silhouettes and the
+    # table beside the model's base; with the masks grown by 2 px it is 0.989).
+    assert precision > 0.945 and coverage > 0.945, (precision, coverage)

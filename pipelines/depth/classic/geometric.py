@@ -11,16 +11,21 @@ knowing its sources' pass-1 depths:
    plus `geo_weight` per source whose depth agrees with it (forward-backward check: reprojection
    error under `geo_px` pixels and relative depth difference under `geo_rel`), and the best wins;
 3. a short local sweep around the winner (3 hypotheses, parabola) restores sub-step precision;
-4. confidence = geometric consistency: min(votes, `geo_views`) / `geo_views`, a vote being a source
-   (or the reference's own pass-1 depth) that agrees with the final depth, except the one whose
-   candidate won (it agrees with itself trivially). It means
-   "the other views saw the same surface here", so correct depth on dark, low-contrast surfaces
-   keeps it and a photometrically good but wrong depth (repetitive texture) loses it;
-5. except where the reference window holds no signal above the image's noise (`flat_windows`):
-   there a ZNCC is meaningless and views "agree" only by sharing a prior or a neighbour's depth
-   (on real DTU photos, 50-95 % of the confident pixels outside the object masks lay on a
-   saturated or flat background). The test is relative to each image's own noise, so a dark or
-   low-contrast surface whose texture stands above its noise keeps its depth.
+4. confidence = geometric consistency: the votes of the sources (and of the reference's own pass-1
+   depth) that agree with the final depth, except the one whose candidate won (it agrees with
+   itself trivially); `geo_views` votes give full confidence. A strict vote agrees within `geo_px`
+   pixels and `geo_rel` of depth; a source within `geo_px` pixels only counts `geo_pixel_vote`
+   (on a narrow video baseline 1 % of depth is a fraction of a pixel of parallax, finer than
+   blurred frames match). It means "the other views saw the same surface here", so correct depth
+   on dark, low-contrast surfaces keeps it and a photometrically good but wrong depth
+   (repetitive texture) loses it;
+5. except where the pixel holds no signal of its own (`no_signal`): the reference window is flatter
+   than the image's noise, where a ZNCC is meaningless and views "agree" only by sharing a prior
+   or a neighbour's depth (on real DTU photos, 50-95 % of the confident pixels outside the object
+   masks lay on a saturated or flat background), or the pixel is clipped, where the window's
+   texture is its neighbours' and carries their depth outwards. The flat test is relative to each
+   image's own noise, so a dark or low-contrast surface whose texture stands above its noise keeps
+   its depth.
 
 Every step is a pure function of (sample, source depth maps): deterministic, no random numbers.
 Shapes: S sources, N candidates, h x w the reference resolution (all maps at the sample's size).
@@ -60,24 +65,18 @@ def _nearest(img: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> tuple[torch
     return img.reshape(-1)[idx.reshape(-1)].view(x.shape) * inside, inside
 
 
-def consistency(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list[torch.Tensor | None],
-                px: float, rel: float) -> torch.Tensor:
-    """Which sources agree with each candidate depth: [S,N,h,w] bool (all False for a None source).
+def _round_trips(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list[torch.Tensor | None]):
+    """Forward-backward round trip of candidate depths through each available source.
 
-    cand [N,h,w] reference depths (0 = none); K [V,3,3], E [V,4,4] (reference first); src_depths:
-    per source [h,w] pass-1 depth at the sample's resolution (0 = none) or None (not available).
-    Forward-backward: the candidate's point is projected into the source, the source's depth at that
-    pixel back-projected and projected into the reference again; it agrees when it lands within `px`
-    pixels of where it started and its depth is within `rel` of the candidate's. The source's depth
-    is back-projected at the projected point itself (not the rounded pixel), so the round trip
-    measures depth disagreement rather than rounding.
+    Yields (j, err2, dz, ok) per source j (0-based): err2 [N,h,w] the squared reprojection error in
+    reference pixels, dz [N,h,w] the back-projected depth minus the candidate, ok [N,h,w] where the
+    source saw the point. See :func:`consistency`.
     """
     N, h, w = cand.shape
     K, E = K.double(), E.double()
     ray = C.pixel_rays(K[0], h, w).to(cand.dtype)  # [3,h,w]
     ys, xs = torch.meshgrid(torch.arange(h, dtype=cand.dtype, device=cand.device),
                             torch.arange(w, dtype=cand.dtype, device=cand.device), indexing="ij")
-    out = torch.zeros(len(src_depths), N, h, w, dtype=torch.bool, device=cand.device)
     Ei = torch.linalg.inv(E[0])
     for j, dj in enumerate(src_depths, start=1):
         if dj is None:
@@ -96,9 +95,53 @@ def consistency(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths
         c = (-(K[0] @ R.T @ t)).to(cand.dtype)
         gx, gy, gz = (ds * (M[i, 0] * u + M[i, 1] * v + M[i, 2]) + c[i] for i in range(3))
         gzs = gz.clamp(min=1e-9)
-        err2 = (gx / gzs - xs) ** 2 + (gy / gzs - ys) ** 2
-        out[j - 1] = ok & (err2 < px * px) & ((gz - cand).abs() < rel * cand)
+        yield j - 1, (gx / gzs - xs) ** 2 + (gy / gzs - ys) ** 2, gz - cand, ok
+
+
+def consistency(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list[torch.Tensor | None],
+                px: float, rel: float) -> torch.Tensor:
+    """Which sources agree with each candidate depth: [S,N,h,w] bool (all False for a None source).
+
+    cand [N,h,w] reference depths (0 = none); K [V,3,3], E [V,4,4] (reference first); src_depths:
+    per source [h,w] pass-1 depth at the sample's resolution (0 = none) or None (not available).
+    Forward-backward: the candidate's point is projected into the source, the source's depth at that
+    pixel back-projected and projected into the reference again; it agrees when it lands within `px`
+    pixels of where it started and its depth is within `rel` of the candidate's. The source's depth
+    is back-projected at the projected point itself (not the rounded pixel), so the round trip
+    measures depth disagreement rather than rounding.
+    """
+    out = torch.zeros(len(src_depths), *cand.shape, dtype=torch.bool, device=cand.device)
+    for j, err2, dz, ok in _round_trips(cand, K, E, src_depths):
+        out[j] = ok & (err2 < px * px) & (dz.abs() < rel * cand)
     return out
+
+
+def agreement(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list[torch.Tensor | None],
+              px: float, rel: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per source, whether it confirms depth [h,w]: (strict [S,h,w], pixel [S,h,w]) bool.
+
+    strict: round trip within ``px`` pixels and ``rel`` relative depth (:func:`consistency`);
+    pixel: within ``px`` pixels only. The round trip's pixel error is the depth disagreement seen
+    as parallax in that source: on a wide baseline 1 px is well under 1 % of depth, so the two agree;
+    on a narrow one (video: 13-60 px of parallax per unit log-depth on the HoloLens frames) 1 %
+    of depth is a fraction of a pixel, finer than blurred frames match, and only the pixel test
+    says whether the views saw the same surface.
+    """
+    strict = torch.zeros(len(src_depths), *depth.shape, dtype=torch.bool, device=depth.device)
+    pixel = torch.zeros_like(strict)
+    for j, err2, dz, ok in _round_trips(depth[None], K, E, src_depths):
+        pixel[j] = ok[0] & (err2[0] < px * px)
+        strict[j] = pixel[j] & (dz[0].abs() < rel * depth)
+    return strict, pixel
+
+
+def vote_confidence(strict: torch.Tensor, pixel: torch.Tensor, need: int, pixel_weight: float) -> torch.Tensor:
+    """Confidence [h,w] in [0,1] from the votes of the views that confirm a depth ([S',h,w] bool each):
+    a strict vote counts 1, a vote within the pixel tolerance only counts ``pixel_weight``; ``need``
+    votes give full confidence. With the fusion threshold 0.4 and need 2, one strict or two pixel
+    votes make a depth confident."""
+    n = strict.sum(0).float() + pixel_weight * (pixel & ~strict).sum(0).float()
+    return n.clamp(max=need) / need
 
 
 def splat(src_depth: torch.Tensor, K_src: torch.Tensor, E_src: torch.Tensor, K_ref: torch.Tensor,
@@ -125,6 +168,12 @@ def splat(src_depth: torch.Tensor, K_src: torch.Tensor, E_src: torch.Tensor, K_r
 _QUANT_SIGMA = 1.0 / (255.0 * 12.0 ** 0.5)
 
 
+def clipped_pixels(gray: torch.Tensor) -> torch.Tensor:
+    """Pixels at the ends of the 8-bit range (black or saturated), same shape as gray: the sensor
+    cut their intensity off, so they carry no signal of their own."""
+    return (gray >= 1.0 - 0.5 / 255) | (gray <= 0.5 / 255)
+
+
 def noise_sigma(gray: torch.Tensor, valid_hw: tuple[int, int] | None = None) -> float:
     """Robust noise standard deviation of one luma image [1,1,h,w] (intensities in [0,1]).
 
@@ -138,8 +187,7 @@ def noise_sigma(gray: torch.Tensor, valid_hw: tuple[int, int] | None = None) -> 
         gray = gray[..., : valid_hw[0], : valid_hw[1]]
     k = gray.new_tensor([1.0, -2.0, 1.0])
     r = torch.nn.functional.conv2d(gray, (k[:, None] * k[None, :]).view(1, 1, 3, 3)) / 6.0
-    clipped = ((gray >= 1.0 - 0.5 / 255) | (gray <= 0.5 / 255)).float()
-    clipped = torch.nn.functional.max_pool2d(clipped, 3, stride=1) > 0  # the response's 3x3 support
+    clipped = torch.nn.functional.max_pool2d(clipped_pixels(gray).float(), 3, stride=1) > 0  # the response's support
     r = r[~clipped]
     return max(float(1.4826 * r.abs().median()) if r.numel() else 0.0, _QUANT_SIGMA)
 
@@ -158,6 +206,16 @@ def photometric(gray: torch.Tensor, K: torch.Tensor, E: torch.Tensor, hyp: torch
     warped, valid = C.warp_sources(gray[1:], K[0], E[0], K[1:], E[1:], hyp.clamp(min=1e-6))
     sim = C.zncc_volume(gray[:1], warped, valid, window, var_floor)
     return torch.where(hyp > 0, C.best_k_mean(sim, topk), hyp.new_tensor(-1.0))
+
+
+def no_signal(gray: torch.Tensor, window: int, valid_hw: tuple[int, int] | None = None) -> torch.Tensor:
+    """[h,w] bool: pixels whose depth no match can support, so they get no confidence: the window is
+    flatter than the image's noise (:func:`flat_windows`), or the pixel itself is clipped. A clipped
+    pixel next to an edge (a saturated background beside an object) still has a textured window,
+    but that texture is its neighbours': the window's match carries the neighbours' depth outwards
+    (foreground fattening). On DTU scan 24 at 400x300, 10 % of the fused points outside the object
+    masks came from clipped pixels and 0.2 % of those inside."""
+    return flat_windows(gray, window, valid_hw) | clipped_pixels(gray)[0, 0]
 
 
 @torch.inference_mode()
@@ -196,15 +254,17 @@ def refine(imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth1: torch.T
         photo_best = torch.maximum(s0, torch.maximum(sm, sp))
     # Votes: the sources, and the reference's own pass-1 depth, that agree with the final depth;
     # the one that proposed the winning candidate does not vote (it agrees with itself trivially).
-    agree = consistency(depth[None], K, E, src_depths, conf.geo_px, conf.geo_rel)[:, 0]  # [S,h,w]
-    own = (depth - depth1).abs() < conf.geo_rel * depth
-    voters = torch.cat([own[None], agree], 0)  # [1+S,h,w], index = proposer id
+    # The reference's own depth has no parallax to itself, so it can only vote strictly.
+    strict, pixel = agreement(depth, K, E, src_depths, conf.geo_px, conf.geo_rel)  # [S,h,w]
+    own = ((depth - depth1).abs() < conf.geo_rel * depth)[None]
     proposer = torch.tensor(owner, device=depth.device)[best[0]]  # [h,w]
-    ids = torch.arange(voters.shape[0], device=depth.device).view(-1, 1, 1)
-    n_agree = (voters & (ids != proposer)).sum(0)
+    ids = torch.arange(1 + strict.shape[0], device=depth.device).view(-1, 1, 1)
+    mine = ids != proposer
+    strict, pixel = torch.cat([own, strict], 0) & mine, torch.cat([own, pixel], 0) & mine
+    n_agree = strict.sum(0)
     avail = sum(d is not None for d in src_depths)
     need = max(1, min(conf.geo_views, avail))
-    flat = flat_windows(gray[:1], win, valid_hw)
-    confidence = (n_agree.clamp(max=need).float() / need) * (depth > 0) * ~flat
+    flat = no_signal(gray[:1], win, valid_hw)
+    confidence = vote_confidence(strict, pixel, need, conf.geo_pixel_vote) * (depth > 0) * ~flat
     return {"depth": depth, "confidence": confidence, "agree": n_agree, "choice": best[0],
             "photo": photo_best, "flat": flat}

@@ -67,6 +67,11 @@ class ClassicConf:
     """Pass 2 candidate score: ZNCC + geo_weight per agreeing source (up to geo_views)."""
     geo_views: int = 2
     """Agreeing sources for full confidence (confidence = min(agreeing, geo_views) / geo_views)."""
+    geo_pixel_vote: float = 0.5
+    """Pass 2 confidence: a source whose round trip lands within geo_px pixels but not within geo_rel
+    of depth counts this much of a vote (a strict one counts 1; geometric.vote_confidence). On a
+    narrow video baseline 1 % of depth is under a pixel of parallax: two sources within a pixel then
+    make a depth confident where one would need sub-pixel agreement. 0 = strict votes only."""
     geo_step: float = 0.0
     """Pass 2 local sweep: +-this fraction of the depth around the winning candidate (0 = none: on
     the development scene it changed no figure and costs a third of pass 2)."""
@@ -340,11 +345,12 @@ def complete_planar(sample: dict, out: dict, src_depths: list, conf: ClassicConf
         hyp, ph_cur = torch.stack([torch.where(cand, depth, torch.zeros_like(depth)), dp]), None
     ph = geometric.photometric(gray, K, E, hyp, conf.planar_window, conf.var_floor, conf.topk)
     ph_cur, ph_plane = (ph[0], ph[1]) if ph_cur is None else (ph_cur, ph[0])
-    votes = geometric.consistency(dp[None], K, E, src_depths, conf.geo_px, conf.geo_rel)[:, 0].sum(0)
+    strict, pixel = geometric.agreement(dp, K, E, src_depths, conf.geo_px, conf.geo_rel)
+    votes = strict.sum(0)
     take = cand & ((votes > 0) | (ph_plane >= ph_cur - conf.planar_margin))
     need = max(1, min(conf.geo_views, sum(d is not None for d in src_depths)))
-    c_new = torch.where(votes > 0, votes.clamp(max=need).float() / need,
-                        torch.full_like(confidence, conf.planar_conf))
+    c_geo = geometric.vote_confidence(strict, pixel, need, conf.geo_pixel_vote)
+    c_new = torch.where(c_geo > 0, c_geo, torch.full_like(confidence, conf.planar_conf))
     flat = out.get("flat")
     if flat is not None:
         # geometric.py gives no confidence where the reference window holds nothing above the
