@@ -59,10 +59,11 @@ def test_two_pass_views_resume_and_threshold(scene, tmp_path, monkeypatch):
     assert first == [] and second[-1] == 1 and second.count(0) == 1  # both passes resumed
     assert m["method"] == "classic" and m["fusion_conf_thresh"] == pytest.approx(0.4)
     assert not (ws.path("depth") / "pass1").exists()  # pass-1 maps stay in staging
-    # Confidence counts the views that agree (two votes for 1.0), and it means right depth.
+    # Confidence counts the views that agree (two votes for 1.0; a source within a pixel but not
+    # within 1 % of depth counts half a vote), and it means right depth.
     c, d = read_pfm(ws.path("confidence", "00000000.pfm")), read_pfm(ws.path("depth", "00000000.pfm"))
     gt = read_pfm(scene / "gt" / "depth" / "00000000.pfm")
-    assert set(np.unique(c)) <= {0.0, 0.5, 1.0}
+    assert set(np.unique(c)) <= {0.0, 0.25, 0.5, 0.75, 1.0}
     right = (np.abs(d - gt) < 0.02 * gt) & (gt > 0)
     sure, unsure = (c == 1.0) & (gt > 0), (c == 0.0) & (gt > 0)
     assert sure.mean() > 0.08 and right[sure].mean() > 0.9 and right[unsure].mean() < 0.5
