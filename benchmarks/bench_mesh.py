@@ -12,6 +12,8 @@ RSS of that process (load average printed beside it: the machine is shared).
 
     python benchmarks/bench_mesh.py --scenes object:21 street:22 room:23 --size 640 480 --views 12
     python benchmarks/bench_mesh.py --workspaces ws=scene ...   # remesh existing chains of synth scenes
+    python benchmarks/bench_mesh.py --workspaces ws=scene --variants '{"trim_cells": 2.25}' '{"max_depth": 12}'
+        # + other mesh options on the same clouds (one line each, the stage's mesh.ply is not touched)
     python benchmarks/bench_mesh.py --points 5000000 --repeat 3 --modes default single-d10
     python benchmarks/bench_mesh.py --report WS --repeat 5   # report.html from scratch vs reused pictures
     python benchmarks/bench_mesh.py --screenshot /tmp/report.png --scenes object:5   # + report.html in Chromium
@@ -68,22 +70,38 @@ def quality(kind: str, seed: int, size, views: int, root: Path) -> dict:
                 seconds=man["seconds"], peak_rss_mb=man.get("peak_rss_mb"), depth=man["stats"]["depth"], ws=str(ws))
 
 
-def score_workspace(ws: Path, scene: Path) -> dict:
-    """Mesh an existing workspace's fused.ply again (the stage, --force) and score cloud and mesh."""
+def score_workspace(ws: Path, scene: Path, variants: list[dict]) -> dict:
+    """Mesh an existing workspace's fused.ply again (the stage, --force) and score cloud and mesh;
+    then each variant (MeshConf fields that differ from the defaults) on the same cloud, in memory."""
     from pipelines import mesh as mesh_stage
     from pipelines.io import read_ply
     from pipelines.mesh import metrics
+    from pipelines.mesh.poisson import surface
     from pipelines.workspace import Workspace
 
     res = mesh_stage.run(Workspace(ws), mesh_stage.MeshConf(), force=True)
     gt, gp = read_ply(scene / "gt" / "mesh.ply"), read_ply(scene / "gt" / "points.ply")["xyz"]
     cloud, mesh = read_ply(ws / "fused.ply"), read_ply(ws / "mesh.ply")
     kind = json.loads((scene / "gt" / "scene.json").read_text())
-    return dict(scene=f"{kind['kind']}:{kind['seed']} {kind['size'][0]}x{kind['size'][1]}",
-                cloud=metrics.cloud_scores(cloud["xyz"], gt["xyz"], gt["faces"], gp, TOL),
-                mesh=metrics.mesh_scores(mesh["xyz"], mesh["faces"], gt["xyz"], gt["faces"], gp, TOL),
-                seconds=res.manifest["seconds"], peak_rss_mb=res.manifest.get("peak_rss_mb"),
-                depth=res.manifest["stats"]["depth"], ws=str(ws))
+    out = dict(scene=f"{kind['kind']}:{kind['seed']} {kind['size'][0]}x{kind['size'][1]}",
+               cloud=metrics.cloud_scores(cloud["xyz"], gt["xyz"], gt["faces"], gp, TOL),
+               mesh=metrics.mesh_scores(mesh["xyz"], mesh["faces"], gt["xyz"], gt["faces"], gp, TOL),
+               seconds=res.manifest["seconds"], peak_rss_mb=res.manifest.get("peak_rss_mb"),
+               depth=res.manifest["stats"]["depth"], ws=str(ws), variants=[])
+    for v in variants:
+        t = time.perf_counter()
+        m = surface(cloud["xyz"], cloud["normals"], cloud.get("rgb"), mesh_stage.MeshConf(**v))
+        out["variants"].append(dict(options=v, seconds=time.perf_counter() - t, depth=m["stats"]["depth"],
+                                    mesh=metrics.mesh_scores(m["vertices"], m["triangles"], gt["xyz"], gt["faces"],
+                                                             gp, TOL)))
+    return out
+
+
+def _targets(cloud: dict, mesh: dict) -> str:
+    """Which of the issue's three targets a mesh meets against its cloud (upper case = met)."""
+    return " ".join([("ACC" if mesh["accuracy_median"] <= cloud["accuracy_median"] else "acc"),
+                     ("FAR" if mesh["far_area"] <= 0.02 else "far"),
+                     ("COMP" if mesh["completeness"] >= cloud["completeness"] else "comp")])
 
 
 MODES = {
@@ -194,6 +212,8 @@ def main() -> None:
     ap.add_argument("--scenes", nargs="*", default=[], help="kind:seed, e.g. object:21 street:22 room:23")
     ap.add_argument("--workspaces", nargs="*", default=[],
                     help="WS=SCENE pairs: remesh a workspace's fused.ply (a synth SCENE's chain) and score it")
+    ap.add_argument("--variants", nargs="*", default=[], metavar="JSON",
+                    help="with --workspaces: also score these mesh options, e.g. '{\"trim_cells\": 2.25}'")
     ap.add_argument("--size", type=int, nargs=2, default=(640, 480))
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--root", type=Path, default=Path("/tmp/bench_mesh"), help="scenes and workspaces (reused)")
@@ -210,7 +230,9 @@ def main() -> None:
     rows = []
     jobs = [lambda k=k, s=s: quality(k, int(s), tuple(a.size), a.views, a.root) for k, s in
             (spec.split(":") for spec in a.scenes)]
-    jobs += [lambda w=w, s=s: score_workspace(Path(w), Path(s)) for w, s in (spec.split("=") for spec in a.workspaces)]
+    variants = [json.loads(v) for v in a.variants]
+    jobs += [lambda w=w, s=s: score_workspace(Path(w), Path(s), variants)
+             for w, s in (spec.split("=") for spec in a.workspaces)]
     for job in jobs:
         r = job()
         rows.append(r)
@@ -219,7 +241,12 @@ def main() -> None:
               f"of points, comp {100 * c['completeness']:.1f} %, {c['points']:,} pts | mesh: acc "
               f"{1000 * m['accuracy_median']:.2f} mm, far {100 * m['far_area']:.2f} % of area, comp "
               f"{100 * m['completeness']:.1f} %, {m['triangles']:,} tris, depth {r['depth']}, {r['seconds']:.1f} s, "
-              f"{r['peak_rss_mb']:.0f} MB | loadavg {_loadavg()}", flush=True)
+              f"{r['peak_rss_mb']:.0f} MB [{_targets(c, m)}] | loadavg {_loadavg()}", flush=True)
+        for v in r.get("variants", []):
+            vm = v["mesh"]
+            print(f"{'':>10}  variant {json.dumps(v['options'])}: acc {1000 * vm['accuracy_median']:.2f} mm, far "
+                  f"{100 * vm['far_area']:.2f} % of area, comp {100 * vm['completeness']:.1f} %, {vm['triangles']:,} "
+                  f"tris, depth {v['depth']}, {v['seconds']:.1f} s [{_targets(c, vm)}]", flush=True)
     if rows:
         ratio = np.median([r["mesh"]["accuracy_median"] / r["cloud"]["accuracy_median"] for r in rows])
         comp = np.median([r["mesh"]["completeness"] - r["cloud"]["completeness"] for r in rows])

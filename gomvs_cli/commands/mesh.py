@@ -17,9 +17,12 @@ from .common import force_option, open_workspace, workspace_option
               help="Drop surface whose Poisson density is this many octree levels below the median (0 = off).")
 @click.option("--trim-cells", type=float, default=None,
               help="Drop surface farther than this many octree cells from the nearest fused point.")
+@click.option("--trim-spacings", type=float, default=None,
+              help="Also keep surface within this many local sample spacings of a point where the cloud is "
+                   "sparse (more complete, more invented surface; 0 = off).")
 @click.option("--simplify", type=int, default=None, metavar="N", help="Decimate to at most N triangles.")
 @force_option
-def command(workspace, depth, max_depth, density_drop, trim_cells, simplify, force) -> None:
+def command(workspace, depth, max_depth, density_drop, trim_cells, trim_spacings, simplify, force) -> None:
     """Screened Poisson surface of WS/fused.ply, trimmed to where views looked -> WS/mesh.ply.
 
     Uses the fused point normals. The octree depth follows the scene's scale; surface the points
@@ -28,7 +31,7 @@ def command(workspace, depth, max_depth, density_drop, trim_cells, simplify, for
     """
     from pipelines import mesh
 
-    given = dict(density_drop=density_drop, trim_cells=trim_cells)
+    given = dict(density_drop=density_drop, trim_cells=trim_cells, trim_spacings=trim_spacings)
     conf = mesh.MeshConf(depth=depth, max_depth=max_depth, simplify=simplify,
                          **{k: v for k, v in given.items() if v is not None})
     mesh.run(open_workspace(workspace), conf, force=force)

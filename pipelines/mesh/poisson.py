@@ -13,8 +13,10 @@
    Poisson density (the octree depth of the samples that support them) is ``density_drop`` levels
    below the median go (a relative test: a fixed quantile would always cut that share, even off a
    fully seen surface), and so does every vertex farther than ``trim_cells`` cells from the nearest
-   input point (the real
-   cloud, not the thinned one); then pieces with fewer than ``min_piece`` triangles.
+   input point (what Poisson got: the points or their per-cell averages); with ``trim_spacings``
+   a point in a sparse part also keeps surface out to its own sample spacing (more complete, and
+   more invented surface where the sparse points are wrong: off by default); then pieces with
+   fewer than ``min_piece`` triangles.
 5. Optional quadric decimation to a triangle budget.
 """
 
@@ -46,6 +48,11 @@ class SurfaceParams:
     ~4x sparser than typical); 0 = no density trim."""
     trim_cells: float = 1.5
     """Drop vertices farther than this many cells from the nearest input point."""
+    trim_spacings: float = 0.0
+    """Where the points are sparser than the cell, a point also keeps surface within this many of
+    its local sample spacings (1/sqrt of the density around it, from its 8th neighbour), up to
+    ``trim_max_cells`` cells; 0 = the fixed radius only."""
+    trim_max_cells: float = 4.0
     min_piece: int = 10
     """Drop connected pieces with fewer triangles than this (specks left by the trims)."""
     simplify: int | None = None
@@ -160,7 +167,7 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
 
     # Trim against what Poisson was given: the points, or their per-cell averages (each within a
     # cell's diagonal of the points it stands for; a k-d tree of all 5 M points would cost more).
-    far = cKDTree(tx).query(verts, k=1, distance_upper_bound=p.trim_cells * cell, workers=-1)[0] > p.trim_cells * cell
+    far = _far_from_points(verts, tx, cell, p)
     sparse = dens < np.median(dens) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)
     mesh = _o3d_mesh(verts, tris, vcol)
     mesh.remove_vertices_by_mask(far | sparse)
@@ -193,6 +200,24 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
         trimmed_far=int(far.sum()), trimmed_sparse=int((sparse & ~far).sum()), triangles_after_trim=t_trimmed,
         vertices=len(out["vertices"]), triangles=len(out["triangles"]), seconds=seconds)
     return out
+
+
+def _far_from_points(verts: np.ndarray, pts: np.ndarray, cell: float, p: SurfaceParams) -> np.ndarray:
+    """[V] bool: vertices no point supports. A point supports surface within trim_cells cells, or
+    within trim_spacings of its own sample spacing where the points are sparse (up to trim_max_cells
+    cells): an isolated point stands for the patch around it, as far as its neighbours are away."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(pts)
+    r0 = p.trim_cells * cell
+    if p.trim_spacings <= 0:
+        return tree.query(verts, k=1, distance_upper_bound=r0, workers=-1)[0] > r0
+    k = min(8, len(pts) - 1)
+    dk = tree.query(pts, k=k + 1, workers=-1)[0][:, k]
+    reach = np.clip(p.trim_spacings * dk * np.sqrt(np.pi / k), r0, p.trim_max_cells * cell)  # [N]
+    d, i = tree.query(verts, k=8, distance_upper_bound=reach.max(), workers=-1)  # [V,8]
+    ok = np.isfinite(d)
+    return ~np.any(ok & (d <= reach[np.where(ok, i, 0)]), axis=1)
 
 
 def _o3d_mesh(verts: np.ndarray, tris: np.ndarray, colors: np.ndarray | None):

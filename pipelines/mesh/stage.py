@@ -90,7 +90,7 @@ def run(ws: Workspace, conf: MeshConf | None = None, force: bool = False) -> Sta
     del cloud
     if len(m["triangles"]) == 0:
         raise GomvsError(f"{ws.fused_path}: the trimmed surface is empty; raise --trim-cells (now {conf.trim_cells}) "
-                         "or --density-drop (now {conf.density_drop})")
+                         f"or --density-drop (now {conf.density_drop})")
     write_mesh(stage.out("mesh.ply"), m["vertices"], m["triangles"], m["colors"], m["vertex_normals"])
     cam, hw = _preview_camera(ws, (ws.manifest("fuse") or {}).get("options", {}).get("views"))
     mesh_png(stage.out("mesh", "preview.png"), m["vertices"], m["triangles"], m["colors"], cam.K, cam.extrinsic, hw)

@@ -63,6 +63,32 @@ def test_surface_is_closer_than_points_and_invents_nothing(kind, seed, n):
     assert np.abs(m["colors"][::20].astype(int) - rgb[near].astype(int)).mean() < 40
 
 
+def test_trim_spacings_covers_a_sparse_patch_without_inventing_surface():
+    """A slab of the scene sampled 10x sparser (a part fewer views agreed on): the fixed trim radius
+    (1.5 cells) leaves holes between its points; trim_spacings=1 keeps surface as far as each point's
+    neighbours are, so the patch is as complete as its points, and what it adds is still on the GT."""
+    scene = make_scene("object", 6)
+    xyz, nrm, rgb = sample_surface(scene, 60_000, seed=6)
+    xyz = xyz + nrm * np.random.default_rng(6).normal(0, 0.002, (len(xyz), 1))
+    lo, hi = scene.bbox
+    a, b = lo[0] + 0.3 * (hi[0] - lo[0]), lo[0] + 0.6 * (hi[0] - lo[0])
+    slab = (xyz[:, 0] > a) & (xyz[:, 0] < b)
+    keep = ~slab | (np.arange(len(xyz)) % 10 == 0)
+    pts, nrm, rgb = xyz[keep], nrm[keep], rgb[keep]
+    gt = sample_surface(scene, 20_000, seed=7)[0]
+    gt = gt[(gt[:, 0] > a + 0.05) & (gt[:, 0] < b - 0.05)]  # GT inside the sparse slab
+    fixed, spaced = (surface(pts, nrm, rgb, SurfaceParams(trim_spacings=t)) for t in (0.0, 1.0))
+    tol = fixed["stats"]["cell"]  # one cell: the fixed radius is 1.5 of them
+    cloud = metrics.cloud_scores(pts, scene.vertices, scene.triangles, gt, tol)
+    f, s = (metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, tol, 30_000)
+            for m in (fixed, spaced))
+    # Measured: completeness within one cell 0.07 (fixed) / 0.82 (spaced) / 0.18 (points).
+    assert s["completeness"] >= cloud["completeness"] > f["completeness"] + 0.05, (f, s, cloud)
+    # What it adds lies on the surface, to within a cell (the sparse slab's points are ~3 cells apart, so
+    # finer than that nothing is claimed): far area 1.2 % (fixed 0.8 %), accuracy 1.26 mm vs the points' 1.34.
+    assert s["far_area"] <= 0.02 and s["accuracy_median"] <= 1.1 * cloud["accuracy_median"], (s, cloud)
+
+
 def test_simplify_keeps_to_the_budget():
     scene = make_scene("object", 2)
     xyz, nrm, rgb = sample_surface(scene, 60_000, seed=2)
