@@ -131,6 +131,10 @@ def test_mesh_cache_and_option_change(mesh_chain, tmp_path):
     assert len(read_ply(ws / "mesh.ply")["faces"]) <= 3000
     assert (ws / "mesh" / "manifest.json").stat().st_mtime_ns != mtime
     assert {s: (ws / s / "manifest.json").stat().st_mtime_ns for s in before} == before
+    key = json.loads((ws / "mesh" / "manifest.json").read_text())["key"]
+    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000", "--trim-spacings", "1"])
+    man = json.loads((ws / "mesh" / "manifest.json").read_text())
+    assert r.exit_code == 0 and man["options"]["trim_spacings"] == 1.0 and man["key"] != key, r.output
 
 
 def _one_error_line(r) -> str:
