@@ -179,7 +179,10 @@ def main() -> None:
     tmp.mkdir(parents=True, exist_ok=True)
     rows = []
     cpu = torch.backends.cpu.get_cpu_capability()
-    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
+    # Each busy process spins until the benchmark ends, and stops by itself once its parent is gone
+    # (a benchmark killed by a signal would otherwise leave it spinning).
+    spin = f"import os\nwhile os.getppid() == {os.getpid()}:\n    for _ in range(100000): pass"
+    busy = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(a.busy)]
     t_busy = time.perf_counter()
     print(f"# device {device}  torch {torch.__version__}  cpu capability {cpu}  threads {torch.get_num_threads()}  "
           f"views {a.views}  weights {'golden random' if GOLDEN.exists() else 'random init'}  busy processes {a.busy}  "
