@@ -18,7 +18,8 @@ frames with sensor depth), runs ``gomvs sfm`` in a fresh process (synthetic: --m
   with the true depth there), which mixes a focal error into where it looks;
 - reprojection error, parallax (median widest ray angle), the focal start mapping kept, and the
   f ratio and error of the model mapping reached from COLMAP's own start (what the code before
-  the focal starts kept; its depth is not measured, the model is not kept).
+  the focal starts kept; its depth is not measured, the model is not kept), and every start's
+  f ratio and error ("calibrated": the self-calibrated start, held during mapping).
 
 ``--code DIR`` (repeatable) runs the command with another checkout's code on the same frames, so
 before and after are one invocation. Scenes are rendered once (by this checkout) and kept in --keep.
@@ -91,9 +92,10 @@ def main() -> None:
     from pipelines.synth import render_scene
 
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench_video-"))
-    print(f"load average before: {open('/proc/loadavg').read().split()[:3]}")
+    print(f"load average before: {open('/proc/loadavg').read().split()[:3]}, sfm --threads {args.threads}")
     head = ("case", "path", "matcher", "code", "reg", "f ratio", "depth med", "depth lo-hi", "depth (GT K)",
-            "reproj px", "parallax deg", "start kept", "COLMAP start: f ratio, px", "sfm s")
+            "reproj px", "parallax deg", "start kept", "COLMAP start: f ratio, px", "sfm s",
+            "every start: f ratio/px")
     print(" | ".join(head))
     print(" | ".join("---" for _ in head))
     for name in args.cases:
@@ -125,11 +127,13 @@ def main() -> None:
                 first = (starts.get("tried") or [None])[0]  # the model the mapper reached from COLMAP's own start
                 colmap = "-" if first is None else (f"{first['focal'] * m['max_side'] / m['f_true']:.3f}, "
                                                     f"{first['error']:.3f}")
+                every = " ".join(f"{t['start']}:{t['focal'] * m['max_side'] / m['f_true']:.3f}/{t['error']:.3f}"
+                                 for t in starts.get("tried") or [])
                 print(" | ".join([name, path, matcher, code.name, f"{len(m['views'])}", f"{m['f_ratio']:.3f}",
                                   f"{np.median(v):.3f}", f"{v.min():.3f}-{v.max():.3f}",
                                   f"{np.nanmedian(m['depth_gt_k']):.3f}", f"{m['error']:.3f}",
                                   f"{starts.get('parallax_deg', '-')}", f"{starts.get('chosen', '-')}", colmap,
-                                  f"{seconds:.0f}"]), flush=True)
+                                  f"{seconds:.0f}", every or "-"]), flush=True)
     print(f"load average after: {open('/proc/loadavg').read().split()[:3]}")
 
 

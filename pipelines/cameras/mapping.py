@@ -9,8 +9,10 @@ truth after aligning the camera centres; starts at 240 and 600 px reached f = 32
 and the true depth (the known camera gives 0.212 px). The error surface around the wrong model is
 flat (f held at 1.0-1.4x and re-adjusted: 0.613-0.623 px), so refining, or a focal-length
 covariance taken there, cannot tell; only another start does. Hence :func:`focal_starts`: when
-the model has little parallax (a video-like sequence), map again from a spread of focal lengths
-and keep the model that explains the images best.
+the model has little parallax (a video-like sequence), map again from the focal length the image
+pairs' fundamental matrices give (:func:`self_calibrated`, held while mapping) and from a spread
+of focal lengths, and keep the model that explains the images best. The spread alone was not
+enough: on one COLMAP thread (deterministic) every start of it ended in the wrong model.
 """
 
 from __future__ import annotations
@@ -44,11 +46,11 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     """
     import pycolmap
 
-    def options(relaxed: bool, hold_distortion: bool = True):
+    def options(relaxed: bool, hold_distortion: bool = True, hold_focal: bool = False):
         o = pycolmap.IncrementalPipelineOptions()
         o.num_threads = num_threads
         o.random_seed = seed
-        if fixed_intrinsics:
+        if fixed_intrinsics or hold_focal:
             o.ba_refine_focal_length = o.ba_refine_principal_point = o.ba_refine_extra_params = False
         elif hold_distortion:
             o.ba_refine_extra_params = False
@@ -57,9 +59,10 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
             o.mapper.abs_pose_min_inlier_ratio = 0.1
         return o
 
-    def incremental(relaxed: bool, hold_distortion: bool = True, db: str = database):
+    def incremental(relaxed: bool, hold_distortion: bool = True, db: str = database, hold_focal: bool = False):
         pycolmap.set_random_seed(seed)
-        recs = pycolmap.incremental_mapping(db, image_dir, str(out_try), options=options(relaxed, hold_distortion))
+        recs = pycolmap.incremental_mapping(db, image_dir, str(out_try),
+                                            options=options(relaxed, hold_distortion, hold_focal))
         return max(recs.values(), key=lambda r: r.num_reg_images(), default=None), len(recs)
 
     def global_():
@@ -88,14 +91,16 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
         if retry is not None and (best is None or retry.num_reg_images() > best.num_reg_images()):
             best, relaxed = retry, True
     distortion = starts = None
-    if mapper == "incremental" and not fixed_intrinsics and best is not None:
-        if best.num_reg_images() < n_images:  # held distortion may be what stops a strongly distorted lens
+    if mapper == "incremental" and not fixed_intrinsics:
+        if best is not None and best.num_reg_images() < n_images:  # held distortion may stop a distorted lens
             free, _ = incremental(relaxed, hold_distortion=False)
             if free is not None and free.num_reg_images() > best.num_reg_images():
                 best = free
+        # also when no model came out: the initial-pair search depends on the focal length it assumes
         best, starts = focal_starts(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
-                                    lambda copy: incremental(relaxed, db=copy)[0])
-        best, distortion = decide_distortion(best)
+                                    lambda copy, hold=False: incremental(relaxed, db=copy, hold_focal=hold)[0], seed)
+        if best is not None:
+            best, distortion = decide_distortion(best)
     if best is None or best.num_reg_images() < 2:
         got = 0 if best is None else best.num_reg_images()
         if verified:  # the photos do overlap: the geometry, not the content, is the problem
@@ -127,18 +132,20 @@ def parallax(rec) -> float:
     return float(np.median(angles)) if angles else 0.0
 
 
-def focal_starts(rec, database: str, folder: Path, min_angle: float, remap):
-    """Map a weak-parallax model again from each focal length in FOCAL_STARTS and keep the best:
-    most registered images, then lowest mean reprojection error (a wrong basin left 3x the error
-    of the right one in every case measured; the error of the same basin varies by < 2 %).
+def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed: int = 0):
+    """Map a weak-parallax model again from a self-calibrated focal length and from each one in
+    FOCAL_STARTS, and keep the best: most registered images, then the lowest mean reprojection
+    error (a wrong model left 3x the error of the right one in every case measured; the error
+    of the same model varies by < 2 %).
 
     Weak parallax = the model's median widest ray angle (:func:`parallax`) below ``min_angle``,
-    COLMAP's own minimum for the first image pair (16 deg): a video or a short, forward baseline.
-    Only cameras without a focal-length prior (EXIF) are started elsewhere; ``remap(db)`` maps
-    from a copy of the database. Returns (model, record of the starts or None when not tried)."""
+    COLMAP's own minimum for the first image pair (16 deg): a video or a short, forward baseline;
+    no model at all counts as weak. Only cameras without a focal-length prior (EXIF) are started
+    elsewhere. ``remap(db, hold)`` maps from a copy of the database, with the focal length held
+    if ``hold``. Returns (model, record of the starts or None when not tried)."""
     import pycolmap
 
-    angle = parallax(rec)
+    angle = 0.0 if rec is None else parallax(rec)
     db = pycolmap.Database.open(database)
     try:
         cameras = db.read_all_cameras()
@@ -154,29 +161,84 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap):
         return {"start": start, "focal": round(float(np.median(f)), 4), "registered": r.num_reg_images(),
                 "error": round(float(r.compute_mean_reprojection_error()), 4)}
 
-    tried = [summary(rec, "colmap")]
-    best, best_try = rec, tried[0]
+    tried = [] if rec is None else [summary(rec, "colmap")]
+    best, best_try = rec, (tried or [None])[0]
+
+    def consider(r, start):
+        nonlocal best, best_try
+        if r is None:
+            return
+        tried.append(summary(r, start))
+        if best_try is None or ((tried[-1]["registered"], -tried[-1]["error"])
+                                > (best_try["registered"], -best_try["error"])):
+            best, best_try = r, tried[-1]
+
+    consider(*self_calibrated(database, folder, sizes, remap, seed))
     for start in FOCAL_STARTS:
         copy = folder / f"focal-{start}.db"
         shutil.copy2(database, copy)
-        db = pycolmap.Database.open(str(copy))
-        try:
-            for cam in db.read_all_cameras():
-                if cam.camera_id in sizes:
-                    p = np.array(cam.params)
-                    p[cam.focal_length_idxs()] = start * sizes[cam.camera_id]
-                    cam.params = p
-                    db.update_camera(cam)
-        finally:
-            db.close()
+        _set_focal(str(copy), {i: start * side for i, side in sizes.items()})
         r = remap(str(copy))
         copy.unlink(missing_ok=True)
-        if r is None:
-            continue
-        tried.append(summary(r, start))
-        if (tried[-1]["registered"], -tried[-1]["error"]) > (best_try["registered"], -best_try["error"]):
-            best, best_try = r, tried[-1]
-    return best, {"parallax_deg": round(angle, 2), "chosen": best_try["start"], "tried": tried}
+        consider(r, start)
+    return best, {"parallax_deg": round(angle, 2), "chosen": None if best_try is None else best_try["start"],
+                  "tried": tried}
+
+
+def self_calibrated(database: str, folder: Path, sizes: dict, remap, seed: int):
+    """A model mapped with the focal length held where the fundamental matrices of the image pairs
+    put it (COLMAP's view-graph calibration, the self-calibration GLOMAP runs before global
+    mapping), then refined in one bundle adjustment. Holding it matters: on the straight walk
+    (true f 323 px) mapping with f held at 0.7-1.0x the truth ended in the right model every time
+    and at >= 1.1x in the wrong one; with f free, starts at 1.0x and 1.5x both ended in the wrong one
+    (1.29x) and 1.2x in the right one (`--threads 1`). The refinement afterwards finds the truth:
+    the calibration's 0.985x became 1.000x. Returns (model or None, "calibrated")."""
+    import pycolmap
+
+    copy = folder / "calibrated.db"
+    shutil.copy2(database, copy)
+    try:
+        o = pycolmap.ViewGraphCalibrationOptions()
+        o.random_seed = seed
+        before = _focals(str(copy))
+        # false, or focal lengths unchanged: no pair had a fundamental matrix to calibrate from (on a
+        # very short walk every pair is explained by a homography)
+        if not pycolmap.calibrate_view_graph(str(copy), o) or _focals(str(copy)) == before:
+            return None, "calibrated"
+        r = remap(str(copy), True)
+    finally:
+        copy.unlink(missing_ok=True)
+    if r is not None:
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = True, False, False
+        pycolmap.bundle_adjustment(r, ba)
+    return r, "calibrated"
+
+
+def _focals(database: str) -> dict:
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        return {c.camera_id: float(c.params[c.focal_length_idxs()[0]]) for c in db.read_all_cameras()}
+    finally:
+        db.close()
+
+
+def _set_focal(database: str, focal: dict) -> None:
+    """Set the focal length(s) of the cameras named in ``focal`` (camera id -> px) in a database."""
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        for cam in db.read_all_cameras():
+            if cam.camera_id in focal:
+                p = np.array(cam.params)
+                p[cam.focal_length_idxs()] = focal[cam.camera_id]
+                cam.params = p
+                db.update_camera(cam)
+    finally:
+        db.close()
 
 
 def decide_distortion(rec, min_gain: float = 0.1):

@@ -188,10 +188,11 @@ def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict
     d.pop("num_threads")
     d.pop("images")
     # "distortion": lens distortion is decided after mapping (mapping.decide_distortion), "focal
-    # starts": weak-parallax models are mapped again from other focal lengths (mapping.focal_starts);
+    # starts": weak-parallax models are mapped again from a self-calibrated focal length and others
+    # (mapping.focal_starts);
     # recorded so that workspaces mapped by the older rules are mapped again
     return {**d, "source": "sfm", "inputs": inputs, "camera_mode": camera_mode, "matcher": matcher,
-            "distortion": "decided after mapping", "focal_starts": "below 16 deg parallax"}
+            "distortion": "decided after mapping", "focal_starts": "below 16 deg parallax, self-calibrated"}
 
 
 def _check_conf(conf: SfmConf) -> None:

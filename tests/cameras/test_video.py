@@ -78,7 +78,8 @@ def forward_walk(tmp_path_factory):
 
 
 def _sfm(scene: Path, ws: Path, *extra: str) -> None:
-    r = CliRunner().invoke(cli, ["-q", "sfm", str(scene / "images"), "-w", str(ws), "--threads", "2",
+    threads = [] if "--threads" in extra else ["--threads", "2"]
+    r = CliRunner().invoke(cli, ["-q", "sfm", str(scene / "images"), "-w", str(ws), *threads,
                                  "--matcher", "sequential", "--overlap", "5", *extra])
     assert r.exit_code == 0, r.output
 
@@ -94,21 +95,21 @@ def test_forward_video_with_known_camera_keeps_the_depth_scale(forward_walk, tmp
     assert abs(m["f_ratio"] - 1) < 1e-6
 
 
-@pytest.mark.xfail(strict=False, reason="not robust: COLMAP on 2 threads lands in the right model in most runs, "
-                   "on 1 thread (deterministic) every focal start ends in the wrong one (f 1.29x); issue #14 part 5")
 def test_forward_video_without_camera_finds_focal_and_depth_scale(forward_walk, tmp_path):
-    """The same walk WITHOUT the camera. Before: mapping from COLMAP's start (f = 1.2 x 400 px)
-    ended in a wrong model (f 1.29x, 0.615 px, depth 0.68-0.81x) that refining cannot leave; now
-    the little parallax makes mapping start again from other focal lengths and keep the model
-    with the lowest error: the focal length within 3 % and every view's depth within 4 %."""
-    _sfm(forward_walk, tmp_path / "ws")
+    """The same walk WITHOUT the camera, on one COLMAP thread (deterministic). Before: mapping from
+    COLMAP's start (f = 1.2 x 400 px) ended in a wrong model (f 1.29x, 0.615 px, depth 0.68-0.81x)
+    that refining cannot leave, and on one thread so did every other focal start. Now the little
+    parallax makes mapping also start from the focal length the image pairs' fundamental matrices
+    give (self-calibration), held while mapping: the focal length within 3 % and every view's
+    depth within 4 %."""
+    _sfm(forward_walk, tmp_path / "ws", "--threads", "1")
     m = depth_scale(tmp_path / "ws", forward_walk, lambda stem: read_pfm(forward_walk / "gt" / "depth" / f"{stem}.pfm"))
     assert len(m["views"]) == 12
     assert abs(m["f_ratio"] - 1) < 0.03, m["f_ratio"]
     assert np.all(np.abs(m["views"] - 1) < 0.04), m["views"]
     mapping = json.loads((tmp_path / "ws" / "sfm" / "manifest.json").read_text())["steps"]["mapping"]
     starts = mapping["focal_starts"]
-    assert starts["parallax_deg"] < 16 and len(starts["tried"]) == 4, starts
+    assert starts["parallax_deg"] < 16 and "calibrated" in [t["start"] for t in starts["tried"]], starts
 
 
 def test_forward_paths_move_as_asked():
