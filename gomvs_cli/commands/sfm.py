@@ -37,7 +37,8 @@ def parse_intrinsics(spec: str | None) -> tuple[float, float, float, float] | No
               show_default=True, help="Which image pairs to match: auto = exhaustive up to --exhaustive-max images, "
               "retrieval (visual-word similarity + file-order neighbours) above; sequential for video frames.")
 @click.option("--overlap", type=int, default=_D.overlap, show_default=True,
-              help="--matcher sequential / retrieval: neighbours in file-name order matched with each image.")
+              help="--matcher sequential: each frame is matched with the N frames 1, 2, 4, ... 2^(N-1) after it "
+              "in file-name order (COLMAP's quadratic overlap); retrieval: with the N next ones.")
 @click.option("--exhaustive-max", type=int, default=_D.exhaustive_max, show_default=True,
               help="Largest image count that --matcher auto matches exhaustively.")
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), default=_D.mapper, show_default=True,

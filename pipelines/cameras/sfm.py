@@ -48,7 +48,8 @@ class SfmConf:
     exhaustive_max: int = 50
     """Largest image count that auto matches exhaustively."""
     overlap: int = 10
-    """Sequential / retrieval: neighbours in file-name order matched with each image."""
+    """Sequential: frames 1, 2, 4, ... 2^(overlap-1) later in file-name order matched with each
+    (COLMAP's quadratic overlap: wider baselines for the same count); retrieval: the next ones."""
     retrieval_k: int = 20
     """Retrieval: most similar images matched with each image."""
     mapper: Literal["incremental", "global"] = "incremental"
