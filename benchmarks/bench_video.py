@@ -124,8 +124,9 @@ def main() -> None:
                 v = m["views"][np.isfinite(m["views"])]
                 mapping = json.loads((ws / "sfm" / "manifest.json").read_text()).get("steps", {}).get("mapping", {})
                 starts = mapping.get("focal_starts") or {}
-                first = (starts.get("tried") or [None])[0]  # the model the mapper reached from COLMAP's own start
-                colmap = "-" if first is None else (f"{first['focal'] * m['max_side'] / m['f_true']:.3f}, "
+                # the model the mapper reached from COLMAP's own start ("none": no model, the other starts ran)
+                first = next((t for t in starts.get("tried") or [] if t["start"] == "colmap"), None)
+                colmap = ("none" if starts else "-") if first is None else (f"{first['focal'] * m['max_side'] / m['f_true']:.3f}, "
                                                     f"{first['error']:.3f}")
                 every = " ".join(f"{t['start']}:{t['focal'] * m['max_side'] / m['f_true']:.3f}/{t['error']:.3f}"
                                  for t in starts.get("tried") or [])
