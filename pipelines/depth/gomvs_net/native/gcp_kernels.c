@@ -37,6 +37,20 @@ static inline uint16_t f32_to_bf16(float f) {  /* round to nearest even, as torc
     return (uint16_t)(u >> 16);
 }
 
+/* dst[0:n] = bf16(src[0:n]), round to nearest even. With AVX512-BF16 the conversion instruction
+ * (8 per op, 256-bit like the rest of the loop; it treats denormals as zero, which activations
+ * of this size never are), else the scalar form above. */
+static inline void f32_to_bf16_row(uint16_t *dst, const float *src, int n) {
+    int i = 0;
+#if defined(__AVX512BF16__) && defined(__AVX512VL__)
+    for (; i + 8 <= n; i += 8) {
+        const __m128bh v = _mm256_cvtneps_pbh(_mm256_loadu_ps(src + i));
+        memcpy(dst + i, &v, 16);
+    }
+#endif
+    for (; i < n; i++) dst[i] = f32_to_bf16(src[i]);
+}
+
 static inline int clampi(int v, int lo, int hi) { return v < lo ? lo : (v > hi ? hi : v); }
 
 /* The GCP indices of one neighbour for all D centre hypotheses (gcp.index_taps_): floor tap and
@@ -207,10 +221,7 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
                         case 64: lerp_row(dst, base, va, vb, coef, 64); break;
                         default: lerp_row(dst, base, va, vb, coef, c);
                     }
-                    if (g_bf16 && !wd) {
-                        uint16_t *gs = (uint16_t *)g + o;
-                        for (int i = 0; i < c; i++) gs[i] = f32_to_bf16(out[i]);
-                    }
+                    if (g_bf16 && !wd) f32_to_bf16_row((uint16_t *)g + o, out, c);
                 }
             }
             if (wd)
