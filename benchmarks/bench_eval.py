@@ -25,12 +25,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -118,16 +118,20 @@ def make_eth3d(root: Path, rng, n: int) -> None:
 
 
 def timed(cmd: list[str], env: dict | None = None, cwd: Path | None = None) -> tuple[dict, subprocess.CompletedProcess]:
-    """Run ``cmd`` in a fresh process: wall, CPU (user + sys), peak RSS (MiB), and the process."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    """Run ``cmd`` in a fresh process: wall, CPU (user + sys), peak RSS (MiB), and the process.
+
+    The figures are that child's own (os.wait4): RUSAGE_CHILDREN's maxrss is the largest child so far."""
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=cwd)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
+    with ThreadPoolExecutor(2) as ex:  # drain both pipes while waiting
+        out, err = ex.submit(proc.stdout.read), ex.submit(proc.stderr.read)
+        _, status, ru = os.wait4(proc.pid, 0)
+        done = subprocess.CompletedProcess(cmd, os.waitstatus_to_exitcode(status), out.result(), err.result())
     wall = time.perf_counter() - t0
-    if proc.returncode:
-        sys.exit(f"{' '.join(cmd[:3])} ... failed:\n{proc.stderr}")
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (ru.ru_utime - before.ru_utime) + (ru.ru_stime - before.ru_stime)
-    return {"wall": wall, "cpu": cpu, "peak": ru.ru_maxrss / 1024}, proc
+    proc.returncode = done.returncode  # reaped here: Popen must not wait again
+    if done.returncode:
+        sys.exit(f"{' '.join(cmd[:3])} ... failed:\n{done.stderr}")
+    return {"wall": wall, "cpu": ru.ru_utime + ru.ru_stime, "peak": ru.ru_maxrss / 1024}, done
 
 
 def run_cli(code: Path, args: list[str]) -> dict:
