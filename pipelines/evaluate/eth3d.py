@@ -225,7 +225,11 @@ def completeness_sweep(d2_gt: np.ndarray, gt_ids: list[np.ndarray], t2: np.ndarr
     if n_cells == 0:
         return np.zeros(len(t2))
     w = sum(1.0 / np.bincount(c)[c] for c in gt_ids)
-    order = np.argsort(d2_gt, kind="stable")
+    # squared distances are >= 0 or inf: as +0 (x + 0 turns -0 into +0) their float bits sort as the
+    # values do, so the C radix sort gives numpy's stable argsort, 2x faster
+    bits = (d2_gt + np.float32(0)).view(np.uint32).astype(np.int64) if d2_gt.dtype == np.float32 else None
+    order = native.radix_argsort(bits) if bits is not None else None
+    order = np.argsort(d2_gt, kind="stable") if order is None else order
     cw = np.r_[0.0, np.cumsum(w[order])]
     return cw[np.searchsorted(d2_gt[order], t2, side="right")] / n_cells
 
