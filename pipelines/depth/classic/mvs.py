@@ -16,7 +16,6 @@ ZNCC ~ 0 (variance floor) and a flat stage-1 curve, so they land far below `fusi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -24,118 +23,9 @@ import torch.nn.functional as F
 from pipelines.errors import GomvsError
 
 from . import cost as C
-from . import geometric, planar
+from . import geometric, patchmatch, planar
+from .options import ClassicConf
 from .propagate import aggregate, normals
-
-
-@dataclass
-class ClassicConf:
-    """Options of the training-free method (all recorded in the depth manifest)."""
-
-    factors: tuple[int, ...] = (4, 2, 1)
-    """Downsampling factor of each cascade stage (powers of two, coarse to fine)."""
-    ndepths: tuple[int, ...] = (48, 10, 5)
-    """Hypotheses per stage. Stage 1 spans the whole range uniformly in 1/depth."""
-    range_steps: tuple[float, ...] = (2.0, 1.5)
-    """Half-range of stage s >= 2, in units of stage s-1's hypothesis step at that pixel."""
-    windows: tuple[int, ...] = (5, 5, 5)
-    """ZNCC window side (pixels at the stage's resolution)."""
-    dilations: tuple[tuple[int, ...], ...] = ((1, 2, 4), (1, 2, 4), (1,))
-    """GCP aggregation passes per stage: one 3x3 pass per dilation (support grows to ~2*sum+1)."""
-    gcp: bool = True
-    """Propagate neighbours' costs along their local planes; False = fronto-parallel (ablation)."""
-    topk: int = 2
-    """Average the k best source views per pixel and hypothesis (occlusion robustness)."""
-    var_floor: float = 1e-4
-    """Variance floor of ZNCC (intensities in [0,1]); patches flatter than ~sqrt of it score ~0."""
-    edge_gamma: float = 0.08
-    """Edge-aware aggregation weight exp(-|dI| / gamma) (intensity units)."""
-    tau: float = 0.05
-    """Softmax temperature of the stage-1 uniqueness (ZNCC units)."""
-    ncc_lo: float = 0.2
-    """Aggregated ZNCC at or below this gives confidence 0; ramps linearly to 1 at ncc_hi."""
-    ncc_hi: float = 0.7
-    """Aggregated ZNCC at or above this gives full photometric confidence."""
-    passes: int = 2
-    """1 = photometric sweep only (the previous method, `--method classic-sweep`); 2 = then refine every
-    view against its sources' pass-1 depths and make confidence geometric consistency (geometric.py)."""
-    geo_px: float = 1.0
-    """Pass 2: a source agrees when the forward-backward reprojection error is under this (pixels) ..."""
-    geo_rel: float = 0.01
-    """... and the depths differ by less than this fraction."""
-    geo_weight: float = 0.2
-    """Pass 2 candidate score: ZNCC + geo_weight per agreeing source (up to geo_views)."""
-    geo_views: int = 2
-    """Agreeing sources for full confidence (confidence = min(agreeing, geo_views) / geo_views)."""
-    geo_pixel_vote: float = 0.5
-    """Pass 2 confidence: a source whose round trip lands within geo_px pixels but not within geo_rel
-    of depth counts this much of a vote (a strict one counts 1; geometric.vote_confidence). On a
-    narrow video baseline 1 % of depth is under a pixel of parallax: two sources within a pixel then
-    make a depth confident where one would need sub-pixel agreement. 0 = strict votes only."""
-    geo_step: float = 0.0
-    """Pass 2 local sweep: +-this fraction of the depth around the winning candidate (0 = none: on
-    the development scene it changed no figure and costs a third of pass 2)."""
-    planar: bool = True
-    """Pass 2: complete the pixels no source agrees with from planes through the confident ones
-    (planar.py, ACMP-style), where the plane is photometrically no worse than the current depth."""
-    planar_cells: int = 40
-    """Anchor cells along the image's shorter side (one confident anchor per cell)."""
-    planar_edge: float = 0.25
-    """Longest triangle side, as a share of the image's larger side (planar.plane_depth max_edge).
-    0.6 gave the same figures on 6 development scenes but bridged a synthetic 2 m -> 6 m step
-    (tests/depth/test_classic_planar.py) that 0.25 leaves open."""
-    planar_window: int = 9
-    """ZNCC window comparing the plane's depth with the current one (wider than the sweep's:
-    weak texture needs more pixels to say anything)."""
-    planar_margin: float = 0.05
-    """The plane wins where its ZNCC is at least the current depth's minus this."""
-    planar_conf: float = 0.0
-    """Confidence of a plane depth no source agrees with. 0: confidence keeps meaning "a source
-    agrees" (a plane a source confirms gets the geometric confidence). On 6 development scenes
-    0.5 raised the confident coverage 0.74 -> 0.84 but changed no fused F-score (fusion's
-    multi-view check drops them), so the honest 0 is the default."""
-    fusion_threshold: float | None = None
-    """Confidence threshold fusion defaults to (None: 0.3 for the photometric confidence of passes=1,
-    0.4 for the geometric one of passes=2, i.e. at least one agreeing source of two)."""
-    threads: int = 1
-    """torch intra-op threads while `predict` runs (0 = leave torch's setting). The method is many
-    small memory-bound ops: on the shared 2-core box 1 thread ran a view in ~3 s where 2 threads
-    took ~20 s (thread spinning under contention; remeasured at load 29, 640x480, 4 sources: pass 1
-    3.6 CPU-s / 13 s wall with 1 thread, 21.8 CPU-s / 131 s wall with 2). Both cores: `--workers 2`
-    (one thread each). Restored afterwards."""
-
-    @property
-    def fusion_thresh(self) -> float:
-        if self.fusion_threshold is not None:
-            return self.fusion_threshold
-        return 0.3 if self.passes == 1 else 0.4
-
-    def __post_init__(self):
-        n = len(self.factors)
-        if not (len(self.ndepths) == len(self.windows) == len(self.dilations) == n
-                and len(self.range_steps) == n - 1):
-            raise GomvsError("classic depth: factors, ndepths, windows, dilations need one entry per "
-                             "stage and range_steps one fewer; fix the method options")
-        if any(f < 1 or f & (f - 1) for f in self.factors) or list(self.factors) != sorted(self.factors, reverse=True):
-            raise GomvsError("classic depth: stage factors must be decreasing powers of two, e.g. 4,2,1")
-        if any(d < 3 for d in self.ndepths):
-            raise GomvsError("classic depth: every stage needs at least 3 hypotheses")
-        if self.passes not in (1, 2) or self.geo_views < 1:
-            raise GomvsError("classic depth: passes must be 1 or 2 and geo_views at least 1")
-
-    @classmethod
-    def from_options(cls, options: dict | None) -> "ClassicConf":
-        """Build from free-form method options (unknown keys are an error, lists become tuples)."""
-        options = dict(options or {})
-        names = {f.name for f in fields(cls)}
-        bad = sorted(set(options) - names)
-        if bad:
-            raise GomvsError(f"classic depth: unknown method option(s) {', '.join(bad)}; "
-                             f"known: {', '.join(sorted(names))}")
-        for k, v in options.items():
-            if isinstance(v, list):
-                options[k] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
-        return cls(**options)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -363,6 +253,58 @@ def complete_planar(sample: dict, out: dict, src_depths: list, conf: ClassicConf
     return out
 
 
+@torch.inference_mode()
+def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicConf) -> dict:
+    """PatchMatch refinement (patchmatch.py) of pass 2's depth, normals from its closed form; the
+    confidence is then recounted on the refined depth (geometric.votes)."""
+    depth = out["depth"]
+    imgs = torch.as_tensor(sample["imgs"]).float()
+    K, E = torch.as_tensor(sample["intrinsics"]).float(), torch.as_tensor(sample["extrinsics"]).float()
+    H, W = depth.shape
+    valid = torch.zeros(H, W, dtype=torch.bool, device=depth.device)
+    vh, vw = sample.get("valid_hw") or (H, W)
+    valid[:vh, :vw] = True
+    gray = C.to_gray(imgs)
+    nrm = normals(depth, K[0])
+    todo = valid & (depth > 0)
+    f = conf.pm_factor
+    while f == 0 or (conf.pm_factor == 0 and (vh // f) * (vw // f) > conf.pm_pixels):
+        f = max(1, 2 * f)
+    if f == 1:
+        pm = patchmatch.refine(gray, K, E, depth, nrm, conf, src_depths, todo)
+        d = torch.where(todo, pm["depth"], depth)
+    else:
+        # PatchMatch at 1/f (low-res pixel i = full-res pixel f*i, as C.downsample), its planes
+        # carried to every full-res pixel's ray, kept where a full-res window agrees no worse
+        sub = (slice(None, None, f), slice(None, None, f))
+        pm = patchmatch.refine(C.downsample(gray, f), scale_K(K, f), E, depth[sub], nrm[(slice(None),) + sub],
+                               conf, None if src_depths is None else [None if s is None else s[sub] for s in src_depths],
+                               todo[sub])
+        up = patchmatch.upsample_planes(pm["depth"], pm["normal"], K[0], f, (H, W))
+        up = torch.where(todo & (up > 0), up, depth)
+        if conf.pm_check:
+            ph = geometric.photometric(gray, K, E, torch.stack([depth, up]), conf.windows[-1], conf.var_floor, conf.topk)
+            up = torch.where(ph[1] >= ph[0] - conf.pm_margin, up, depth)
+        d = up
+    out["depth"] = d
+    # Votes as geometric.refine counts them (the sources and the reference's own pass-1 depth that
+    # agree), again without the view whose candidate pass 2 chose (planar pixels: no proposer).
+    # (strict and within-a-pixel votes, geometric.vote_confidence; the own depth votes strictly only)
+    strict, pixel = geometric.agreement(d, K, E, src_depths, conf.geo_px, conf.geo_rel)
+    own = ((d - depth1).abs() < conf.geo_rel * d)[None]
+    owner = torch.tensor([0] + [j for j, s in enumerate(src_depths, 1) if s is not None], device=d.device)
+    proposer = owner[out["choice"]]
+    if "planar" in out:
+        proposer = torch.where(out["planar"], torch.full_like(proposer, -1), proposer)
+    mine = torch.arange(1 + strict.shape[0], device=d.device).view(-1, 1, 1) != proposer
+    strict, pixel = torch.cat([own, strict], 0) & mine, torch.cat([own, pixel], 0) & mine
+    need = max(1, min(conf.geo_views, sum(s is not None for s in src_depths)))
+    c = geometric.vote_confidence(strict, pixel, need, conf.geo_pixel_vote) * (d > 0)
+    out["confidence"] = c * ~out["flat"] if "flat" in out else c
+    out["pm_cost"] = pm["cost"]
+    return out
+
+
 def refine(sample: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicConf | None = None) -> dict:
     """Pass 2 of one prepared sample (geometric.refine): depth1 [H,W] the reference's pass-1 depth,
     src_depths per source [H,W] pass-1 depth at the sample's size (0 = none) or None."""
@@ -374,6 +316,8 @@ def refine(sample: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicCo
                                sample.get("valid_hw"))
         if conf.planar:
             out = complete_planar(sample, out, [None if d is None else d.float() for d in src_depths], conf)
+        if conf.refine:
+            out = refine_planes(sample, out, depth1.float(), [None if d is None else d.float() for d in src_depths], conf)
     out = _mask_padding({"depth": out["depth"], "confidence": out["confidence"], "confidence_stages": []}, sample)
     return out
 

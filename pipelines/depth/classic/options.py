@@ -1,0 +1,162 @@
+"""Options of the training-free method (`ClassicConf`, recorded in the depth manifest)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from pipelines.errors import GomvsError
+
+
+@dataclass
+class ClassicConf:
+    """Options of the training-free method (all recorded in the depth manifest)."""
+
+    factors: tuple[int, ...] = (4, 2, 1)
+    """Downsampling factor of each cascade stage (powers of two, coarse to fine)."""
+    ndepths: tuple[int, ...] = (48, 10, 5)
+    """Hypotheses per stage. Stage 1 spans the whole range uniformly in 1/depth."""
+    range_steps: tuple[float, ...] = (2.0, 1.5)
+    """Half-range of stage s >= 2, in units of stage s-1's hypothesis step at that pixel."""
+    windows: tuple[int, ...] = (5, 5, 5)
+    """ZNCC window side (pixels at the stage's resolution)."""
+    dilations: tuple[tuple[int, ...], ...] = ((1, 2, 4), (1, 2, 4), (1,))
+    """GCP aggregation passes per stage: one 3x3 pass per dilation (support grows to ~2*sum+1)."""
+    gcp: bool = True
+    """Propagate neighbours' costs along their local planes; False = fronto-parallel (ablation)."""
+    topk: int = 2
+    """Average the k best source views per pixel and hypothesis (occlusion robustness)."""
+    var_floor: float = 1e-4
+    """Variance floor of ZNCC (intensities in [0,1]); patches flatter than ~sqrt of it score ~0."""
+    edge_gamma: float = 0.08
+    """Edge-aware aggregation weight exp(-|dI| / gamma) (intensity units)."""
+    tau: float = 0.05
+    """Softmax temperature of the stage-1 uniqueness (ZNCC units)."""
+    ncc_lo: float = 0.2
+    """Aggregated ZNCC at or below this gives confidence 0; ramps linearly to 1 at ncc_hi."""
+    ncc_hi: float = 0.7
+    """Aggregated ZNCC at or above this gives full photometric confidence."""
+    passes: int = 2
+    """1 = photometric sweep only (the previous method, `--method classic-sweep`); 2 = then refine every
+    view against its sources' pass-1 depths and make confidence geometric consistency (geometric.py)."""
+    geo_px: float = 1.0
+    """Pass 2: a source agrees when the forward-backward reprojection error is under this (pixels) ..."""
+    geo_rel: float = 0.01
+    """... and the depths differ by less than this fraction."""
+    geo_weight: float = 0.2
+    """Pass 2 candidate score: ZNCC + geo_weight per agreeing source (up to geo_views)."""
+    geo_views: int = 2
+    """Agreeing sources for full confidence (confidence = min(agreeing, geo_views) / geo_views)."""
+    geo_pixel_vote: float = 0.5
+    """Pass 2 confidence: a source whose round trip lands within geo_px pixels but not within geo_rel
+    of depth counts this much of a vote (a strict one counts 1; geometric.vote_confidence). On a
+    narrow video baseline 1 % of depth is under a pixel of parallax: two sources within a pixel then
+    make a depth confident where one would need sub-pixel agreement. 0 = strict votes only."""
+    geo_step: float = 0.0
+    """Pass 2 local sweep: +-this fraction of the depth around the winning candidate (0 = none: on
+    the development scene it changed no figure and costs a third of pass 2)."""
+    planar: bool = True
+    """Pass 2: complete the pixels no source agrees with from planes through the confident ones
+    (planar.py, ACMP-style), where the plane is photometrically no worse than the current depth."""
+    planar_cells: int = 40
+    """Anchor cells along the image's shorter side (one confident anchor per cell)."""
+    planar_edge: float = 0.25
+    """Longest triangle side, as a share of the image's larger side (planar.plane_depth max_edge).
+    0.6 gave the same figures on 6 development scenes but bridged a synthetic 2 m -> 6 m step
+    (tests/depth/test_classic_planar.py) that 0.25 leaves open."""
+    planar_window: int = 9
+    """ZNCC window comparing the plane's depth with the current one (wider than the sweep's:
+    weak texture needs more pixels to say anything)."""
+    planar_margin: float = 0.05
+    """The plane wins where its ZNCC is at least the current depth's minus this."""
+    planar_conf: float = 0.0
+    """Confidence of a plane depth no source agrees with. 0: confidence keeps meaning "a source
+    agrees" (a plane a source confirms gets the geometric confidence). On 6 development scenes
+    0.5 raised the confident coverage 0.74 -> 0.84 but changed no fused F-score (fusion's
+    multi-view check drops them), so the honest 0 is the default."""
+    refine: bool = True
+    """Pass 2 ends with ACMM-style PatchMatch refinement (patchmatch.py): slanted windows, checkerboard
+    propagation, view selection, perturbation. False = the method before it (ablation)."""
+    pm_iters: int = 1
+    """PatchMatch iterations (each updates both checkerboard colours once)."""
+    pm_factor: int = 0
+    """PatchMatch resolution 1/pm_factor (a power of two; 1 = full). 0 = the finest whose image has at
+    most pm_pixels pixels (its cost grows with the pixels: ~2.3 us per pixel and candidate on one
+    core of this box). Above 1, its planes are carried to the full-res rays and kept where the
+    sweep's full-res window scores them no worse (pm_check)."""
+    pm_pixels: int = 80_000
+    """Pixel budget of the automatic pm_factor (320x240 runs at full resolution, 640x480 at 1/2)."""
+    pm_check: bool = True
+    """pm_factor > 1: keep a carried plane only where its full-res ZNCC is >= the current depth's
+    minus pm_margin."""
+    pm_margin: float = 0.0
+    """See pm_check."""
+    pm_window: int = 5
+    """Slanted window: pm_window x pm_window samples ..."""
+    pm_stride: int = 2
+    """... pm_stride pixels apart (ACMM samples every other pixel of its window)."""
+    pm_sigma_color: float = 0.05
+    """Bilateral window weight exp(-dI^2 / 2 sigma^2) (intensity units; spatial sigma = half the extent)."""
+    pm_reach: int = 7
+    """Propagation: per direction the best of the other colour's pixels at distances 1, 3, .. reach."""
+    pm_perturb: int = 2
+    """Refinement candidates per iteration, in this order: perturbed depth, perturbed normal, both,
+    random plane nearby (fewer = faster)."""
+    pm_good: float = 0.8
+    """View selection: a source matches a candidate well below this cost (1 - ZNCC) ..."""
+    pm_bad: float = 1.2
+    """... and badly above this one."""
+    pm_beta: float = 0.3
+    """View selection likelihood exp(-c^2 / 2 beta^2)."""
+    pm_depth_range: float = 0.02
+    """Refinement: depth perturbed by up to +-this fraction (halved every iteration) ..."""
+    pm_normal_range: float = 15.0
+    """... and the normal tilted by up to this many degrees (halved every iteration)."""
+    pm_random_range: float = 0.05
+    """The random candidate: depth within +-this fraction, normal within 60 degrees."""
+    pm_geo: float = 0.0
+    """Geometric term (ACMM): + this x the forward-backward reprojection error (pixels, capped) against
+    the sources' pass-1 depths; 0 = photometric only."""
+    pm_geo_cap: float = 3.0
+    """Cap of the reprojection error in the geometric term (pixels)."""
+    fusion_threshold: float | None = None
+    """Confidence threshold fusion defaults to (None: 0.3 for the photometric confidence of passes=1,
+    0.4 for the geometric one of passes=2, i.e. at least one agreeing source of two)."""
+    threads: int = 1
+    """torch intra-op threads while `predict` runs (0 = leave torch's setting). The method is many
+    small memory-bound ops: on the shared 2-core box 1 thread ran a view in ~3 s where 2 threads
+    took ~20 s (thread spinning under contention; remeasured at load 29, 640x480, 4 sources: pass 1
+    3.6 CPU-s / 13 s wall with 1 thread, 21.8 CPU-s / 131 s wall with 2). Both cores: `--workers 2`
+    (one thread each). Restored afterwards."""
+
+    @property
+    def fusion_thresh(self) -> float:
+        if self.fusion_threshold is not None:
+            return self.fusion_threshold
+        return 0.3 if self.passes == 1 else 0.4
+
+    def __post_init__(self):
+        n = len(self.factors)
+        if not (len(self.ndepths) == len(self.windows) == len(self.dilations) == n
+                and len(self.range_steps) == n - 1):
+            raise GomvsError("classic depth: factors, ndepths, windows, dilations need one entry per "
+                             "stage and range_steps one fewer; fix the method options")
+        if any(f < 1 or f & (f - 1) for f in self.factors) or list(self.factors) != sorted(self.factors, reverse=True):
+            raise GomvsError("classic depth: stage factors must be decreasing powers of two, e.g. 4,2,1")
+        if any(d < 3 for d in self.ndepths):
+            raise GomvsError("classic depth: every stage needs at least 3 hypotheses")
+        if self.passes not in (1, 2) or self.geo_views < 1:
+            raise GomvsError("classic depth: passes must be 1 or 2 and geo_views at least 1")
+
+    @classmethod
+    def from_options(cls, options: dict | None) -> "ClassicConf":
+        """Build from free-form method options (unknown keys are an error, lists become tuples)."""
+        options = dict(options or {})
+        names = {f.name for f in fields(cls)}
+        bad = sorted(set(options) - names)
+        if bad:
+            raise GomvsError(f"classic depth: unknown method option(s) {', '.join(bad)}; "
+                             f"known: {', '.join(sorted(names))}")
+        for k, v in options.items():
+            if isinstance(v, list):
+                options[k] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        return cls(**options)
