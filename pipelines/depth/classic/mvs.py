@@ -265,19 +265,19 @@ def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: lis
     vh, vw = sample.get("valid_hw") or (H, W)
     valid[:vh, :vw] = True
     gray = C.to_gray(imgs)
-    nrm = normals(depth, K[0])
     todo = valid & (depth > 0)
     f = conf.pm_factor
     while f == 0 or (conf.pm_factor == 0 and (vh // f) * (vw // f) > conf.pm_pixels):
         f = max(1, 2 * f)
     if f == 1:
-        pm = patchmatch.refine(gray, K, E, depth, nrm, conf, src_depths, todo)
+        pm = patchmatch.refine(gray, K, E, depth, normals(depth, K[0]), conf, src_depths, todo)
         d = torch.where(todo, pm["depth"], depth)
     else:
         # PatchMatch at 1/f (low-res pixel i = full-res pixel f*i, as C.downsample), its planes
         # carried to every full-res pixel's ray, kept where a full-res window agrees no worse
         sub = (slice(None, None, f), slice(None, None, f))
-        pm = patchmatch.refine(C.downsample(gray, f), scale_K(K, f), E, depth[sub], nrm[(slice(None),) + sub],
+        Kf = scale_K(K, f)
+        pm = patchmatch.refine(C.downsample(gray, f), Kf, E, depth[sub], normals(depth[sub], Kf[0]),
                                conf, None if src_depths is None else [None if s is None else s[sub] for s in src_depths],
                                todo[sub])
         up = patchmatch.upsample_planes(pm["depth"], pm["normal"], K[0], f, (H, W))
