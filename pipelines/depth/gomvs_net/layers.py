@@ -38,14 +38,16 @@ class ConvBnReLU2d(nn.Module):
         self.bn = nn.BatchNorm2d(cout, momentum=0.1)
 
     def forward(self, x: Tensor) -> Tensor:
-        if not self.training and x.device.type == "cpu" and self.bn.running_var is not None:
-            # Eval BN folded into the convolution (weight * a, bias b, in float32 then the weight's
-            # dtype): one pass and one full-resolution map per layer less (the FPN's maps were half the
-            # forward's fresh pages); same values to float rounding (~1e-7 relative in fp32).
+        if (not self.training and x.device.type == "cpu" and self.bn.running_var is not None
+                and self.conv.weight.dtype == torch.float32):
+            # Eval BN folded into the convolution (weight * a, bias b): one pass and one full-resolution
+            # map per layer less (the FPN's maps were half the forward's fresh pages); same values to
+            # float rounding (~1e-7 relative). Not in bf16: the folded weights' bf16 rounding took
+            # golden stage-3 agreement from 99.09 to 98.57 %.
             bn = self.bn
             a = bn.weight.float() / torch.sqrt(bn.running_var.float() + bn.eps)
-            wt = (self.conv.weight.float() * a[:, None, None, None]).to(self.conv.weight.dtype)
-            b = (bn.bias.float() - bn.running_mean.float() * a).to(self.conv.weight.dtype)
+            wt = self.conv.weight * a[:, None, None, None]
+            b = bn.bias.float() - bn.running_mean.float() * a
             return F.relu_(F.conv2d(x, wt, b, self.conv.stride, self.conv.padding))
         return F.relu(self.bn(self.conv(x)), inplace=True)
 
