@@ -71,7 +71,9 @@ class CKernels:
         if cc is None:
             log.logger.debug("gomvs %s: no C compiler, using %s", self.what, self.fallback)
             return None
-        key = hashlib.sha256((self.source.read_text() + " ".join(self.flags) + cc + _cpu_id()).encode()).hexdigest()
+        # the headers beside the source are part of it (#include "x.h"): a changed one builds anew
+        text = self.source.read_text() + "".join(h.read_text() for h in sorted(self.source.parent.glob("*.h")))
+        key = hashlib.sha256((text + " ".join(self.flags) + cc + _cpu_id()).encode()).hexdigest()
         cache = Path(os.environ.get("GOMVS_NATIVE_CACHE", Path.home() / ".cache" / "gomvs" / "native"))
         so = cache / f"{self.source.stem}_{key[:16]}.so"
         try:
