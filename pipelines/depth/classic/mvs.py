@@ -207,18 +207,25 @@ def _mask_padding(out: dict, sample: dict) -> dict:
     return out
 
 
+def _pass2_inputs(sample: dict, depth: torch.Tensor):
+    """The sample as float tensors for the steps after pass 2: imgs [V,3,H,W], K [V,3,3], E [V,4,4],
+    valid [H,W] (False on the stage's padding) and the real size (vh, vw)."""
+    imgs = torch.as_tensor(sample["imgs"]).float()
+    K, E = torch.as_tensor(sample["intrinsics"]).float(), torch.as_tensor(sample["extrinsics"]).float()
+    H, W = depth.shape
+    vh, vw = sample.get("valid_hw") or (H, W)
+    valid = torch.zeros(H, W, dtype=torch.bool, device=depth.device)
+    valid[:vh, :vw] = True
+    return imgs, K, E, valid, (vh, vw)
+
+
 @torch.inference_mode()
 def complete_planar(sample: dict, out: dict, src_depths: list, conf: ClassicConf) -> dict:
     """Replace pass 2's unconfirmed depths by the plane of the confirmed ones around them (planar.py)
     where the plane is photometrically no worse, or a source agrees with it. out: geometric.refine's
     dict (depth, confidence [H,W]); returns it with both updated and "planar" [H,W] bool added."""
     depth, confidence = out["depth"], out["confidence"]
-    imgs = torch.as_tensor(sample["imgs"]).float()
-    K, E = torch.as_tensor(sample["intrinsics"]).float(), torch.as_tensor(sample["extrinsics"]).float()
-    H, W = depth.shape
-    valid = torch.zeros(H, W, dtype=torch.bool, device=depth.device)
-    vh, vw = sample.get("valid_hw") or (H, W)
-    valid[:vh, :vw] = True
+    imgs, K, E, valid, (vh, vw) = _pass2_inputs(sample, depth)
     trusted = valid & (confidence >= 0.5) & (depth > 0)
     low = valid & ~trusted
     cell = max(3, round(min(vh, vw) / conf.planar_cells))
@@ -258,12 +265,8 @@ def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: lis
     """PatchMatch refinement (patchmatch.py) of pass 2's depth, normals from its closed form; the
     confidence is then recounted on the refined depth (geometric.votes)."""
     depth = out["depth"]
-    imgs = torch.as_tensor(sample["imgs"]).float()
-    K, E = torch.as_tensor(sample["intrinsics"]).float(), torch.as_tensor(sample["extrinsics"]).float()
+    imgs, K, E, valid, (vh, vw) = _pass2_inputs(sample, depth)
     H, W = depth.shape
-    valid = torch.zeros(H, W, dtype=torch.bool, device=depth.device)
-    vh, vw = sample.get("valid_hw") or (H, W)
-    valid[:vh, :vw] = True
     gray = C.to_gray(imgs)
     todo = valid & (depth > 0)
     f = conf.pm_factor
