@@ -144,6 +144,18 @@ def vote_confidence(strict: torch.Tensor, pixel: torch.Tensor, need: int, pixel_
     return n.clamp(max=need) / need
 
 
+def view_votes(depth: torch.Tensor, depth1: torch.Tensor, K: torch.Tensor, E: torch.Tensor,
+               src_depths: list[torch.Tensor | None], proposer: torch.Tensor, conf) -> tuple[torch.Tensor, torch.Tensor]:
+    """The votes for depth [h,w]: (strict, pixel), each [1+S,h,w] bool, index 0 the reference's own
+    pass-1 depth1 and j source j (:func:`agreement`), without the view that proposed each pixel's
+    depth (proposer [h,w], its index; -1 = none): it agrees with itself trivially. The reference's
+    own depth has no parallax to itself, so it can only vote strictly."""
+    strict, pixel = agreement(depth, K, E, src_depths, conf.geo_px, conf.geo_rel)
+    own = ((depth - depth1).abs() < conf.geo_rel * depth)[None]
+    mine = torch.arange(1 + strict.shape[0], device=depth.device).view(-1, 1, 1) != proposer
+    return torch.cat([own, strict], 0) & mine, torch.cat([own, pixel], 0) & mine
+
+
 def splat(src_depth: torch.Tensor, K_src: torch.Tensor, E_src: torch.Tensor, K_ref: torch.Tensor,
           E_ref: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """A source's depth map [hs,ws] carried into the reference view: [h,w] z-depths (0 = none).
@@ -254,13 +266,8 @@ def refine(imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth1: torch.T
         photo_best = torch.maximum(s0, torch.maximum(sm, sp))
     # Votes: the sources, and the reference's own pass-1 depth, that agree with the final depth;
     # the one that proposed the winning candidate does not vote (it agrees with itself trivially).
-    # The reference's own depth has no parallax to itself, so it can only vote strictly.
-    strict, pixel = agreement(depth, K, E, src_depths, conf.geo_px, conf.geo_rel)  # [S,h,w]
-    own = ((depth - depth1).abs() < conf.geo_rel * depth)[None]
     proposer = torch.tensor(owner, device=depth.device)[best[0]]  # [h,w]
-    ids = torch.arange(1 + strict.shape[0], device=depth.device).view(-1, 1, 1)
-    mine = ids != proposer
-    strict, pixel = torch.cat([own, strict], 0) & mine, torch.cat([own, pixel], 0) & mine
+    strict, pixel = view_votes(depth, depth1, K, E, src_depths, proposer, conf)
     n_agree = strict.sum(0)
     avail = sum(d is not None for d in src_depths)
     need = max(1, min(conf.geo_views, avail))

@@ -263,7 +263,7 @@ def complete_planar(sample: dict, out: dict, src_depths: list, conf: ClassicConf
 @torch.inference_mode()
 def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicConf) -> dict:
     """PatchMatch refinement (patchmatch.py) of pass 2's depth, normals from its closed form; the
-    confidence is then recounted on the refined depth (geometric.votes)."""
+    confidence is then recounted on the refined depth (geometric.view_votes)."""
     depth = out["depth"]
     imgs, K, E, valid, (vh, vw) = _pass2_inputs(sample, depth)
     H, W = depth.shape
@@ -290,17 +290,13 @@ def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: lis
             up = torch.where(ph[1] >= ph[0] - conf.pm_margin, up, depth)
         d = up
     out["depth"] = d
-    # Votes as geometric.refine counts them (the sources and the reference's own pass-1 depth that
-    # agree), again without the view whose candidate pass 2 chose (planar pixels: no proposer).
-    # (strict and within-a-pixel votes, geometric.vote_confidence; the own depth votes strictly only)
-    strict, pixel = geometric.agreement(d, K, E, src_depths, conf.geo_px, conf.geo_rel)
-    own = ((d - depth1).abs() < conf.geo_rel * d)[None]
+    # Votes as geometric.refine counts them, again without the view whose candidate pass 2 chose
+    # (planar pixels: no proposer).
     owner = torch.tensor([0] + [j for j, s in enumerate(src_depths, 1) if s is not None], device=d.device)
     proposer = owner[out["choice"]]
     if "planar" in out:
         proposer = torch.where(out["planar"], torch.full_like(proposer, -1), proposer)
-    mine = torch.arange(1 + strict.shape[0], device=d.device).view(-1, 1, 1) != proposer
-    strict, pixel = torch.cat([own, strict], 0) & mine, torch.cat([own, pixel], 0) & mine
+    strict, pixel = geometric.view_votes(d, depth1, K, E, src_depths, proposer, conf)
     need = max(1, min(conf.geo_views, sum(s is not None for s in src_depths)))
     c = geometric.vote_confidence(strict, pixel, need, conf.geo_pixel_vote) * (d > 0)
     out["confidence"] = c * ~out["flat"] if "flat" in out else c
