@@ -107,7 +107,12 @@ def golden_agreement(model, device: torch.device) -> float | None:
         res = model(torch.from_numpy(inp["imgs"])[None].to(device), proj,
                     torch.from_numpy(inp["depth_values"])[None].to(device), torch.from_numpy(inp["normal"])[None].to(device))
     d, want = res["stage3"]["depth"][0].float().cpu().numpy(), out["stage3.depth"]
-    return float((np.abs(d - want) <= 1e-4 * np.abs(want)).mean())
+    return same_fraction(d, want)
+
+
+def same_fraction(depth: np.ndarray, ref: np.ndarray) -> float:
+    """The benchmark's agreement: the share of pixels whose depth is within 1e-4 relative of ref."""
+    return float((np.abs(depth - ref) <= 1e-4 * np.abs(ref)).mean())
 
 
 def one(config: str, size: str, device: str, views: int, repeat: int, out: str | None, golden: bool) -> dict:
@@ -261,7 +266,7 @@ def _median(runs: list[dict], ref: Path, out: Path) -> dict:
     fig["peak_rss_mb"] = max(f["peak_rss_mb"] for f in runs)
     if ref.exists() and out.exists():
         r, o = np.load(ref), np.load(out)
-        fig["same"] = float((np.abs(o["depth"] - r["depth"]) <= 1e-4 * np.abs(r["depth"])).mean())
+        fig["same"] = same_fraction(o["depth"], r["depth"])
         fig["within_step"] = float((np.abs(o["depth"] - r["depth"]) <= float(r["step"]) * 1.001).mean())
     return fig
 

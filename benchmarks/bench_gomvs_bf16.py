@@ -60,10 +60,6 @@ def build_variant(variant: str):
     return model
 
 
-def _same(a: np.ndarray, b: np.ndarray) -> float:
-    return float((np.abs(a - b) <= 1e-4 * np.abs(b)).mean())
-
-
 def one(variant: str, size: str, out: str, golden: bool) -> dict:
     from pipelines.depth.gomvs_net import heap, stage_projections
 
@@ -86,7 +82,7 @@ def one(variant: str, size: str, out: str, golden: bool) -> dict:
             proj = {f"stage{s}": torch.from_numpy(inp[f"proj_stage{s}"])[None] for s in (1, 2, 3)}
             r = model(torch.from_numpy(inp["imgs"])[None], proj, torch.from_numpy(inp["depth_values"])[None],
                       torch.from_numpy(inp["normal"])[None])
-            fig["golden"] = [_same(r[f"stage{s}"]["depth"][0].float().numpy(), ref[f"stage{s}.depth"]) for s in (1, 2, 3)]
+            fig["golden"] = [bg.same_fraction(r[f"stage{s}"]["depth"][0].float().numpy(), ref[f"stage{s}.depth"]) for s in (1, 2, 3)]
     return fig
 
 
@@ -122,7 +118,7 @@ def main() -> None:
                 sys.exit(f"variant {v!r} failed: {p.stderr.strip().splitlines()[-1:] or p.returncode}")
             fig = json.loads(line[0][7:])
             if r == 0:
-                fig["scene_same"] = _same(np.load(tmp / f"{i}.npy"), np.load(tmp / f"{variants.index('fp32')}.npy"))
+                fig["scene_same"] = bg.same_fraction(np.load(tmp / f"{i}.npy"), np.load(tmp / f"{variants.index('fp32')}.npy"))
             runs[v].append(fig)
             print(f"round {r + 1} {v or '(all bf16)':>22}: cpu {fig['cpu_seconds']:.2f} s  wall {fig['seconds']:.2f} s  "
                   f"loadavg {os.getloadavg()[0]:.2f}", flush=True)
