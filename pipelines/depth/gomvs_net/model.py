@@ -66,8 +66,10 @@ def _rotated_rays(src_proj: Tensor, ref_proj: Tensor, h: int, w: int) -> tuple[T
     return rot @ xyz, trans
 
 
-def _native_warp() -> bool:
-    return not torch.is_grad_enabled() and native.lib() is not None
+def _native_warp(feat: Tensor) -> bool:
+    """Whether the C warping serves features [B,C,H,W]: CPU, no autograd, C within the kernel's limit."""
+    return (feat.device.type == "cpu" and feat.shape[1] <= native.MAX_C and not torch.is_grad_enabled()
+            and native.lib() is not None)
 
 
 def warp_cost_native(srcs: list[Tensor], ref: Tensor, src_projs: list[Tensor], ref_proj: Tensor, hyp: Tensor,
@@ -102,7 +104,7 @@ def _homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: 
                           max_elems: int | None) -> Tensor:
     b, c, h, w = src.shape
     d = hyp.shape[1]
-    if src.device.type == "cpu" and c <= native.MAX_C and _native_warp():  # warping + correlation in C
+    if _native_warp(src):  # warping + correlation in C
         return warp_cost_native([src], ref, [src_proj], ref_proj, hyp, None)
     rot_xyz, trans = _rotated_rays(src_proj, ref_proj, h, w)
     chunk = d if max_elems is None else max(1, min(d, max_elems // max(b * c * h * w, 1)))
@@ -255,8 +257,7 @@ class GoMVS(nn.Module):
         # cheap elementwise passes, and a bf16 cost volume (8-bit mantissa) rounded the U-Net's input
         # enough to flip near-tied depths (golden vector, stage 3: 96.6 % -> 97.0 % same depth as fp32).
         cdt = torch.float32 if ref.device.type == "cpu" else self.compute_dtype
-        if (view_weights is not None and ref.device.type == "cpu" and cdt == torch.float32
-                and ref.shape[1] <= native.MAX_C and _native_warp()):
+        if view_weights is not None and cdt == torch.float32 and _native_warp(ref):
             # All sources warped and weighted in one C pass: the same cost, no per-source volumes.
             with torch.autocast("cpu", enabled=False):
                 cost = warp_cost_native(feats[1:], ref, [proj[:, i] for i in range(1, len(feats))], proj[:, 0], hyp,
