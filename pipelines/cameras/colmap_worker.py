@@ -33,7 +33,7 @@ def run_isolated(job: str, log_path: Path, verbose: bool = False, **kwargs) -> d
     recv, send = ctx.Pipe(duplex=False)
     step = job.replace("_job", "")
     proc = ctx.Process(target=_child, args=(send, job, str(log_path), verbose, os.getpid(), kwargs), daemon=True)
-    proc.start()
+    _start_ignoring_sigint(proc)
     send.close()
     try:
         try:
@@ -58,6 +58,22 @@ def run_isolated(job: str, log_path: Path, verbose: bool = False, **kwargs) -> d
         raise GomvsError(f"{payload} (COLMAP's log: {log_path})")
     _check_disk(Path(log_path), step, payload)
     raise GomvsError(f"COLMAP failed during {step}: {payload}; see its log {log_path}")
+
+
+def _start_ignoring_sigint(proc) -> None:
+    """Start the child with Ctrl-C ignored from its first instruction. Ctrl-C reaches the whole
+    process group and the parent stops the child itself; _child ignores SIGINT too, but a spawned
+    child first starts an interpreter, and a SIGINT then ended it with "Fatal Python error:
+    init_import_site" and a traceback on the user's terminal. An ignored SIGINT survives exec, and
+    Python keeps it ignored. The parent ignores it only while the child is being started."""
+    if threading.current_thread() is not threading.main_thread():
+        proc.start()
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        proc.start()
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 _DISK_FULL = ("no space left", "disk is full", "read-only file system", "disk quota")
