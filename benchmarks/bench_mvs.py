@@ -12,7 +12,8 @@ the depth stage in a fresh child process (so its peak RSS is its own). Printed p
   s/view     depth-stage wall seconds per view (torch threads as the method sets them; --workers N
              runs N depth processes), and the load average at the end of the stage (the machine is
              shared: compare rows of one run)
-  cpu/v      CPU seconds per view of the depth stage, its worker processes included
+  cpu/v      CPU seconds per view of the depth stage, its worker processes included (their
+             start-up imports excepted)
   MB         peak RSS of the depth process (with --workers: the largest of it and its workers)
 
 Real sets (../shared/data; skipped when absent):
@@ -77,10 +78,28 @@ def depth_child(ws: str, method: str, options: str, workers: str = "1") -> None:
                                        parallel=parallel.ParallelConf(workers=parallel.parse_workers(workers))))
     wall = time.perf_counter() - t0
     usage = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu, rss = worker_figures(res.manifest, os.getpid())
     print(json.dumps({"ran": res.ran, "wall": wall, "views": len(res.manifest.get("views", [])),
-                      "maxrss_mb": max(u.ru_maxrss for u in usage) / 1024,
-                      "cpu": sum(u.ru_utime + u.ru_stime for u in usage),
+                      "maxrss_mb": max(rss, *(u.ru_maxrss / 1024 for u in usage)),
+                      "cpu": cpu + sum(u.ru_utime + u.ru_stime for u in usage),
                       "load": os.getloadavg()[0]}))
+
+
+def worker_figures(manifest: dict, own_pid: int) -> tuple[float, float]:
+    """(CPU seconds, peak MB) of the depth stage's worker processes, from its manifest.
+
+    --workers N runs forkserver children: their parent is the fork server, not this process, so
+    RUSAGE_CHILDREN never sees them. Each worker reports its own CPU time per item and its peak RSS;
+    items run in this process (serial) are already in RUSAGE_SELF and are skipped. Worker start-up
+    (imports before the first item) is not counted."""
+    cpu, rss = 0.0, 0.0
+    for key in ("workers", "workers_pass1"):
+        for name, w in (manifest.get(key) or {}).items():
+            if name.rsplit(":", 1)[-1] == str(own_pid):
+                continue
+            cpu += w.get("cpu_seconds", 0.0)
+            rss = max(rss, w.get("peak_rss_mb", 0.0))
+    return cpu, rss
 
 
 WORKERS = "1"  # --workers of the depth stage (main() sets it)
