@@ -132,6 +132,23 @@ def test_native_conv_equals_reference(stride, inverse, max_elems, c, co):
 
 
 @needs_native
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("c, co", [(8, 1), (1, 8)])
+def test_native_thin_layers_in_vector_lanes_equal_reference(stride, c, co):
+    """The thin layers' products 8 depth rows at a time, one per vector lane (D = 13: one group of
+    8 and 5 rows in the per-row form), equal the official formulation, and every row is the same
+    to the last bit whatever the band split."""
+    x, hyp, n, K = _inputs(c=c, d=13)
+    weight = _weight(co, c)
+    want = F.conv3d(gcp.gcp_sample_reference(x, hyp, n, K, stride), weight, padding=(1, 0, 0))
+    with torch.inference_mode():
+        got = gcp_fast.to_logical(gcp_fast.gcp_conv_native(x, hyp, n, K, weight, stride))
+        rows = gcp_fast.to_logical(gcp_fast.gcp_conv_native(x, hyp, n, K, weight, stride, max_elems=1))
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+    assert torch.equal(got, rows)
+
+
+@needs_native
 def test_native_epilogue_bn_relu_shuffle_skip_and_bf16():
     """BN affine + ReLU + pixel shuffle + skip addition fused in the epilogue equal the torch ops;
     a bf16 layer (bf16 GEMM; float32 gather and output) stays within bf16 rounding of float32."""

@@ -210,15 +210,19 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
     out = res if res is not None and inplace else torch.empty(shape, dtype=torch.float32)
     sc = None if scale is None else scale.float().contiguous()
     sh = None if shift is None else shift.float().contiguous()
-    budget = FAST_ELEMS if max_elems is None else min(FAST_ELEMS, max_elems)
-    band = max(1, min(ho, budget // max(wo * d * K2 * c, 1)))
     geo = [(hyp[i].data_ptr(), normal[i].data_ptr(), kf[i][0][0], kf[i][1][1], kf[i][0][2], kf[i][1][2])
            for i in range(b)]
-    tasks = [(i, r0, min(ho, r0 + band)) for i in range(b) for r0 in range(0, ho, band)]
     # Thin GEMMs (C = 1: K = 9, or one output channel: N = 3; the U-Net's first and last layers, at
     # full resolution) run at a few GFLOP/s in a BLAS and mostly move the 9C-wide band: the gather
     # multiplies them itself (float32 weights, also for bf16 layers) and writes y directly.
     direct = K2 * c * 3 * co <= 256 and d * K2 * c <= native.MAX_DIRECT
+    # Band rows: the widest per-row buffer within the budget. A direct layer writes only y, which is
+    # wider than its gather for C = 1 (3 C_out = 24 > 9): counted at 4x, so y stays about 1 MB (in L2
+    # with the rows it reads); with y streaming through memory conv0 took ~13 % more CPU time.
+    budget = FAST_ELEMS if max_elems is None else min(FAST_ELEMS, max_elems)
+    width = max(K2 * c, 4 * 3 * co) if direct else K2 * c
+    band = max(1, min(ho, budget // max(wo * d * width, 1)))
+    tasks = [(i, r0, min(ho, r0 + band)) for i in range(b) for r0 in range(0, ho, band)]
     wd = wdt = None
     if direct:  # zero columns up to a multiple of 16: the kernel's accumulators are 16 wide
         wdt = wm.float().t().contiguous()

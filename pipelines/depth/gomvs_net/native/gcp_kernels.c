@@ -20,6 +20,7 @@
 #include <immintrin.h>
 #endif
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 static inline float bf16_to_f32(uint16_t v) {
@@ -84,13 +85,11 @@ static void gcp_index_row(float rho, const float *hc, float a0, float a1, int in
     }
 }
 
-/* rho_j of gcp.depth_ratio for the centre (cy0, cx0) and neighbour (qy, qx), same operation order. */
-static inline float depth_ratio(const float *normal, long hw, int w, int cy0, int cx0, int qy, int qx,
-                                float fx, float fy, float cx, float cy) {
-    const long q = (long)qy * w + qx;
+/* rho_j of gcp.depth_ratio for a centre at normalised image coordinates (uc, vc) and its neighbour q
+ * at (uq, vq) (u = (x - cx) / fx, v = (y - cy) / fy, precomputed per column and row: the same
+ * divisions the per-pixel form did, done once), same operation order. */
+static inline float depth_ratio(const float *normal, long hw, long q, float uc, float vc, float uq, float vq) {
     const float n0 = normal[q], n1 = normal[hw + q], n2 = normal[2 * hw + q];
-    const float uc = ((float)cx0 - cx) / fx, vc = ((float)cy0 - cy) / fy;
-    const float uq = ((float)qx - cx) / fx, vq = ((float)qy - cy) / fy;
     const float num = (n0 * uc + n1 * vc) + n2;
     float den = (n0 * uq + n1 * vq) + n2;
     if (fabsf(den) < 1e-8f) den = den > 0.0f ? 1e-8f : (den < 0.0f ? -1e-8f : 0.0f);
@@ -106,14 +105,23 @@ static inline void small_matvec(const float *row, int k, const float *w, const f
     if (n >= 8) {
         const int n16 = (n + 15) & ~15;
         for (int o0 = 0; o0 < n; o0 += 16) {
+            const int m = n - o0 < 16 ? n - o0 : 16;
+#if defined(__AVX512F__)
+            /* The loop below in one register: gcc kept its 16 sums in scalar registers (16 scalar
+             * mul + add per input); mul then add, no FMA, so every lane rounds as before. */
+            __m512 acc = _mm512_setzero_ps();
+            for (int i = 0; i < k; i++)
+                acc = _mm512_add_ps(acc, _mm512_mul_ps(_mm512_set1_ps(row[i]), _mm512_loadu_ps(w + (long)i * n16 + o0)));
+            _mm512_mask_storeu_ps(y + o0, (__mmask16)((1u << m) - 1u), acc);
+#else
             float acc[16] = {0};
             for (int i = 0; i < k; i++) {
                 const float v = row[i];
                 const float *wr = w + (long)i * n16 + o0;
                 for (int l = 0; l < 16; l++) acc[l] = acc[l] + v * wr[l];
             }
-            const int m = n - o0 < 16 ? n - o0 : 16;
             for (int l = 0; l < m; l++) y[o0 + l] = acc[l];
+#endif
         }
         return;
     }
@@ -128,6 +136,41 @@ static inline void small_matvec(const float *row, int k, const float *w, const f
         for (int l = 0; l < 16; l++) s = s + acc[l];
         y[o] = s;
     }
+}
+
+/* small_matvec for rows rows of rows_k (k values each, row-major), y [rows, n], in the same
+ * operations per row. For n < 8 each dot product ends in a chain of ~k/16 + 16 dependent scalar
+ * adds (latency-bound); here 8 rows run side by side, one per vector lane, each lane adding in
+ * the scalar form's order, so every result is bit-identical to small_matvec's. */
+static void small_matvec_rows(const float *rows_k, int rows, int k, const float *w, const float *wt, int n,
+                              float *y) {
+    int r = 0;
+#if defined(__AVX512F__)
+    if (n < 8 && k <= 8192 / 8) {
+        float t[8192];  /* [k, 8]: element i of the 8 rows side by side */
+        for (; r + 8 <= rows; r += 8) {
+            for (int l = 0; l < 8; l++)
+                for (int i = 0; i < k; i++) t[i * 8 + l] = rows_k[(long)(r + l) * k + i];
+            for (int o = 0; o < n; o++) {
+                const float *wr = wt + (long)o * k;
+                __m256 acc[16];
+                for (int l = 0; l < 16; l++) acc[l] = _mm256_setzero_ps();
+                int i = 0;
+                for (; i + 16 <= k; i += 16)
+                    for (int l = 0; l < 16; l++)
+                        acc[l] = _mm256_add_ps(acc[l], _mm256_mul_ps(_mm256_loadu_ps(t + (i + l) * 8),
+                                                                     _mm256_set1_ps(wr[i + l])));
+                __m256 s = _mm256_setzero_ps();
+                for (; i < k; i++) s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_loadu_ps(t + i * 8), _mm256_set1_ps(wr[i])));
+                for (int l = 0; l < 16; l++) s = _mm256_add_ps(s, acc[l]);
+                float out[8];
+                _mm256_storeu_ps(out, s);
+                for (int l = 0; l < 8; l++) y[(long)(r + l) * n + o] = out[l];
+            }
+        }
+    }
+#endif
+    for (; r < rows; r++) small_matvec(rows_k + (long)r * k, k, w, wt, n, y + (long)r * n);
 }
 
 static inline __attribute__((always_inline)) void lerp_row(float *restrict dst, const float *base, const float *va,
@@ -153,6 +196,10 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
         float zero[256], a[256], b[256], out[1024], hc[1024], frac[1024], local[8192];
         int tap[1024];
         memset(zero, 0, sizeof zero);
+        /* u of every column, v of every row (the ratio's divisions, once per layer and thread) */
+        float *uv = malloc(sizeof(float) * (size_t)(w + h));
+        for (int i = 0; i < w; i++) uv[i] = ((float)i - cx) / fx;
+        for (int i = 0; i < h; i++) uv[w + i] = ((float)i - cy) / fy;
 #pragma omp for schedule(dynamic, 16)
         for (long p = 0; p < npix; p++) {
             const int r = r0 + (int)(p / wo), col = (int)(p % wo);
@@ -162,7 +209,7 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
                 const int qy = clampi(cy0 + j / 3 - 1, 0, h - 1);
                 const int qx = clampi(cx0 + j % 3 - 1, 0, w - 1);
                 const long qbase = ((long)qy * w + qx) * d;  /* first depth row of neighbour q */
-                const float rho = depth_ratio(normal, hw, w, cy0, cx0, qy, qx, fx, fy, cx, cy);
+                const float rho = depth_ratio(normal, hw, (long)qy * w + qx, uv[cx0], uv[w + cy0], uv[qx], uv[w + qy]);
                 const float a0 = hyp[(long)qy * w + qx], a1 = hyp[hw + (long)qy * w + qx];
                 gcp_index_row(rho, hc, a0, a1, inverse, d, tap, frac);
                 if (c == 1 && !x_bf16) {
@@ -224,10 +271,9 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
                     if (g_bf16 && !wd) f32_to_bf16_row((uint16_t *)g + o, out, c);
                 }
             }
-            if (wd)
-                for (int k = 0; k < d; k++)
-                    small_matvec(local + (long)k * row_len, (int)row_len, wd, wdt, nd, (float *)g + (p * d + k) * nd);
+            if (wd) small_matvec_rows(local, d, (int)row_len, wd, wdt, nd, (float *)g + p * d * nd);
         }
+        free(uv);
     }
 }
 
