@@ -4,7 +4,12 @@ Quality: synthetic scenes (pipelines.synth; object, street, room, several seeds;
 run through the real chain (import -> depth -> fuse -> mesh, training-free depth) and are scored at
 2 cm: accuracy = median distance to the GT mesh (cloud: points, mesh: vertices); far = share of
 points (cloud) or of surface area (mesh) farther than 2 cm from GT; completeness = share of seen-GT
-samples within 2 cm of a cloud point / of the mesh surface.
+samples within 2 cm of a cloud point / of the mesh surface. Each line also gives accuracy and far
+per unit of area ("/area": cloud points weighted by the area each stands for, mesh by area-uniform
+samples; see pipelines.mesh.metrics): a fused cloud is densest where its depth is best, so its
+per-point median flatters it against a mesh whose vertices tile the surface evenly. The issue's
+targets are flagged on its own figures (ACC/FAR/COMP, upper case = met) and accuracy again per area
+(ACC/A).
 
 Scale: `--points N` times `pipelines.mesh.poisson.surface` in a fresh process on N points sampled
 from a synthetic scene's surface (3 mm noise, GT normals, colours) and reports wall time and peak
@@ -98,10 +103,17 @@ def score_workspace(ws: Path, scene: Path, variants: list[dict]) -> dict:
 
 
 def _targets(cloud: dict, mesh: dict) -> str:
-    """Which of the issue's three targets a mesh meets against its cloud (upper case = met)."""
+    """Which of the issue's three targets a mesh meets against its cloud (upper case = met), then
+    the accuracy target compared per unit of area."""
     return " ".join([("ACC" if mesh["accuracy_median"] <= cloud["accuracy_median"] else "acc"),
                      ("FAR" if mesh["far_area"] <= 0.02 else "far"),
-                     ("COMP" if mesh["completeness"] >= cloud["completeness"] else "comp")])
+                     ("COMP" if mesh["completeness"] >= cloud["completeness"] else "comp"),
+                     ("ACC/A" if mesh["accuracy_median_area"] <= cloud["accuracy_median_area"] else "acc/a")])
+
+
+def _per_area(m: dict, far: bool) -> str:
+    """The per-area accuracy (and far share) of a cloud's or a mesh's scores."""
+    return f"/area {1000 * m['accuracy_median_area']:.2f} mm" + (f", {100 * m['far_area']:.2f} %" if far else "")
 
 
 MODES = {
@@ -238,21 +250,24 @@ def main() -> None:
         rows.append(r)
         c, m = r["cloud"], r["mesh"]
         print(f"{r['scene']:>10}  cloud: acc {1000 * c['accuracy_median']:.2f} mm, far {100 * c['far_points']:.2f} % "
-              f"of points, comp {100 * c['completeness']:.1f} %, {c['points']:,} pts | mesh: acc "
-              f"{1000 * m['accuracy_median']:.2f} mm, far {100 * m['far_area']:.2f} % of area, comp "
+              f"of points ({_per_area(c, True)}), comp {100 * c['completeness']:.1f} %, {c['points']:,} pts | mesh: "
+              f"acc {1000 * m['accuracy_median']:.2f} mm ({_per_area(m, False)}), far "
+              f"{100 * m['far_area']:.2f} % of area, comp "
               f"{100 * m['completeness']:.1f} %, {m['triangles']:,} tris, depth {r['depth']}, {r['seconds']:.1f} s, "
               f"{r['peak_rss_mb']:.0f} MB [{_targets(c, m)}] | loadavg {_loadavg()}", flush=True)
         for v in r.get("variants", []):
             vm = v["mesh"]
-            print(f"{'':>10}  variant {json.dumps(v['options'])}: acc {1000 * vm['accuracy_median']:.2f} mm, far "
+            print(f"{'':>10}  variant {json.dumps(v['options'])}: acc {1000 * vm['accuracy_median']:.2f} mm "
+                  f"({_per_area(vm, False)}), far "
                   f"{100 * vm['far_area']:.2f} % of area, comp {100 * vm['completeness']:.1f} %, {vm['triangles']:,} "
                   f"tris, depth {v['depth']}, {v['seconds']:.1f} s [{_targets(c, vm)}]", flush=True)
     if rows:
         ratio = np.median([r["mesh"]["accuracy_median"] / r["cloud"]["accuracy_median"] for r in rows])
         comp = np.median([r["mesh"]["completeness"] - r["cloud"]["completeness"] for r in rows])
         far = max(r["mesh"]["far_area"] for r in rows)
-        print(f"median mesh/cloud accuracy ratio {ratio:.2f} (target <= 1), median completeness gain "
-              f"{100 * comp:+.1f} points (target >= 0), worst far area {100 * far:.2f} % (target <= 2 %)")
+        ratio_a = np.median([r["mesh"]["accuracy_median_area"] / r["cloud"]["accuracy_median_area"] for r in rows])
+        print(f"median mesh/cloud accuracy ratio {ratio:.2f} (target <= 1; per area {ratio_a:.2f}), median completeness "
+              f"gain {100 * comp:+.1f} points (target >= 0), worst far area {100 * far:.2f} % (target <= 2 %)")
     if a.points:
         scale(a.points, a.repeat, a.modes)
     if a.report:

@@ -3,6 +3,13 @@
 All distances are in scene units. The GT is a triangle mesh (the exact surface) plus points
 sampled on the part of it some view sees (synth's gt/points.ply), so completeness asks only for
 surface that could have been reconstructed.
+
+Per point or per area. A fused cloud is sampled per pixel: it is dense where many views see a
+surface from near, which is also where its depth is best, and sparse (and worse) far away. Its
+plain per-point median therefore weighs the best surface most, while a Poisson mesh's vertices
+tile its area evenly. So each set of figures comes twice: as the issue defines them (per point,
+per vertex) and per unit of area (``*_area``: each cloud point weighted by the area it stands for,
+mesh figures from area-uniform samples). Compare like with like: the per-area figures of both.
 """
 
 from __future__ import annotations
@@ -43,31 +50,59 @@ def sample_triangles(vertices: np.ndarray, triangles: np.ndarray, n: int, seed: 
     return np.einsum("nk,nkj->nj", bary, tri[pick])
 
 
+def point_areas(xyz: np.ndarray, cap: float, k: int = 8) -> np.ndarray:
+    """[N] surface area each point [N,3] stands for: pi r_k^2 / k, r_k its distance to the k-th
+    neighbour (k points share that disc; the k-th, not the nearest, since fused points come in
+    near-twin clumps). At most ``cap`` (an isolated outlier would otherwise weigh like a wall).
+    Distances are in 3D, so a point a distance z off its surface weighs (1 + z^2 / r_k^2) more than
+    the area it stands for: the per-area far share of a cloud reads a little high, never low."""
+    from scipy.spatial import cKDTree
+
+    kk = min(k, len(xyz) - 1)
+    if kk < 1:
+        return np.full(len(xyz), float(cap))
+    rk = cKDTree(xyz).query(xyz, k=kk + 1, workers=-1)[0][:, kk]
+    return np.minimum(np.pi * rk ** 2 / kk, cap)
+
+
+def weighted_median(x: np.ndarray, w: np.ndarray) -> float:
+    """The value below which half of the total weight lies (x [N], w [N] >= 0)."""
+    order = np.argsort(x)
+    cw = np.cumsum(w[order])
+    return float(x[order][min(np.searchsorted(cw, 0.5 * cw[-1]), len(x) - 1)])
+
+
 def mesh_scores(vertices, triangles, gt_vertices, gt_triangles, gt_points, tol: float,
                 samples: int = 200_000) -> dict:
-    """accuracy_median: median vertex-to-GT distance; far_area: fraction of the mesh's area farther
-    than ``tol`` from GT (estimated with ``samples`` area-uniform points); completeness: fraction of
-    GT points within ``tol`` of the mesh surface; area: total mesh area."""
+    """accuracy_median: median vertex-to-GT distance (the issue's figure); accuracy_median_area: the
+    median over ``samples`` area-uniform points; far_area: fraction of the mesh's area farther than
+    ``tol`` from GT (the same samples); completeness: fraction of GT points within ``tol`` of the
+    mesh surface; area: total mesh area."""
     v_dist = distance_to_mesh(vertices, gt_vertices, gt_triangles)
     on_mesh = sample_triangles(np.asarray(vertices), np.asarray(triangles), samples)
-    far = distance_to_mesh(on_mesh, gt_vertices, gt_triangles) > tol
+    s_dist = distance_to_mesh(on_mesh, gt_vertices, gt_triangles)
+    far = s_dist > tol
     tri = np.asarray(vertices, np.float64)[triangles]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
     comp = distance_to_mesh(gt_points, vertices, triangles) <= tol
     return dict(accuracy_median=float(np.median(v_dist)), accuracy_mean=float(v_dist.mean()),
-                far_area=float(far.mean()), completeness=float(comp.mean()), area=float(area),
+                accuracy_median_area=float(np.median(s_dist)), far_area=float(far.mean()), completeness=float(comp.mean()), area=float(area),
                 vertices=int(len(vertices)), triangles=int(len(triangles)))
 
 
 def cloud_scores(xyz, gt_vertices, gt_triangles, gt_points, tol: float) -> dict:
     """The same figures for a point cloud: accuracy (point-to-GT, median), the fraction of points
     farther than ``tol`` (the cloud's 'far' share), completeness (GT points with a cloud point
-    within ``tol``)."""
+    within ``tol``); accuracy_median_area / far_area: the same with each point weighted by the area
+    it stands for (:func:`point_areas`, at most a disc of radius ``tol``: what one point covers
+    for completeness)."""
     from scipy.spatial import cKDTree
 
     d = distance_to_mesh(xyz, gt_vertices, gt_triangles)
     comp = cKDTree(xyz).query(gt_points, k=1, distance_upper_bound=tol)[0] <= tol
+    w = point_areas(np.asarray(xyz, np.float64), np.pi * tol ** 2)
     return dict(accuracy_median=float(np.median(d)), accuracy_mean=float(d.mean()), far_points=float((d > tol).mean()),
+                accuracy_median_area=weighted_median(d, w), far_area=float(w[d > tol].sum() / w.sum()),
                 completeness=float(comp.mean()), points=int(len(xyz)))
 
 
