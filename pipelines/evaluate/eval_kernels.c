@@ -5,11 +5,13 @@
  * the official SSE code) round them. Each gives the numpy fallback's results bit for bit (the sorts:
  * np.argsort(kind="stable") and np.unique's ids).
  */
+#include <errno.h>
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 #include <sys/mman.h>
+#include <unistd.h>
 
 #include "big_alloc.h"
 
@@ -347,4 +349,53 @@ done:
     free(touched);
     free(ratio);
     return rc;
+}
+
+/* ------------------------------------------------------------------------------------------------
+ * The vertex records of an error-coloured PLY (x, y, z float32, red, green, blue uint8: 15 bytes,
+ * little-endian as the host), written to the open file `fd` in chunks, so no [N] record array is
+ * built: colour i is palette[classes[i]] (3 bytes each) or, with classes NULL, rgb[3i..3i+2].
+ * Returns 0, -errno of a failed write(), or -EINVAL for a class beyond n_classes.
+ */
+#define VERTEX_BYTES 15
+#define VERTEX_CHUNK 65536
+
+int64_t write_vertices(int64_t fd, const float *xyz, int64_t n, const uint8_t *classes, const uint8_t *palette,
+                       int64_t n_classes, const uint8_t *rgb) {
+    uint8_t *buf = malloc((size_t)VERTEX_CHUNK * VERTEX_BYTES);
+    if (!buf)
+        return -ENOMEM;
+    int64_t err = 0;
+    for (int64_t lo = 0; lo < n && !err; lo += VERTEX_CHUNK) {
+        int64_t hi = lo + VERTEX_CHUNK < n ? lo + VERTEX_CHUNK : n;
+        uint8_t *o = buf;
+        for (int64_t i = lo; i < hi; i++, o += VERTEX_BYTES) {
+            const uint8_t *c;
+            if (classes) {
+                if (classes[i] >= n_classes) {
+                    err = -EINVAL;
+                    break;
+                }
+                c = palette + 3 * (int64_t)classes[i];
+            } else {
+                c = rgb + 3 * i;
+            }
+            memcpy(o, xyz + 3 * i, 12);
+            o[12] = c[0], o[13] = c[1], o[14] = c[2];
+        }
+        size_t left = (size_t)(o - buf);
+        const uint8_t *at = buf;
+        while (!err && left) {
+            ssize_t w = write((int)fd, at, left);
+            if (w < 0 && errno == EINTR)
+                continue;
+            if (w <= 0) {
+                err = w < 0 ? -errno : -EIO;
+                break;
+            }
+            at += w, left -= (size_t)w;
+        }
+    }
+    free(buf);
+    return err;
 }

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -40,6 +41,8 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.cell_ids.restype = i64
     lib.accuracy_sweep.argtypes = [i64, p, i64, p, p, i64, p, p]
     lib.accuracy_sweep.restype = i64
+    lib.write_vertices.argtypes = [i64, p, i64, p, p, i64, p]
+    lib.write_vertices.restype = i64
     return lib
 
 
@@ -246,3 +249,27 @@ def accuracy_sweep(first_acc: np.ndarray, first_valid: np.ndarray, rec_ids: list
         if k.accuracy_sweep(len(c), _ptr(c), n_cells, _ptr(fa), _ptr(fv), K, _ptr(total), _ptr(cells)) < 0:
             return None
     return total, cells
+
+
+def write_vertices(fd: int, xyz: np.ndarray, classes: np.ndarray | None = None, palette: np.ndarray | None = None,
+                   rgb: np.ndarray | None = None) -> bool:
+    """Write the 15-byte PLY vertex records (x, y, z float32, r, g, b uint8) of ``xyz`` [N,3] float32
+    to the open file ``fd``: colours ``palette`` [K,3] uint8 indexed by ``classes`` [N] uint8, or
+    ``rgb`` [N,3] uint8. False without the library or on a big-endian host (nothing written then);
+    a failed write raises OSError. The GIL is released meanwhile (ctypes)."""
+    k = lib()
+    if k is None or sys.byteorder != "little":
+        return False
+    xyz = np.ascontiguousarray(xyz, np.float32)
+    if classes is not None:
+        classes, palette = np.ascontiguousarray(classes, np.uint8), np.ascontiguousarray(palette, np.uint8)
+        assert classes.shape == (len(xyz),) and palette.ndim == 2 and palette.shape[1] == 3
+        args = [_ptr(classes), _ptr(palette), len(palette), None]
+    else:
+        rgb = np.ascontiguousarray(rgb, np.uint8)
+        assert rgb.shape == (len(xyz), 3)
+        args = [None, None, 0, _ptr(rgb)]
+    err = k.write_vertices(fd, _ptr(xyz), len(xyz), *args)
+    if err:
+        raise OSError(-err, os.strerror(-err))
+    return True

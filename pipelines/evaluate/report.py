@@ -21,6 +21,7 @@ from rich.console import Console
 from rich.table import Table
 
 from .. import __version__, io, log
+from . import native
 
 # (key, heading, format) of the summary columns per benchmark
 COLUMNS = {
@@ -186,12 +187,16 @@ def _plot_now(spec: dict, path: Path) -> bool:
 _VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
 
 
-def _write_coloured(path: Path, records: np.ndarray) -> None:
-    """A binary PLY of ``records`` [N] (_VERTEX): the header, then the records as they lie in memory."""
-    head = ("ply\nformat binary_little_endian 1.0\n"
-            f"element vertex {len(records)}\n"
+def _ply_head(n: int) -> bytes:
+    return ("ply\nformat binary_little_endian 1.0\n"
+            f"element vertex {n}\n"
             + "".join(f"property {'uchar' if _VERTEX[name] == np.uint8 else 'float'} {name}\n" for name in _VERTEX.names)
             + "end_header\n").encode()
+
+
+def _write_coloured(path: Path, records: np.ndarray) -> None:
+    """A binary PLY of ``records`` [N] (_VERTEX): the header, then the records as they lie in memory."""
+    head = _ply_head(len(records))
 
     def save(tmp: Path) -> None:
         with open(tmp, "wb") as f:
@@ -201,12 +206,37 @@ def _write_coloured(path: Path, records: np.ndarray) -> None:
     io.atomic_save(path, save)
 
 
+def _write_native(path: Path, xyz: np.ndarray, v: dict) -> bool:
+    """The same file as :func:`_write_coloured`, its records made in C chunk by chunk (no [N] record
+    array, colours looked up on the way: 12 ETH3D clouds went from 0.5 to 0.1 CPU-s); False without
+    the C kernels (nothing written)."""
+    if native.lib() is None or sys.byteorder != "little":
+        return False
+    if "classes" in v:
+        colours = {"classes": v["classes"], "palette": np.asarray(v["palette"], np.uint8)}
+    else:
+        colours = {"rgb": np.clip(np.asarray(v["rgb"]), 0, 255).astype(np.uint8)}
+
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            f.write(_ply_head(len(xyz)))
+            f.flush()
+            try:
+                native.write_vertices(f.fileno(), xyz, **colours)
+            except OSError as e:
+                raise OSError(e.errno, e.strerror, str(path)) from None
+
+    io.atomic_save(path, save)
+    return True
+
+
 def write_vis(result: dict, out: Path, clouds: bool = True, vis: list[dict] | None = None) -> None:
     """Write (if ``clouds``) and drop the result's coloured clouds (or ``vis``, taken from it
     before), recording their file names.
 
     Clouds that share one coordinate array (ETH3D: the same points at six tolerances) share one
-    record buffer: the coordinates are copied in once and only the colour bytes change per file."""
+    float32 copy of it; without the C kernels also one record buffer: the coordinates are copied in
+    once and only the colour bytes change per file."""
     files = result.setdefault("files", [])
     written: list[str] = []
     buffers: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -216,16 +246,21 @@ def write_vis(result: dict, out: Path, clouds: bool = True, vis: list[dict] | No
         out.mkdir(parents=True, exist_ok=True)
         xyz = v["xyz"]
         if id(xyz) not in buffers:
-            records = np.empty(len(xyz), _VERTEX)
-            raw = records.view(np.uint8).reshape(len(xyz), _VERTEX.itemsize)
-            raw[:, :12] = np.ascontiguousarray(xyz, "<f4").view(np.uint8).reshape(len(xyz), 12)
-            buffers = {id(xyz): (records, raw[:, 12:])}  # one buffer alive at a time
-        records, rgb = buffers[id(xyz)]
-        if "classes" in v:
-            rgb[:] = np.asarray(v["palette"], np.uint8)[v["classes"]]
-        else:
-            rgb[:] = np.clip(np.asarray(v["rgb"]), 0, 255)
-        _write_coloured(out / v["file"], records)
+            xyz32 = np.ascontiguousarray(xyz, "<f4")
+            buffers = {id(xyz): (xyz32, None)}  # one cloud's arrays alive at a time
+        xyz32, records = buffers[id(xyz)]
+        if not _write_native(out / v["file"], xyz32, v):
+            if records is None:
+                records = np.empty(len(xyz), _VERTEX)
+                raw = records.view(np.uint8).reshape(len(xyz), _VERTEX.itemsize)
+                raw[:, :12] = xyz32.view(np.uint8).reshape(len(xyz), 12)
+                buffers[id(xyz)] = (xyz32, records)
+            rgb = records.view(np.uint8).reshape(len(xyz), _VERTEX.itemsize)[:, 12:]
+            if "classes" in v:
+                rgb[:] = np.asarray(v["palette"], np.uint8)[v["classes"]]
+            else:
+                rgb[:] = np.clip(np.asarray(v["rgb"]), 0, 255)
+            _write_coloured(out / v["file"], records)
         written.append(v["file"])
     files[:0] = written  # first, before any plot drawn meanwhile (one list operation: thread-safe)
 
