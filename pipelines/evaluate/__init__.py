@@ -7,6 +7,7 @@ terminal table, report.json / report.md, PNG plots and error-coloured PLYs.
 
 from __future__ import annotations
 
+import sys
 from concurrent import futures
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -14,7 +15,7 @@ from pathlib import Path
 
 from .. import log
 from ..errors import GomvsError
-from . import report
+from . import plots, report
 
 ETH3D_TOLERANCES = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
 
@@ -97,6 +98,17 @@ def run(conf: EvalConfig) -> dict:
         raise GomvsError("give the reconstruction to score (a .ply, a workspace folder, or a {scan} pattern)")
     timer = log.Timer()
     kind = chosen[0]
+    # the plots' helper process imports matplotlib while this one scores (plots.py says why); not
+    # when this process has matplotlib already (a library caller that plots): drawing here is cheap
+    plotter = plots.Plotter() if conf.plots and "matplotlib.pyplot" not in sys.modules else None
+    try:
+        return _run(conf, kind, timer, plotter)
+    finally:
+        if plotter is not None:
+            plotter.close()
+
+
+def _run(conf: EvalConfig, kind: str, timer: log.Timer, plotter) -> dict:
     failed: list[OSError] = []  # the first write error; scoring goes on, the table is printed first
 
     def save_vis(res: dict, out: Path) -> None:
@@ -140,7 +152,8 @@ def run(conf: EvalConfig) -> dict:
     report.print_table(report.build(results, out, kind))
     if not failed:
         try:
-            rep = report.write(results, out, kind, plots=conf.plots, wait=writing.result if writing else None)
+            rep = report.write(results, out, kind, plots=conf.plots, wait=writing.result if writing else None,
+                               plotter=plotter)
         except OSError as e:
             failed.append(e)
             if writing is not None:

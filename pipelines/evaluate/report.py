@@ -154,34 +154,11 @@ def _unloaded_modules_hidden(*names: str):
 
 
 def _plot(spec: dict, path: Path) -> bool:
+    """Draw one plot in this process (plots.draw), torch hidden from matplotlib if not loaded yet."""
+    from . import plots
+
     with _unloaded_modules_hidden("torch"):
-        return _plot_now(spec, path)
-
-
-def _plot_now(spec: dict, path: Path) -> bool:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:  # plots are an extra: scores and clouds do not need them
-        return False
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
-    for label, ys in spec["series"].items():
-        ax.plot(spec["x"], ys, label=label, marker="o" if len(spec["x"]) <= 12 else None)
-    for v in spec.get("vlines", []):
-        ax.axvline(v["x"], color="grey", linestyle="--", linewidth=1, label=v.get("label"))
-    if spec.get("logx"):
-        ax.set_xscale("log")
-    ax.set(title=spec["title"], xlabel=spec["xlabel"], ylabel=spec["ylabel"], ylim=(0, 1.02))
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
-    return True
+        return plots.draw(spec, path)
 
 
 _VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
@@ -274,23 +251,28 @@ def build(results: list[dict], out: Path, kind: str) -> dict:
     return rep
 
 
-def write(results: list[dict], out: Path, kind: str, plots: bool = True, wait=None) -> dict:
+def write(results: list[dict], out: Path, kind: str, plots: bool = True, wait=None, plotter=None) -> dict:
     """Write plots, report.json and report.md to ``out`` and return the JSON-able report
     (coloured clouds are written before, per result, by :func:`write_vis`; or meanwhile, and
-    ``wait()`` then returns when they are done, raising what their writing raised)."""
+    ``wait()`` then returns when they are done, raising what their writing raised). ``plotter``
+    (a started plots.Plotter) draws the plots meanwhile, else they are drawn here."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    missing_mpl = False
+    jobs = [(r, p) for r in results for p in (r.get("plots", []) if plots else [])]
     for r in results:
         r.setdefault("files", [])
-        if plots:
-            for p in r.get("plots", []):
-                if _plot(p, out / p["file"]):
-                    r["files"].append(p["file"])
-                else:
-                    missing_mpl = True
+    if plotter is not None:
+        plotter.send([(p, out / p["file"]) for _, p in jobs])
+    else:
+        drawn = [_plot(p, out / p["file"]) for _, p in jobs]
     if wait is not None:
         wait()
+    if plotter is not None:
+        drawn = plotter.results(_plot)
+    for (r, p), ok in zip(jobs, drawn):
+        if ok:
+            r["files"].append(p["file"])
+    missing_mpl = not all(drawn)
     if missing_mpl:
         log.warn("matplotlib is not installed: no PNG plots (pip install matplotlib==3.10.8); the curves are in "
                  "report.json")

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import errno
+import importlib.util
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,3 +69,73 @@ def test_c_writer_reports_a_full_disk_and_a_bad_class():
         assert e.value.errno == errno.EINVAL
     finally:
         os.close(fd)
+
+
+SPEC = {"title": "scores vs tolerance", "xlabel": "tolerance (m)", "ylabel": "score", "logx": True,
+        "x": [0.01, 0.02, 0.05, 0.1], "series": {"F1": np.float32([0.2, 0.5, 0.8, 0.9]), "acc": [0.1, 0.4, 0.7, 1.0]},
+        "vlines": [{"x": 0.02, "label": "tau"}]}
+CURVE = {"title": "cumulative", "xlabel": "d", "ylabel": "fraction", "x": np.geomspace(0.001, 1, 40),
+         "series": {"a": np.linspace(0, 1, 40) ** 2}}
+
+
+def _shadow_matplotlib(tmp_path, monkeypatch, body: str) -> None:
+    """The helper (not this process) finds a matplotlib that runs ``body`` on import."""
+    pkg = tmp_path / "shadow" / "matplotlib"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text(body)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(pkg.parent), os.environ.get("PYTHONPATH", "")]))
+
+
+def test_plots_from_the_helper_process_equal_plots_drawn_here(tmp_path):
+    pytest.importorskip("matplotlib")
+    from pipelines.evaluate import plots
+
+    p = plots.Plotter()
+    assert os.getsid(p.proc.pid) != os.getsid(0)  # its own session: a Ctrl-C at the terminal does not reach it
+    (tmp_path / "here").mkdir()
+    p.send([(SPEC, tmp_path / "f1.png"), (CURVE, tmp_path / "cum.png")])
+    assert p.results(None) == [True, True]  # None: nothing may be drawn here
+    assert p.proc is None
+    assert plots.draw(SPEC, tmp_path / "here" / "f1.png") and plots.draw(CURVE, tmp_path / "here" / "cum.png")
+    for f in ("f1.png", "cum.png"):
+        assert (tmp_path / f).read_bytes() == (tmp_path / "here" / f).read_bytes()
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["cum.png", "f1.png", "here"]  # no temp files
+
+
+def test_a_helper_that_dies_leaves_the_plots_to_this_process(tmp_path, monkeypatch):
+    _shadow_matplotlib(tmp_path, monkeypatch, "import os\nos._exit(3)\n")
+    from pipelines.evaluate import plots
+
+    here = []
+    p = plots.Plotter()
+    p.send([(SPEC, tmp_path / "f1.png"), (CURVE, tmp_path / "cum.png")])
+    assert p.results(lambda spec, path: here.append(Path(path).name) or True) == [True, True]
+    assert here == ["f1.png", "cum.png"]
+
+
+def test_helper_without_matplotlib_and_a_failed_write(tmp_path, monkeypatch, caplog):
+    from pipelines.evaluate import plots
+
+    p = plots.Plotter()  # the real matplotlib (if any): the folder is missing, the write fails
+    p.send([(SPEC, tmp_path / "missing" / "f1.png")])
+    if importlib.util.find_spec("matplotlib"):
+        with pytest.raises(OSError) as e:
+            p.results(None)
+        assert e.value.errno == errno.ENOENT and "missing" in str(e.value.filename)
+    _shadow_matplotlib(tmp_path, monkeypatch, "raise ImportError('no matplotlib here')\n")
+    res = {"name": "ws", "source": "ws/depth", "seconds": 0.1, "scores": {}, "plots": [dict(SPEC, file="f1.png")]}
+    p = plots.Plotter()
+    rep = report.write([res], tmp_path / "rep", "gt_depth", plotter=p)
+    assert rep["results"][0]["files"] == [] and not (tmp_path / "rep" / "f1.png").exists()
+    assert (tmp_path / "rep" / "report.json").exists()
+    assert "matplotlib is not installed" in caplog.text
+
+
+def test_an_unused_helper_is_stopped():
+    from pipelines.evaluate import plots
+
+    p = plots.Plotter()
+    proc = p.proc
+    p.close()
+    assert proc.poll() is not None and p.proc is None
+    p.close()  # twice is fine
