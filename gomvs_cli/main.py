@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import importlib
 import sys
 import time
 import traceback
@@ -13,12 +14,29 @@ import click
 from pipelines import __version__, log
 from pipelines.errors import GomvsError
 
-from .commands import depth, evaluate, fuse, import_scene, mesh, normals, reconstruct, sfm, synth, train
 from .commands.common import REPORT_KEY
+
+# command name -> its module in gomvs_cli/commands, imported only when that command runs (or --help
+# lists them all): `gomvs eval` no longer loads every stage (0.1-0.3 s of start-up under load)
+COMMANDS = {"reconstruct": "reconstruct", "sfm": "sfm", "import": "import_scene", "normals": "normals",
+            "depth": "depth", "fuse": "fuse", "mesh": "mesh", "eval": "evaluate", "train": "train", "synth": "synth"}
 
 
 class GomvsGroup(click.Group):
-    """Turns domain errors into one line on stderr and a non-zero exit, never a traceback."""
+    """Turns domain errors into one line on stderr and a non-zero exit, never a traceback; loads
+    each command's module on first use (COMMANDS)."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted({*self.commands, *COMMANDS})
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name not in self.commands and name in COMMANDS:
+            try:
+                module = importlib.import_module(f"gomvs_cli.commands.{COMMANDS[name]}")
+            except ImportError as e:  # a broken install: --help lists it as such, running it says one line
+                return _unloadable(name, f"{e.__class__.__name__}: {e}")
+            self.add_command(module.command, name)
+        return self.commands.get(name)
 
     def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
         ctx.meta["gomvs.argv"] = list(args)  # for the report's "command" (CliRunner passes no sys.argv)
@@ -64,6 +82,15 @@ class GomvsGroup(click.Group):
         ctx.exit(1)
 
 
+def _unloadable(name: str, why: str) -> click.Command:
+    def fail() -> None:
+        raise click.ClickException(f"`gomvs {name}` cannot load ({why}); reinstall gomvs with its dependencies "
+                                   "(pip install -e .); the other commands still work")
+
+    return click.Command(name, callback=fail, help=f"(cannot load: {why})", add_help_option=False,
+                         context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
+
+
 # A full disk, a read-only or over-quota folder: the user's to fix, not a bug.
 _CANNOT_WRITE = {errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EFBIG}
 
@@ -99,10 +126,6 @@ def cli(verbose: bool, quiet: bool) -> None:
     Every stage caches its results in the workspace; a rerun redoes only what changed.
     """
     log.setup(verbose=verbose, quiet=quiet)
-
-
-for module in (reconstruct, sfm, import_scene, normals, depth, fuse, mesh, evaluate, train, synth):
-    cli.add_command(module.command)
 
 
 if __name__ == "__main__":
