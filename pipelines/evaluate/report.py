@@ -13,6 +13,7 @@ import importlib.util
 import json
 import math
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -183,12 +184,10 @@ def _write_coloured(path: Path, records: np.ndarray) -> None:
     io.atomic_save(path, save)
 
 
-def _write_native(path: Path, xyz: np.ndarray, v: dict) -> bool:
+def _write_native(path: Path, xyz: np.ndarray, v: dict) -> None:
     """The same file as :func:`_write_coloured`, its records made in C chunk by chunk (no [N] record
-    array, colours looked up on the way: 12 ETH3D clouds went from 0.5 to 0.1 CPU-s); False without
-    the C kernels (nothing written)."""
-    if native.lib() is None or sys.byteorder != "little":
-        return False
+    array, colours looked up on the way: 12 ETH3D clouds went from 0.5 to 0.1 CPU-s). Needs the C
+    kernels and a little-endian host; ``xyz`` [N,3] float32."""
     if "classes" in v:
         colours = {"classes": v["classes"], "palette": np.asarray(v["palette"], np.uint8)}
     else:
@@ -204,7 +203,6 @@ def _write_native(path: Path, xyz: np.ndarray, v: dict) -> bool:
                 raise OSError(e.errno, e.strerror, str(path)) from None
 
     io.atomic_save(path, save)
-    return True
 
 
 def write_vis(result: dict, out: Path, clouds: bool = True, vis: list[dict] | None = None) -> None:
@@ -212,34 +210,41 @@ def write_vis(result: dict, out: Path, clouds: bool = True, vis: list[dict] | No
     before), recording their file names.
 
     Clouds that share one coordinate array (ETH3D: the same points at six tolerances) share one
-    float32 copy of it; without the C kernels also one record buffer: the coordinates are copied in
-    once and only the colour bytes change per file."""
+    float32 copy of it. With the C kernels two files are written at a time (each file's write and
+    fsync wait on the disk: 12 ETH3D clouds 0.45 -> 0.25 s); without, one record buffer per cloud
+    is filled: the coordinates copied in once and only the colour bytes changed per file."""
     files = result.setdefault("files", [])
-    written: list[str] = []
-    buffers: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for v in result.pop("vis", []) if vis is None else vis:
-        if not clouds:
-            continue
-        out.mkdir(parents=True, exist_ok=True)
+    todo = [] if not clouds else result.pop("vis", []) if vis is None else vis
+    result.pop("vis", None)
+    if not todo:
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    if native.lib() is not None and sys.byteorder == "little":
+        xyz32 = {id(v["xyz"]): np.ascontiguousarray(v["xyz"], "<f4") for v in todo}
+        with ThreadPoolExecutor(2) as ex:
+            list(ex.map(lambda v: _write_native(out / v["file"], xyz32[id(v["xyz"])], v), todo))
+    else:
+        _write_records(todo, out)
+    files[:0] = [v["file"] for v in todo]  # first, before any plot drawn meanwhile (one list operation: thread-safe)
+
+
+def _write_records(todo: list[dict], out: Path) -> None:
+    """numpy path of :func:`write_vis`: one [N] record buffer per cloud, the colours changed per file."""
+    buffers: dict[int, np.ndarray] = {}
+    for v in todo:
         xyz = v["xyz"]
         if id(xyz) not in buffers:
-            xyz32 = np.ascontiguousarray(xyz, "<f4")
-            buffers = {id(xyz): (xyz32, None)}  # one cloud's arrays alive at a time
-        xyz32, records = buffers[id(xyz)]
-        if not _write_native(out / v["file"], xyz32, v):
-            if records is None:
-                records = np.empty(len(xyz), _VERTEX)
-                raw = records.view(np.uint8).reshape(len(xyz), _VERTEX.itemsize)
-                raw[:, :12] = xyz32.view(np.uint8).reshape(len(xyz), 12)
-                buffers[id(xyz)] = (xyz32, records)
-            rgb = records.view(np.uint8).reshape(len(xyz), _VERTEX.itemsize)[:, 12:]
-            if "classes" in v:
-                rgb[:] = np.asarray(v["palette"], np.uint8)[v["classes"]]
-            else:
-                rgb[:] = np.clip(np.asarray(v["rgb"]), 0, 255)
-            _write_coloured(out / v["file"], records)
-        written.append(v["file"])
-    files[:0] = written  # first, before any plot drawn meanwhile (one list operation: thread-safe)
+            records = np.empty(len(xyz), _VERTEX)
+            raw = records.view(np.uint8).reshape(len(xyz), _VERTEX.itemsize)
+            raw[:, :12] = np.ascontiguousarray(xyz, "<f4").view(np.uint8).reshape(len(xyz), 12)
+            buffers = {id(xyz): records}  # one buffer alive at a time
+        records = buffers[id(xyz)]
+        rgb = records.view(np.uint8).reshape(len(xyz), _VERTEX.itemsize)[:, 12:]
+        if "classes" in v:
+            rgb[:] = np.asarray(v["palette"], np.uint8)[v["classes"]]
+        else:
+            rgb[:] = np.clip(np.asarray(v["rgb"]), 0, 255)
+        _write_coloured(out / v["file"], records)
 
 
 def build(results: list[dict], out: Path, kind: str) -> dict:
