@@ -88,12 +88,13 @@ def _rich_table(heads: list[str], body: list[list[str]], sections: bool = True) 
 
 
 def _width(table: Table) -> int:
-    """Columns the table takes when nothing is squeezed."""
+    """Columns the table takes when nothing is squeezed, its edge spaces included: rich fits those
+    too, so a table one column too wide for them loses characters of its last heading."""
     from io import StringIO
 
     wide = Console(width=100_000, file=StringIO(), color_system=None)
     wide.print(table)
-    return max((len(line.rstrip()) for line in wide.file.getvalue().splitlines()), default=0)
+    return max((len(line) for line in wide.file.getvalue().splitlines()), default=0)
 
 
 def print_table(rep: dict, console: Console | None = None) -> None:

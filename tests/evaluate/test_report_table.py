@@ -10,10 +10,10 @@ from rich.console import Console
 from pipelines.evaluate import report
 
 
-def _dtu(n):
+def _dtu(n, points=12345678, in_mask=9876543):
     res = [{"name": f"scan{s:03d}", "scores": {"accuracy": 0.31415926 + s, "completeness": 0.27182818, "overall": 1.2345678,
                                               "accuracy_median": 0.1234567, "completeness_median": 0.2345678,
-                                              "n_reduced": 12345678, "n_in_mask": 9876543}} for s in range(1, n + 1)]
+                                              "n_reduced": points, "n_in_mask": in_mask}} for s in range(1, n + 1)]
     return {"benchmark": "dtu", "results": res, "mean": {"accuracy": 2.5, "completeness": 0.27, "overall": 1.23}}
 
 
@@ -41,8 +41,10 @@ def _print(rep, width):
     return console.file.getvalue()
 
 
-@pytest.mark.parametrize("rep", [_dtu(1), _dtu(3), _dtu(12), _eth3d(), _depth(), _tnt()],
-                         ids=["dtu1", "dtu3", "dtu12", "eth3d", "depth", "tnt"])
+# dtu1_81: one row 81 columns wide with its edge space (the bench's scan: 6-digit counts), which
+# rich squeezed to 80 by cutting the last heading to "in ma…"
+@pytest.mark.parametrize("rep", [_dtu(1), _dtu(1, 284677, 201590), _dtu(3), _dtu(12), _eth3d(), _depth(), _tnt()],
+                         ids=["dtu1", "dtu1_81", "dtu3", "dtu12", "eth3d", "depth", "tnt"])
 def test_every_value_in_full_at_80_columns(rep):
     out = _print(rep, 80)
     lines = out.splitlines()
