@@ -70,12 +70,14 @@ class Plotter:
     kills it. If the helper cannot start or dies, the plots are drawn here instead (same images)."""
 
     def __init__(self) -> None:
-        try:
-            self.proc: subprocess.Popen | None = subprocess.Popen(
-                [sys.executable, "-c", _BOOT, __file__], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE, text=True, start_new_session=True)
-        except OSError:
-            self.proc = None
+        self.proc: subprocess.Popen | None = None
+        if sys.executable:  # (empty in an embedded interpreter: then the plots are drawn here)
+            try:
+                self.proc = subprocess.Popen([sys.executable, "-c", _BOOT, __file__], stdin=subprocess.PIPE,
+                                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                             start_new_session=True)
+            except OSError:
+                pass
         self.jobs: list[tuple[dict, Path]] = []
 
     def send(self, jobs: list[tuple[dict, Path]]) -> None:

@@ -23,6 +23,7 @@ from rich.table import Table
 
 from .. import __version__, io, log
 from . import native
+from .plots import draw as _draw
 
 # (key, heading, format) of the summary columns per benchmark
 COLUMNS = {
@@ -157,10 +158,8 @@ def _unloaded_modules_hidden(*names: str):
 
 def _plot(spec: dict, path: Path) -> bool:
     """Draw one plot in this process (plots.draw), torch hidden from matplotlib if not loaded yet."""
-    from . import plots
-
     with _unloaded_modules_hidden("torch"):
-        return plots.draw(spec, path)
+        return _draw(spec, path)
 
 
 _VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
@@ -187,7 +186,7 @@ def _write_coloured(path: Path, records: np.ndarray) -> None:
 
 def _write_native(path: Path, xyz: np.ndarray, v: dict) -> None:
     """The same file as :func:`_write_coloured`, its records made in C chunk by chunk (no [N] record
-    array, colours looked up on the way: 12 ETH3D clouds went from 0.5 to 0.1 CPU-s). Needs the C
+    array, colours looked up on the way: 12 ETH3D clouds went from 0.64 to 0.15 CPU-s). Needs the C
     kernels and a little-endian host; ``xyz`` [N,3] float32."""
     if "classes" in v:
         colours = {"classes": v["classes"], "palette": np.asarray(v["palette"], np.uint8)}
@@ -211,9 +210,9 @@ def write_vis(result: dict, out: Path, clouds: bool = True, vis: list[dict] | No
     before), recording their file names.
 
     Clouds that share one coordinate array (ETH3D: the same points at six tolerances) share one
-    float32 copy of it. With the C kernels two files are written at a time (each file's write and
-    fsync wait on the disk: 12 ETH3D clouds 0.45 -> 0.25 s); without, one record buffer per cloud
-    is filled: the coordinates copied in once and only the colour bytes changed per file."""
+    float32 copy of it. With the C kernels two files are written at a time (each waits on its
+    write and fsync, 0.3 s of the 12 ETH3D clouds); without, one record buffer per cloud is filled:
+    the coordinates copied in once and only the colour bytes changed per file."""
     files = result.setdefault("files", [])
     todo = [] if not clouds else result.pop("vis", []) if vis is None else vis
     result.pop("vis", None)
