@@ -216,9 +216,9 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
     # full resolution) run at a few GFLOP/s in a BLAS and mostly move the 9C-wide band: the gather
     # multiplies them itself (float32 weights, also for bf16 layers) and writes y directly.
     direct = K2 * c * 3 * co <= 256 and d * K2 * c <= native.MAX_DIRECT
-    # Band rows: the widest per-row buffer within the budget. A direct layer writes only y, which is
-    # wider than its gather for C = 1 (3 C_out = 24 > 9): counted at 4x, so y stays about 1 MB (in L2
-    # with the rows it reads); with y streaming through memory conv0 took ~13 % more CPU time.
+    # Band rows: the gathered band within the budget. A direct layer keeps its products per pixel and
+    # writes only its output; its bands are sized as if its 3 C_out-wide y (24 > 9 for C = 1) were
+    # written 4x over, i.e. a few rows, so the rows it reads and writes stay in L2.
     budget = FAST_ELEMS if max_elems is None else min(FAST_ELEMS, max_elems)
     width = max(K2 * c, 4 * 3 * co) if direct else K2 * c
     band = max(1, min(ho, budget // max(wo * d * width, 1)))
@@ -235,25 +235,25 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
 
     def work(next_task) -> None:
         g = None if direct else torch.empty(band * wo * d, K2 * c, dtype=dt)
-        y = torch.empty(band * wo * d, 3 * co, dtype=ydt)
+        y = None if direct else torch.empty(band * wo * d, 3 * co, dtype=ydt)
         clock = time.thread_time if prof else (lambda: 0.0)  # this worker's CPU time
         for i, r0, r1 in iter(next_task, None):
             m = (r1 - r0) * wo * d
             t0 = clock()
-            if direct:
+            epi = (_ptr(sc), _ptr(sh), int(relu), int(shuffle), None if res is None else res[i].data_ptr(),
+                   out[i].data_ptr())
+            if direct:  # product and epilogue per pixel inside the gather: y is never written
                 lib.gcp_gather(xm[i].data_ptr(), xbf, h, w, d, c, *geo[i], wo, stride, int(inverse), r0, r1,
-                               y.data_ptr(), 0, 1, wd.data_ptr(), wdt.data_ptr(), 3 * co)
-                t1 = t2 = clock()
+                               None, 0, 1, wd.data_ptr(), wdt.data_ptr(), 3 * co, *epi)
+                t1 = t2 = t3 = clock()
             else:
                 lib.gcp_gather(xm[i].data_ptr(), xbf, h, w, d, c, *geo[i], wo, stride, int(inverse), r0, r1,
-                               g.data_ptr(), bf, 1, None, None, 0)
+                               g.data_ptr(), bf, 1, None, None, 0, None, None, 0, 0, None, None)
                 t1 = clock()
                 torch.mm(g[:m], wm, out=y[:m])
                 t2 = clock()
-            lib.gcp_epilogue(y.data_ptr(), int(ydt == torch.bfloat16), wo, d, co, r0, r1, _ptr(sc), _ptr(sh),
-                             int(relu), int(shuffle), None if res is None else res[i].data_ptr(), out[i].data_ptr(),
-                             0, 1)
-            t3 = clock()
+                lib.gcp_epilogue(y.data_ptr(), int(ydt == torch.bfloat16), wo, d, co, r0, r1, *epi, 0, 1)
+                t3 = clock()
             if prof:
                 spent.append((t1 - t0, t2 - t1, t3 - t2))  # list.append is atomic across threads
 
@@ -266,7 +266,7 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
         share = [x / tot for x in parts]
         mtot, esz = b * ho * wo * d, xm.element_size()
         profile.add("gathers", wall * share[0], nbytes=3.0 * mtot * K2 * c * esz, cpu=cpu * share[0])
-        # Direct layers: the product is inside the gather's time (its FLOPs are not credited to convs).
+        # Direct layers: the product and epilogue are inside the gather's time (no FLOPs credited to convs).
         profile.add("convs", wall * share[1], flops=0.0 if direct else 2.0 * mtot * K2 * c * 3 * co,
                     cpu=cpu * share[1])
         # The U-Net's section holds all of it: leave it the epilogue's share only.

@@ -33,7 +33,7 @@ MAX_DIRECT = 8192  # D*9*C of a layer the gather multiplies itself (direct mode)
 def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     i, p = ctypes.c_int, ctypes.c_void_p
     f = ctypes.c_float
-    lib.gcp_gather.argtypes = [p, i, i, i, i, i, p, p, f, f, f, f, i, i, i, i, i, p, i, i, p, p, i]
+    lib.gcp_gather.argtypes = [p, i, i, i, i, i, p, p, f, f, f, f, i, i, i, i, i, p, i, i, p, p, i, p, p, i, i, p, p]
     lib.gcp_gather.restype = None
     lib.gcp_epilogue.argtypes = [p, i, i, i, i, i, i, p, p, i, i, p, p, i, i]
     lib.gcp_epilogue.restype = None

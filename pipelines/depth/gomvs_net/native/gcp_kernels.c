@@ -138,6 +138,28 @@ static inline void small_matvec(const float *row, int k, const float *w, const f
     }
 }
 
+#if defined(__AVX512F__)
+/* dst[i * 8 + l] = src[l * stride + i], i, l < 8: an 8x8 transpose in registers (moves only). */
+static inline void transpose8x8(const float *src, long stride, float *dst) {
+    __m256 r[8], t[8], u[8];
+    for (int l = 0; l < 8; l++) r[l] = _mm256_loadu_ps(src + l * stride);
+    for (int l = 0; l < 8; l += 2) {
+        t[l] = _mm256_unpacklo_ps(r[l], r[l + 1]);     /* a0 b0 a1 b1 | a4 b4 a5 b5 */
+        t[l + 1] = _mm256_unpackhi_ps(r[l], r[l + 1]); /* a2 b2 a3 b3 | a6 b6 a7 b7 */
+    }
+    for (int l = 0; l < 8; l += 4) {
+        u[l] = _mm256_shuffle_ps(t[l], t[l + 2], _MM_SHUFFLE(1, 0, 1, 0));     /* column 0 | 4 of 4 rows */
+        u[l + 1] = _mm256_shuffle_ps(t[l], t[l + 2], _MM_SHUFFLE(3, 2, 3, 2)); /* column 1 | 5 */
+        u[l + 2] = _mm256_shuffle_ps(t[l + 1], t[l + 3], _MM_SHUFFLE(1, 0, 1, 0)); /* column 2 | 6 */
+        u[l + 3] = _mm256_shuffle_ps(t[l + 1], t[l + 3], _MM_SHUFFLE(3, 2, 3, 2)); /* column 3 | 7 */
+    }
+    for (int i = 0; i < 4; i++) {
+        _mm256_storeu_ps(dst + i * 8, _mm256_permute2f128_ps(u[i], u[i + 4], 0x20));
+        _mm256_storeu_ps(dst + (i + 4) * 8, _mm256_permute2f128_ps(u[i], u[i + 4], 0x31));
+    }
+}
+#endif
+
 /* small_matvec for rows rows of rows_k (k values each, row-major), y [rows, n], in the same
  * operations per row. For n < 8 each dot product ends in a chain of ~k/16 + 16 dependent scalar
  * adds (latency-bound); here 8 rows run side by side, one per vector lane, each lane adding in
@@ -149,8 +171,10 @@ static void small_matvec_rows(const float *rows_k, int rows, int k, const float 
     if (n < 8 && k <= 8192 / 8) {
         float t[8192];  /* [k, 8]: element i of the 8 rows side by side */
         for (; r + 8 <= rows; r += 8) {
+            int i0 = 0;
+            for (; i0 + 8 <= k; i0 += 8) transpose8x8(rows_k + (long)r * k + i0, k, t + i0 * 8);
             for (int l = 0; l < 8; l++)
-                for (int i = 0; i < k; i++) t[i * 8 + l] = rows_k[(long)(r + l) * k + i];
+                for (int i = i0; i < k; i++) t[i * 8 + l] = rows_k[(long)(r + l) * k + i];
             for (int o = 0; o < n; o++) {
                 const float *wr = wt + (long)o * k;
                 __m256 acc[16];
@@ -178,16 +202,90 @@ static inline __attribute__((always_inline)) void lerp_row(float *restrict dst, 
     for (int i = 0; i < c; i++) dst[i] = base[i] + coef * (vb[i] - va[i]);
 }
 
+/* Depth taps, BN affine, ReLU, pixel shuffle and skip addition of one band of the layer output.
+ *
+ * v[pixel, k, o] = (y[k, 1, o] + y[k-1, 0, o]) + y[k+1, 2, o] (zero outside [0, D)), then
+ * v * scale[o] + shift[o] (if scale), relu (if relu). Without shuffle it goes to out[pixel, k, o]
+ * (out [ho, wo, D, Co], band rows r0..r1); with shuffle, o = c*4 + ry*2 + rx goes to
+ * out[2*row + ry, 2*col + rx, k, c] (out [2ho, 2wo, D, Co/4]). res (same layout as out, or NULL) is
+ * added last (the U-Net's skip connections come after the ReLU).
+ */
+/* Row o of y (bf16 or float32) as float32 into dst; vectorises (bf16: a 16-bit shift). */
+static inline const float *y_row(const void *y, int y_bf16, long off, int n, float *dst) {
+    if (!y_bf16) return (const float *)y + off;
+    const uint16_t *ys = (const uint16_t *)y + off;
+    for (int o = 0; o < n; o++) dst[o] = bf16_to_f32(ys[o]);
+    return dst;
+}
+
+/* The epilogue of one output pixel (row r, column col): ypix its D rows of y [D, 3*Co]. */
+static inline void epilogue_pixel(const void *ypix, int y_bf16, int r, int col, int wo, int d, int co,
+                                  const float *scale, const float *shift, int relu, int shuffle,
+                                  const void *res, void *out, int out_bf16) {
+    const void *y = ypix;
+    const int cs = shuffle ? co / 4 : co;
+    float v[1024], b0[1024], b1[1024], b2[1024];  /* Co <= 1024 (checked by the caller) */
+    for (int k = 0; k < d; k++) {
+        const long yrow = ((long)k * 3) * co;
+        /* (y[k, 1] + y[k-1, 0]) + y[k+1, 2], the terms outside [0, D) left out: the same
+         * additions in the same order as before, with the edge tests out of the loop. */
+        const float *m = y_row(y, y_bf16, yrow + co, co, b1);
+        if (k > 0 && k < d - 1) {
+            const float *l = y_row(y, y_bf16, yrow - 3L * co, co, b0);
+            const float *u = y_row(y, y_bf16, yrow + 3L * co + 2 * co, co, b2);
+            for (int o = 0; o < co; o++) v[o] = (m[o] + l[o]) + u[o];
+        } else if (k > 0) {
+            const float *l = y_row(y, y_bf16, yrow - 3L * co, co, b0);
+            for (int o = 0; o < co; o++) v[o] = m[o] + l[o];
+        } else if (k < d - 1) {
+            const float *u = y_row(y, y_bf16, yrow + 3L * co + 2 * co, co, b2);
+            for (int o = 0; o < co; o++) v[o] = m[o] + u[o];
+        } else {
+            for (int o = 0; o < co; o++) v[o] = m[o];
+        }
+        if (scale)
+            for (int o = 0; o < co; o++) v[o] = v[o] * scale[o] + shift[o];
+        if (relu)
+            for (int o = 0; o < co; o++) v[o] = v[o] < 0.0f ? 0.0f : v[o];
+        /* Output channel c of shuffle position (ry, rx) is pre-shuffle channel c*4 + ry*2 + rx. */
+        for (int q = 0; q < (shuffle ? 4 : 1); q++) {
+            const int ry = q >> 1, rx = q & 1;
+            const long dst = shuffle ? (((long)(2 * r + ry) * (2 * wo) + 2 * col + rx) * d + k) * cs
+                                     : (((long)r * wo + col) * d + k) * cs;
+            const int step = shuffle ? 4 : 1;
+            const float *vs = v + q;
+            if (out_bf16) {
+                uint16_t *os = (uint16_t *)out + dst;
+                const uint16_t *rs = res ? (const uint16_t *)res + dst : 0;
+                for (int c = 0; c < cs; c++)
+                    os[c] = f32_to_bf16(rs ? vs[c * step] + bf16_to_f32(rs[c]) : vs[c * step]);
+            } else {
+                float *os = (float *)out + dst;
+                if (res) {
+                    const float *rs = (const float *)res + dst;
+                    for (int c = 0; c < cs; c++) os[c] = vs[c * step] + rs[c];
+                } else {
+                    for (int c = 0; c < cs; c++) os[c] = vs[c * step];
+                }
+            }
+        }
+    }}
+
 /* g[row, j*C + c] = lerp(x[q_j, f, c], x[q_j, f+1, c], frac), taps outside [0, D) read zero.
  * hyp [D, h, w] and normal [3, h, w] (float32) at the input resolution, K's fx, fy, cx, cy there.
  *
  * Direct mode (wd != NULL, float32 g): for layers whose GEMM is too thin for a BLAS to run well
  * (C = 1: K = 9; one output channel: N = 3), the pixel's D gathered rows stay in a local buffer and
  * g receives y[row, 0:nd] = row @ wd[9C, nd] (wdt = wd^T) instead, so no 9C-wide band is written
- * or read again. Needs D*9*C <= 8192. */
+ * or read again. Needs D*9*C <= 8192.
+ *
+ * Fused epilogue (direct mode and eout != NULL): each pixel's D rows of y stay in a local buffer too
+ * and go straight through epilogue_pixel (scale .. res as gcp_epilogue's, float32 eout), so y is
+ * never written; g is unused. */
 void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const float *hyp, const float *normal,
                 float fx, float fy, float cx, float cy, int wo, int stride, int inverse, int r0, int r1,
-                void *g, int g_bf16, int nthreads, const float *wd, const float *wdt, int nd) {
+                void *g, int g_bf16, int nthreads, const float *wd, const float *wdt, int nd,
+                const float *scale, const float *shift, int relu, int shuffle, const void *res, void *eout) {
     const long npix = (long)(r1 - r0) * wo;
     const long row_len = 9L * c, hw = (long)h * w;
 #pragma omp parallel if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
@@ -200,6 +298,7 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
         float *uv = malloc(sizeof(float) * (size_t)(w + h));
         for (int i = 0; i < w; i++) uv[i] = ((float)i - cx) / fx;
         for (int i = 0; i < h; i++) uv[w + i] = ((float)i - cy) / fy;
+        float *ybuf = wd && eout ? malloc(sizeof(float) * (size_t)d * nd) : NULL;
 #pragma omp for schedule(dynamic, 16)
         for (long p = 0; p < npix; p++) {
             const int r = r0 + (int)(p / wo), col = (int)(p % wo);
@@ -271,86 +370,27 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
                     if (g_bf16 && !wd) f32_to_bf16_row((uint16_t *)g + o, out, c);
                 }
             }
-            if (wd) small_matvec_rows(local, d, (int)row_len, wd, wdt, nd, (float *)g + p * d * nd);
+            if (ybuf) {
+                small_matvec_rows(local, d, (int)row_len, wd, wdt, nd, ybuf);
+                epilogue_pixel(ybuf, 0, r, col, wo, d, nd / 3, scale, shift, relu, shuffle, res, eout, 0);
+            } else if (wd) {
+                small_matvec_rows(local, d, (int)row_len, wd, wdt, nd, (float *)g + p * d * nd);
+            }
         }
+        free(ybuf);
         free(uv);
     }
-}
-
-/* Depth taps, BN affine, ReLU, pixel shuffle and skip addition of one band of the layer output.
- *
- * v[pixel, k, o] = (y[k, 1, o] + y[k-1, 0, o]) + y[k+1, 2, o] (zero outside [0, D)), then
- * v * scale[o] + shift[o] (if scale), relu (if relu). Without shuffle it goes to out[pixel, k, o]
- * (out [ho, wo, D, Co], band rows r0..r1); with shuffle, o = c*4 + ry*2 + rx goes to
- * out[2*row + ry, 2*col + rx, k, c] (out [2ho, 2wo, D, Co/4]). res (same layout as out, or NULL) is
- * added last (the U-Net's skip connections come after the ReLU).
- */
-/* Row o of y (bf16 or float32) as float32 into dst; vectorises (bf16: a 16-bit shift). */
-static inline const float *y_row(const void *y, int y_bf16, long off, int n, float *dst) {
-    if (!y_bf16) return (const float *)y + off;
-    const uint16_t *ys = (const uint16_t *)y + off;
-    for (int o = 0; o < n; o++) dst[o] = bf16_to_f32(ys[o]);
-    return dst;
 }
 
 void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int r1,
                   const float *scale, const float *shift, int relu, int shuffle,
                   const void *res, void *out, int out_bf16, int nthreads) {
     const long npix = (long)(r1 - r0) * wo;
-    const int cs = shuffle ? co / 4 : co;
-#pragma omp parallel if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
-    {
-        float v[1024], b0[1024], b1[1024], b2[1024];  /* Co <= 1024 (checked by the caller) */
-#pragma omp for schedule(dynamic, 16)
-        for (long p = 0; p < npix; p++) {
-            const int r = r0 + (int)(p / wo), col = (int)(p % wo);
-            for (int k = 0; k < d; k++) {
-                const long yrow = (p * d + k) * 3L * co;
-                /* (y[k, 1] + y[k-1, 0]) + y[k+1, 2], the terms outside [0, D) left out: the same
-                 * additions in the same order as before, with the edge tests out of the loop. */
-                const float *m = y_row(y, y_bf16, yrow + co, co, b1);
-                if (k > 0 && k < d - 1) {
-                    const float *l = y_row(y, y_bf16, yrow - 3L * co, co, b0);
-                    const float *u = y_row(y, y_bf16, yrow + 3L * co + 2 * co, co, b2);
-                    for (int o = 0; o < co; o++) v[o] = (m[o] + l[o]) + u[o];
-                } else if (k > 0) {
-                    const float *l = y_row(y, y_bf16, yrow - 3L * co, co, b0);
-                    for (int o = 0; o < co; o++) v[o] = m[o] + l[o];
-                } else if (k < d - 1) {
-                    const float *u = y_row(y, y_bf16, yrow + 3L * co + 2 * co, co, b2);
-                    for (int o = 0; o < co; o++) v[o] = m[o] + u[o];
-                } else {
-                    for (int o = 0; o < co; o++) v[o] = m[o];
-                }
-                if (scale)
-                    for (int o = 0; o < co; o++) v[o] = v[o] * scale[o] + shift[o];
-                if (relu)
-                    for (int o = 0; o < co; o++) v[o] = v[o] < 0.0f ? 0.0f : v[o];
-                /* Output channel c of shuffle position (ry, rx) is pre-shuffle channel c*4 + ry*2 + rx. */
-                for (int q = 0; q < (shuffle ? 4 : 1); q++) {
-                    const int ry = q >> 1, rx = q & 1;
-                    const long dst = shuffle ? (((long)(2 * r + ry) * (2 * wo) + 2 * col + rx) * d + k) * cs
-                                             : (((long)r * wo + col) * d + k) * cs;
-                    const int step = shuffle ? 4 : 1;
-                    const float *vs = v + q;
-                    if (out_bf16) {
-                        uint16_t *os = (uint16_t *)out + dst;
-                        const uint16_t *rs = res ? (const uint16_t *)res + dst : 0;
-                        for (int c = 0; c < cs; c++)
-                            os[c] = f32_to_bf16(rs ? vs[c * step] + bf16_to_f32(rs[c]) : vs[c * step]);
-                    } else {
-                        float *os = (float *)out + dst;
-                        if (res) {
-                            const float *rs = (const float *)res + dst;
-                            for (int c = 0; c < cs; c++) os[c] = vs[c * step] + rs[c];
-                        } else {
-                            for (int c = 0; c < cs; c++) os[c] = vs[c * step];
-                        }
-                    }
-                }
-            }
-        }
-    }
+    const int esz = y_bf16 ? 2 : 4;
+#pragma omp parallel for schedule(dynamic, 16) if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
+    for (long p = 0; p < npix; p++)
+        epilogue_pixel((const char *)y + p * d * 3L * co * esz, y_bf16, r0 + (int)(p / wo), (int)(p % wo), wo, d, co,
+                       scale, shift, relu, shuffle, res, out, out_bf16);
 }
 
 /* Homography warping fused with the matching cost (model._homo_warp_similarity, _matching_cost), float32.
