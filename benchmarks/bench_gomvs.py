@@ -14,7 +14,9 @@ configs of one size are interleaved round by round and the median time is report
 - ``fp16``: CUDA only.
 Each config also prints its per-part profile (pipelines/depth/gomvs_net/profile.py: wall and CPU
 seconds and achieved GFLOP/s or GB/s of the feature net, warping, GCP gathers, GCA GEMMs (the
-3-D aggregation convs), the rest of the regularisation, upsampling), and its stage-3 agreement on the golden vector (shared/reference/golden).
+3-D aggregation convs), the rest of the regularisation, upsampling), a per-layer profile of the
+U-Nets' GoConv3D layers (the costliest LAYER_ROWS: CPU time split gather / GEMM / epilogue, GEMM
+GFLOP/s), and its stage-3 agreement on the golden vector (shared/reference/golden).
 On CUDA (auto-detected, or --device cuda) the same configs report GPU time and peak GPU memory.
 
 Weights: the golden random checkpoint (reference/golden) when present, else random init. The
@@ -43,6 +45,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+LAYER_ROWS = 12  # the per-layer profile prints the costliest layers of each config
 GOLDEN = Path(os.environ.get("GOMVS_SHARED", REPO.parent / "shared")) / "reference" / "golden" / "gomvs_random.ckpt"
 
 
@@ -145,10 +148,11 @@ def one(config: str, size: str, device: str, views: int, repeat: int, out: str |
                 torch.cuda.synchronize()
             times.append((time.perf_counter() - t, time.process_time() - c))
             parts = profile.stop()
+            layers = profile.layers()
     fig = {"config": config, "size": size, "device": device, "threads": torch.get_num_threads(),
            "seconds": min(t for t, _ in times), "cpu_seconds": min(c for _, c in times),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_mb": rss0,
-           "profile": parts, "loadavg": os.getloadavg()[0]}
+           "profile": parts, "layers": layers, "loadavg": os.getloadavg()[0]}
     if golden:
         fig["golden_same"] = golden_agreement(model, dev)
     if dev.type == "cuda":
@@ -240,6 +244,23 @@ def main() -> None:
             rate = f", {work / sec:.1f} / {work / max(cpu, 1e-9):.1f} {unit}" if work else ""
             cells.append(f"{part} {v['seconds']:.2f} / {cpu:.2f} s ({100 * cpu / tot:.0f} %{rate})")
         print(f"- {f['size']} {f['config']}: " + "; ".join(cells))
+    print("\n## per-layer profile (the U-Nets' GoConv3D layers of one forward, by CPU time: wall s / CPU s of "
+          "all threads, the CPU split gather / GEMM / epilogue, GEMM GFLOP/s per CPU second; a layer name with "
+          "its input's D and size, i.e. its stage; the C path only)")
+    for f in rows:
+        layers = f.get("layers") or {}
+        if not layers:
+            continue
+        top = sorted(layers.items(), key=lambda kv: -kv[1]["cpu_seconds"])
+        tot = sum(v["cpu_seconds"] for _, v in top) or 1.0
+        print(f"- {f['size']} {f['config']}: {len(top)} layers, {tot:.2f} CPU s in all")
+        for name, v in top[:LAYER_ROWS]:
+            rate = f", {v['flops'] / 1e9 / max(v['gemm_cpu'], 1e-9):.0f} GFLOP/s" if v["flops"] else " (direct)"
+            print(f"  - {name}: {v['seconds']:.3f} / {v['cpu_seconds']:.3f} s ({100 * v['cpu_seconds'] / tot:.0f} %): "
+                  f"{v['gather_cpu']:.3f} / {v['gemm_cpu']:.3f} / {v['epilogue_cpu']:.3f}{rate}")
+        rest = top[LAYER_ROWS:]
+        if rest:
+            print(f"  - {len(rest)} more: {sum(v['cpu_seconds'] for _, v in rest):.3f} CPU s")
 
 
 def _run_one(config: str, size: str, device: str, a, tmp: Path, golden: bool) -> dict | None:

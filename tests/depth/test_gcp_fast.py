@@ -149,6 +149,35 @@ def test_native_thin_layers_in_vector_lanes_equal_reference(stride, c, co):
 
 
 @needs_native
+def test_per_layer_profile_names_every_unet_layer_and_splits_its_cpu():
+    """The benchmark's per-layer profile: one entry per U-Net layer (its name, input D and size),
+    whose gather / GEMM / epilogue CPU adds up to the layer's CPU, GEMM FLOPs only where a GEMM ran."""
+    from pipelines.depth.gomvs_net import profile
+    from pipelines.depth.gomvs_net.layers import GCACostRegNet
+
+    torch.manual_seed(0)
+    net = GCACostRegNet().eval()
+    x, hyp, n, K = _inputs(b=1, c=1, d=6, h=16, w=24)
+    with torch.inference_mode():
+        profile.start()
+        net(x, hyp, n, K)
+        profile.stop()
+    layers = profile.layers()
+    names = ["conv0", "conv1", "conv2", "conv3", "conv4", "conv5", "conv6", "conv7", "conv9", "conv11", "prob"]
+    assert sorted(k.split()[0] for k in layers) == sorted(names)
+    assert "conv0 D6 24x16" in layers and "conv7 D6 3x2" in layers
+    for name, v in layers.items():
+        assert v["cpu_seconds"] > 0
+        split = v["gather_cpu"] + v["gemm_cpu"] + v["epilogue_cpu"]
+        assert split == pytest.approx(v["cpu_seconds"], rel=1e-6, abs=1e-9)
+        assert (v["flops"] == 0) == name.startswith(("conv0", "prob"))  # the thin layers multiply in the gather
+    assert profile.layers() == layers  # kept until the next run stops
+    profile.start()
+    profile.stop()
+    assert profile.layers() == {}
+
+
+@needs_native
 def test_native_epilogue_bn_relu_shuffle_skip_and_bf16():
     """BN affine + ReLU + pixel shuffle + skip addition fused in the epilogue equal the torch ops;
     a bf16 layer (bf16 GEMM; float32 gather and output) stays within bf16 rounding of float32."""

@@ -175,14 +175,15 @@ def native_applies(x: Tensor, weight: Tensor) -> bool:
 def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: Tensor, stride: int = 1,
                     inverse: bool = False, max_elems: int | None = None, scale: Tensor | None = None,
                     shift: Tensor | None = None, relu: bool = False, shuffle: bool = False,
-                    res: Tensor | None = None, res_inplace: bool = False) -> Tensor:
+                    res: Tensor | None = None, res_inplace: bool = False, label: str | None = None) -> Tensor:
     """:func:`gcp_conv_fast` with the gather and the epilogue in C (native/gcp_kernels.c), per band:
     gather [M, 9C] -> GEMM [M, 3 C_out] (torch) -> depth taps, BN affine, ReLU, pixel shuffle
     (``shuffle``: physical output [B,2h',2w',D,C_out/4]) and skip addition (``res``, physical like the
     output) straight into the output. Physical [B,h',w',D,C_out] (or shuffled), float32; the GEMM runs
     in weight's dtype. ``res_inplace``: the sum is written over ``res`` (when it is a contiguous
     float32 tensor), which the caller no longer needs; the U-Net's skips at full resolution are its
-    largest volumes, so this saves one of them at the memory peak.
+    largest volumes, so this saves one of them at the memory peak. ``label``: the layer's name in the
+    per-layer profile (profile.layer; with its input's D and size).
     """
     lib = native.lib()
     b, c, d, h, w = x.shape
@@ -272,6 +273,8 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
         # The U-Net's section holds all of it: leave it the epilogue's share only.
         profile.add("regularisation", wall * share[2] - wall, nbytes=mtot * 4 * co * out.element_size(),
                     cpu=cpu * share[2] - cpu)
+        profile.layer(f"{label or f'C{c}-{co}'} D{d} {w}x{h}", wall, cpu, cpu * share[0], cpu * share[1],
+                      cpu * share[2], 0.0 if direct else 2.0 * mtot * K2 * c * 3 * co)
     return out
 
 

@@ -168,6 +168,7 @@ class GoConv3D(nn.Module):
         self.conv3d = nn.Conv3d(cin * gcp.K2, cout * out_mult, (3, 1, 1), padding=(1, 0, 0), bias=False)
         self.bn = nn.BatchNorm3d(cout, momentum=0.1) if bn else None
         self.opts = GcpOptions()
+        self.label = None  # its name in the per-layer profile (GCACostRegNet sets it)
 
     def aggregate(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
         """GCP + aggregation conv: [B, C_out*out_mult, D, h', w'] (a pixel-major view for "banded")."""
@@ -209,7 +210,7 @@ class GoConv3D(nn.Module):
         # ReLU commutes with the pixel shuffle, so the up-conv can fuse it too.
         if gcp_fast.native_applies(x, w):
             return gcp_fast.gcp_conv_native(x, hyp, normal, K, w, self.stride, o.inverse, o.max_elems, scale, shift,
-                                            self.relu, shuffle, res_pm, consume_res)
+                                            self.relu, shuffle, res_pm, consume_res, self.label)
         y = gcp_fast.gcp_conv_fast(x, hyp, normal, K, w, self.stride, o.inverse, o.max_elems, scale, shift, self.relu)
         if shuffle:
             y = gcp_fast.pixel_shuffle_pixel_major(y)
@@ -291,6 +292,8 @@ class GCACostRegNet(nn.Module):
         self.conv9 = GoUpConv3D(4 * b, 2 * b)
         self.conv11 = GoUpConv3D(2 * b, b)
         self.prob = GoConv3D(b, 1, bn=False, relu=False)
+        for name, m in self.named_children():
+            m.label = name
 
     def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
         g = geometry_pyramid(hyp, normal, K)

@@ -18,22 +18,43 @@ from contextlib import contextmanager
 PARTS = ("feature", "warping", "gathers", "convs", "regularisation", "upsampling")
 
 _acc: dict[str, list[float]] | None = None  # part -> [seconds, flops, bytes, cpu seconds]; None = off
+# Per U-Net layer (label "conv0 D8 640x512"): [wall, cpu, gather cpu, GEMM cpu, epilogue cpu, GEMM FLOPs]
+_layers: dict[str, list[float]] = {}
+_last_layers: dict[str, dict[str, float]] = {}
+LAYER_FIELDS = ("seconds", "cpu_seconds", "gather_cpu", "gemm_cpu", "epilogue_cpu", "flops")
 
 
 def start() -> None:
     global _acc
     _acc = {p: [0.0, 0.0, 0.0, 0.0] for p in PARTS}
+    _layers.clear()
 
 
 def stop() -> dict[str, dict[str, float]]:
-    """Stop and return {part: {"seconds", "flops", "bytes", "cpu_seconds"}}."""
-    global _acc
+    """Stop and return {part: {"seconds", "flops", "bytes", "cpu_seconds"}} (per layer: :func:`layers`)."""
+    global _acc, _last_layers
+    _last_layers = {k: dict(zip(LAYER_FIELDS, v)) for k, v in _layers.items()}
+    _layers.clear()
     acc, _acc = _acc or {}, None
     return {p: {"seconds": v[0], "flops": v[1], "bytes": v[2], "cpu_seconds": v[3]} for p, v in acc.items()}
 
 
 def enabled() -> bool:
     return _acc is not None
+
+
+def layer(label: str, seconds: float, cpu: float, gather: float, gemm: float, epilogue: float, flops: float) -> None:
+    """Add one GoConv3D call to the per-layer table (its band phase: wall, CPU of all threads, the CPU
+    split between gather, GEMM and epilogue, the GEMM's FLOPs)."""
+    if _acc is not None:
+        v = _layers.setdefault(label, [0.0] * len(LAYER_FIELDS))
+        for i, x in enumerate((seconds, cpu, gather, gemm, epilogue, flops)):
+            v[i] += x
+
+
+def layers() -> dict[str, dict[str, float]]:
+    """The per-layer table of the last :func:`stop`ped run: {label: {LAYER_FIELDS}}."""
+    return dict(_last_layers)
 
 
 def add(part: str, seconds: float, flops: float = 0.0, nbytes: float = 0.0, cpu: float = 0.0) -> None:
