@@ -108,3 +108,35 @@ def test_half_resolution_planes_carry_exactly_to_full_resolution(slanted):
     nearest = low.repeat_interleave(2, 0).repeat_interleave(2, 1)  # what a plain upsampling gives
     assert float(_rel(nearest, gt).mean()) > 100 * float(rel.mean()) + 1e-4
     assert math.isfinite(float(up.sum()))
+
+
+def test_c_window_cost_matches_the_torch_path(slanted, monkeypatch):
+    """pm_kernels.c computes plane_cost's figures (to float rounding), invalid centres included."""
+    from pipelines.depth.classic import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: only the torch path exists here")
+    g, K, E, d = slanted["gray"], slanted["K"], slanted["E"], slanted["depth"][0]
+    idx = torch.arange(H * W)[::3]
+    col = PM._Colour(idx, g, K, E, PM._window(5, 2), 0.05, 5.0, 1e-4)
+    gen = torch.Generator().manual_seed(7)
+    n = torch.nn.functional.normalize(torch.randn(3, len(idx), generator=gen) * 0.4
+                                      + torch.tensor([0.0, 0.0, -1.0]).view(3, 1), dim=0)
+    depth = d.reshape(-1)[idx] * (1 + 0.3 * (torch.rand(len(idx), generator=gen) - 0.5))
+    depth[::50] = 0  # no depth: cost 2 on both paths
+    torch_c = PM.plane_cost(col, g[1:], depth, n, use_native=False)
+    c_c = PM.plane_cost(col, g[1:], depth, n)
+    assert torch.equal(torch_c == 2, c_c == 2) and bool((torch_c == 2).any())
+    assert float((torch_c - c_c).abs().max()) < 5e-3 and float((torch_c - c_c).abs().mean()) < 1e-4
+    # whole refinement: the same planes win (a near tie may flip a handful of pixels)
+    start, nrm = _start(d)
+    conf = ClassicConf(pm_iters=2, pm_perturb=4)
+    a = PM.refine(g, K, E, start, nrm, conf)["depth"]
+    monkeypatch.setenv("GOMVS_NATIVE", "0")
+    native.reset()
+    try:
+        b = PM.refine(g, K, E, start, nrm, conf)["depth"]
+    finally:
+        monkeypatch.undo()
+        native.reset()
+    assert float(((a - b).abs() / d.clamp(min=1e-6) < 1e-4).float().mean()) > 0.98

@@ -33,6 +33,8 @@ import math
 import torch
 import torch.nn.functional as F
 
+from . import native
+
 _DIRS = ((0, -1), (0, 1), (-1, 0), (1, 0))  # (dy, dx): up, down, left, right
 
 
@@ -48,6 +50,7 @@ class _Colour:
                  offsets, sigma_c: float, sigma_s: float, eps: float):
         V, _, h, w = gray.shape
         self.idx, self.eps, self.S = idx, eps, V - 1
+        self.offsets, self.c_args = list(offsets), None  # c_args: the C kernel's tensors (built once)
         self.y, self.x = (idx // w).to(gray.dtype), (idx % w).to(gray.dtype)
         Ki = torch.linalg.inv(K[0])
         self.ray = Ki[:, 0:1] * self.x + Ki[:, 1:2] * self.y + Ki[:, 2:3]  # [3,N]
@@ -83,10 +86,12 @@ class _Colour:
         self.b = (Nrm @ K[1:] @ rel[:, :3, 3:])[..., 0].T[:, :, None, None]  # [3,S,1,1]
 
 
-def plane_cost(col: _Colour, src: torch.Tensor, d: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+def plane_cost(col: _Colour, src: torch.Tensor, d: torch.Tensor, n: torch.Tensor,
+               use_native: bool = True) -> torch.Tensor:
     """Per-source slanted-window cost of one plane per pixel: [S,N] in [0, 2].
 
-    src [S,1,h,w] source luma, d [N] depth at the pixel, n [3,N] unit camera-frame normal."""
+    src [S,1,h,w] source luma, d [N] depth at the pixel, n [3,N] unit camera-frame normal.
+    On CPU in float32 the C kernel (native.py) computes it when it builds, else this torch code."""
     nr = (n * col.ray).sum(0)  # n . r_p
     nr = torch.where(nr.abs() < 1e-9, torch.full_like(nr, -1e-9), nr)
     fx, fy = col.step
@@ -95,6 +100,9 @@ def plane_cost(col: _Colour, src: torch.Tensor, d: torch.Tensor, n: torch.Tensor
     hx = col.Gx + col.b * (n[0] * fx * inv_dnr)  # its change per pixel in x and y
     hy = col.Gy + col.b * (n[1] * fy * inv_dnr)
     S, N = h0.shape[1], h0.shape[3]
+    lib = native.lib() if use_native and d.device.type == "cpu" and d.dtype == torch.float32 else None
+    if lib is not None:
+        return _plane_cost_c(lib, col, src, d, h0[:, :, 0], hx.expand(3, S, 1, N)[:, :, 0], hy.expand(3, S, 1, N)[:, :, 0])
     sJ = torch.zeros(S, N, dtype=d.dtype, device=d.device)
     sJJ, sIJ = torch.zeros_like(sJ), torch.zeros_like(sJ)
     o = 0
@@ -119,6 +127,24 @@ def plane_cost(col: _Colour, src: torch.Tensor, d: torch.Tensor, n: torch.Tensor
     g0 = h0[:2, :, 0] / z0.clamp(min=1e-9)
     valid = (z0 > 1e-9) & (g0.abs() <= 1).all(0) & (d > 0)
     return torch.where(valid, c, torch.full_like(c, 2.0))
+
+
+def _plane_cost_c(lib, col: _Colour, src, d, h0, hx, hy) -> torch.Tensor:
+    """plane_cost in C (pm_kernels.c): h0, hx, hy [3,S,N] as plane_cost builds them."""
+    S, N = h0.shape[1], h0.shape[2]
+    h, w = src.shape[-2:]
+    if col.c_args is None:
+        off = torch.tensor(col.offsets, dtype=torch.float32)
+        col.c_args = (off[:, 0].contiguous(), off[:, 1].contiguous(), col.wt.contiguous(),
+                      col.wi.contiguous(), col.mI.contiguous(), col.varI.contiguous())
+    dy, dx, wt, wi, mI, varI = col.c_args
+    srcc = src.reshape(S, h, w).contiguous()
+    h0, hx, hy, d = h0.contiguous(), hx.contiguous(), hy.contiguous(), d.contiguous()
+    out, buf = torch.empty(S, N, dtype=torch.float32), torch.empty(5, N, dtype=torch.float32)
+    ptr = lambda t: t.data_ptr()  # noqa: E731
+    lib.plane_cost(ptr(srcc), S, h, w, N, ptr(h0), ptr(hx), ptr(hy), dy.numel(), ptr(dy), ptr(dx),
+                   ptr(wt), ptr(wi), ptr(mI), ptr(varI), float(col.eps), ptr(d), ptr(out), ptr(buf))
+    return out
 
 
 def geo_error(col: _Colour, d: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list,
