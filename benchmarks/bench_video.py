@@ -130,6 +130,10 @@ def main() -> None:
                                                     f"{first['error']:.3f}")
                 every = " ".join(f"{t['start']}:{t['focal'] * m['max_side'] / m['f_true']:.3f}/{t['error']:.3f}"
                                  for t in starts.get("tried") or [])
+                if starts.get("stopped_early"):  # COLMAP's and the calibrated start agreed: no free starts
+                    every += " (stopped early)"
+                if "all_images" in starts:  # the starts mapped every k-th frame; the winner then all of them
+                    every += f" (starts on {starts['start_images']} frames)"
                 print(" | ".join([name, path, matcher, code.name, f"{len(m['views'])}", f"{m['f_ratio']:.3f}",
                                   f"{np.median(v):.3f}", f"{v.min():.3f}-{v.max():.3f}",
                                   f"{np.nanmedian(m['depth_gt_k']):.3f}", f"{m['error']:.3f}",

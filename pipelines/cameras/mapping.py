@@ -28,9 +28,12 @@ FOCAL_STARTS = (0.6, 0.87, 1.7)
 """Focal lengths (x the longest image side) mapping also starts from on a weak-parallax sequence,
 beside COLMAP's 1.2: horizontal fields of view of about 80, 60 and 33 degrees on a landscape frame."""
 
+START_IMAGES = 40
+"""Most images a focal start maps; a longer video's starts map every k-th frame (:func:`strided`)."""
+
 
 def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_intrinsics: bool,
-                num_threads: int, seed: int) -> dict:
+                num_threads: int, seed: int, start_images: int = START_IMAGES) -> dict:
     """Map, keep the model with the most registered images, write it to ``output`` (binary).
 
     If incremental mapping leaves images out, it is retried once with relaxed registration
@@ -59,10 +62,13 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
             o.mapper.abs_pose_min_inlier_ratio = 0.1
         return o
 
-    def incremental(relaxed: bool, hold_distortion: bool = True, db: str = database, hold_focal: bool = False):
+    def incremental(relaxed: bool, hold_distortion: bool = True, db: str = database, hold_focal: bool = False,
+                    names: list[str] | None = None):
         pycolmap.set_random_seed(seed)
-        recs = pycolmap.incremental_mapping(db, image_dir, str(out_try),
-                                            options=options(relaxed, hold_distortion, hold_focal))
+        o = options(relaxed, hold_distortion, hold_focal)
+        if names is not None:  # a focal start on every k-th frame of a long video
+            o.image_names = names
+        recs = pycolmap.incremental_mapping(db, image_dir, str(out_try), options=o)
         return max(recs.values(), key=lambda r: r.num_reg_images(), default=None), len(recs)
 
     def global_():
@@ -98,7 +104,8 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
                 best = free
         # also when no model came out: the initial-pair search depends on the focal length it assumes
         best, starts = focal_starts(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
-                                    lambda copy, hold=False: incremental(relaxed, db=copy, hold_focal=hold)[0], seed)
+                                    lambda copy, hold=False, names=None: incremental(
+                                        relaxed, db=copy, hold_focal=hold, names=names)[0], seed, start_images)
         if best is not None:
             best, distortion = decide_distortion(best)
     if best is None or best.num_reg_images() < 2:
@@ -132,7 +139,8 @@ def parallax(rec) -> float:
     return float(np.median(angles)) if angles else 0.0
 
 
-def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed: int = 0):
+def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed: int = 0,
+                 max_images: int = START_IMAGES):
     """Map a weak-parallax model again from a self-calibrated focal length and from each one in
     FOCAL_STARTS, and keep the best: most registered images, then the lowest mean reprojection
     error (a wrong model left 3x the error of the right one in every case measured; the error
@@ -141,8 +149,14 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
     Weak parallax = the model's median widest ray angle (:func:`parallax`) below ``min_angle``,
     COLMAP's own minimum for the first image pair (16 deg): a video or a short, forward baseline;
     no model at all counts as weak. Only cameras without a focal-length prior (EXIF) are started
-    elsewhere. ``remap(db, hold)`` maps from a copy of the database, with the focal length held
-    if ``hold``. Returns (model, record of the starts or None when not tried)."""
+    elsewhere. ``remap(db, hold, names)`` maps from a copy of the database, with the focal length
+    held if ``hold``, on the images ``names`` only if given.
+
+    Cost (up to 5 mappings): the free starts are skipped when COLMAP's model and the calibrated one
+    agree (:func:`_agree`), two different kinds of start reaching one model. Above ``max_images``
+    images the starts map every k-th image only (:func:`strided`) and the winning focal length is
+    then mapped once on all of them (held, then refined), so a long video pays about two full
+    mappings, not five. Returns (model, record of the starts or None when not tried)."""
     import pycolmap
 
     angle = 0.0 if rec is None else parallax(rec)
@@ -150,10 +164,12 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
     try:
         cameras = db.read_all_cameras()
         sizes = {c.camera_id: max(c.width, c.height) for c in cameras if not c.has_prior_focal_length}
+        names = sorted(im.name for im in db.read_all_images())
     finally:
         db.close()
     if angle >= min_angle or not sizes:
         return rec, None
+    subset = strided(names, max_images)
 
     def summary(r, start):
         f = [float(c.params[c.focal_length_idxs()[0]]) / sizes.get(i, max(c.width, c.height))
@@ -161,8 +177,7 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
         return {"start": start, "focal": round(float(np.median(f)), 4), "registered": r.num_reg_images(),
                 "error": round(float(r.compute_mean_reprojection_error()), 4)}
 
-    tried = [] if rec is None else [summary(rec, "colmap")]
-    best, best_try = rec, (tried or [None])[0]
+    tried, best, best_try = [], None, None
 
     def consider(r, start):
         nonlocal best, best_try
@@ -173,16 +188,30 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
                                 > (best_try["registered"], -best_try["error"])):
             best, best_try = r, tried[-1]
 
-    consider(*self_calibrated(database, folder, sizes, remap, seed))
-    for start in FOCAL_STARTS:
+    consider(rec if subset is None else remap(database, False, subset), "colmap")
+    consider(*self_calibrated(database, folder, sizes, lambda copy, hold: remap(copy, hold, subset), seed))
+    stopped = _agree(tried, len(subset or names))
+    for start in () if stopped else FOCAL_STARTS:
         copy = folder / f"focal-{start}.db"
         shutil.copy2(database, copy)
         _set_focal(str(copy), {i: start * side for i, side in sizes.items()})
-        r = remap(str(copy))
+        r = remap(str(copy), False, subset)
         copy.unlink(missing_ok=True)
         consider(r, start)
-    return best, {"parallax_deg": round(angle, 2), "chosen": None if best_try is None else best_try["start"],
-                  "tried": tried}
+    record = {"parallax_deg": round(angle, 2), "chosen": None if best_try is None else best_try["start"],
+              "tried": tried, "stopped_early": stopped, "start_images": len(subset or names)}
+    if subset is not None:  # the starts saw every k-th image: map all of them from the winner's focal length
+        won, won_try = best, best_try
+        best, record["chosen"] = rec, "colmap"
+        if won_try is not None and won_try["start"] != "colmap":
+            focal = {i: float(c.params[c.focal_length_idxs()[0]]) for i, c in won.cameras.items()}
+            full = _map_held(database, folder, focal, lambda copy: remap(copy, True, None), "winner")
+            if full is not None:
+                record["all_images"] = summary(full, won_try["start"])
+                ours = (record["all_images"]["registered"], -record["all_images"]["error"])
+                if rec is None or ours > (rec.num_reg_images(), -float(rec.compute_mean_reprojection_error())):
+                    best, record["chosen"] = full, won_try["start"]
+    return best, record
 
 
 def self_calibrated(database: str, folder: Path, sizes: dict, remap, seed: int):
@@ -192,7 +221,7 @@ def self_calibrated(database: str, folder: Path, sizes: dict, remap, seed: int):
     (true f 323 px) mapping with f held at 0.7-1.0x the truth ended in the right model every time
     and at >= 1.1x in the wrong one; with f free, starts at 1.0x and 1.5x both ended in the wrong one
     (1.29x) and 1.2x in the right one (`--threads 1`). The refinement afterwards finds the truth:
-    the calibration's 0.985x became 1.000x. Returns (model or None, "calibrated")."""
+    the calibration's 0.985x became 1.000x. ``remap(db, hold)``. Returns (model or None, "calibrated")."""
     import pycolmap
 
     copy = folder / "calibrated.db"
@@ -205,14 +234,60 @@ def self_calibrated(database: str, folder: Path, sizes: dict, remap, seed: int):
         # very short walk every pair is explained by a homography)
         if not pycolmap.calibrate_view_graph(str(copy), o) or _focals(str(copy)) == before:
             return None, "calibrated"
-        r = remap(str(copy), True)
+        r = remap(str(copy), True)  # this copy: calibration may also have re-weighed its pairs
     finally:
         copy.unlink(missing_ok=True)
+    return _refined(r), "calibrated"
+
+
+def _map_held(database: str, folder: Path, focal: dict, remap, tag: str):
+    """Map a copy of the database with the focal lengths ``focal`` (camera id -> px) held
+    (``remap(db)``), then refined (:func:`_refined`)."""
+    copy = folder / f"{tag}.db"
+    shutil.copy2(database, copy)
+    try:
+        _set_focal(str(copy), focal)
+        r = remap(str(copy))
+    finally:
+        copy.unlink(missing_ok=True)
+    return _refined(r)
+
+
+def _refined(r):
+    """A model mapped with its focal length held, after one bundle adjustment that frees it
+    (principal point and distortion held); None stays None."""
+    import pycolmap
+
     if r is not None:
         ba = pycolmap.BundleAdjustmentOptions()
         ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = True, False, False
         pycolmap.bundle_adjustment(r, ba)
-    return r, "calibrated"
+    return r
+
+
+def strided(names: list[str], max_images: int) -> list[str] | None:
+    """Every k-th of the (file-ordered) image names, k the smallest power of two that leaves at most
+    ``max_images``; None when all fit. A power of two, because COLMAP's sequential matcher pairs
+    frames 1, 2, 4, ... apart: the kept frames are then still paired 1, 2, 4, ... apart among
+    themselves; and a stride keeps the whole path, so its parallax, where a window would not."""
+    if len(names) <= max_images:
+        return None
+    k = 2 ** int(np.ceil(np.log2(len(names) / max_images)))
+    return names[::k]
+
+
+def _agree(tried: list[dict], n_images: int, focal_tol: float = 0.01, error_tol: float = 0.05) -> bool:
+    """COLMAP's free start and the calibrated, held one reached the same model: every image
+    registered by both, focal lengths within 1 %, errors within 5 %. Measured (`--threads 1`): they
+    agreed on straight-s2 and the fast walk, where every other start found that model too, and
+    disagreed on every walk where a free start was wrong (straight 1.29x/1.00x, pan 1.00x/1.20x, the
+    HoloLens video 0.95x/0.99x)."""
+    got = {t["start"]: t for t in tried}
+    if "colmap" not in got or "calibrated" not in got:
+        return False
+    a, b = got["colmap"], got["calibrated"]
+    return (a["registered"] == b["registered"] == n_images and abs(a["focal"] / b["focal"] - 1) < focal_tol
+            and abs(a["error"] / b["error"] - 1) < error_tol)
 
 
 def _focals(database: str) -> dict:

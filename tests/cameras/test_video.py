@@ -95,21 +95,69 @@ def test_forward_video_with_known_camera_keeps_the_depth_scale(forward_walk, tmp
     assert abs(m["f_ratio"] - 1) < 1e-6
 
 
-def test_forward_video_without_camera_finds_focal_and_depth_scale(forward_walk, tmp_path):
+@pytest.fixture(scope="module")
+def walk_without_camera(forward_walk, tmp_path_factory):
+    """`gomvs sfm` of the forward walk without its camera, on one COLMAP thread (deterministic)."""
+    ws = tmp_path_factory.mktemp("walk-sfm") / "ws"
+    _sfm(forward_walk, ws, "--threads", "1")
+    return ws
+
+
+def test_forward_video_without_camera_finds_focal_and_depth_scale(forward_walk, walk_without_camera):
     """The same walk WITHOUT the camera, on one COLMAP thread (deterministic). Before: mapping from
     COLMAP's start (f = 1.2 x 400 px) ended in a wrong model (f 1.29x, 0.615 px, depth 0.68-0.81x)
     that refining cannot leave, and on one thread so did every other focal start. Now the little
     parallax makes mapping also start from the focal length the image pairs' fundamental matrices
     give (self-calibration), held while mapping: the focal length within 3 % and every view's
     depth within 4 %."""
-    _sfm(forward_walk, tmp_path / "ws", "--threads", "1")
-    m = depth_scale(tmp_path / "ws", forward_walk, lambda stem: read_pfm(forward_walk / "gt" / "depth" / f"{stem}.pfm"))
+    m = depth_scale(walk_without_camera, forward_walk,
+                    lambda stem: read_pfm(forward_walk / "gt" / "depth" / f"{stem}.pfm"))
     assert len(m["views"]) == 12
     assert abs(m["f_ratio"] - 1) < 0.03, m["f_ratio"]
     assert np.all(np.abs(m["views"] - 1) < 0.04), m["views"]
-    mapping = json.loads((tmp_path / "ws" / "sfm" / "manifest.json").read_text())["steps"]["mapping"]
+    mapping = json.loads((walk_without_camera / "sfm" / "manifest.json").read_text())["steps"]["mapping"]
     starts = mapping["focal_starts"]
     assert starts["parallax_deg"] < 16 and "calibrated" in [t["start"] for t in starts["tried"]], starts
+
+
+def test_long_video_starts_map_every_kth_frame_then_all(forward_walk, walk_without_camera, tmp_path):
+    """The cap on the starts' cost, on the walk with the cap at 6 of its 12 frames: every start maps
+    frames 0, 2, 4, ... only (a power-of-two stride keeps COLMAP's 1, 2, 4, ... sequential pairs),
+    then the winning focal length is mapped once on all 12 frames. It must still find the focal
+    length (within 3 %) and every frame (one COLMAP thread, deterministic)."""
+    from pipelines.cameras.mapping import mapping_job
+
+    db = tmp_path / "database.db"
+    shutil.copy2(walk_without_camera / "sfm" / "database.db", db)
+    info = mapping_job(str(db), str(forward_walk / "images"), str(tmp_path / "sparse"), "incremental", False, 1, 0,
+                       start_images=6)
+    starts = info["focal_starts"]
+    assert starts["start_images"] == 6 and all(t["registered"] <= 6 for t in starts["tried"]), starts
+    assert info["registered"] == 12 and starts["all_images"]["registered"] == 12, info
+    rec = pycolmap.Reconstruction(str(tmp_path / "sparse"))
+    f_true = read_cam(forward_walk / "cams" / "00000000_cam.txt").K[0, 0]
+    assert abs(next(iter(rec.cameras.values())).params[0] / f_true - 1) < 0.03, starts
+
+
+def test_starts_stride_and_early_stop_rules():
+    """strided: None when all fit, else every 2^k-th name; _agree: COLMAP's and the calibrated start
+    agree only with every image registered, focal lengths within 1 % and errors within 5 %."""
+    from pipelines.cameras.mapping import _agree, strided
+
+    names = [f"{i:05d}.png" for i in range(100)]
+    assert strided(names[:40], 40) is None
+    assert strided(names[:41], 40) == names[:41:2]
+    assert strided(names, 40) == names[::4] and len(names[::4]) == 25
+    assert strided(names, 12) == names[::16]
+
+    def t(start, f, err, reg=12):
+        return {"start": start, "focal": f, "error": err, "registered": reg}
+
+    assert _agree([t("colmap", 0.967, 0.182), t("calibrated", 0.966, 0.181)], 12)
+    assert not _agree([t("colmap", 1.041, 0.614), t("calibrated", 0.807, 0.206)], 12)  # the straight walk
+    assert not _agree([t("colmap", 0.967, 0.182), t("calibrated", 0.966, 0.200)], 12)  # errors 10 % apart
+    assert not _agree([t("colmap", 0.967, 0.182, 11), t("calibrated", 0.966, 0.181, 11)], 12)
+    assert not _agree([t("colmap", 0.967, 0.182)], 12)
 
 
 def test_forward_paths_move_as_asked():
