@@ -19,7 +19,8 @@ frames with sensor depth), runs ``gomvs sfm`` in a fresh process (synthetic: --m
 - reprojection error, parallax (median widest ray angle), the focal start mapping kept, and the
   f ratio and error of the model mapping reached from COLMAP's own start (what the code before
   the focal starts kept; its depth is not measured, the model is not kept), and every start's
-  f ratio and error ("calibrated": the self-calibrated start, held during mapping).
+  f ratio and error ("calibrated": the self-calibrated start, held during mapping), and whether the
+  starts stopped early, ran on every k-th frame, or the principal-point escape step was kept.
 
 ``--code DIR`` (repeatable) runs the command with another checkout's code on the same frames, so
 before and after are one invocation. Scenes are rendered once (by this checkout) and kept in --keep.
@@ -50,6 +51,8 @@ CASES = {  # name: (scene kind, camera path, seed)
     "straight-s2": ("object", "forward", 2),
     "straight-s3": ("object", "forward", 3),
     "slow": ("object", "forward:travel=0.08", 1),
+    "slow-s2": ("object", "forward:travel=0.08", 2),  # held out: not looked at while the escape step was built
+    "slow-street": ("street", "forward:travel=0.1", 3),  # held out
     "fast": ("object", "forward:travel=0.5", 1),
     "curved": ("object", "forward:turn=45", 1),
     "pan": ("object", "forward:pan=25", 1),
@@ -132,6 +135,9 @@ def main() -> None:
                                  for t in starts.get("tried") or [])
                 if starts.get("stopped_early"):  # COLMAP's and the calibrated start agreed: no free starts
                     every += " (stopped early)"
+                if (starts.get("principal_point_escape") or {}).get("kept"):  # left a wrong model
+                    esc = starts["principal_point_escape"]
+                    every += f" (principal-point escape kept: {esc['error_held']:.3f} -> {esc['error_after']:.3f} px)"
                 if "all_images" in starts:  # the starts mapped every k-th frame; the winner then all of them
                     every += f" (starts on {starts['start_images']} frames)"
                 print(" | ".join([name, path, matcher, code.name, f"{len(m['views'])}", f"{m['f_ratio']:.3f}",

@@ -28,6 +28,12 @@ FOCAL_STARTS = (0.6, 0.87, 1.7)
 """Focal lengths (x the longest image side) mapping also starts from on a weak-parallax sequence,
 beside COLMAP's 1.2: horizontal fields of view of about 80, 60 and 33 degrees on a landscape frame."""
 
+LOW_INIT_ANGLE = 2.0
+"""First-pair triangulation angle (deg) mapping falls back to when no start found a first pair at
+COLMAP's 16 (which it halves a few times itself): a slow walk (travel 8 % of the distance) whose
+pairs all failed there mapped at 2 (f 1.008x, 0.16 px). Above the 1.5 deg below which the mapper
+drops points."""
+
 START_IMAGES = 40
 """Most images a focal start maps; a longer video's starts map every k-th frame (:func:`strided`)."""
 
@@ -49,7 +55,7 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     """
     import pycolmap
 
-    def options(relaxed: bool, hold_distortion: bool = True, hold_focal: bool = False):
+    def options(relaxed: bool, hold_distortion: bool = True, hold_focal: bool = False, low_angle: bool = False):
         o = pycolmap.IncrementalPipelineOptions()
         o.num_threads = num_threads
         o.random_seed = seed
@@ -60,12 +66,14 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
         if relaxed:
             o.mapper.abs_pose_min_num_inliers = 15
             o.mapper.abs_pose_min_inlier_ratio = 0.1
+        if low_angle:
+            o.mapper.init_min_tri_angle = LOW_INIT_ANGLE
         return o
 
     def incremental(relaxed: bool, hold_distortion: bool = True, db: str = database, hold_focal: bool = False,
-                    names: list[str] | None = None):
+                    names: list[str] | None = None, low_angle: bool = False):
         pycolmap.set_random_seed(seed)
-        o = options(relaxed, hold_distortion, hold_focal)
+        o = options(relaxed, hold_distortion, hold_focal, low_angle)
         if names is not None:  # a focal start on every k-th frame of a long video
             o.image_names = names
         recs = pycolmap.incremental_mapping(db, image_dir, str(out_try), options=o)
@@ -96,6 +104,9 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
         retry, _ = incremental(True)
         if retry is not None and (best is None or retry.num_reg_images() > best.num_reg_images()):
             best, relaxed = retry, True
+    low = False
+    if mapper == "incremental" and fixed_intrinsics and best is None and verified:
+        best, relaxed, low = incremental(True, low_angle=True)[0], True, True
     distortion = starts = None
     if mapper == "incremental" and not fixed_intrinsics:
         if best is not None and best.num_reg_images() < n_images:  # held distortion may stop a distorted lens
@@ -103,9 +114,18 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
             if free is not None and free.num_reg_images() > best.num_reg_images():
                 best = free
         # also when no model came out: the initial-pair search depends on the focal length it assumes
-        best, starts = focal_starts(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
-                                    lambda copy, hold=False, names=None: incremental(
-                                        relaxed, db=copy, hold_focal=hold, names=names)[0], seed, start_images)
+        for low in (False, True):
+            found, starts = focal_starts(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
+                                         lambda copy, hold=False, names=None, low=low, rel=relaxed: incremental(
+                                             rel, db=copy, hold_focal=hold, names=names, low_angle=low)[0],
+                                         seed, start_images)
+            if found is not None or not verified or low:
+                break
+            # no start found a first pair: again, with every first pair's angle allowed down to 2 deg
+            best, relaxed = incremental(True, low_angle=True)[0], True
+        best = found
+        if best is not None and starts is not None:  # weak parallax: the mapper may sit in a wrong structure
+            best, starts["principal_point_escape"] = escape_via_principal_point(best)
         if best is not None:
             best, distortion = decide_distortion(best)
     if best is None or best.num_reg_images() < 2:
@@ -121,7 +141,7 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     shutil.rmtree(out_try, ignore_errors=True)
     return {"registered": best.num_reg_images(), "images": n_images, "points": best.num_points3D(),
             "reprojection_error": float(best.compute_mean_reprojection_error()), "relaxed_retry": relaxed,
-            "models": models, "distortion": distortion, "focal_starts": starts}
+            "models": models, "distortion": distortion, "focal_starts": starts, "low_first_angle": low}
 
 
 def parallax(rec) -> float:
@@ -314,6 +334,44 @@ def _set_focal(database: str, focal: dict) -> None:
                 db.update_camera(cam)
     finally:
         db.close()
+
+
+def escape_via_principal_point(rec, min_gain: float = 0.1):
+    """Leave a wrong structure that the focal length alone cannot leave: one bundle adjustment with
+    the principal point free too, then the principal point put back where it was (held, as COLMAP
+    holds it: images rarely constrain it) and a second one; points left over 4 px or under 1.5 deg
+    (the mapper's own filter) or behind a camera are dropped, and the model is kept only if its
+    mean reprojection error is ``min_gain`` (10 %) lower, as :func:`decide_distortion` decides.
+
+    Why: on a slow walk (travel 8 % of the distance) every focal start ended in one wrong model
+    (f 1.15x, every depth 0.72-0.77x, 0.315 px), and with the true camera given mapping found no
+    first pair at all. The free principal point gives bundle adjustment a way out of that model
+    (it moved 40 px, then f 0.99x); held again, the model settles at f 1.004x, depth 0.993-0.994x,
+    0.168 px. On the straight, curved, panning and fast walks and the HoloLens video, whose models
+    were right, it came back to the same model (errors equal to 4 digits). Returns (model, record)."""
+    import pycolmap
+
+    held = float(rec.compute_mean_reprojection_error())
+    r = pycolmap.Reconstruction(rec)
+    where = {i: np.array(c.params)[c.principal_point_idxs()] for i, c in r.cameras.items()}
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = True, True, False
+    pycolmap.bundle_adjustment(r, ba)
+    for i, c in r.cameras.items():
+        p = np.array(c.params)
+        p[c.principal_point_idxs()] = where[i]
+        c.params = p
+    ba.refine_principal_point = False
+    pycolmap.bundle_adjustment(r, ba)
+    mapper = pycolmap.IncrementalPipelineOptions().mapper
+    om = pycolmap.ObservationManager(r)
+    om.filter_observations_with_negative_depth()
+    om.filter_all_points3D(mapper.filter_max_reproj_error, mapper.filter_min_tri_angle)
+    pycolmap.bundle_adjustment(r, ba)
+    err = float(r.compute_mean_reprojection_error())
+    keep = r.num_reg_images() == rec.num_reg_images() and err < (1 - min_gain) * held
+    return (r if keep else rec), {"kept": bool(keep), "error_held": round(held, 4), "error_after": round(err, 4),
+                                  "points_after": r.num_points3D()}
 
 
 def decide_distortion(rec, min_gain: float = 0.1):

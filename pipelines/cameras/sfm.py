@@ -194,7 +194,8 @@ def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict
     # recorded so that workspaces mapped by the older rules are mapped again
     return {**d, "source": "sfm", "inputs": inputs, "camera_mode": camera_mode, "matcher": matcher,
             "distortion": "decided after mapping",
-            "focal_starts": "below 16 deg parallax, self-calibrated, early stop, 40-image starts"}
+            "focal_starts": ("below 16 deg parallax, self-calibrated, early stop, 40-image starts, "
+                             "principal-point escape, 2-deg first pair")}
 
 
 def _check_conf(conf: SfmConf) -> None:

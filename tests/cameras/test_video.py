@@ -120,6 +120,36 @@ def test_forward_video_without_camera_finds_focal_and_depth_scale(forward_walk, 
     assert starts["parallax_deg"] < 16 and "calibrated" in [t["start"] for t in starts["tried"]], starts
 
 
+def _slow_walk(tmp_path: Path, seed: int) -> dict:
+    """`gomvs sfm` (one COLMAP thread, no camera) of a walk of 8 % of the distance (object scene, 12
+    frames 400x300): the focal length within 3 % and every view's depth within 4 %; the mapping record."""
+    from pipelines.synth import render_scene
+
+    scene = render_scene(tmp_path / "scene", kind="object", views=12, size=(400, 300), seed=seed,
+                         path="forward:travel=0.08", points=1000)
+    _sfm(scene, tmp_path / "ws", "--threads", "1")
+    m = depth_scale(tmp_path / "ws", scene, lambda stem: read_pfm(scene / "gt" / "depth" / f"{stem}.pfm"))
+    assert len(m["views"]) == 12
+    assert abs(m["f_ratio"] - 1) < 0.03, m["f_ratio"]
+    assert np.all(np.abs(m["views"] - 1) < 0.04), m["views"]
+    return json.loads((tmp_path / "ws" / "sfm" / "manifest.json").read_text())["steps"]["mapping"]
+
+
+def test_slow_walk_leaves_the_wrong_model_through_the_principal_point(tmp_path):
+    """Seed 1. Before: every focal start ended in one wrong model, f 1.15x, every depth 0.72-0.77x,
+    0.315 px. The bundle adjustment with the principal point free, then held again, leaves it; the
+    step must have been kept for >= 10 % less error."""
+    escape = _slow_walk(tmp_path, 1)["focal_starts"]["principal_point_escape"]
+    assert escape["kept"] and escape["error_after"] < 0.9 * escape["error_held"], escape
+
+
+def test_slow_walk_without_a_first_pair_maps_at_a_low_first_angle(tmp_path):
+    """Seed 2. Before: no focal start found a first pair at COLMAP's 16 deg (nor does the true camera
+    given): "SfM registered 0 of 12 images". Mapping again with the first pair's angle allowed down
+    to 2 deg must register all 12 with the right focal length and depth."""
+    assert _slow_walk(tmp_path, 2)["low_first_angle"] is True
+
+
 def test_long_video_starts_map_every_kth_frame_then_all(forward_walk, walk_without_camera, tmp_path):
     """The cap on the starts' cost, on the walk with the cap at 6 of its 12 frames: every start maps
     frames 0, 2, 4, ... only (a power-of-two stride keeps COLMAP's 1, 2, 4, ... sequential pairs),
