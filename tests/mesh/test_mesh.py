@@ -110,6 +110,10 @@ def test_mesh_on_a_real_chain_against_gt(mesh_chain):
     assert ms["accuracy_median"] <= 1.15 * cs["accuracy_median"], (ms, cs)
     assert ms["far_area"] <= max(0.05, 1.2 * cs["far_points"]), (ms, cs)
     assert ms["completeness"] >= 0.8 * cs["completeness"], (ms, cs)
+    # Per unit of area (the cloud's points weighted by the area each stands for): the mesh is no less
+    # accurate than its cloud and has no more surface far from GT (measured 4.1 vs 5.3 mm, 3.9 vs 9.3 %).
+    assert ms["accuracy_median_area"] <= cs["accuracy_median_area"], (ms, cs)
+    assert ms["far_area"] <= cs["far_area"], (ms, cs)
     man = json.loads((ws / "mesh" / "manifest.json").read_text())
     assert man["upstream"] == {"fuse": json.loads((ws / "fuse" / "manifest.json").read_text())["key"]}
     assert man["stats"]["triangles"] == len(m["faces"]) and man["peak_rss_mb"] > 0
