@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .. import log
 from ..errors import GomvsError
-from . import plots, report
+from . import native, plots, report
 
 ETH3D_TOLERANCES = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
 
@@ -106,6 +106,7 @@ def run(conf: EvalConfig) -> dict:
     finally:
         if plotter is not None:
             plotter.close()
+        native.release()  # the C kernels' kept work arrays (hundreds of MB at 2 M points)
 
 
 def _run(conf: EvalConfig, kind: str, timer: log.Timer, plotter) -> dict:

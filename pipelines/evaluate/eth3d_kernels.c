@@ -68,7 +68,7 @@ int64_t scan_grid(const float *q, int64_t n, float ext_az, float ext_inc, float 
     for (int64_t k = 0; k < ncell; k++) start[k + 1] += start[k];
     int64_t *fill = big_alloc((size_t)ncell * sizeof(int64_t));
     if (!fill) {
-        free(key);
+        big_free(key);
         return -1;
     }
     memcpy(fill, start, (size_t)ncell * sizeof(int64_t));
@@ -82,8 +82,8 @@ int64_t scan_grid(const float *q, int64_t n, float ext_az, float ext_inc, float 
         o[6] = r, o[7] = 0;
     }
     int64_t m = start[ncell];
-    free(fill);
-    free(key);
+    big_free(fill);
+    big_free(key);
     return m;
 }
 
@@ -261,3 +261,6 @@ void nn_query(int64_t lo, int64_t hi, const float *q, const float *sorted, const
         far[i] = !done;
     }
 }
+
+/* Free the work arrays kept for reuse (big_alloc.h); called when an evaluation ends. */
+void scan_release(void) { big_release(); }

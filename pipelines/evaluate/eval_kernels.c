@@ -67,8 +67,8 @@ int64_t greedy_thin(const double *p, int64_t n, const int64_t *order, double dst
     cell_t *tab = malloc(size * sizeof(cell_t));
     int32_t *next = big_alloc((size_t)n * sizeof(int32_t));
     if (!tab || !next) {
-        free(tab);
-        free(next);
+        big_free(tab);
+        big_free(next);
         return -1;
     }
     for (uint64_t k = 0; k < size; k++) tab[k].head = -1;
@@ -109,14 +109,14 @@ int64_t greedy_thin(const double *p, int64_t n, const int64_t *order, double dst
             if (2 * (used + 1) > size) {
                 cell_t *grown = malloc(2 * size * sizeof(cell_t));
                 if (!grown) {
-                    free(tab);
-                    free(next);
+                    big_free(tab);
+                    big_free(next);
                     return -1;
                 }
                 for (uint64_t k = 0; k < 2 * size; k++) grown[k].head = -1;
                 for (uint64_t k = 0; k < size; k++)
                     if (tab[k].head >= 0) *cell_find(grown, 2 * size - 1, tab[k].x, tab[k].y, tab[k].z) = tab[k];
-                free(tab);
+                big_free(tab);
                 tab = grown;
                 size *= 2;
                 e = cell_find(tab, size - 1, c[0], c[1], c[2]);
@@ -131,8 +131,8 @@ int64_t greedy_thin(const double *p, int64_t n, const int64_t *order, double dst
         keep[i] = 1;
         kept++;
     }
-    free(tab);
-    free(next);
+    big_free(tab);
+    big_free(next);
     return kept;
 }
 
@@ -152,7 +152,7 @@ int64_t radix_argsort(const uint64_t *keys, int64_t n, int64_t *order) {
     int64_t *ib = big_alloc((size_t)n * sizeof(int64_t));
     int64_t *count = malloc(257 * sizeof(int64_t));
     if (!ka || !kb || !ib || !count) {
-        free(ka), free(kb), free(ib), free(count);
+        big_free(ka), big_free(kb), big_free(ib), big_free(count);
         return -1;
     }
     memcpy(ka, keys, (size_t)n * sizeof(uint64_t));
@@ -173,7 +173,7 @@ int64_t radix_argsort(const uint64_t *keys, int64_t n, int64_t *order) {
         iin = iout, iout = it;
     }
     if (iin != order) memcpy(order, iin, (size_t)n * sizeof(int64_t));
-    free(ka), free(kb), free(ib), free(count);
+    big_free(ka), big_free(kb), big_free(ib), big_free(count);
     return 0;
 }
 
@@ -210,7 +210,7 @@ int64_t spatial_order32(const float *p, int64_t n, double cell, int64_t *order) 
         key[i] = (c[0] * dim[1] + c[1]) * dim[2] + c[2];
     }
     int64_t rc = radix_argsort(key, n, order);
-    free(key);
+    big_free(key);
     return rc;
 }
 
@@ -239,7 +239,7 @@ int64_t cell_ids(const float *p, int64_t n, float inv, float shift, int64_t *ids
     uint64_t *key = big_alloc((size_t)n * sizeof(uint64_t));
     int64_t *order = big_alloc((size_t)n * sizeof(int64_t));
     if (!key || !order) {
-        free(key), free(order);
+        big_free(key), big_free(order);
         return -1;
     }
     for (int64_t i = 0; i < n; i++) {
@@ -250,7 +250,7 @@ int64_t cell_ids(const float *p, int64_t n, float inv, float shift, int64_t *ids
         key[i] = (c0 * dy + c1) * dz + c2;
     }
     if (radix_argsort(key, n, order) < 0) {
-        free(key), free(order);
+        big_free(key), big_free(order);
         return -1;
     }
     int64_t m = 0;
@@ -258,7 +258,7 @@ int64_t cell_ids(const float *p, int64_t n, float inv, float shift, int64_t *ids
         if (t && key[order[t]] != key[order[t - 1]]) m++;
         ids[order[t]] = m;
     }
-    free(key), free(order);
+    big_free(key), big_free(order);
     return m + 1;
 }
 
@@ -294,8 +294,8 @@ int64_t accuracy_sweep(int64_t n, const int64_t *cell, int64_t n_cells, const in
     {
         int64_t *fa = malloc((size_t)(K + 1) * sizeof(int64_t)), *fv = malloc((size_t)(K + 1) * sizeof(int64_t));
         if (!fa || !fv) {
-            free(fa);
-            free(fv);
+            big_free(fa);
+            big_free(fv);
             rc = -1;
             goto done;
         }
@@ -305,8 +305,8 @@ int64_t accuracy_sweep(int64_t n, const int64_t *cell, int64_t n_cells, const in
             acc_pts[fa[first_acc[i]]++] = i;
             val_pts[fv[first_valid[i]]++] = i;
         }
-        free(fa);
-        free(fv);
+        big_free(fa);
+        big_free(fv);
     }
     for (int64_t c = 0; c < n_cells; c++) stamp[c] = -1;
     double run_sum = 0.0;
@@ -339,15 +339,15 @@ int64_t accuracy_sweep(int64_t n, const int64_t *cell, int64_t n_cells, const in
         cells[k] += (double)run_cells;
     }
 done:
-    free(acc_start);
-    free(val_start);
-    free(acc_pts);
-    free(val_pts);
-    free(A);
-    free(V);
-    free(stamp);
-    free(touched);
-    free(ratio);
+    big_free(acc_start);
+    big_free(val_start);
+    big_free(acc_pts);
+    big_free(val_pts);
+    big_free(A);
+    big_free(V);
+    big_free(stamp);
+    big_free(touched);
+    big_free(ratio);
     return rc;
 }
 
@@ -396,6 +396,9 @@ int64_t write_vertices(int64_t fd, const float *xyz, int64_t n, const uint8_t *c
             at += w, left -= (size_t)w;
         }
     }
-    free(buf);
+    big_free(buf);
     return err;
 }
+
+/* Free the work arrays kept for reuse (big_alloc.h); called when an evaluation ends. */
+void eval_release(void) { big_release(); }

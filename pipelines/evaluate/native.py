@@ -43,6 +43,7 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.accuracy_sweep.restype = i64
     lib.write_vertices.argtypes = [i64, p, i64, p, p, i64, p]
     lib.write_vertices.restype = i64
+    lib.eval_release.argtypes, lib.eval_release.restype = [], None
     return lib
 
 
@@ -59,6 +60,7 @@ def _declare_scan(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.nn_build.restype = i64
     lib.nn_query.argtypes = [i64, i64, p, p, p, p, p, i64, d, p, p, d, p, p]
     lib.nn_query.restype = None
+    lib.scan_release.argtypes, lib.scan_release.restype = [], None
     return lib
 
 
@@ -74,6 +76,14 @@ def lib() -> ctypes.CDLL | None:
 def scan_lib() -> ctypes.CDLL | None:
     """The ETH3D scan kernels (eth3d_kernels.c), or None where they cannot be built."""
     return _scan_kernels.lib() if lib() is not None else None
+
+
+def release() -> None:
+    """Free the C work arrays kept for reuse between the kernels' calls (big_alloc.h), if loaded."""
+    if _kernels._lib is not None:
+        _kernels._lib.eval_release()
+    if _scan_kernels._lib is not None:
+        _scan_kernels._lib.scan_release()
 
 
 def reset() -> None:
