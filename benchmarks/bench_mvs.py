@@ -4,7 +4,9 @@ For each scene and each method (default: the new `classic` and the previous `cla
 side in one run) the chain `import -> depth -> fuse` runs with default options in its own workspace,
 the depth stage in a fresh child process (so its peak RSS is its own). Printed per scene and method:
 
-  F@1/2/5cm  fused-cloud F-score against the exact GT mesh / seen surface (synthetic scenes; metres)
+  F@1/2/5cm  fused-cloud F-score against the exact GT mesh / seen surface (synthetic scenes; metres).
+             Scenes wider than 10 units (street ~45, room ~14) are also scored in the issue's 5-10 m
+             regime, thresholds x extent/10, in a table after the summary
   P@2        precision at 2 cm
   px<1%      share of ALL GT pixels (every view) whose written depth is within 1 % (no estimate = miss)
   med%       median relative error over all GT pixels (a missing depth counts as an infinite error)
@@ -207,13 +209,28 @@ def synth_rows(args, methods) -> list[dict]:
                 views = sorted(int(p.name[:8]) for p in (root / "cams").glob("*_cam.txt"))
                 gt = lambda v, shape, root=root: _resample(io.read_pfm(root / "gt" / "depth" / f"{v:08d}.pfm"), shape)  # noqa: E731
                 r = pixel_metrics(ws, gt, views, conf_thresh(ws))
-                f = fscore(io.read_ply(ws / "fused.ply")["xyz"], root)
+                cloud = io.read_ply(ws / "fused.ply")["xyz"]
+                f = fscore(cloud, root)
+                scale = issue_scale(root)
+                if scale != 1.0:  # the same cloud and GT in the issue's units: thresholds x scale
+                    fs = fscore(cloud, root, taus=tuple(t * scale for t in (0.01, 0.02, 0.05)))
+                    r.update(scale=scale, fs1=fs[0][3], fs2=fs[1][3], fs5=fs[2][3], ps2=fs[1][1])
                 r.update(scene=name, method=method, f1=f[0][3], f2=f[1][3], f5=f[2][3], p2=f[1][1],
                          spv=fig["wall"] / max(fig["views"], 1), cpv=fig.get("cpu", float("nan")) / max(fig["views"], 1),
                          mb=fig["maxrss_mb"], load=fig["load"])
                 rows.append(r)
                 _print_row(r)
     return rows
+
+
+def issue_scale(root: Path) -> float:
+    """How many of this scene's units make one metre of a 5-10 m scene (issue #12's stated regime).
+
+    The renderer's street is ~45 units across (a storey ~3) and its room ~14; the issue's F targets are
+    for scenes 5-10 m across. Rendered at 1:s, the same images would show a street of that extent, so
+    its F at 1/2/5 cm equals this cloud's F at s x 1/2/5 units. Scenes already within 5-10: 1."""
+    extent = json.loads((root / "gt" / "scene.json").read_text())["extent"]
+    return float(extent / np.clip(extent, 5.0, 10.0))
 
 
 def method_spec(spec: str) -> tuple[str, dict]:
@@ -320,6 +337,13 @@ def main():
             print(f"  {method:<15} F {med['f1']:.3f}/{med['f2']:.3f}/{med['f5']:.3f} (worst {worst['f1']:.3f}/"
                   f"{worst['f2']:.3f}/{worst['f5']:.3f}), P@2 {med['p2']:.3f} (worst {worst['p2']:.3f}), "
                   f"px<1% {med['px1']:.3f}, med {med['med']:.3f} %, cover {med['cover']:.3f}, {med['spv']:.2f} s/view")
+    scaled = [r for r in rows if "scale" in r]
+    if scaled:
+        print("\nscenes larger than the issue's 5-10 m, F with thresholds x scale (the same images rendered at "
+              "1:scale, i.e. in the issue's units)")
+        for r in scaled:
+            print(f"  {r['scene']:<22}{r['method']:<15} x{r['scale']:.2f}  F {r['fs1']:.3f}/{r['fs2']:.3f}/"
+                  f"{r['fs5']:.3f}  P@2 {r['ps2']:.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 
