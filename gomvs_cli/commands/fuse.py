@@ -30,7 +30,7 @@ def _triple(spec: str | None) -> tuple[float, float, float] | None:
 @click.option("--scene", default=None, help="Tanks and Temples scene name: use the release's per-scene "
                                             "photometric thresholds (e.g. Family, Horse, Auditorium).")
 @click.option("--dynamic", "method", flag_value="dynamic", default=None,
-              help="Dynamic consistency (levels 2..10: px < i/4, rel. depth < i/1300).")
+              help="Dynamic consistency (levels 2..10: px < i/4, rel. depth < i/1300; with --two-view also level 1).")
 @click.option("--standard", "method", flag_value="standard", help="Standard check: --reproj-px and --rel-depth.")
 @click.option("--o3d", "method", flag_value="o3d", help="DTU 3-D distance filter: --dist-3d.")
 @click.option("--conf-thresh", type=float, default=None,
@@ -47,6 +47,10 @@ def _triple(spec: str | None) -> tuple[float, float, float] | None:
               help="Dynamic: level i allows a pixel error < i x this (release 0.25).")
 @click.option("--dyn-depth-base", type=float, default=None,
               help="Dynamic: level i allows a relative depth error < i x this (release 1/1300 = 0.000769).")
+@click.option("--two-view/--no-two-view", default=None,
+              help="Dynamic: also keep surface seen by only two views when its one source agrees at level 1 "
+                   "(< 0.25 px, < 1/1300); default: on for the training-free depth methods, off for GoMVS and "
+                   "imported depth maps (the release's rule).")
 @click.option("--dist-3d", type=float, default=None, help="o3d filter: max 3-D distance, scene units (DTU: mm).")
 @click.option("--o3d-views", type=click.Choice(["all", "pairs"]), default=None,
               help="o3d filter: compare with every view (release) or only pair.txt sources.")
@@ -60,7 +64,7 @@ def _triple(spec: str | None) -> tuple[float, float, float] | None:
 @force_option
 @verify_option
 def command(workspace, preset, scene, method, conf_thresh, stage_conf_thresh, reproj_px, rel_depth, min_views,
-            dyn_pix_base, dyn_depth_base, dist_3d, o3d_views, max_sources, views, normals, no_extras, device, force) -> None:
+            dyn_pix_base, dyn_depth_base, two_view, dist_3d, o3d_views, max_sources, views, normals, no_extras, device, force) -> None:
     """Filter the depth maps (confidence, then geometric consistency) and fuse them into WS/fused.ply.
 
     Writes WS/fused.ply (binary PLY: xyz, rgb, normals, views, confidence) and a rendered preview
@@ -72,7 +76,7 @@ def command(workspace, preset, scene, method, conf_thresh, stage_conf_thresh, re
     conf = fusion.make_conf(
         preset, scene=scene, method=method, conf_thresh=conf_thresh, stage_conf_thresh=_triple(stage_conf_thresh),
         reproj_px=reproj_px, rel_depth=rel_depth, min_views=min_views, dyn_pix_base=dyn_pix_base,
-        dyn_depth_base=dyn_depth_base, dist_3d=dist_3d, o3d_views=o3d_views,
+        dyn_depth_base=dyn_depth_base, dyn_two_view=two_view, dist_3d=dist_3d, o3d_views=o3d_views,
         max_sources=max_sources, views=tuple(views_list) if views_list else None, normals=normals,
         extras=False if no_extras else None, device=device)
     fusion.run(open_workspace(workspace), conf, force=force)

@@ -115,12 +115,14 @@ def level_index(ep2: torch.Tensor, ed2: torch.Tensor, pix_base: float, depth_bas
     return r2.sqrt_().clamp_(max=max_level).long()  # truncation = floor for r >= 0
 
 
-def dynamic_keep(hist: torch.Tensor, thres_view: int) -> tuple[torch.Tensor, torch.Tensor]:
+def dynamic_keep(hist: torch.Tensor, thres_view: int, two_view: bool | None = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Dynamic consistency decision from hist [L+1, N] (row k = pairs with floor(r) = k).
 
     count_i (sources consistent at level i) = rows 0..i-1 summed. Kept where the count at the
     loosest level L >= thres_view, or count_i >= i at any level i = 2..L (reference 3.5; count_i can
     never reach i above the number of sources, so looping to L matches the release's 2..n_src).
+    ``two_view`` adds level 1 with count_1 >= 1 (one source within pix_base and depth_base): the
+    release needs two sources, so surface that only two views see could never be kept.
     Returns (keep [N] bool, count at the loosest level [N] float).
     """
     L = hist.shape[0] - 1
@@ -130,6 +132,8 @@ def dynamic_keep(hist: torch.Tensor, thres_view: int) -> tuple[torch.Tensor, tor
         count = count + hist[i - 1]
         keep |= count >= i
     keep |= count >= thres_view
+    if two_view:
+        keep |= hist[0] >= 1
     return keep, count
 
 

@@ -9,7 +9,8 @@ photometric filter on the depth stage's confidences:
 - ``dynamic``   D2HC-RMVSNet dynamic consistency as GoMVS's ``dynamic_fusion.py``: levels
   i = 2..10, pixel error < i/4, relative depth error < i/1300; kept if count at the loosest
   level >= ``min_views`` or count at any level i >= i; depth averaged over the views consistent
-  at the loosest level (TNT preset, and the default).
+  at the loosest level (TNT preset, and the default). The default adds level 1 with one source
+  (``dyn_two_view``), so surface seen by only two views survives when the two agree closely.
 - ``o3d``       GeoMVSNet's DTU filter: a view (the reference itself included) is consistent when the
   3-D distance between the reference point and that view's point is < ``dist_3d``; kept with
   >= ``min_views`` consistent views; output point = mean of the consistent points (DTU preset).
@@ -87,6 +88,11 @@ class FuseConf:
     """dynamic: level i allows relative depth error < i * this (release 1/1300)."""
     dyn_max_level: int = 10
     """dynamic: loosest level (release 10)."""
+    dyn_two_view: bool | None = None
+    """dynamic: also keep a pixel that one source confirms at level 1 (< dyn_pix_base px and
+    dyn_depth_base), i.e. surface seen by only two views, which the release's rule (>= 2 sources
+    from level 2 on) always drops. None = on for the training-free methods' depth (TRAINING_FREE,
+    from the depth manifest), off for GoMVS and imported maps, which then fuse as the release does."""
     dist_3d: float = 0.2
     """o3d: max 3-D distance between the reference point and another view's point (scene units; DTU mm)."""
     o3d_views: Literal["all", "pairs"] = "all"
@@ -114,6 +120,11 @@ class FuseConf:
         skip = {f for f, v in self.__dataclass_fields__.items() if v.metadata.get("runtime")}
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
+
+# Depth methods whose maps fuse with dyn_two_view by default: on 7 held-out 640x480 scenes of the
+# training-free method F rose at 1, 2 and 5 cm on every one (street 0.55 -> 0.63 at 1 cm) for at most
+# 0.026 of precision at 2 cm; DTU scan 24 mask coverage 0.946 -> 0.960.
+TRAINING_FREE = ("classic", "classic-sweep")
 
 # Product-confidence threshold when the depth stage recorded none: the release's 0.03 (gomvs.md 3.4).
 DEFAULT_CONF = 0.03
@@ -262,7 +273,7 @@ def _fuse_reference(ref: View, idx: torch.Tensor, others: list[View], conf: Fuse
         hist.scatter_add_(0, k[None], ones)
         dsum += d_re * (k < L)  # depth average over the views consistent at the loosest level
     if dynamic:
-        keep, count = ff.dynamic_keep(hist, conf.min_views)
+        keep, count = ff.dynamic_keep(hist, conf.min_views, conf.dyn_two_view)
     else:
         count = hist[0]
         keep = count >= conf.min_views
@@ -358,6 +369,8 @@ def run(ws: Workspace, conf: FuseConf | None = None, force: bool = False) -> Sta
     if conf.conf_thresh is None and conf.stage_conf_thresh is None:
         # Confidence scales differ between depth methods: the depth stage says which threshold fits.
         conf = replace(conf, conf_thresh=(ws.manifest("depth") or {}).get("fusion_conf_thresh", DEFAULT_CONF))
+    if conf.dyn_two_view is None:
+        conf = replace(conf, dyn_two_view=(ws.manifest("depth") or {}).get("method") in TRAINING_FREE)
     stage = ws.begin("fuse", conf.options(), upstream, force)
     if stage is None:
         log.summary("fuse", "cached", timer.elapsed, str(ws.fused_path))

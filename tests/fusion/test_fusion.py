@@ -111,6 +111,51 @@ def test_dynamic_levels_equal_the_release_masks():
     assert 0.05 < ref.mean() < 0.95  # the test data exercises both outcomes
 
 
+def test_two_view_rule_adds_level_one_with_one_source():
+    """dynamic_keep(two_view=True) == the release's rule OR (one source with e_p < 1/4 and e_d < 1/1300)."""
+    g = torch.Generator().manual_seed(1)
+    S, N = 3, 4000
+    e_p, e_d = torch.rand(S, N, generator=g) * 1.5, torch.rand(S, N, generator=g) * 0.003
+    hist = torch.zeros(11, N)
+    for s in range(S):
+        hist.scatter_add_(0, ff.level_index(e_p[s] ** 2, e_d[s] ** 2, 0.25, 1 / 1300, 10)[None], torch.ones(1, N))
+    release, _ = ff.dynamic_keep(hist, 5)
+    keep, _ = ff.dynamic_keep(hist, 5, two_view=True)
+    level1 = ((e_p < 0.25) & (e_d < 1 / 1300)).any(0)
+    np.testing.assert_array_equal(keep.numpy(), (release | level1).numpy())
+    assert (keep & ~release).sum() > 50  # the data has pixels only the new level keeps
+
+
+def test_surface_seen_by_two_views_is_fused_without_its_outliers(tmp_path):
+    """Each view with one source (a surface two views see): the release's rule keeps nothing, the
+    two-view rule keeps the close agreements at the right place and none of the outliers."""
+    sc = bench.make_scene(6, SIZE, n_src=1, seed=4, noise=2e-4, outliers=0.05)
+    sigma = 2e-4 * float(np.median(np.concatenate([g[g > 0] for g in sc["gt"]])))
+    args = (sc["depths"], sc["confs"], sc["cams"], sc["images"], sc["pairs"])
+    assert all(len(s) == 1 for s in sc["pairs"].values())
+    release = fusion.fuse_arrays(*args, fusion.make_conf("tnt", conf_thresh=0.0))
+    assert len(release["xyz"]) == 0
+    out = fusion.fuse_arrays(*args, fusion.make_conf("default", conf_thresh=0.0, dyn_two_view=True))
+    s = bench.score(out["xyz"], bench.gt_points(sc, step=2, every=1), 3 * sigma)
+    assert s["completeness"] > 0.5 and s["accuracy"] < 2 * sigma, s
+    assert _outliers_kept(sc, out) == 0.0
+    assert set(np.unique(out["count"])) == {2}
+    # In a workspace the depth manifest's method decides: on for the training-free methods only.
+    for method, kept in (("classic", True), ("gomvs", False)):
+        ws = Workspace(bench.write_workspace(sc, tmp_path / method))
+        run = ws.begin("depth", {"synthetic": method}, {"sfm": ws.key("sfm")})
+        for v in range(len(sc["cams"])):
+            write_pfm(run.out("depth", f"{view_name(v)}.pfm"), sc["depths"][v])
+        run.commit({"method": method})
+        if kept:
+            res = fusion.run(ws, fusion.make_conf("default", conf_thresh=0.0))
+            assert res.manifest["options"]["dyn_two_view"] is True
+            assert res.manifest["stats"]["points"] == len(out["xyz"])
+        else:
+            with pytest.raises(GomvsError, match="kept no points"):
+                fusion.run(ws, fusion.make_conf("default", conf_thresh=0.0))
+
+
 def test_photometric_stage_order():
     """The release's per-stage test: conf_3 > t2, conf_1 > t1, conf_2 > t0 (its table's order)."""
     d = np.ones((1, 4), np.float32)
