@@ -83,8 +83,11 @@ class ClassicConf:
     most pm_pixels pixels (its cost grows with the pixels: ~2.3 us per pixel and candidate on one
     core of this box). Above 1, its planes are carried to the full-res rays and kept where the
     sweep's full-res window scores them no worse (pm_check)."""
-    pm_pixels: int = 30_000
-    """Pixel budget of the automatic pm_factor (320x240 runs at full resolution, 640x480 at 1/2)."""
+    pm_pixels: int = 80_000
+    """Pixel budget of the automatic pm_factor: 320x240 runs at full resolution, 640x480 and 540x360
+    at 1/2, 800x600 at 1/4. 30k (1/4 at 640x480) gave, on two development scenes at 640x480 (object
+    and street, look hard), F@1 0.423 -> 0.443, P@2 0.939 -> 0.952, pixels within 1 % 0.673 -> 0.687
+    for ~0.8 CPU-s more per view."""
     pm_check: bool = True
     """pm_factor > 1: keep a carried plane only where its full-res ZNCC is >= the current depth's
     minus pm_margin."""
