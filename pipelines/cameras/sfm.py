@@ -116,6 +116,12 @@ def check_images(files: list[Path]) -> tuple[list[Path], dict[str, tuple[int, in
 
 
 # ----------------------------------------------------------------------------------------- step plan
+FOCAL_STARTS_RULE = ("below 16 deg parallax, self-calibrated, early stop, 40-image starts, principal-point escape, "
+                     "2-deg first pair")
+"""What mapping.focal_starts and the steps after it do, in the stage's options AND the mapping step's
+key: a workspace mapped by older rules must be mapped again, not have its mapping step reused."""
+
+
 def _h(*parts) -> str:
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
@@ -124,7 +130,7 @@ def step_keys(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dic
     feat = _h("features", inputs, conf.camera_model, camera_mode, conf.intrinsics, conf.max_features,
               conf.peak_threshold, conf.max_image_size, conf.seed)
     match = _h("matches", feat, matcher, conf.overlap, conf.retrieval_k)
-    mapping = _h("mapping", match, conf.mapper, "distortion decided after mapping", "focal starts")
+    mapping = _h("mapping", match, conf.mapper, "distortion decided after mapping", FOCAL_STARTS_RULE)
     undist = _h("undistort", mapping, conf.max_size)
     return {"features": feat, "matches": match, "mapping": mapping, "undistort": undist}
 
@@ -194,8 +200,7 @@ def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict
     # recorded so that workspaces mapped by the older rules are mapped again
     return {**d, "source": "sfm", "inputs": inputs, "camera_mode": camera_mode, "matcher": matcher,
             "distortion": "decided after mapping",
-            "focal_starts": ("below 16 deg parallax, self-calibrated, early stop, 40-image starts, "
-                             "principal-point escape, 2-deg first pair")}
+            "focal_starts": FOCAL_STARTS_RULE}
 
 
 def _check_conf(conf: SfmConf) -> None:

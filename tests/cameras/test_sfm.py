@@ -373,3 +373,18 @@ def test_retrieval_pairs_find_true_neighbours(small):
     good = [max(rel(int(Path(a).stem), int(Path(b).stem)), rel(int(Path(b).stem), int(Path(a).stem)))
             for a, b in pairs]
     assert len(pairs) >= 10 and np.mean(np.array(good) >= 0.3) >= 0.7, (pairs, good)
+
+
+def test_new_mapping_rules_remap_old_workspaces(monkeypatch, tmp_path):
+    """The mapping rules (mapping.focal_starts and after) are in the mapping step's key, not only in
+    the stage's options: before, a workspace mapped by older rules reran the stage but reused its
+    old mapping step. Features and matches stay reusable."""
+    from pipelines.cameras import sfm
+
+    conf = sfm.SfmConf(images=tmp_path)
+    old = sfm.step_keys(conf, "inputs", "single", "sequential")
+    monkeypatch.setattr(sfm, "FOCAL_STARTS_RULE", sfm.FOCAL_STARTS_RULE + ", a newer rule")
+    new = sfm.step_keys(conf, "inputs", "single", "sequential")
+    assert new["features"] == old["features"] and new["matches"] == old["matches"]
+    assert new["mapping"] != old["mapping"] and new["undistort"] != old["undistort"]
+    assert sfm._options(conf, "inputs", "single", "sequential")["focal_starts"] == sfm.FOCAL_STARTS_RULE
