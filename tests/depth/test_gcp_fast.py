@@ -119,8 +119,8 @@ needs_native = pytest.mark.skipif(native.lib() is None, reason="no C compiler: t
 @pytest.mark.parametrize("max_elems", [None, 3000])
 # (C, C_out): a GEMM layer, and the thin layers the gather multiplies itself (C = 1, C_out = 1;
 # C = 8 -> 1 is the U-Net's logits layer, 72 products per output summed in 16 partial sums; C = 1 -> 12
-# takes the one-channel gather into a GEMM).
-@pytest.mark.parametrize("c, co", [(3, 5), (1, 8), (8, 1), (1, 1), (1, 12)])
+# takes the one-channel gather into a GEMM; C = 16 takes the masked-load gather of 8k channels).
+@pytest.mark.parametrize("c, co", [(3, 5), (16, 5), (1, 8), (8, 1), (1, 1), (1, 12)])
 def test_native_conv_equals_reference(stride, inverse, max_elems, c, co):
     """The C gather + epilogue (native/gcp_kernels.c), one band and bands of one row, several workers."""
     x, hyp, n, K = _inputs(c=c, inverse=inverse)

@@ -332,6 +332,32 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
                     }
                     continue;
                 }
+#if defined(__AVX512F__) && defined(__AVX512VL__)
+                if (c % 8 == 0 && !x_bf16) {
+                    /* float32 rows of 8k channels: the loop below with the zero taps as masked loads
+                     * and the (base, coef) choice as a select, so no branch depends on the data (the
+                     * taps at the ends of the range are frequent); the same operations per element,
+                     * so the same bits. */
+                    const float *xs = (const float *)x + qbase * c;
+                    for (int k = 0; k < d; k++) {
+                        const int f = tap[k];
+                        const float t = frac[k];
+                        const __mmask8 ma = (unsigned)f < (unsigned)d ? 0xFF : 0, mb = (unsigned)(f + 1) < (unsigned)d ? 0xFF : 0;
+                        const float *ra = xs + (long)f * c, *rb = ra + c;  /* masked off where outside: not read */
+                        const int lo = t < 0.5f;
+                        const __m256 coef = _mm256_set1_ps(lo ? t : -(1.0f - t));
+                        const long o = (p * d + k) * row_len + (long)j * c;
+                        float *dst = wd ? local + (long)k * row_len + (long)j * c : (g_bf16 ? out : (float *)g + o);
+                        for (int i = 0; i < c; i += 8) {
+                            const __m256 va = _mm256_maskz_loadu_ps(ma, ra + i), vb = _mm256_maskz_loadu_ps(mb, rb + i);
+                            const __m256 base = lo ? va : vb;
+                            _mm256_storeu_ps(dst + i, _mm256_add_ps(base, _mm256_mul_ps(coef, _mm256_sub_ps(vb, va))));
+                        }
+                        if (g_bf16 && !wd) f32_to_bf16_row((uint16_t *)g + o, out, c);
+                    }
+                    continue;
+                }
+#endif
                 for (int k = 0; k < d; k++) {
                     const int f = tap[k];
                     const float t = frac[k];
