@@ -31,6 +31,9 @@ Real sets (../shared/data; skipped when absent):
                      (confidence above the method's fusion threshold), median relative error and
                      share within 5 % over those. The recorded poses are used as given (import keeps
                      them: this scores depth, not SfM), with the cams' generic 0.25-10 m range.
+                     Then the fused cloud (default fusion, and with the release's fixed depth levels
+                     `dyn_depth_cap=0`): its points' median error and share within 5 % of GT in their
+                     own view, and the share of GT pixels hit by a point within 5 %.
 
   python benchmarks/bench_mvs.py                              # 3 kinds x looks, both methods, real sets
   python benchmarks/bench_mvs.py --kinds object --looks dark --size 320 240 --no-real   # quick look
@@ -164,6 +167,46 @@ def pixel_metrics(ws: Path, gt_of, views: list[int], thr: float) -> dict:
             "conf5": float((cf < 0.05).mean()) if len(cf) else float("nan")}
 
 
+def fused_gt_metrics(ws: Path, gt_of, views: list[int], **fuse_options) -> dict:
+    """Fuse the workspace in memory (default options + fuse_options) and score the cloud against
+    per-view GT depth: accuracy of each point in the view it came from (median relative error, share
+    within 5 %) and completeness (share of all GT pixels, every view, hit by a projected point within
+    5 % of that view's GT depth, i.e. on the surface that view sees)."""
+    from pipelines.fusion.stage import _pairs_dict, fuse, make_conf
+    from pipelines.fusion.views import MemorySink, WorkspaceSource
+    from pipelines.workspace import Workspace
+
+    w = Workspace(ws)
+    sink = MemorySink()
+    fuse(WorkspaceSource(w, True), _pairs_dict(w.pairs()), make_conf(conf_thresh=conf_thresh(ws), **fuse_options), sink)
+    cloud = sink.result()
+    pts, own = cloud["xyz"].astype(np.float64), cloud["view"]
+    err, hit, total = [], 0, 0
+    for v in views:
+        d, _ = depth_maps(ws, v)
+        g = gt_of(v, d.shape)
+        cam = w.camera(v)
+        hi, wi = io.read_image(w.image_path(v)).shape[:2]
+        K = np.asarray(cam.K, np.float64) * [[d.shape[1] / wi], [d.shape[0] / hi], [1]]
+        pc = pts @ cam.extrinsic[:3, :3].T + cam.extrinsic[:3, 3]
+        uv = pc @ K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = np.round(uv[:, 0] / pc[:, 2]), np.round(uv[:, 1] / pc[:, 2])
+        i = np.flatnonzero((pc[:, 2] > 0) & (x >= 0) & (x < g.shape[1]) & (y >= 0) & (y < g.shape[0]))
+        xi, yi = x[i].astype(np.int64), y[i].astype(np.int64)
+        gv = g[yi, xi]
+        rel = np.abs(pc[i, 2] - gv) / np.maximum(gv, 1e-12)
+        err.append(rel[(own[i] == v) & (gv > 0)])
+        on = (gv > 0) & (rel < 0.05)
+        covered = np.zeros(g.shape, bool)
+        covered[yi[on], xi[on]] = True
+        hit += int(covered.sum())
+        total += int((g > 0).sum())
+    e = np.concatenate(err)
+    return {"points": len(pts), "med": float(np.median(e) * 100) if len(e) else float("nan"),
+            "w5": float((e < 0.05).mean()) if len(e) else float("nan"), "compl": hit / max(total, 1)}
+
+
 def mask_metrics(ws: Path, data: Path) -> dict:
     """DTU masks: precision of the fused points against every view's mask, and mask coverage."""
     pts = io.read_ply(ws / "fused.ply")["xyz"].astype(np.float64)
@@ -280,6 +323,12 @@ def real_rows(args, methods) -> list[dict]:
                      mb=fig["maxrss_mb"], load=fig["load"])
             rows.append(r)
             _print_row(r)
+            # the fused cloud too, with the default (parallax-aware) levels and the release's fixed ones
+            for name, over in (("default", {}), ("release levels", {"dyn_depth_cap": 0.0})):
+                f = fused_gt_metrics(ws, gt, views, **over)
+                r[f"fused_{name}"] = f
+                print(f"  fused ({name:<14}) {f['points']:>8} points, median error {f['med']:.2f} %, within 5 % "
+                      f"{f['w5']:.3f}, GT pixels covered within 5 % {f['compl']:.3f}", flush=True)
     return rows
 
 

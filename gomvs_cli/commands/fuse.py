@@ -51,6 +51,10 @@ def _triple(spec: str | None) -> tuple[float, float, float] | None:
               help="Dynamic: also keep surface seen by only two views when its one source agrees at level 1 "
                    "(< 0.25 px, < 1/1300); default: on for the training-free depth methods, off for GoMVS and "
                    "imported depth maps (the release's rule).")
+@click.option("--dyn-depth-cap", type=float, default=None,
+              help="Dynamic: parallax-aware levels; per level the relative depth tolerance is what "
+                   "--dyn-pix-base pixels of parallax in the source mean, between --dyn-depth-base and this "
+                   "(default 0.005; 0 = the release's fixed levels, as --preset tnt).")
 @click.option("--dist-3d", type=float, default=None, help="o3d filter: max 3-D distance, scene units (DTU: mm).")
 @click.option("--o3d-views", type=click.Choice(["all", "pairs"]), default=None,
               help="o3d filter: compare with every view (release) or only pair.txt sources.")
@@ -64,7 +68,8 @@ def _triple(spec: str | None) -> tuple[float, float, float] | None:
 @force_option
 @verify_option
 def command(workspace, preset, scene, method, conf_thresh, stage_conf_thresh, reproj_px, rel_depth, min_views,
-            dyn_pix_base, dyn_depth_base, two_view, dist_3d, o3d_views, max_sources, views, normals, no_extras, device, force) -> None:
+            dyn_pix_base, dyn_depth_base, two_view, dyn_depth_cap, dist_3d, o3d_views, max_sources, views, normals,
+            no_extras, device, force) -> None:
     """Filter the depth maps (confidence, then geometric consistency) and fuse them into WS/fused.ply.
 
     Writes WS/fused.ply (binary PLY: xyz, rgb, normals, views, confidence) and a rendered preview
@@ -76,7 +81,7 @@ def command(workspace, preset, scene, method, conf_thresh, stage_conf_thresh, re
     conf = fusion.make_conf(
         preset, scene=scene, method=method, conf_thresh=conf_thresh, stage_conf_thresh=_triple(stage_conf_thresh),
         reproj_px=reproj_px, rel_depth=rel_depth, min_views=min_views, dyn_pix_base=dyn_pix_base,
-        dyn_depth_base=dyn_depth_base, dyn_two_view=two_view, dist_3d=dist_3d, o3d_views=o3d_views,
-        max_sources=max_sources, views=tuple(views_list) if views_list else None, normals=normals,
+        dyn_depth_base=dyn_depth_base, dyn_two_view=two_view, dyn_depth_cap=dyn_depth_cap, dist_3d=dist_3d,
+        o3d_views=o3d_views, max_sources=max_sources, views=tuple(views_list) if views_list else None, normals=normals,
         extras=False if no_extras else None, device=device)
     fusion.run(open_workspace(workspace), conf, force=force)

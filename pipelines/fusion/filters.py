@@ -74,8 +74,8 @@ def sample(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return out.view(c, -1)
 
 
-def reproject(xyd: torch.Tensor, neg_xy: torch.Tensor, inv_d: torch.Tensor, depth_src: torch.Tensor, mats
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def reproject(xyd: torch.Tensor, neg_xy: torch.Tensor, inv_d: torch.Tensor, depth_src: torch.Tensor, mats,
+              parallax: bool = False) -> tuple[torch.Tensor, ...]:
     """Forward-backward reprojection of N reference pixels through one source view.
 
     xyd: [3,N] = (x d, y d, d) of reference pixels (x, y) with depth d; neg_xy: [2,N] = (-x, -y);
@@ -83,11 +83,21 @@ def reproject(xyd: torch.Tensor, neg_xy: torch.Tensor, inv_d: torch.Tensor, dept
     Returns the squared pixel error e_p^2 [N], the squared relative depth error e_d^2 [N] and the
     source depth carried into the reference camera d' [N] (MVSNet ``reproject_with_depth``).
     Squares avoid sqrt/abs passes; points behind the source camera get e_p^2 = inf.
+    With ``parallax`` also the squared parallax [N]: how many source pixels the point moves per
+    unit of log-depth along the reference ray, (d du/dd)^2 + (d dv/dd)^2.
     """
     A, a, B, b = mats
     p = torch.addmm(a, A, xyd)  # [3,N]
     iz = p[2].reciprocal()
     grid = torch.stack([p[0] * iz, p[1] * iz], -1)  # [N,2]
+    if parallax:
+        # p = d m + a with m = A [x, y, 1], so d d(p0/p2)/dd = (p0 a2 - a0 p2) / p2^2 (grid units;
+        # one grid unit is (Ws - 1) / 2 source pixels)
+        hs, ws = depth_src.shape
+        iz2 = iz * iz
+        px = (p[0] * a[2] - a[0] * p[2]) * iz2 * (0.5 * max(ws - 1, 1))
+        py = (p[1] * a[2] - a[1] * p[2]) * iz2 * (0.5 * max(hs - 1, 1))
+        par2 = torch.addcmul(px * px, py, py)
     ds = sample(depth_src[None], grid)[0]  # [N]
     # B [gx d_s, gy d_s, d_s] + b = d_s (B[:, :2] [gx, gy] + B[:, 2]) + b: no [3,N] copy is built
     q = torch.addcmul(b, torch.addmm(B[:, 2:], B[:, :2], grid.T), ds)  # [3,N] = (x' z', y' z', z')
@@ -96,12 +106,14 @@ def reproject(xyd: torch.Tensor, neg_xy: torch.Tensor, inv_d: torch.Tensor, dept
     ey = torch.addcmul(neg_xy[1], q[1], iq)
     ep2 = torch.addcmul(ex * ex, ey, ey).masked_fill_(p[2] <= 0, float("inf"))
     ed = (q[2] - xyd[2]) * inv_d
+    if parallax:
+        return ep2, ed * ed, q[2], par2
     return ep2, ed * ed, q[2]
 
 
 # ----------------------------------------------------------------------------- geometric tests
-def level_index(ep2: torch.Tensor, ed2: torch.Tensor, pix_base: float, depth_base: float, max_level: int
-                ) -> torch.Tensor:
+def level_index(ep2: torch.Tensor, ed2: torch.Tensor, pix_base: float, depth_base: float, max_level: int,
+                par2: torch.Tensor | None = None, depth_cap: float = 0.0) -> torch.Tensor:
     """floor(r) clamped to max_level, r = max(e_p / pix_base, e_d / depth_base): [N] int64.
 
     A pair is consistent at level i (e_p < i pix_base and e_d < i depth_base, the release's nested
@@ -109,8 +121,20 @@ def level_index(ep2: torch.Tensor, ed2: torch.Tensor, pix_base: float, depth_bas
     it counts, and the release's nine masks per pair become one histogram update
     (:func:`dynamic_keep`). Index max_level means "consistent at no level". For the standard check use
     pix_base = reproj_px, depth_base = rel_depth, max_level = 1: index 0 = consistent.
+
+    Parallax-aware (``par2`` the squared parallax of :func:`reproject`, ``depth_cap`` > depth_base):
+    the depth base becomes clamp(pix_base / parallax, depth_base, depth_cap), i.e. a level asks no
+    finer depth agreement than its own pixel tolerance can see in that source. On a wide baseline
+    (DTU: hundreds of pixels per unit log-depth) that is the release's depth_base; on a video's
+    narrow one (10-60 px) 1/1300 of depth is a hundredth of a pixel, finer than any matcher, and
+    the release's test rejects right depth. The cap keeps a source with almost no parallax (no
+    depth information) from confirming any depth.
     """
-    r2 = torch.maximum(ep2 * (1.0 / pix_base ** 2), ed2 * (1.0 / depth_base ** 2))
+    if par2 is not None and depth_cap > depth_base:
+        base2 = (pix_base * pix_base / par2.clamp(min=1e-12)).clamp_(depth_base ** 2, depth_cap ** 2)
+        r2 = torch.maximum(ep2 * (1.0 / pix_base ** 2), ed2 / base2)
+    else:
+        r2 = torch.maximum(ep2 * (1.0 / pix_base ** 2), ed2 * (1.0 / depth_base ** 2))
     r2 = torch.nan_to_num_(r2, nan=float("inf"))
     return r2.sqrt_().clamp_(max=max_level).long()  # truncation = floor for r >= 0
 

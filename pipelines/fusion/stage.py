@@ -11,6 +11,8 @@ photometric filter on the depth stage's confidences:
   level >= ``min_views`` or count at any level i >= i; depth averaged over the views consistent
   at the loosest level (TNT preset, and the default). The default adds level 1 with one source
   (``dyn_two_view``), so surface seen by only two views survives when the two agree closely.
+  Its depth levels are also parallax-aware (``dyn_depth_cap``; filters.level_index): on a narrow
+  baseline a level's depth tolerance is what its pixel tolerance can resolve, not 1/1300.
 - ``o3d``       GeoMVSNet's DTU filter: a view (the reference itself included) is consistent when the
   3-D distance between the reference point and that view's point is < ``dist_3d``; kept with
   >= ``min_views`` consistent views; output point = mean of the consistent points (DTU preset).
@@ -93,6 +95,11 @@ class FuseConf:
     dyn_depth_base), i.e. surface seen by only two views, which the release's rule (>= 2 sources
     from level 2 on) always drops. None = on for the training-free methods' depth (TRAINING_FREE,
     from the depth manifest), off for GoMVS and imported maps, which then fuse as the release does."""
+    dyn_depth_cap: float = 0.005
+    """dynamic, parallax-aware: a level's relative depth tolerance per unit level is the depth change
+    that moves the point dyn_pix_base pixels in the source, within [dyn_depth_base, this]; so narrow
+    baselines (video) are not held to a depth agreement they cannot resolve. <= dyn_depth_base: the
+    release's fixed dyn_depth_base (the tnt preset)."""
     dist_3d: float = 0.2
     """o3d: max 3-D distance between the reference point and another view's point (scene units; DTU mm)."""
     o3d_views: Literal["all", "pairs"] = "all"
@@ -135,7 +142,7 @@ PRESETS: dict[str, dict] = {
     # GoMVS test_dtu.sh: --filter_method o3d (prob 0.03 on the product, 0.2 mm, 3 incl. self, all views).
     "dtu": dict(method="o3d", conf_thresh=0.03, dist_3d=0.2, min_views=3, o3d_views="all"),
     # GoMVS dynamic_fusion.sh: thres_view 5, per-stage thresholds (the release's DTU row when no scene given).
-    "tnt": dict(method="dynamic", stage_conf_thresh=(0.3, 0.3, 0.3), min_views=5),
+    "tnt": dict(method="dynamic", stage_conf_thresh=(0.3, 0.3, 0.3), min_views=5, dyn_depth_cap=0.0),
     # IterMVS eval_eth.sh: 1 px, 1 %, photo 0.3, 2 consistent views (most test scenes).
     "eth3d": dict(method="standard", conf_thresh=0.3, reproj_px=1.0, rel_depth=0.01, min_views=2),
 }
@@ -266,10 +273,11 @@ def _fuse_reference(ref: View, idx: torch.Tensor, others: list[View], conf: Fuse
     hist = torch.zeros(L + 1, len(idx), device=dev)  # row k: sources with floor(r) = k
     ones = torch.ones(1, len(idx), device=dev)
     dsum = torch.zeros_like(d)
+    aware = dynamic and conf.dyn_depth_cap > conf.dyn_depth_base
     for s in others:
         mats = [m.to(dev) for m in ff.pair_transforms(ref.K, ref.E, s.K, s.E, tuple(s.depth.shape))]
-        ep2, ed2, d_re = ff.reproject(xyd, neg_xy, inv_d, s.depth, mats)
-        k = ff.level_index(ep2, ed2, base[0], base[1], L)
+        ep2, ed2, d_re, *par2 = ff.reproject(xyd, neg_xy, inv_d, s.depth, mats, parallax=aware)
+        k = ff.level_index(ep2, ed2, base[0], base[1], L, par2[0] if aware else None, conf.dyn_depth_cap)
         hist.scatter_add_(0, k[None], ones)
         dsum += d_re * (k < L)  # depth average over the views consistent at the loosest level
     if dynamic:

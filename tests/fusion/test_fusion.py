@@ -156,6 +156,30 @@ def test_surface_seen_by_two_views_is_fused_without_its_outliers(tmp_path):
                 fusion.run(ws, fusion.make_conf("default", conf_thresh=0.0))
 
 
+def test_dynamic_parallax_aware_on_a_narrow_baseline():
+    """A video-like walk (8 views over a few degrees: ~10 px of parallax per unit log-depth, so 1 %
+    depth noise is 0.1 px): the release's fixed 1/1300 depth levels keep a small share of the
+    right depth, the parallax-aware levels (the default) most of it, and still no outliers."""
+    rng = np.random.default_rng(7)
+    cams = bench.helix_cameras(8, (160, 120), turns=0.01)
+    sc = dict(cams=cams, gt=[], depths=[], confs=[], images=[], outliers=[], pairs=bench.view_pairs(cams, 4))
+    for cam in cams:
+        gt, pts = bench.ray_cast(cam, (120, 160))
+        d, c, o = bench.perturb(gt, rng, NOISE, 0.05)
+        for k, v in (("gt", gt), ("depths", d), ("confs", c), ("images", bench.texture(pts)), ("outliers", o)):
+            sc[k].append(v)
+    inliers = sum(int(((g > 0) & ~o).sum()) for g, o in zip(sc["gt"], sc["outliers"]))
+    sigma = _sigma(sc)
+    kept = {}
+    for cap in (0.0, fusion.FuseConf().dyn_depth_cap):
+        out = fusion.fuse_arrays(sc["depths"], sc["confs"], cams, sc["images"], sc["pairs"],
+                                 fusion.make_conf("default", dyn_depth_cap=cap, min_views=3))
+        kept[cap] = len(out["xyz"]) / inliers
+        assert _outliers_kept(sc, out) <= 0.005
+        assert bench.surface_distance(out["xyz"].astype(np.float64)).mean() < 0.5 * sigma
+    assert kept[0.0] < 0.3 < 0.5 < kept[fusion.FuseConf().dyn_depth_cap], kept  # measured 0.17 -> 0.64
+
+
 def test_photometric_stage_order():
     """The release's per-stage test: conf_3 > t2, conf_1 > t1, conf_2 > t0 (its table's order)."""
     d = np.ones((1, 4), np.float32)
@@ -174,7 +198,7 @@ def test_dynamic_matches_the_release_restatement(tmp_path):
     sc = bench.make_scene(6, SIZE, n_src=4, seed=5, noise=0.001, outliers=0.05)
     root = bench.write_workspace(sc, tmp_path / "ws")
     rel = bench.release_dynamic_fusion(root, conf_thresh=0.03, thres_view=3)
-    conf = fusion.make_conf("default", min_views=3)
+    conf = fusion.make_conf("default", min_views=3, dyn_depth_cap=0.0)  # the release's fixed depth levels
     cams = [Workspace(root).camera(v) for v in range(6)]  # the same (text-rounded) cameras
     depths = [read_pfm(root / "depth" / f"{view_name(v)}.pfm") for v in range(6)]
     ours = fusion.fuse_arrays(depths, sc["confs"], cams, sc["images"], sc["pairs"], conf)
