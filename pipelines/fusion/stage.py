@@ -95,7 +95,7 @@ class FuseConf:
     dyn_depth_base), i.e. surface seen by only two views, which the release's rule (>= 2 sources
     from level 2 on) always drops. None = on for the training-free methods' depth (TRAINING_FREE,
     from the depth manifest), off for GoMVS and imported maps, which then fuse as the release does."""
-    dyn_depth_cap: float = 0.005
+    dyn_depth_cap: float = 0.002
     """dynamic, parallax-aware: a level's relative depth tolerance per unit level is the depth change
     that moves the point dyn_pix_base pixels in the source, within [dyn_depth_base, this]; so narrow
     baselines (video) are not held to a depth agreement they cannot resolve. <= dyn_depth_base: the

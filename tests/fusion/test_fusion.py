@@ -177,7 +177,7 @@ def test_dynamic_parallax_aware_on_a_narrow_baseline():
         kept[cap] = len(out["xyz"]) / inliers
         assert _outliers_kept(sc, out) <= 0.005
         assert bench.surface_distance(out["xyz"].astype(np.float64)).mean() < 0.5 * sigma
-    assert kept[0.0] < 0.3 < 0.5 < kept[fusion.FuseConf().dyn_depth_cap], kept  # measured 0.17 -> 0.64
+    assert kept[0.0] < 0.3 < 0.5 < kept[fusion.FuseConf().dyn_depth_cap], kept  # measured 0.22 -> 0.67
 
 
 def test_photometric_stage_order():
