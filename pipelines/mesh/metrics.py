@@ -53,7 +53,9 @@ def sample_triangles(vertices: np.ndarray, triangles: np.ndarray, n: int, seed: 
 def point_areas(xyz: np.ndarray, cap: float, k: int = 8) -> np.ndarray:
     """[N] surface area each point [N,3] stands for: pi r_k^2 / k, r_k its distance to the k-th
     neighbour (k points share that disc; the k-th, not the nearest, since fused points come in
-    near-twin clumps). At most ``cap`` (an isolated outlier would otherwise weigh like a wall).
+    near-twin clumps). At most ``cap`` (an isolated outlier would otherwise weigh like a wall; on
+    fused clouds the cap holds 11-25 % of the weight, and errs in the cloud's favour: its sparse points
+    are its worst).
     Distances are in 3D, so a point a distance z off its surface weighs (1 + z^2 / r_k^2) more than
     the area it stands for: the per-area far share of a cloud reads a little high, never low."""
     from scipy.spatial import cKDTree
