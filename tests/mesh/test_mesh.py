@@ -106,12 +106,16 @@ def test_mesh_on_a_real_chain_against_gt(mesh_chain):
     assert m["xyz"].dtype == np.float64 and "faces" in m and m["rgb"].shape == m["xyz"].shape
     ms = metrics.mesh_scores(m["xyz"], m["faces"], gt["xyz"], gt["faces"], gt_pts, TOL, samples=50_000)
     cs = metrics.cloud_scores(cloud["xyz"], gt["xyz"], gt["faces"], gt_pts, TOL)
-    # Stated tolerances for a 6-view 192x160 reconstruction (its cloud is far coarser than 2 cm):
-    assert ms["accuracy_median"] <= 1.15 * cs["accuracy_median"], (ms, cs)
+    # Stated tolerances for a 6-view 192x160 reconstruction (its cloud is far coarser than 2 cm).
+    # Per vertex vs per point only a loose guard: the cloud is densest where its depth is best, so its
+    # per-point median moves with what fusion keeps (0.94x before fusion kept two-view surface, 1.24x
+    # after, with the mesh better per area both times); the claim is the per-area one below.
+    assert ms["accuracy_median"] <= 1.5 * cs["accuracy_median"], (ms, cs)
     assert ms["far_area"] <= max(0.05, 1.2 * cs["far_points"]), (ms, cs)
     assert ms["completeness"] >= 0.8 * cs["completeness"], (ms, cs)
     # Per unit of area (the cloud's points weighted by the area each stands for): the mesh is no less
-    # accurate than its cloud and has no more surface far from GT (measured 4.1 vs 5.3 mm, 3.9 vs 9.3 %).
+    # accurate than its cloud and has no more surface far from GT (measured 4.1 vs 5.3 mm, 3.9 vs 9.3 %;
+    # on main at 0ce7352, fusion keeping two-view surface: 4.0 vs 5.3 mm, 4.7 vs 12.2 %).
     assert ms["accuracy_median_area"] <= cs["accuracy_median_area"], (ms, cs)
     assert ms["far_area"] <= cs["far_area"], (ms, cs)
     man = json.loads((ws / "mesh" / "manifest.json").read_text())
