@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
-from concurrent.futures import ThreadPoolExecutor
 from fractions import Fraction
 from pathlib import Path
 
@@ -282,14 +281,6 @@ def _scores(acc: np.ndarray, comp: np.ndarray) -> np.ndarray:
     return np.c_[a, c, f1].astype(np.float64)
 
 
-def _gt_side(scans: list[tuple[np.ndarray, np.ndarray]], voxel: float) -> tuple[np.ndarray, list[np.ndarray]]:
-    """GT points in the global frame (PCL's float transform) in spatial order [M,3], and their cell
-    ids per shift."""
-    gt = np.concatenate([f32.scan_to_global(s, T) for s, T in scans]) if scans else np.zeros((0, 3), np.float32)
-    gt = gt[spatial_order(gt, 0.1)]
-    return gt, [cell_ids(gt, voxel, s) for s in SHIFTS]
-
-
 def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolerances, voxel: float = 0.01,
              r0: float = 0.001125, div_deg: float = 0.011, curve_points: int = 40) -> dict:
     """rec [N,3] global frame; scans: [(points in scanner frame [M,3], global_T_mesh 4x4)]. Returns
@@ -298,21 +289,17 @@ def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolera
     tols = np.array(sorted(tolerances), np.float64)
     tols2 = np.float32(tols) * np.float32(tols)  # float tolerances squared in float
     rec_in = np.asarray(rec, np.float32)
+    # work on a spatially sorted copy: KD-tree build and queries, the beam loop's scan-grid reads and
+    # the cell-id hashing all run in coherent memory order (per-point results are put back at the end)
+    perm = spatial_order(rec_in, 0.1)
+    rec = rec_in[perm]
     grid_t = np.unique(np.concatenate([tols, np.geomspace(tols[0] / 5, tols[-1], curve_points)]))
-    # The GT side (global frame, order, cells) and the reconstruction's order and cells do not depend
-    # on each other: they run on two threads (the sorts are C or numpy, both release the GIL), 0.35 s
-    # of one core at 2 M points. Each result is what it would be computed alone.
-    with ThreadPoolExecutor(1) as side:
-        gt_side = side.submit(_gt_side, scans, voxel)
-        # work on a spatially sorted copy: the grid and KD-tree queries, the beam loop's scan-grid reads
-        # and the cell-id hashing all run in coherent memory order (per-point results are put back at the end)
-        perm = spatial_order(rec_in, 0.1)
-        rec = rec_in[perm]
-        rec_ids = [cell_ids(rec, voxel, s) for s in SHIFTS]
-        gt, gt_ids = gt_side.result()
-    # completeness: nearest reconstruction point of each GT point
+    # completeness: GT points in the global frame (PCL's float transform), nearest reconstruction point
+    gt = np.concatenate([f32.scan_to_global(s, T) for s, T in scans]) if scans else np.zeros((0, 3), np.float32)
+    gt = gt[spatial_order(gt, 0.1)]
     d2_gt = nearest_d2(rec, gt, tols[-1] * (1 + 1e-5))
     d2_gt[d2_gt > tols2[-1]] = np.inf
+    gt_ids = [cell_ids(gt, voxel, s) for s in SHIFTS]
     n_gt_cells = sum(int(c.max()) + 1 for c in gt_ids) if len(gt) else 0
     # accuracy: laser-beam visibility against every scan
     d2min = np.full(len(rec), np.inf, np.float32)
@@ -323,12 +310,11 @@ def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolera
             d2, fr = _beam_hits(f32.global_to_scan(rec, T), prepare_scan(s), r0, tan_div)
             d2min = np.minimum(d2min, d2)
             front |= fr
+    rec_ids = [cell_ids(rec, voxel, s) for s in SHIFTS]
     grid_t2 = np.float32(grid_t) * np.float32(grid_t)
     every = np.unique(np.concatenate([tols2, grid_t2]))  # one sweep for the table and the curve
     if len(rec):
-        with ThreadPoolExecutor(1) as side:  # the two sweeps are independent too
-            comp = side.submit(completeness_sweep, d2_gt, gt_ids, every)
-            at = _scores(accuracy_sweep(d2min, front, rec_ids, every), comp.result())
+        at = _scores(accuracy_sweep(d2min, front, rec_ids, every), completeness_sweep(d2_gt, gt_ids, every))
     else:
         at = np.zeros((len(every), 3))
     table, curve = at[np.searchsorted(every, tols2)], at[np.searchsorted(every, grid_t2)]
