@@ -54,7 +54,8 @@ def _triple(spec: str | None) -> tuple[float, float, float] | None:
 @click.option("--dyn-depth-cap", type=float, default=None,
               help="Dynamic: parallax-aware levels; per level the relative depth tolerance is what "
                    "--dyn-pix-base pixels of parallax in the source mean, between --dyn-depth-base and this "
-                   "(default 0.002; 0 = the release's fixed levels, as --preset tnt).")
+                   "(default: 0.002 for the training-free depth methods, 0 = the release's fixed levels for GoMVS and "
+                   "imported maps, and --preset tnt).")
 @click.option("--dist-3d", type=float, default=None, help="o3d filter: max 3-D distance, scene units (DTU: mm).")
 @click.option("--o3d-views", type=click.Choice(["all", "pairs"]), default=None,
               help="o3d filter: compare with every view (release) or only pair.txt sources.")

@@ -9,10 +9,11 @@ photometric filter on the depth stage's confidences:
 - ``dynamic``   D2HC-RMVSNet dynamic consistency as GoMVS's ``dynamic_fusion.py``: levels
   i = 2..10, pixel error < i/4, relative depth error < i/1300; kept if count at the loosest
   level >= ``min_views`` or count at any level i >= i; depth averaged over the views consistent
-  at the loosest level (TNT preset, and the default). The default adds level 1 with one source
-  (``dyn_two_view``), so surface seen by only two views survives when the two agree closely.
-  Its depth levels are also parallax-aware (``dyn_depth_cap``; filters.level_index): on a narrow
-  baseline a level's depth tolerance is what its pixel tolerance can resolve, not 1/1300.
+  at the loosest level (TNT preset, and the default). For the training-free methods' maps the
+  default adds level 1 with one source (``dyn_two_view``), so surface seen by only two views
+  survives when the two agree closely, and makes the depth levels parallax-aware (``dyn_depth_cap``;
+  filters.level_index): on a narrow baseline a level's depth tolerance is what its pixel tolerance
+  can resolve, not 1/1300. GoMVS and imported maps fuse by the release's rule (resolve_auto).
 - ``o3d``       GeoMVSNet's DTU filter: a view (the reference itself included) is consistent when the
   3-D distance between the reference point and that view's point is < ``dist_3d``; kept with
   >= ``min_views`` consistent views; output point = mean of the consistent points (DTU preset).
@@ -95,11 +96,12 @@ class FuseConf:
     dyn_depth_base), i.e. surface seen by only two views, which the release's rule (>= 2 sources
     from level 2 on) always drops. None = on for the training-free methods' depth (TRAINING_FREE,
     from the depth manifest), off for GoMVS and imported maps, which then fuse as the release does."""
-    dyn_depth_cap: float = 0.002
+    dyn_depth_cap: float | None = None
     """dynamic, parallax-aware: a level's relative depth tolerance per unit level is the depth change
     that moves the point dyn_pix_base pixels in the source, within [dyn_depth_base, this]; so narrow
     baselines (video) are not held to a depth agreement they cannot resolve. <= dyn_depth_base: the
-    release's fixed dyn_depth_base (the tnt preset)."""
+    release's fixed dyn_depth_base (the tnt preset). None = 0.002 for the training-free methods'
+    depth, the release's levels for GoMVS and imported maps (FOR_TRAINING_FREE)."""
     dist_3d: float = 0.2
     """o3d: max 3-D distance between the reference point and another view's point (scene units; DTU mm)."""
     o3d_views: Literal["all", "pairs"] = "all"
@@ -128,10 +130,20 @@ class FuseConf:
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
-# Depth methods whose maps fuse with dyn_two_view by default: on 7 held-out 640x480 scenes of the
-# training-free method F rose at 1, 2 and 5 cm on every one (street 0.55 -> 0.63 at 1 cm) for at most
-# 0.026 of precision at 2 cm; DTU scan 24 mask coverage 0.946 -> 0.960.
+# What the options left at None become, by the depth manifest's method. The training-free methods'
+# maps get the two rules the release lacks: dyn_two_view (on 7 held-out 640x480 scenes F rose at 1, 2
+# and 5 cm on every one, street 0.55 -> 0.63 at 1 cm, for at most 0.026 of precision at 2 cm; DTU
+# scan 24 mask coverage 0.946 -> 0.960) and parallax-aware levels (README, Fusion). GoMVS and imported
+# maps (and fuse_arrays, which has no manifest) fuse exactly as the release does.
 TRAINING_FREE = ("classic", "classic-sweep")
+FOR_TRAINING_FREE = dict(dyn_two_view=True, dyn_depth_cap=0.002)
+FOR_RELEASE = dict(dyn_two_view=False, dyn_depth_cap=0.0)
+
+
+def resolve_auto(conf: FuseConf, depth_method: str | None) -> FuseConf:
+    """The FuseConf with its None (auto) options filled in for maps of ``depth_method``."""
+    fill = FOR_TRAINING_FREE if depth_method in TRAINING_FREE else FOR_RELEASE
+    return replace(conf, **{k: v for k, v in fill.items() if getattr(conf, k) is None})
 
 # Product-confidence threshold when the depth stage recorded none: the release's 0.03 (gomvs.md 3.4).
 DEFAULT_CONF = 0.03
@@ -182,6 +194,7 @@ def fuse(source: Source, pairs: dict[int, list[int]], conf: FuseConf, sink) -> d
     """
     if conf.conf_thresh is None:
         conf = replace(conf, conf_thresh=DEFAULT_CONF)
+    conf = resolve_auto(conf, None)  # run() has filled these from the depth manifest already
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, conf.threads))
     try:
@@ -377,8 +390,7 @@ def run(ws: Workspace, conf: FuseConf | None = None, force: bool = False) -> Sta
     if conf.conf_thresh is None and conf.stage_conf_thresh is None:
         # Confidence scales differ between depth methods: the depth stage says which threshold fits.
         conf = replace(conf, conf_thresh=(ws.manifest("depth") or {}).get("fusion_conf_thresh", DEFAULT_CONF))
-    if conf.dyn_two_view is None:
-        conf = replace(conf, dyn_two_view=(ws.manifest("depth") or {}).get("method") in TRAINING_FREE)
+    conf = resolve_auto(conf, (ws.manifest("depth") or {}).get("method"))
     stage = ws.begin("fuse", conf.options(), upstream, force)
     if stage is None:
         log.summary("fuse", "cached", timer.elapsed, str(ws.fused_path))

@@ -19,6 +19,7 @@ from helpers import forget_file_records
 from pipelines import fusion, log
 from pipelines.errors import GomvsError
 from pipelines.fusion import filters as ff
+from pipelines.fusion.stage import FOR_TRAINING_FREE
 from pipelines.io import read_pfm, read_ply, view_name, write_cam, write_pfm
 from pipelines.workspace import Workspace
 
@@ -135,7 +136,7 @@ def test_surface_seen_by_two_views_is_fused_without_its_outliers(tmp_path):
     assert all(len(s) == 1 for s in sc["pairs"].values())
     release = fusion.fuse_arrays(*args, fusion.make_conf("tnt", conf_thresh=0.0))
     assert len(release["xyz"]) == 0
-    out = fusion.fuse_arrays(*args, fusion.make_conf("default", conf_thresh=0.0, dyn_two_view=True))
+    out = fusion.fuse_arrays(*args, fusion.make_conf("default", conf_thresh=0.0, **FOR_TRAINING_FREE))
     s = bench.score(out["xyz"], bench.gt_points(sc, step=2, every=1), 3 * sigma)
     assert s["completeness"] > 0.5 and s["accuracy"] < 2 * sigma, s
     assert _outliers_kept(sc, out) == 0.0
@@ -171,13 +172,14 @@ def test_dynamic_parallax_aware_on_a_narrow_baseline():
     inliers = sum(int(((g > 0) & ~o).sum()) for g, o in zip(sc["gt"], sc["outliers"]))
     sigma = _sigma(sc)
     kept = {}
-    for cap in (0.0, fusion.FuseConf().dyn_depth_cap):
+    aware = FOR_TRAINING_FREE["dyn_depth_cap"]  # the default for the training-free methods' maps
+    for cap in (0.0, aware):
         out = fusion.fuse_arrays(sc["depths"], sc["confs"], cams, sc["images"], sc["pairs"],
                                  fusion.make_conf("default", dyn_depth_cap=cap, min_views=3))
         kept[cap] = len(out["xyz"]) / inliers
         assert _outliers_kept(sc, out) <= 0.005
         assert bench.surface_distance(out["xyz"].astype(np.float64)).mean() < 0.5 * sigma
-    assert kept[0.0] < 0.3 < 0.5 < kept[fusion.FuseConf().dyn_depth_cap], kept  # measured 0.22 -> 0.67
+    assert kept[0.0] < 0.3 < 0.5 < kept[aware], kept  # measured 0.22 -> 0.67
 
 
 def test_photometric_stage_order():
