@@ -88,9 +88,13 @@ class ClassicConf:
     at 1/2, 800x600 at 1/4. 30k (1/4 at 640x480) gave, on two development scenes at 640x480 (object
     and street, look hard), F@1 0.423 -> 0.443, P@2 0.939 -> 0.952, pixels within 1 % 0.673 -> 0.687
     for ~0.8 CPU-s more per view."""
-    pm_check: bool = True
+    pm_check: bool = False
     """pm_factor > 1: keep a carried plane only where its full-res ZNCC is >= the current depth's
-    minus pm_margin."""
+    minus pm_margin. Off: the fronto-parallel 5x5 window prefers the sweep's depth on slanted
+    surfaces, and those pixels then disagree with the neighbouring views' planes in fusion. At 80k,
+    on two development scenes at 640x480 (room plain, object hard), turning it off gave F
+    0.549/0.706/0.819 -> 0.651/0.811/0.911 and 0.586/0.670/0.773 -> 0.613/0.715/0.830 (P@2 0.990
+    -> 0.990 and 0.997 -> 0.992), and skips a full-res photometric pass."""
     pm_margin: float = 0.0
     """See pm_check."""
     pm_window: int = 5
