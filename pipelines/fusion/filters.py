@@ -75,7 +75,7 @@ def sample(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
 
 
 def reproject(xyd: torch.Tensor, neg_xy: torch.Tensor, inv_d: torch.Tensor, depth_src: torch.Tensor, mats,
-              parallax: bool = False) -> tuple[torch.Tensor, ...]:
+              parallax: bool = False, seen_past: float | None = None) -> tuple[torch.Tensor, ...]:
     """Forward-backward reprojection of N reference pixels through one source view.
 
     xyd: [3,N] = (x d, y d, d) of reference pixels (x, y) with depth d; neg_xy: [2,N] = (-x, -y);
@@ -85,6 +85,8 @@ def reproject(xyd: torch.Tensor, neg_xy: torch.Tensor, inv_d: torch.Tensor, dept
     Squares avoid sqrt/abs passes; points behind the source camera get e_p^2 = inf.
     With ``parallax`` also the squared parallax [N]: how many source pixels the point moves per
     unit of log-depth along the reference ray, (d du/dd)^2 + (d dv/dd)^2.
+    With ``seen_past`` = m also (last) a bool [N]: the source's depth at the point's pixel is more
+    than (1 + m) times the point's depth in that camera, i.e. the source sees through the point.
     """
     A, a, B, b = mats
     p = torch.addmm(a, A, xyd)  # [3,N]
@@ -106,9 +108,10 @@ def reproject(xyd: torch.Tensor, neg_xy: torch.Tensor, inv_d: torch.Tensor, dept
     ey = torch.addcmul(neg_xy[1], q[1], iq)
     ep2 = torch.addcmul(ex * ex, ey, ey).masked_fill_(p[2] <= 0, float("inf"))
     ed = (q[2] - xyd[2]) * inv_d
-    if parallax:
-        return ep2, ed * ed, q[2], par2
-    return ep2, ed * ed, q[2]
+    out = (ep2, ed * ed, q[2]) + ((par2,) if parallax else ())
+    if seen_past is not None:
+        out += ((ds > p[2] * (1.0 + seen_past)) & (p[2] > 0),)
+    return out
 
 
 # ----------------------------------------------------------------------------- geometric tests
@@ -139,14 +142,16 @@ def level_index(ep2: torch.Tensor, ed2: torch.Tensor, pix_base: float, depth_bas
     return r2.sqrt_().clamp_(max=max_level).long()  # truncation = floor for r >= 0
 
 
-def dynamic_keep(hist: torch.Tensor, thres_view: int, two_view: bool | None = False) -> tuple[torch.Tensor, torch.Tensor]:
+def dynamic_keep(hist: torch.Tensor, thres_view: int, two_view: bool | None | torch.Tensor = False
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Dynamic consistency decision from hist [L+1, N] (row k = pairs with floor(r) = k).
 
     count_i (sources consistent at level i) = rows 0..i-1 summed. Kept where the count at the
     loosest level L >= thres_view, or count_i >= i at any level i = 2..L (reference 3.5; count_i can
     never reach i above the number of sources, so looping to L matches the release's 2..n_src).
     ``two_view`` adds level 1 with count_1 >= 1 (one source within pix_base and depth_base): the
-    release needs two sources, so surface that only two views see could never be kept.
+    release needs two sources, so surface that only two views see could never be kept. A bool [N]
+    ``two_view`` allows that level only where it is True (no source sees through the point).
     Returns (keep [N] bool, count at the loosest level [N] float).
     """
     L = hist.shape[0] - 1
@@ -156,7 +161,9 @@ def dynamic_keep(hist: torch.Tensor, thres_view: int, two_view: bool | None = Fa
         count = count + hist[i - 1]
         keep |= count >= i
     keep |= count >= thres_view
-    if two_view:
+    if isinstance(two_view, torch.Tensor):
+        keep |= (hist[0] >= 1) & two_view
+    elif two_view:
         keep |= hist[0] >= 1
     return keep, count
 

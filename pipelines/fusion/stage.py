@@ -136,6 +136,7 @@ class FuseConf:
 # scan 24 mask coverage 0.946 -> 0.960) and parallax-aware levels (README, Fusion). GoMVS and imported
 # maps (and fuse_arrays, which has no manifest) fuse exactly as the release does.
 TRAINING_FREE = ("classic", "classic-sweep")
+SEEN_PAST = 0.02  # dyn_two_view: a source whose depth is > 2 % beyond the point sees through it
 FOR_TRAINING_FREE = dict(dyn_two_view=True, dyn_depth_cap=0.002)
 FOR_RELEASE = dict(dyn_two_view=False, dyn_depth_cap=0.0)
 
@@ -287,14 +288,21 @@ def _fuse_reference(ref: View, idx: torch.Tensor, others: list[View], conf: Fuse
     ones = torch.ones(1, len(idx), device=dev)
     dsum = torch.zeros_like(d)
     aware = dynamic and conf.dyn_depth_cap > conf.dyn_depth_base
+    two_view = dynamic and bool(conf.dyn_two_view)
+    # One source is weak evidence: where another source sees through the point (its depth there is
+    # farther), the point is not kept on one source (random agreements on a dark background).
+    past = torch.zeros(len(idx), dtype=torch.bool, device=dev) if two_view else None
     for s in others:
         mats = [m.to(dev) for m in ff.pair_transforms(ref.K, ref.E, s.K, s.E, tuple(s.depth.shape))]
-        ep2, ed2, d_re, *par2 = ff.reproject(xyd, neg_xy, inv_d, s.depth, mats, parallax=aware)
-        k = ff.level_index(ep2, ed2, base[0], base[1], L, par2[0] if aware else None, conf.dyn_depth_cap)
+        ep2, ed2, d_re, *extra = ff.reproject(xyd, neg_xy, inv_d, s.depth, mats, parallax=aware,
+                                              seen_past=SEEN_PAST if two_view else None)
+        k = ff.level_index(ep2, ed2, base[0], base[1], L, extra[0] if aware else None, conf.dyn_depth_cap)
         hist.scatter_add_(0, k[None], ones)
         dsum += d_re * (k < L)  # depth average over the views consistent at the loosest level
+        if two_view:
+            past |= extra[-1]
     if dynamic:
-        keep, count = ff.dynamic_keep(hist, conf.min_views, conf.dyn_two_view)
+        keep, count = ff.dynamic_keep(hist, conf.min_views, ~past if two_view else False)
     else:
         count = hist[0]
         keep = count >= conf.min_views

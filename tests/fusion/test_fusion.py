@@ -182,6 +182,26 @@ def test_dynamic_parallax_aware_on_a_narrow_baseline():
     assert kept[0.0] < 0.3 < 0.5 < kept[aware], kept  # measured 0.22 -> 0.67
 
 
+def test_two_view_rule_drops_a_point_another_source_sees_through():
+    """One agreeing source keeps a point only if no other source sees past it: a second source whose
+    depth lies 50 % beyond every point vetoes it; one whose depth lies in front (an occluder) does not."""
+    sc = bench.make_scene(6, SIZE, n_src=1, seed=4, noise=2e-4, outliers=0.0)
+    n = len(sc["cams"])
+    conf = fusion.make_conf("default", conf_thresh=0.0, **FOR_TRAINING_FREE)
+    kept = {}
+    for far in (1.0, 1.5, 0.5):
+        # every view v has sources [v+1 (clean), v+2 (its depth scaled by `far`)]: the scaled copies
+        # live under new view ids n..2n-1 so that each view's own map stays clean
+        depths = list(sc["depths"]) + [d * far for d in sc["depths"]]
+        pairs = {v: [(v + 1) % n, n + (v + 2) % n] for v in range(n)}
+        out = fusion.fuse_arrays(depths, None, sc["cams"] * 2, sc["images"] * 2, pairs, conf)
+        kept[far] = int((out["view"] < n).sum())
+    # seen through: one source is not enough (what is left is where the second source has no depth
+    # there, so it cannot see through; measured 0.11 of the clean count)
+    assert kept[1.5] < 0.2 * kept[1.0], kept
+    assert kept[0.5] > 0.9 * kept[1.0], kept  # an occluder in front vetoes nothing
+
+
 def test_photometric_stage_order():
     """The release's per-stage test: conf_3 > t2, conf_1 > t1, conf_2 > t0 (its table's order)."""
     d = np.ones((1, 4), np.float32)
