@@ -96,6 +96,9 @@ class FuseConf:
     dyn_depth_base), i.e. surface seen by only two views, which the release's rule (>= 2 sources
     from level 2 on) always drops. None = on for the training-free methods' depth (TRAINING_FREE,
     from the depth manifest), off for GoMVS and imported maps, which then fuse as the release does."""
+    dyn_see_through: float = 0.02
+    """dyn_two_view: a point one source confirms is still dropped when another source's depth at it lies
+    more than this (relative) beyond it, i.e. that source sees through it (speckle on dark backgrounds)."""
     dyn_depth_cap: float | None = None
     """dynamic, parallax-aware: a level's relative depth tolerance per unit level is the depth change
     that moves the point dyn_pix_base pixels in the source, within [dyn_depth_base, this]; so narrow
@@ -136,7 +139,6 @@ class FuseConf:
 # scan 24 mask coverage 0.946 -> 0.960) and parallax-aware levels (README, Fusion). GoMVS and imported
 # maps (and fuse_arrays, which has no manifest) fuse exactly as the release does.
 TRAINING_FREE = ("classic", "classic-sweep")
-SEEN_PAST = 0.02  # dyn_two_view: a source whose depth is > 2 % beyond the point sees through it
 FOR_TRAINING_FREE = dict(dyn_two_view=True, dyn_depth_cap=0.002)
 FOR_RELEASE = dict(dyn_two_view=False, dyn_depth_cap=0.0)
 
@@ -295,7 +297,7 @@ def _fuse_reference(ref: View, idx: torch.Tensor, others: list[View], conf: Fuse
     for s in others:
         mats = [m.to(dev) for m in ff.pair_transforms(ref.K, ref.E, s.K, s.E, tuple(s.depth.shape))]
         ep2, ed2, d_re, *extra = ff.reproject(xyd, neg_xy, inv_d, s.depth, mats, parallax=aware,
-                                              seen_past=SEEN_PAST if two_view else None)
+                                              seen_past=conf.dyn_see_through if two_view else None)
         k = ff.level_index(ep2, ed2, base[0], base[1], L, extra[0] if aware else None, conf.dyn_depth_cap)
         hist.scatter_add_(0, k[None], ones)
         dsum += d_re * (k < L)  # depth average over the views consistent at the loosest level
