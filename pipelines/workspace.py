@@ -32,8 +32,8 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-import os
 import shutil
+import tempfile
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -260,9 +260,10 @@ class Workspace:
     def ensure_writable(self) -> None:
         try:
             self.root.mkdir(parents=True, exist_ok=True)
-            probe = self.root / f".write-test-{os.getpid()}"
-            probe.write_bytes(b"")
-            probe.unlink()
+            # An unnamed file (O_TMPFILE on Linux): a named probe outlived a SIGKILL between its
+            # write and unlink, and the workspace then held a stray file (the fault-injection test).
+            with tempfile.TemporaryFile(dir=self.root) as probe:
+                probe.write(b"x")
         except OSError as e:
             raise GomvsError(f"{self.root}: workspace is not writable ({e.strerror}); choose another -w folder") from None
         ensure_held(self.root)  # a command that opened its lock scope before the folder existed

@@ -1,6 +1,8 @@
 """The cache: keys, atomic commit, skip on match, untouched workspace on failure, per-view resume."""
 
 import json
+import os
+from pathlib import Path
 
 import pytest
 
@@ -58,6 +60,19 @@ def test_force_and_missing_outputs_rerun(tmp_path):
 
     shutil.rmtree(ws.path("depth"))
     assert ws.begin("depth", {"x": 1}, {"sfm": "abc"}) is not None  # an output is gone: not a hit
+
+
+def test_write_probe_leaves_nothing_even_if_killed_midway(tmp_path, monkeypatch):
+    """The writability probe has no name, so dying inside it (here: before any unlink) leaves no file."""
+    ws = Workspace(tmp_path / "ws")
+
+    def die(*a, **k):
+        raise SystemExit("killed")
+
+    monkeypatch.setattr(os, "unlink", die)
+    monkeypatch.setattr(Path, "unlink", die)
+    ws.ensure_writable()
+    assert list((tmp_path / "ws").iterdir()) == []
 
 
 def test_unwritable_workspace(tmp_path):
