@@ -300,7 +300,9 @@ def _fuse_reference(ref: View, idx: torch.Tensor, others: list[View], conf: Fuse
                                               seen_past=conf.dyn_see_through if two_view else None)
         k = ff.level_index(ep2, ed2, base[0], base[1], L, extra[0] if aware else None, conf.dyn_depth_cap)
         hist.scatter_add_(0, k[None], ones)
-        dsum += d_re * (k < L)  # depth average over the views consistent at the loosest level
+        # depth average over the views consistent at the loosest level; masked_fill, not * (k < L):
+        # a pixel landing on the source's camera plane has d_re inf or NaN, and inf * 0 = NaN
+        dsum += d_re.masked_fill(k >= L, 0.0)
         if two_view:
             past |= extra[-1]
     if dynamic:

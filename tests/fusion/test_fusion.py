@@ -202,6 +202,25 @@ def test_two_view_rule_drops_a_point_another_source_sees_through():
     assert kept[0.5] > 0.9 * kept[1.0], kept  # an occluder in front vetoes nothing
 
 
+def test_an_inconsistent_source_with_infinite_depth_does_not_poison_the_average(scene, monkeypatch):
+    """A reprojection that lands on a source's camera plane gives an infinite or NaN depth there; it
+    is not consistent, so it must not enter the kept point's depth average (inf * 0 = NaN did)."""
+    real, calls = ff.reproject, [0]
+
+    def with_infinities(*a, **k):  # every other source: some pixels never consistent, depth inf / NaN
+        out = list(real(*a, **k))
+        calls[0] += 1
+        if calls[0] % 2:
+            out[0][::7], out[2][::7] = float("inf"), float("nan")
+            out[0][3::7], out[2][3::7] = float("inf"), float("inf")
+        return tuple(out)
+
+    monkeypatch.setattr(ff, "reproject", with_infinities)
+    conf = fusion.make_conf("default", **NOISE_CONFS["dynamic"])
+    out = fusion.fuse_arrays(scene["depths"], scene["confs"], scene["cams"], scene["images"], scene["pairs"], conf)
+    assert len(out["xyz"]) > 1000 and np.isfinite(out["xyz"]).all()
+
+
 def test_photometric_stage_order():
     """The release's per-stage test: conf_3 > t2, conf_1 > t1, conf_2 > t0 (its table's order)."""
     d = np.ones((1, 4), np.float32)
