@@ -172,14 +172,14 @@ def fused_gt_metrics(ws: Path, gt_of, views: list[int], **fuse_options) -> dict:
     per-view GT depth: accuracy of each point in the view it came from (median relative error, share
     within 5 %) and completeness (share of all GT pixels, every view, hit by a projected point within
     5 % of that view's GT depth, i.e. on the surface that view sees)."""
-    from pipelines.fusion.stage import TRAINING_FREE, _pairs_dict, fuse, make_conf
+    from pipelines.fusion.stage import _pairs_dict, fuse, make_conf, resolve_auto
     from pipelines.fusion.views import MemorySink, WorkspaceSource
     from pipelines.workspace import Workspace
 
     w = Workspace(ws)
     sink = MemorySink()
-    two_view = w.manifest("depth")["method"] in TRAINING_FREE  # as `gomvs fuse` decides it
-    conf = make_conf(conf_thresh=conf_thresh(ws), dyn_two_view=two_view, **fuse_options)
+    # the rules the depth method's maps get, as `gomvs fuse` decides them
+    conf = resolve_auto(make_conf(conf_thresh=conf_thresh(ws), **fuse_options), w.manifest("depth")["method"])
     fuse(WorkspaceSource(w, True), _pairs_dict(w.pairs()), conf, sink)
     cloud = sink.result()
     pts, own = cloud["xyz"].astype(np.float64), cloud["view"]
