@@ -148,6 +148,7 @@ def resolve_auto(conf: FuseConf, depth_method: str | None) -> FuseConf:
     fill = FOR_TRAINING_FREE if depth_method in TRAINING_FREE else FOR_RELEASE
     return replace(conf, **{k: v for k, v in fill.items() if getattr(conf, k) is None})
 
+
 # Product-confidence threshold when the depth stage recorded none: the release's 0.03 (gomvs.md 3.4).
 DEFAULT_CONF = 0.03
 
@@ -306,7 +307,7 @@ def _fuse_reference(ref: View, idx: torch.Tensor, others: list[View], conf: Fuse
         if two_view:
             past |= extra[-1]
     if dynamic:
-        keep, count = ff.dynamic_keep(hist, conf.min_views, ~past if two_view else False)
+        keep, count = ff.dynamic_keep(hist, conf.min_views, ~past if two_view else None)
     else:
         count = hist[0]
         keep = count >= conf.min_views

@@ -113,7 +113,7 @@ def test_dynamic_levels_equal_the_release_masks():
 
 
 def test_two_view_rule_adds_level_one_with_one_source():
-    """dynamic_keep(two_view=True) == the release's rule OR (one source with e_p < 1/4 and e_d < 1/1300)."""
+    """dynamic_keep(one_source=all) == the release's rule OR (one source with e_p < 1/4 and e_d < 1/1300)."""
     g = torch.Generator().manual_seed(1)
     S, N = 3, 4000
     e_p, e_d = torch.rand(S, N, generator=g) * 1.5, torch.rand(S, N, generator=g) * 0.003
@@ -121,7 +121,7 @@ def test_two_view_rule_adds_level_one_with_one_source():
     for s in range(S):
         hist.scatter_add_(0, ff.level_index(e_p[s] ** 2, e_d[s] ** 2, 0.25, 1 / 1300, 10)[None], torch.ones(1, N))
     release, _ = ff.dynamic_keep(hist, 5)
-    keep, _ = ff.dynamic_keep(hist, 5, two_view=True)
+    keep, _ = ff.dynamic_keep(hist, 5, one_source=torch.ones(N, dtype=torch.bool))
     level1 = ((e_p < 0.25) & (e_d < 1 / 1300)).any(0)
     np.testing.assert_array_equal(keep.numpy(), (release | level1).numpy())
     assert (keep & ~release).sum() > 50  # the data has pixels only the new level keeps
