@@ -114,8 +114,8 @@ def run_chain(scene: Path, ws: Path, method: str, options: dict | None = None, f
     """import -> depth (child process) -> fuse with defaults; returns timing and memory figures."""
     from pipelines import log
     from pipelines.cameras import import_scene
-    from pipelines.fusion.stage import make_conf
-    from pipelines.fusion.stage import run as fuse_run
+    from pipelines.fusion import make_conf
+    from pipelines.fusion import run as fuse_run
     from pipelines.workspace import Workspace
 
     log.setup(quiet=True)
@@ -172,7 +172,8 @@ def fused_gt_metrics(ws: Path, gt_of, views: list[int], **fuse_options) -> dict:
     per-view GT depth: accuracy of each point in the view it came from (median relative error, share
     within 5 %) and completeness (share of all GT pixels, every view, hit by a projected point within
     5 % of that view's GT depth, i.e. on the surface that view sees)."""
-    from pipelines.fusion.stage import _pairs_dict, fuse, make_conf, resolve_auto
+    from pipelines.fusion import fuse, make_conf, resolve_auto
+    from pipelines.fusion.stream import pairs_dict
     from pipelines.fusion.views import MemorySink, WorkspaceSource
     from pipelines.workspace import Workspace
 
@@ -180,7 +181,7 @@ def fused_gt_metrics(ws: Path, gt_of, views: list[int], **fuse_options) -> dict:
     sink = MemorySink()
     # the rules the depth method's maps get, as `gomvs fuse` decides them
     conf = resolve_auto(make_conf(conf_thresh=conf_thresh(ws), **fuse_options), w.manifest("depth")["method"])
-    fuse(WorkspaceSource(w, True), _pairs_dict(w.pairs()), conf, sink)
+    fuse(WorkspaceSource(w, True), pairs_dict(w.pairs()), conf, sink)
     cloud = sink.result()
     pts, own = cloud["xyz"].astype(np.float64), cloud["view"]
     err, hit, total = [], 0, 0

@@ -12,6 +12,8 @@ image, i.e. what cv2.remap(INTER_LINEAR, BORDER_CONSTANT) does in the release sc
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -74,18 +76,34 @@ def sample(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return out.view(c, -1)
 
 
+class Reprojection(NamedTuple):
+    """What :func:`reproject` measures for N reference pixels in one source view (each [N])."""
+
+    ep2: torch.Tensor
+    """squared forward-backward pixel error (inf behind the source camera)"""
+    ed2: torch.Tensor
+    """squared relative depth error"""
+    depth: torch.Tensor
+    """the source's depth carried into the reference camera, d'"""
+    par2: torch.Tensor | None = None
+    """squared parallax (only with ``parallax``)"""
+    seen_past: torch.Tensor | None = None
+    """bool: the source sees through the point (only with ``seen_past``)"""
+
+
 def reproject(xyd: torch.Tensor, neg_xy: torch.Tensor, inv_d: torch.Tensor, depth_src: torch.Tensor, mats,
-              parallax: bool = False, seen_past: float | None = None) -> tuple[torch.Tensor, ...]:
+              parallax: bool = False, seen_past: float | None = None) -> Reprojection:
     """Forward-backward reprojection of N reference pixels through one source view.
 
     xyd: [3,N] = (x d, y d, d) of reference pixels (x, y) with depth d; neg_xy: [2,N] = (-x, -y);
     inv_d: [N] = 1/d; depth_src: [Hs,Ws]; mats: :func:`pair_transforms`.
-    Returns the squared pixel error e_p^2 [N], the squared relative depth error e_d^2 [N] and the
-    source depth carried into the reference camera d' [N] (MVSNet ``reproject_with_depth``).
+    Returns a :class:`Reprojection`: the squared pixel error e_p^2 [N], the squared relative depth
+    error e_d^2 [N] and the source depth carried into the reference camera d' [N] (MVSNet
+    ``reproject_with_depth``).
     Squares avoid sqrt/abs passes; points behind the source camera get e_p^2 = inf.
-    With ``parallax`` also the squared parallax [N]: how many source pixels the point moves per
+    With ``parallax`` also ``par2``, the squared parallax [N]: how many source pixels the point moves per
     unit of log-depth along the reference ray, (d du/dd)^2 + (d dv/dd)^2.
-    With ``seen_past`` = m also (last) a bool [N]: the source's depth at the point's pixel is more
+    With ``seen_past`` = m also ``seen_past``, a bool [N]: the source's depth at the point's pixel is more
     than (1 + m) times the point's depth in that camera, i.e. the source sees through the point.
     """
     A, a, B, b = mats
@@ -108,10 +126,8 @@ def reproject(xyd: torch.Tensor, neg_xy: torch.Tensor, inv_d: torch.Tensor, dept
     ey = torch.addcmul(neg_xy[1], q[1], iq)
     ep2 = torch.addcmul(ex * ex, ey, ey).masked_fill_(p[2] <= 0, float("inf"))
     ed = (q[2] - xyd[2]) * inv_d
-    out = (ep2, ed * ed, q[2]) + ((par2,) if parallax else ())
-    if seen_past is not None:
-        out += ((ds > p[2] * (1.0 + seen_past)) & (p[2] > 0),)
-    return out
+    past = ((ds > p[2] * (1.0 + seen_past)) & (p[2] > 0)) if seen_past is not None else None
+    return Reprojection(ep2, ed * ed, q[2], par2 if parallax else None, past)
 
 
 # ----------------------------------------------------------------------------- geometric tests

@@ -18,10 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipelines import io, log
+from pipelines import fusion, io, log
 from pipelines.cameras import import_scene
 from pipelines.depth import stage as depth_stage
-from pipelines.fusion import stage as fusion_stage
 from pipelines.mesh.metrics import fscores
 from pipelines.workspace import Workspace
 
@@ -31,7 +30,7 @@ def _chain(scene: Path, ws_root: Path, **depth) -> Workspace:
     ws = Workspace(ws_root)
     import_scene.run(ws, import_scene.ImportConf(scene=scene))
     depth_stage.run(ws, depth_stage.DepthConf(device="cpu", **depth))
-    fusion_stage.run(ws, fusion_stage.make_conf())
+    fusion.run(ws, fusion.make_conf())
     return ws
 
 

@@ -19,7 +19,7 @@ from helpers import forget_file_records
 from pipelines import fusion, log
 from pipelines.errors import GomvsError
 from pipelines.fusion import filters as ff
-from pipelines.fusion.stage import FOR_TRAINING_FREE
+from pipelines.fusion.options import FOR_TRAINING_FREE
 from pipelines.io import read_pfm, read_ply, view_name, write_cam, write_pfm
 from pipelines.workspace import Workspace
 
@@ -208,12 +208,12 @@ def test_an_inconsistent_source_with_infinite_depth_does_not_poison_the_average(
     real, calls = ff.reproject, [0]
 
     def with_infinities(*a, **k):  # every other source: some pixels never consistent, depth inf / NaN
-        out = list(real(*a, **k))
+        out = real(*a, **k)
         calls[0] += 1
         if calls[0] % 2:
-            out[0][::7], out[2][::7] = float("inf"), float("nan")
-            out[0][3::7], out[2][3::7] = float("inf"), float("inf")
-        return tuple(out)
+            out.ep2[::7], out.depth[::7] = float("inf"), float("nan")
+            out.ep2[3::7], out.depth[3::7] = float("inf"), float("inf")
+        return out
 
     monkeypatch.setattr(ff, "reproject", with_infinities)
     conf = fusion.make_conf("default", **NOISE_CONFS["dynamic"])
