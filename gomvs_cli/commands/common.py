@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import click
@@ -68,6 +69,29 @@ def parse_views(spec: str | None) -> list[int] | None:
     if not ids:
         raise GomvsError(f"--views '{spec}': no view ids given; e.g. --views 0,3,5-8")
     return ids
+
+
+def parse_method_options(pairs: tuple[str, ...]) -> dict:
+    """('pm_pixels=30000', 'pm_check=true') -> {'pm_pixels': 30000, 'pm_check': True}.
+
+    Values are JSON where they parse as JSON (numbers, true/false, [lists]), else strings; the depth
+    stage checks the names against the method's options (ClassicConf) before it writes anything."""
+    out = {}
+    for kv in pairs:
+        key, eq, value = kv.partition("=")
+        if not eq or not key.strip():
+            raise GomvsError(f"--option '{kv}': expected NAME=VALUE, e.g. --option pm_pixels=30000")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
+method_option = click.option(
+    "--option", "method_options", multiple=True, metavar="NAME=VALUE",
+    help="An option of the training-free depth method (a ClassicConf field, repeatable), e.g. "
+         "--option pm_pixels=30000 --option pm_check=true for the previous, faster defaults.")
 
 
 def not_built(command: str, issue: int) -> None:

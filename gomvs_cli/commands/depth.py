@@ -10,9 +10,11 @@ from pipelines.errors import GomvsError
 
 from .common import (
     force_option,
+    method_option,
     open_workspace,
     parallel_conf,
     parallel_options,
+    parse_method_options,
     parse_views,
     verify_option,
     workspace_option,
@@ -66,11 +68,13 @@ def _size(spec: str) -> tuple[int, int]:
               help="Hypotheses uniform in inverse depth (GCP index computed in 1/d).")
 @click.option("--max-elems", type=int, default=64 * 1024 * 1024, show_default=True,
               help="Memory budget per GCP/warping chunk, in tensor elements (0 = unbounded).")
+@method_option
 @parallel_options
 @force_option
 @verify_option
 def command(workspace, weights, method, views, num_views, max_size, precision, device, batch_size, ndepths,
-            interval_ratios, interval_scale, inverse_depth, max_elems, workers, threads, ray_address, force) -> None:
+            interval_ratios, interval_scale, inverse_depth, max_elems, method_options, workers, threads, ray_address,
+            force) -> None:
     """Depth and confidence per view: WS/depth/XXXXXXXX.pfm, WS/confidence/XXXXXXXX.pfm (+ PNG previews)."""
     from pipelines import depth
 
@@ -79,5 +83,5 @@ def command(workspace, weights, method, views, num_views, max_size, precision, d
         max_size=_size(max_size), precision=precision, device=device, batch_size=batch_size,
         ndepths=_numbers(ndepths, int, "ndepths"), interval_ratios=_numbers(interval_ratios, float, "interval-ratios"),
         interval_scale=interval_scale, inverse_depth=inverse_depth, max_elems=max_elems,
-        parallel=parallel_conf(workers, threads, ray_address))
+        method_options=parse_method_options(method_options), parallel=parallel_conf(workers, threads, ray_address))
     depth.run(open_workspace(workspace), conf, force=force)

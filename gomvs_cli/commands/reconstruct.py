@@ -9,9 +9,11 @@ import click
 
 from .common import (
     force_option,
+    method_option,
     open_workspace,
     parallel_conf,
     parallel_options,
+    parse_method_options,
     verify_option,
     workspace_option,
 )
@@ -42,11 +44,12 @@ from .sfm import parse_intrinsics
               show_default=True, help="Fusion thresholds (see `gomvs fuse --help`).")
 @click.option("--mesh", "with_mesh", is_flag=True, help="End with the mesh stage: WS/mesh.ply (see `gomvs mesh`).")
 @click.option("--simplify", type=int, default=None, metavar="N", help="With --mesh: at most N triangles.")
+@method_option
 @parallel_options
 @force_option
 @verify_option
 def command(images, workspace, weights, normal_weights, intrinsics, matcher, max_size, num_views, precision, device,
-            fuse_preset, with_mesh, simplify, workers, threads, ray_address, force) -> None:
+            fuse_preset, with_mesh, simplify, method_options, workers, threads, ray_address, force) -> None:
     """Photos in IMAGES -> WS/fused.ply: sfm, normals, depth, fuse (and mesh with --mesh).
 
     Every stage caches its results in WS; a rerun with changed options redoes only the stages
@@ -63,7 +66,8 @@ def command(images, workspace, weights, normal_weights, intrinsics, matcher, max
         sfm=replace(sfm.SfmConf(), intrinsics=parse_intrinsics(intrinsics), matcher=matcher),
         normals=NormalsConf(source="mono" if normal_weights else "auto", weights=normal_weights, parallel=par),
         depth=depth.DepthConf(weights=str(weights) if weights else None, num_views=num_views,
-                              max_size=_size(max_size), precision=precision, device=device, parallel=par),
+                              max_size=_size(max_size), precision=precision, device=device,
+                              method_options=parse_method_options(method_options), parallel=par),
         fuse=fusion.make_conf(fuse_preset, device="cuda" if device.startswith("cuda") else "auto"),
         mesh=MeshConf(simplify=simplify) if with_mesh or simplify else None,
     )

@@ -228,6 +228,29 @@ def test_missing_sfm_and_classic_fallback_messages(shared_dir, tmp_path):
     assert ws.key("depth") is None and not ws.path("depth").exists()
 
 
+def test_method_options_from_the_cli(shared_dir, tmp_path):
+    """`--option NAME=VALUE` reaches the training-free method and its cache key; a wrong name, type or
+    form, or an option given to the network, is one line before anything is written."""
+    g, inp, _ = golden(shared_dir)
+    ws = _small_ws(tmp_path, inp)
+    small = ("-w", ws.root, "--method", "classic-sweep", "--views", "0", "--num-views", 3, "--max-size", "96x77",
+             "--device", "cpu", "--workers", 1)
+    for bad, says in [(("--option", "nope=1"), "unknown method option(s) nope"),
+                      (("--option", "pm_pixels=many"), "pm_pixels='many': expected a int"),
+                      (("--option", "pm_check=1"), "pm_check=1: expected a bool"),
+                      (("--option", "pm_pixels"), "expected NAME=VALUE")]:
+        r = invoke(*small, *bad)
+        assert r.exit_code == 1 and r.output.count("\n") == 1 and says in r.output, r.output
+    r = invoke("-w", ws.root, "--weights", g / "gomvs_random.ckpt", "--option", "pm_pixels=30000", "--device", "cpu")
+    assert r.exit_code == 1 and "not to the GoMVS network" in r.output
+    assert ws.key("depth") is None and not ws.path("depth").exists()
+    assert invoke(*small).exit_code == 0
+    plain = ws.key("depth")
+    assert invoke(*small, "--option", "ndepths=[24,8,4]").exit_code == 0
+    assert ws.key("depth") != plain  # the option changed what is computed, so the cache re-keyed
+    assert ws.manifest("depth")["options"]["method_options"] == {"ndepths": [24, 8, 4]}
+
+
 def test_resume_keeps_finished_views(shared_dir, tmp_path, monkeypatch):
     g, inp, _ = golden(shared_dir)
     ws = _small_ws(tmp_path, inp)
