@@ -221,16 +221,18 @@ def _pose(tx, ang, K):
     return p
 
 
-def test_native_warp_similarity_equals_grid_sample():
+@pytest.mark.parametrize("c", [8, 12, 32])
+def test_native_warp_similarity_equals_grid_sample(c):
     """The fused C warp + correlation (no grad) equals grid_sample + mean (the torch path, with grad
-    enabled), incl. points behind the source camera and samples outside the image."""
+    enabled), incl. points behind the source camera and samples outside the image. C = 8, 32: the
+    vector form (56 px: three 16-pixel blocks and one of 8); C = 12: the scalar form."""
     from pipelines.depth.gomvs_net import model as M
     from pipelines.depth.gomvs_net import native
 
     if native.lib() is None:
         pytest.skip("no C compiler")
     g = torch.Generator().manual_seed(0)
-    src, ref = torch.rand(1, 8, 40, 56, generator=g), torch.rand(1, 8, 40, 56, generator=g)
+    src, ref = torch.rand(1, c, 40, 56, generator=g), torch.rand(1, c, 40, 56, generator=g)
     K = torch.tensor([[50.0, 0, 28], [0, 50, 20], [0, 0, 1]])
     hyp = torch.linspace(0.5, 4, 6).view(1, 6, 1, 1) + 0.3 * torch.rand(1, 1, 40, 56, generator=g)
     hyp[0, 0, :3] = -1.0
@@ -264,7 +266,9 @@ def test_native_warp_cost_of_all_sources_equals_per_source_sum(random_model):
 
 
 def test_pixelwise_net_eval_equals_official_layers(random_model):
-    """The per-voxel view-weight net (eval, C loop on CPU) equals conv3d -> BN -> ReLU ... -> max."""
+    """The per-voxel view-weight net (eval, C loop on CPU) equals conv3d -> BN -> ReLU ... -> max.
+    99 pixels: six 16-pixel vector blocks and a remainder of 3 (the C path takes the max before the
+    sigmoid, once per pixel)."""
     p = random_model.DepthNet.pixel_wise_net
     sim = torch.randn(2, 1, 7, 9, 11, generator=torch.Generator().manual_seed(1)) * 0.3
     with torch.inference_mode():

@@ -517,6 +517,42 @@ static void warp_row_block(const float *src, const float *ref, int h, int w, int
     }
 #endif
     const float *rv = ref + (y * w + x0) * (long)c;
+#if defined(__AVX512F__)
+    if (c % 8 == 0) {
+        /* The same operations in registers: the products 8 channels per vector (gcc had left the
+         * c = 8 case scalar), then the channel sum of 8 pixels at a time through 8x8 transposes of
+         * the tile (a gather per channel was the loop's largest cost), each lane adding its
+         * pixel's channels in order from 0, as the scalar form. */
+        const __m256 z8 = _mm256_setzero_ps();
+        for (int p = 0; p < n; p++) {
+            const float *a = off[0][p] >= 0 ? src + off[0][p] : zero, *b = off[1][p] >= 0 ? src + off[1][p] : zero;
+            const float *e = off[2][p] >= 0 ? src + off[2][p] : zero, *f = off[3][p] >= 0 ? src + off[3][p] : zero;
+            const __m256 w0 = _mm256_set1_ps(wt[0][p]), w1 = _mm256_set1_ps(wt[1][p]);
+            const __m256 w2 = _mm256_set1_ps(wt[2][p]), w3 = _mm256_set1_ps(wt[3][p]);
+            float *t = tile + p * c;
+            const float *r = rv + (long)p * c;
+            for (int ch = 0; ch < c; ch += 8) {
+                __m256 v = _mm256_add_ps(z8, _mm256_mul_ps(w0, _mm256_loadu_ps(a + ch)));
+                v = _mm256_add_ps(v, _mm256_mul_ps(w1, _mm256_loadu_ps(b + ch)));
+                v = _mm256_add_ps(v, _mm256_mul_ps(w2, _mm256_loadu_ps(e + ch)));
+                v = _mm256_add_ps(v, _mm256_mul_ps(w3, _mm256_loadu_ps(f + ch)));
+                _mm256_storeu_ps(t + ch, _mm256_mul_ps(v, _mm256_loadu_ps(r + ch)));
+            }
+        }
+        /* rows n..WB-1 of the tile hold stale or zero values; their sums are never stored */
+        float tr[64], accs[WB];
+        for (int p0 = 0; p0 < n; p0 += 8) {
+            __m256 acc = z8;
+            for (int c0 = 0; c0 < c; c0 += 8) {
+                transpose8x8(tile + p0 * c + c0, c, tr);
+                for (int ch = 0; ch < 8; ch++) acc = _mm256_add_ps(acc, _mm256_loadu_ps(tr + ch * 8));
+            }
+            _mm256_storeu_ps(accs + p0, acc);
+        }
+        for (int p = 0; p < n; p++) sim[p] = accs[p] / (float)c;
+        return;
+    }
+#endif
     for (int p = 0; p < n; p++) {
         const float *a = off[0][p] >= 0 ? src + off[0][p] : zero, *b = off[1][p] >= 0 ? src + off[1][p] : zero;
         const float *e = off[2][p] >= 0 ? src + off[2][p] : zero, *f = off[3][p] >= 0 ? src + off[3][p] : zero;
@@ -559,13 +595,16 @@ void warp_cost(const float *const *srcs, int nsrc, const float *ref, int h, int 
         float zero[256], tile[WB * 256], sims[16][WB];
         memset(zero, 0, sizeof zero);
         memset(tile, 0, sizeof tile);
-        /* Depth innermost: a pixel's D projections lie close together on its epipolar line, so
-         * the source rows they read stay in cache across k (with k outermost, every depth slice
-         * streamed each source image through the cache again, latency-bound). */
+        /* One reference row at a time: its D projections lie close together on the epipolar
+         * lines, so the source rows they read stay in cache across k (with k outermost over the
+         * whole image, every depth slice streamed each source image through the cache again).
+         * Within the row, depth is outside the pixel blocks: hyp and out are read and written a
+         * row at a time (depth innermost per 16-pixel block had D streams of hyp and out open at
+         * once, and their loads missed). Every output is computed as before. */
 #pragma omp for schedule(dynamic, 1)
         for (long y = 0; y < h; y++)
-            for (int x0 = 0; x0 < w; x0 += WB) {
-              for (long k = 0; k < d; k++) {
+            for (long k = 0; k < d; k++) {
+              for (int x0 = 0; x0 < w; x0 += WB) {
                 const int n = w - x0 < WB ? w - x0 : WB;
                 const long q0 = y * w + x0;
                 for (int i = 0; i < nsrc; i++) {
@@ -596,30 +635,75 @@ void warp_cost(const float *const *srcs, int nsrc, const float *ref, int h, int 
 
 /* PixelwiseNet in eval mode (layers.PixelwiseNet): per voxel 1 -> c1 -> c2 -> 1 with the eval BNs as
  * affine maps (a, b: torch's own folding, x * a + b) and ReLUs, a sigmoid, then the max over D.
- * sim [D, hw] (one batch element), out [hw]. c1, c2 <= 64. */
+ * sim [D, hw] (one batch element), out [hw]. c1, c2 <= 64.
+ *
+ * The max is taken over the sigmoid's argument u and the sigmoid applied once per pixel: sigmoid is
+ * increasing, so max_k s(u_k) = s(max_k u_k) (NaN stays sticky as in the per-voxel form); this
+ * saves D - 1 expf per pixel. The MLP runs 16 pixels per vector, each lane doing the scalar form's
+ * operations in its order (mul then add, no FMA), so u is bit-identical. */
+static inline float pixelwise_u(float x, int c1, int c2, const float *w0, const float *a0, const float *b0,
+                                const float *w1, const float *a1, const float *b1, const float *w2, float bias2) {
+    float t1[64], z = 0.0f;
+    for (int o = 0; o < c1; o++) {
+        const float v = (x * w0[o]) * a0[o] + b0[o];
+        t1[o] = v > 0.0f ? v : 0.0f;
+    }
+    for (int o = 0; o < c2; o++) {
+        float acc = 0.0f;
+        for (int i = 0; i < c1; i++) acc = acc + t1[i] * w1[o * c1 + i];
+        float v = acc * a1[o] + b1[o];
+        v = v > 0.0f ? v : 0.0f;
+        z = z + v * w2[o];
+    }
+    return z + bias2;
+}
+
+static inline float sigmoid_of(float u) { return 1.0f / (1.0f + expf(-u)); }
+
 void pixelwise_weight(const float *sim, int d, long hw, int c1, int c2, const float *w0, const float *a0,
                       const float *b0, const float *w1, const float *a1, const float *b1, const float *w2,
                       float bias2, float *out, int nthreads) {
-#pragma omp parallel for schedule(dynamic, 256) if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
-    for (long q = 0; q < hw; q++) {
-        float best = -INFINITY;
+    const long nblk = (hw + 15) / 16;
+#pragma omp parallel for schedule(dynamic, 16) if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
+    for (long blk = 0; blk < nblk; blk++) {
+        const long q0 = blk * 16;
+        const int n = hw - q0 < 16 ? (int)(hw - q0) : 16;
+#if defined(__AVX512F__)
+        const __mmask16 m = n == 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << n) - 1u);
+        const __m512 zero = _mm512_setzero_ps();
+        __m512 best = _mm512_set1_ps(-INFINITY);
         for (int k = 0; k < d; k++) {
-            const float x = sim[k * hw + q];
-            float t1[64], z = 0.0f;
+            const __m512 x = _mm512_maskz_loadu_ps(m, sim + k * hw + q0);
+            __m512 t1[64], z = zero;
             for (int o = 0; o < c1; o++) {
-                const float v = (x * w0[o]) * a0[o] + b0[o];
-                t1[o] = v > 0.0f ? v : 0.0f;
+                const __m512 v = _mm512_add_ps(_mm512_mul_ps(_mm512_mul_ps(x, _mm512_set1_ps(w0[o])),
+                                                             _mm512_set1_ps(a0[o])), _mm512_set1_ps(b0[o]));
+                t1[o] = _mm512_max_ps(v, zero);  /* v > 0 ? v : +0 (NaN and -0 give +0, as the ternary) */
             }
             for (int o = 0; o < c2; o++) {
-                float acc = 0.0f;
-                for (int i = 0; i < c1; i++) acc = acc + t1[i] * w1[o * c1 + i];
-                float v = acc * a1[o] + b1[o];
-                v = v > 0.0f ? v : 0.0f;
-                z = z + v * w2[o];
+                __m512 acc = zero;
+                for (int i = 0; i < c1; i++) acc = _mm512_add_ps(acc, _mm512_mul_ps(t1[i], _mm512_set1_ps(w1[o * c1 + i])));
+                const __m512 v = _mm512_max_ps(_mm512_add_ps(_mm512_mul_ps(acc, _mm512_set1_ps(a1[o])),
+                                                             _mm512_set1_ps(b1[o])), zero);
+                z = _mm512_add_ps(z, _mm512_mul_ps(v, _mm512_set1_ps(w2[o])));
             }
-            const float s = 1.0f / (1.0f + expf(-(z + bias2)));
-            if (s > best || isnan(s)) best = s;
+            const __m512 u = _mm512_add_ps(z, _mm512_set1_ps(bias2));
+            /* best = u where u > best or u is NaN */
+            const __mmask16 take = _mm512_cmp_ps_mask(u, best, _CMP_GT_OQ) | _mm512_cmp_ps_mask(u, u, _CMP_UNORD_Q);
+            best = _mm512_mask_blend_ps(take, best, u);
         }
-        out[q] = best;
+        float bu[16];
+        _mm512_storeu_ps(bu, best);
+        for (int p = 0; p < n; p++) out[q0 + p] = sigmoid_of(bu[p]);
+#else
+        for (int p = 0; p < n; p++) {
+            float best = -INFINITY;
+            for (int k = 0; k < d; k++) {
+                const float u = pixelwise_u(sim[k * hw + q0 + p], c1, c2, w0, a0, b0, w1, a1, b1, w2, bias2);
+                if (u > best || isnan(u)) best = u;
+            }
+            out[q0 + p] = sigmoid_of(best);
+        }
+#endif
     }
 }
