@@ -276,3 +276,24 @@ def test_pixelwise_net_eval_equals_official_layers(random_model):
         got = p(sim)
     assert got.shape == (2, 1, 9, 11)
     torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+
+
+def test_fused_fpn_tail_equals_the_release_layers():
+    """Eval fp32 on CPU, stage 3's out3(inner2(c0) + up2(intra)) runs as composed + polyphase convs;
+    it equals the layers one by one, the image border (where inner2's bias meets out3's zero
+    padding) included, and follows a weight change (the composed weights are cached)."""
+    torch.manual_seed(4)
+    f = GoMVS().eval().feature
+    with torch.no_grad():
+        f.inner2.bias.uniform_(-1, 1)  # a bias large enough that a wrong border shows
+    x = torch.rand(2, 3, 64, 96)
+    for _ in range(2):
+        with torch.inference_mode():
+            f.fused_tail = False
+            want = f(x)["stage3"]
+            f.fused_tail = True
+            got = f(x)["stage3"]
+        assert f._tail_cache is not None and got.shape == want.shape == (2, 8, 64, 96)
+        torch.testing.assert_close(got, want, atol=1e-5 * float(want.abs().max()), rtol=0)
+        with torch.no_grad():
+            f.out3.weight.mul_(-0.5)

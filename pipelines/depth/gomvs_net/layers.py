@@ -80,6 +80,8 @@ class FeatureNet(nn.Module):
         self.inner2 = nn.Conv2d(b, 4 * b, 1, bias=True)
         self.out2 = nn.Conv2d(4 * b, 2 * b, 3, padding=1, bias=False)
         self.out3 = nn.Conv2d(4 * b, b, 3, padding=1, bias=False)
+        self.fused_tail = True  # eval fp32 on CPU: stage 3 by _tail_fused (GoMVS.configure sets it)
+        self._tail_cache: tuple | None = None
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         if x.device.type == "cpu":
@@ -92,9 +94,45 @@ class FeatureNet(nn.Module):
         out = {"stage1": self.out1(c2)}
         intra = _add_up2(self.inner1(c1), c2)
         out["stage2"] = self.out2(intra)
-        intra = _add_up2(self.inner2(c0), intra)
-        out["stage3"] = self.out3(intra)
+        if (self.fused_tail and not self.training and x.device.type == "cpu" and not torch.is_grad_enabled()
+                and self.out3.weight.dtype == torch.float32):
+            out["stage3"] = self._tail_fused(c0, intra)
+        else:
+            out["stage3"] = self.out3(_add_up2(self.inner2(c0), intra))
         return out
+
+    def _tail_weights(self, h: int, w: int) -> tuple[Tensor, Tensor, Tensor]:
+        """(out3 . inner2 [8,8,3,3], the polyphase out3 [4*8,32,3,3], inner2's bias through out3 with
+        zero padding [1,8,h,w]) for _tail_fused at full resolution h x w; cached per weights and size."""
+        w3, w2, b2 = self.out3.weight, self.inner2.weight[:, :, 0, 0], self.inner2.bias
+        key = (h, w, w3.data_ptr(), w3._version, w2.data_ptr(), self.inner2.weight._version, b2._version)
+        if self._tail_cache is None or self._tail_cache[0] != key:
+            composed = torch.einsum("ocyx,ci->oiyx", w3, w2).contiguous(memory_format=torch.channels_last)
+            # Nearest 2x upsampling then a 3x3 conv = per output phase (a, b) a conv of the coarse map:
+            # tap dy of phase a reads coarse row offset (a + dy) // 2, so taps that land on the same
+            # coarse pixel add their weights (a 3x3 kernel with one unused row / column per phase).
+            o, c = w3.shape[:2]
+            poly = w3.new_zeros(o, 2, 2, c, 3, 3)
+            for a in (0, 1):
+                for b in (0, 1):
+                    for dy in (-1, 0, 1):
+                        for dx in (-1, 0, 1):
+                            poly[:, a, b, :, (a + dy) // 2 + 1, (b + dx) // 2 + 1] += w3[:, :, dy + 1, dx + 1]
+            poly = poly.reshape(o * 4, c, 3, 3).contiguous(memory_format=torch.channels_last)  # pixel_shuffle order
+            bias = F.conv2d(w3.new_ones(1, 1, h, w), torch.einsum("ocyx,c->oyx", w3, b2)[:, None], padding=1)
+            self._tail_cache = (key, composed, poly, bias.contiguous(memory_format=torch.channels_last))
+        return self._tail_cache[1:]
+
+    def _tail_fused(self, c0: Tensor, intra: Tensor) -> Tensor:
+        """out3(inner2(c0) + up2(intra)) without the [B,32,H,W] sum: out3 is linear, so it is
+        (out3 . inner2)(c0) + inner2's bias through out3 + out3(up2(intra)), the last as a
+        polyphase conv at half resolution and a pixel shuffle. c0 [B,8,H,W], intra [B,32,H/2,W/2]
+        -> [B,8,H,W]. Same values to float rounding (~1e-6 of the map's range); the two 32-channel
+        full-resolution passes (inner2, out3: ~0.3 CPU-s of 0.6 in the FPN at 640x512, 5 views)
+        become one 8-channel conv and a 32-channel one at a quarter of the pixels (~0.12 CPU-s)."""
+        composed, poly, bias = self._tail_weights(c0.shape[2], c0.shape[3])
+        y = F.conv2d(c0, composed, None, padding=1)
+        return y.add_(F.pixel_shuffle(F.conv2d(intra, poly, None, padding=1), 2)).add_(bias)
 
 
 # ------------------------------------------------------------------------------------ view weights

@@ -229,6 +229,7 @@ class GoMVS(nn.Module):
         for m in self.modules():
             if isinstance(m, GoConv3D):
                 m.opts = GcpOptions(impl, max_elems, channels_last, self.inverse_depth)
+        self.feature.fused_tail = impl != "reference"  # "reference": the FPN's layers one by one, as the release
         self.warp_max_elems = max_elems
         if dtype is not None:
             self.compute_dtype = dtype
