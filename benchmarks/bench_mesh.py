@@ -88,9 +88,10 @@ def score_workspace(ws: Path, scene: Path, variants: list[dict]) -> dict:
     gt, gp = read_ply(scene / "gt" / "mesh.ply"), read_ply(scene / "gt" / "points.ply")["xyz"]
     cloud, mesh = read_ply(ws / "fused.ply"), read_ply(ws / "mesh.ply")
     kind = json.loads((scene / "gt" / "scene.json").read_text())
+    pts = (cloud["xyz"], metrics.distance_to_mesh(cloud["xyz"], gt["xyz"], gt["faces"]))  # where errors come from
     out = dict(scene=f"{kind['kind']}:{kind['seed']} {kind['size'][0]}x{kind['size'][1]}",
                cloud=metrics.cloud_scores(cloud["xyz"], gt["xyz"], gt["faces"], gp, TOL),
-               mesh=metrics.mesh_scores(mesh["xyz"], mesh["faces"], gt["xyz"], gt["faces"], gp, TOL),
+               mesh=metrics.mesh_scores(mesh["xyz"], mesh["faces"], gt["xyz"], gt["faces"], gp, TOL, cloud=pts),
                seconds=res.manifest["seconds"], peak_rss_mb=res.manifest.get("peak_rss_mb"),
                depth=res.manifest["stats"]["depth"], ws=str(ws), variants=[])
     for v in variants:
@@ -98,7 +99,7 @@ def score_workspace(ws: Path, scene: Path, variants: list[dict]) -> dict:
         m = surface(cloud["xyz"], cloud["normals"], cloud.get("rgb"), mesh_stage.MeshConf(**v))
         out["variants"].append(dict(options=v, seconds=time.perf_counter() - t, depth=m["stats"]["depth"],
                                     mesh=metrics.mesh_scores(m["vertices"], m["triangles"], gt["xyz"], gt["faces"],
-                                                             gp, TOL)))
+                                                             gp, TOL, cloud=pts)))
     return out
 
 
@@ -114,6 +115,15 @@ def _targets(cloud: dict, mesh: dict) -> str:
 def _per_area(m: dict, far: bool) -> str:
     """The per-area accuracy (and far share) of a cloud's or a mesh's scores."""
     return f"/area {1000 * m['accuracy_median_area']:.2f} mm" + (f", {100 * m['far_area']:.2f} %" if far else "")
+
+
+def _sources(m: dict) -> str:
+    """Where a mesh's errors come from (mesh_scores with cloud=): the cloud's error at the point nearest
+    each vertex, and the far area that lies on right points (made by the mesher; the rest is on wrong ones)."""
+    if "far_area_own" not in m:
+        return ""
+    return (f"; cloud at the vertices {1000 * m['accuracy_median_cloud_at_vertices']:.2f} mm, far on right points "
+            f"{100 * m['far_area_own']:.2f} %")
 
 
 MODES = {
@@ -254,13 +264,13 @@ def main() -> None:
               f"acc {1000 * m['accuracy_median']:.2f} mm ({_per_area(m, False)}), far "
               f"{100 * m['far_area']:.2f} % of area, comp "
               f"{100 * m['completeness']:.1f} %, {m['triangles']:,} tris, depth {r['depth']}, {r['seconds']:.1f} s, "
-              f"{r['peak_rss_mb']:.0f} MB [{_targets(c, m)}] | loadavg {_loadavg()}", flush=True)
+              f"{r['peak_rss_mb']:.0f} MB [{_targets(c, m)}]{_sources(m)} | loadavg {_loadavg()}", flush=True)
         for v in r.get("variants", []):
             vm = v["mesh"]
             print(f"{'':>10}  variant {json.dumps(v['options'])}: acc {1000 * vm['accuracy_median']:.2f} mm "
                   f"({_per_area(vm, False)}), far "
                   f"{100 * vm['far_area']:.2f} % of area, comp {100 * vm['completeness']:.1f} %, {vm['triangles']:,} "
-                  f"tris, depth {v['depth']}, {v['seconds']:.1f} s [{_targets(c, vm)}]", flush=True)
+                  f"tris, depth {v['depth']}, {v['seconds']:.1f} s [{_targets(c, vm)}]{_sources(vm)}", flush=True)
     if rows:
         ratio = np.median([r["mesh"]["accuracy_median"] / r["cloud"]["accuracy_median"] for r in rows])
         comp = np.median([r["mesh"]["completeness"] - r["cloud"]["completeness"] for r in rows])

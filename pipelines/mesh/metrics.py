@@ -75,11 +75,17 @@ def weighted_median(x: np.ndarray, w: np.ndarray) -> float:
 
 
 def mesh_scores(vertices, triangles, gt_vertices, gt_triangles, gt_points, tol: float,
-                samples: int = 200_000) -> dict:
+                samples: int = 200_000, cloud=None) -> dict:
     """accuracy_median: median vertex-to-GT distance (the issue's figure); accuracy_median_area: the
     median over ``samples`` area-uniform points; far_area: fraction of the mesh's area farther than
     ``tol`` from GT (the same samples); completeness: fraction of GT points within ``tol`` of the
-    mesh surface; area: total mesh area."""
+    mesh surface; area: total mesh area.
+
+    With ``cloud`` = (xyz [N,3], distance of each point to GT [N]), the points the mesh was made
+    from, also where its errors come from: far_area_own, the area farther than ``tol`` whose
+    nearest point is itself within ``tol`` (surface the mesher made wrong; the rest of far_area
+    lies on points that are wrong already), and accuracy_median_cloud_at_vertices, the median GT
+    distance of the point nearest each vertex (the cloud as the mesh samples it)."""
     v_dist = distance_to_mesh(vertices, gt_vertices, gt_triangles)
     on_mesh = sample_triangles(np.asarray(vertices), np.asarray(triangles), samples)
     s_dist = distance_to_mesh(on_mesh, gt_vertices, gt_triangles)
@@ -87,9 +93,20 @@ def mesh_scores(vertices, triangles, gt_vertices, gt_triangles, gt_points, tol: 
     tri = np.asarray(vertices, np.float64)[triangles]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
     comp = distance_to_mesh(gt_points, vertices, triangles) <= tol
-    return dict(accuracy_median=float(np.median(v_dist)), accuracy_mean=float(v_dist.mean()),
-                accuracy_median_area=float(np.median(s_dist)), far_area=float(far.mean()), completeness=float(comp.mean()), area=float(area),
-                vertices=int(len(vertices)), triangles=int(len(triangles)))
+    out = dict(accuracy_median=float(np.median(v_dist)), accuracy_mean=float(v_dist.mean()),
+               accuracy_median_area=float(np.median(s_dist)), far_area=float(far.mean()),
+               completeness=float(comp.mean()), area=float(area), vertices=int(len(vertices)),
+               triangles=int(len(triangles)))
+    if cloud is not None:
+        from scipy.spatial import cKDTree
+
+        xyz, p_dist = cloud
+        tree = cKDTree(np.asarray(xyz, np.float64))
+        near_far = np.asarray(p_dist)[tree.query(on_mesh[far], workers=-1)[1]] > tol
+        out["far_area_own"] = float((~near_far).sum() / len(s_dist))
+        out["accuracy_median_cloud_at_vertices"] = float(np.median(
+            np.asarray(p_dist)[tree.query(np.asarray(vertices, np.float64), workers=-1)[1]]))
+    return out
 
 
 def cloud_scores(xyz, gt_vertices, gt_triangles, gt_points, tol: float) -> dict:

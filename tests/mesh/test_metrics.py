@@ -71,3 +71,27 @@ def test_mesh_per_area_accuracy_follows_area_not_vertices():
     assert ms["accuracy_median"] < 1e-6, ms
     assert abs(ms["accuracy_median_area"] - 0.003) < 1e-5, ms
     assert abs(ms["area"] - 4.0) < 1e-6 and ms["far_area"] == 0.0 and ms["completeness"] == 1.0, ms
+
+
+def test_far_area_is_split_by_whether_the_points_under_it_are_wrong():
+    """A mesh of the GT plane whose strip -0.2 < x < 0.4 (30 % of the area) is lifted 5 cm, and points
+    on 10 mm steps: lifted with the mesh on -0.2 < x < 0.1 (the cloud's own wrong patch, 15 % of the area),
+    on the GT under the rest of the strip (surface the mesher got wrong, the other 15 %). far_area is the
+    whole strip, far_area_own only the part over right points; each of the strip's two 10 mm ramps adds
+    ~0.1 m^2 (60 % of it above 2 cm), so of the 4.18 m^2 far is (1.18 + 0.12) / 4.18 = 0.31; for own,
+    lifted surface up to 5 cm past x = 0.1 has a lifted point nearer than the right one 5 cm below, so it
+    counts from x = 0.14: (0.52 + 0.06) / 4.18 = 0.139 (+-0.01, sampling). The cloud at the vertices is
+    right for 85 % of them (median 0)."""
+    gv, gt = _plane()
+    n = 201
+    x, y = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))
+    lift = ((x > -0.2) & (x < 0.4)) * 0.05
+    V = np.column_stack([x.ravel(), y.ravel(), lift.ravel()])
+    i = np.arange(n * n).reshape(n, n)[:-1, :-1].ravel()
+    T = np.vstack([np.column_stack([i, i + 1, i + n + 1]), np.column_stack([i, i + n + 1, i + n])]).astype(np.int32)
+    pts = np.column_stack([x.ravel(), y.ravel(), (((x > -0.2) & (x < 0.1)) * 0.05).ravel()])
+    gp = np.column_stack([np.random.default_rng(2).uniform(-1, 1, (5_000, 2)), np.zeros(5_000)])
+    ms = metrics.mesh_scores(V, T, gv, gt, gp, TOL, samples=40_000,
+                             cloud=(pts, metrics.distance_to_mesh(pts, gv, gt)))
+    assert abs(ms["far_area"] - 0.31) < 0.01 and abs(ms["far_area_own"] - 0.139) < 0.01, ms
+    assert ms["accuracy_median_cloud_at_vertices"] < 1e-6, ms
