@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from . import native
+
 # Luma weights: ZNCC runs on one channel; colour adds little once the cost is mean/scale invariant.
 _LUMA = (0.299, 0.587, 0.114)
 
@@ -86,7 +88,7 @@ def ref_stats(ref: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def zncc_volume(ref: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor, k: int,
-                eps: float) -> torch.Tensor:
+                eps: float, use_native: bool = True) -> torch.Tensor:
     """Windowed zero-mean normalised cross-correlation, per source and hypothesis.
 
     ref [1,1,h,w], warped [S,1,D,h,w] luma, valid [S,D,h,w]. The window is fronto-parallel
@@ -95,10 +97,14 @@ def zncc_volume(ref: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor, k:
     less texture than ~sqrt(eps) score near 0 instead of amplifying noise, which is what makes
     textureless regions come out with low confidence. Pixels whose centre projects outside the
     source (or behind it) score -1; windows straddling the border see zero padding and score low.
-    Returns [S,D,h,w] in [-1,1].
+    Returns [S,D,h,w] in [-1,1]. On CPU in float32 the C kernel (native.py) computes the same
+    floats when it builds, else this torch code.
     """
     S, _, D, h, w = warped.shape
     mu_r, var_r = ref_stats(ref, k)
+    lib = native.zncc_lib() if use_native and warped.device.type == "cpu" and warped.dtype == torch.float32 else None
+    if lib is not None and warped.stride()[2:] == (h * w, w, 1) and k % 2 == 1:
+        return _zncc_c(lib, ref, warped, valid, mu_r, var_r, k, eps)
     J = warped.reshape(S * D, 1, h, w)
     st = box(torch.cat([J, J * J, J * ref], 1), k).view(S, D, 3, h, w)
     mu_j, e_jj, e_rj = st.unbind(2)
@@ -106,6 +112,19 @@ def zncc_volume(ref: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor, k:
     cov = e_rj - mu_r * mu_j
     ncc = cov / torch.sqrt((var_r + eps) * (var_j + eps))
     return torch.where(valid, ncc.clamp(-1, 1), ncc.new_tensor(-1.0))
+
+
+def _zncc_c(lib, ref, warped, valid, mu_r, var_r, k, eps) -> torch.Tensor:
+    """zncc_volume in C (zncc_kernels.c): warped [S,1,D,h,w] with contiguous planes (any source
+    stride, e.g. warp_sources' slice), the rest as zncc_volume takes them."""
+    S, _, D, h, w = warped.shape
+    ref_c, mu_c, var_c = ref.reshape(h, w).contiguous(), mu_r.contiguous(), var_r.contiguous()
+    ok = valid.contiguous()
+    out = torch.empty(S, D, h, w, dtype=torch.float32)
+    buf = torch.empty(3 * h * w + 3 * w, dtype=torch.float32)
+    lib.zncc_box(warped.data_ptr(), warped.stride(0), S, D, h, w, ok.data_ptr(), ref_c.data_ptr(),
+                 mu_c.data_ptr(), var_c.data_ptr(), k, float(eps), out.data_ptr(), buf.data_ptr())
+    return out
 
 
 def best_k_mean(sim: torch.Tensor, k: int) -> torch.Tensor:

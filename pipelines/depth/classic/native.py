@@ -1,4 +1,5 @@
-"""PatchMatch's window cost in C (pm_kernels.c), compiled on first use and called through ctypes.
+"""The training-free method's C kernels, compiled on first use and called through ctypes:
+PatchMatch's window cost (pm_kernels.c) and the sweep's windowed ZNCC (zncc_kernels.c).
 
 Why C: the torch path of `patchmatch.plane_cost` is ~12 elementwise passes over an [S,X,N] tensor
 per window row (homography, divide, sample, three weighted sums); grid_sample itself is a fifth of
@@ -6,6 +7,10 @@ it. One loop per pixel and source keeps every sample in registers. Built by
 pipelines/native_build.py (system C compiler, cached by a hash of source, flags and CPU); no
 compiler, a failed build or ``GOMVS_NATIVE=0``: :func:`lib` returns None and the torch path runs,
 with the same results to float rounding. One thread, like the method (`ClassicConf.threads`).
+
+Why C for the ZNCC: the torch path box-filters three planes per source and hypothesis with
+avg_pool2d and combines them in ~8 more elementwise passes (a third of pass 1's CPU time at
+640x480); one pass per plane computes the same floats (zncc_kernels.c).
 """
 
 from __future__ import annotations
@@ -30,11 +35,27 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
 _kernels = CKernels(SOURCE, FLAGS, _declare, "PatchMatch kernel", "the torch path")
 
 
+def _declare_zncc(lib: ctypes.CDLL) -> ctypes.CDLL:
+    i, li, p, f = ctypes.c_int, ctypes.c_long, ctypes.c_void_p, ctypes.c_float
+    lib.zncc_box.argtypes = [p, li, i, i, i, i, p, p, p, p, i, f, p, p]
+    lib.zncc_box.restype = None
+    return lib
+
+
+_zncc = CKernels(SOURCE.with_name("zncc_kernels.c"), FLAGS, _declare_zncc, "ZNCC kernel", "the torch path")
+
+
 def lib() -> ctypes.CDLL | None:
     """The loaded kernel library, or None where it cannot be built (then the torch path runs)."""
     return _kernels.lib()
 
 
+def zncc_lib() -> ctypes.CDLL | None:
+    """The loaded ZNCC kernel (zncc_kernels.c), or None (then cost.zncc_volume's torch path runs)."""
+    return _zncc.lib()
+
+
 def reset() -> None:
     """Forget the loaded state (tests switch the path with GOMVS_NATIVE)."""
     _kernels.reset()
+    _zncc.reset()
