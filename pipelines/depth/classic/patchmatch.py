@@ -100,7 +100,8 @@ def plane_cost(col: _Colour, src: torch.Tensor, d: torch.Tensor, n: torch.Tensor
     hx = col.Gx + col.b * (n[0] * fx * inv_dnr)  # its change per pixel in x and y
     hy = col.Gy + col.b * (n[1] * fy * inv_dnr)
     S, N = h0.shape[1], h0.shape[3]
-    lib = native.lib() if use_native and d.device.type == "cpu" and d.dtype == torch.float32 else None
+    lib = (native.lib() if use_native and d.device.type == "cpu" and d.dtype == torch.float32
+           and min(src.shape[-2:]) >= 2 else None)
     if lib is not None:
         return _plane_cost_c(lib, col, src, d, h0[:, :, 0], hx.expand(3, S, 1, N)[:, :, 0], hy.expand(3, S, 1, N)[:, :, 0])
     sJ = torch.zeros(S, N, dtype=d.dtype, device=d.device)
@@ -140,7 +141,7 @@ def _plane_cost_c(lib, col: _Colour, src, d, h0, hx, hy) -> torch.Tensor:
     dy, dx, wt, wi, mI, varI = col.c_args
     srcc = src.reshape(S, h, w).contiguous()
     h0, hx, hy, d = h0.contiguous(), hx.contiguous(), hy.contiguous(), d.contiguous()
-    out, buf = torch.empty(S, N, dtype=torch.float32), torch.empty(5, N, dtype=torch.float32)
+    out, buf = torch.empty(S, N, dtype=torch.float32), torch.empty(3 * 256, dtype=torch.float32)  # 3 x TILE
     ptr = lambda t: t.data_ptr()  # noqa: E731
     lib.plane_cost(ptr(srcc), S, h, w, N, ptr(h0), ptr(hx), ptr(hy), dy.numel(), ptr(dy), ptr(dx),
                    ptr(wt), ptr(wi), ptr(mI), ptr(varI), float(col.eps), ptr(d), ptr(out), ptr(buf))
