@@ -31,3 +31,46 @@ def test_c_zncc_matches_the_torch_path(S, D, h, w, k):
     # kernel's is, so the two differ by at most an ulp or two of the ZNCC
     assert float((a - b).abs().max()) < 1e-6
     assert float(b[valid].abs().max()) <= 1.0
+
+
+def test_c_round_trips_match_the_torch_path(monkeypatch):
+    """geo_kernels.c gives consistency() and agreement() the torch path's votes, bit for bit, on a
+    slanted plane before a wall (an occlusion edge) with right, slightly wrong and missing depths."""
+    import numpy as np
+    from planes import look_at, render_planes  # tests/planes.py
+
+    from pipelines.depth.classic import geometric as G
+
+    if native.geo_lib() is None:
+        pytest.skip("no C compiler: only the torch path exists here")
+    W, H = 96, 72
+    f = 0.9 * W
+    Kn = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    n0, n1 = np.array([0.0, np.sin(0.7), -np.cos(0.7)]), np.array([0.0, 0.0, -1.0])
+    planes = [(n0, n0 @ np.array([0.0, 0.0, 4.0])), (n1, n1 @ np.array([0.0, 0.0, 5.5]))]
+    Es = [look_at([x, 0.05 * i, 0.0], [0.0, 0.0, 4.5]) for i, x in enumerate((0.0, -0.6, 0.6, -0.3))]
+    _, depth, _ = render_planes(planes, Kn, Es, (W, H), seed=5)
+    d = torch.tensor(depth, dtype=torch.float32)
+    K = torch.tensor(np.repeat(Kn[None], 4, 0), dtype=torch.float32)
+    E = torch.tensor(np.stack(Es), dtype=torch.float32)
+    gen = torch.Generator().manual_seed(2)
+    noise = 1 + 0.02 * (torch.rand(3, H, W, generator=gen) - 0.5)  # about half within 1 %
+    cand = torch.cat([d[:1], d[:1] * noise])
+    cand[1, :5] = 0  # no candidate
+    srcs = [d[1].clone(), None, d[3].clone()]
+    srcs[0][::7] = 0  # holes in a source's map
+    c_cons = G.consistency(cand, K, E, srcs, 1.0, 0.01)
+    c_strict, c_pixel = G.agreement(cand[2], K, E, srcs, 1.0, 0.01)
+    monkeypatch.setenv("GOMVS_NATIVE", "0")
+    native.reset()
+    try:
+        t_cons = G.consistency(cand, K, E, srcs, 1.0, 0.01)
+        t_strict, t_pixel = G.agreement(cand[2], K, E, srcs, 1.0, 0.01)
+    finally:
+        monkeypatch.undo()
+        native.reset()
+    assert torch.equal(c_cons, t_cons) and torch.equal(c_strict, t_strict) and torch.equal(c_pixel, t_pixel)
+    share = t_cons[0].float().mean((1, 2))
+    assert share[0] > 0.5 and 0.1 < share[2] < share[0]  # the right depth agrees, the noisy one less
+    assert not bool(t_cons[1].any())  # the None source never votes
+    assert bool((t_pixel & ~t_strict).any())  # some votes are within the pixel only

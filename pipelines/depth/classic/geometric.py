@@ -36,6 +36,7 @@ from __future__ import annotations
 import torch
 
 from . import cost as C
+from . import native
 
 
 def _backproject(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
@@ -65,18 +66,13 @@ def _nearest(img: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> tuple[torch
     return img.reshape(-1)[idx.reshape(-1)].view(x.shape) * inside, inside
 
 
-def _round_trips(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list[torch.Tensor | None]):
-    """Forward-backward round trip of candidate depths through each available source.
-
-    Yields (j, err2, dz, ok) per source j (0-based): err2 [N,h,w] the squared reprojection error in
-    reference pixels, dz [N,h,w] the back-projected depth minus the candidate, ok [N,h,w] where the
-    source saw the point. See :func:`consistency`.
-    """
+def _trip_setup(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list[torch.Tensor | None]):
+    """Per available source j (0-based): (j, its depth map, a [3,h,w], b [3], M [3,3], c [3]) with
+    the source pixel a * cand + b (homogeneous) and the point carried back M [u, v, 1] ds + c; in
+    double, then the candidates' dtype (the torch path and the C kernel take the same floats)."""
     N, h, w = cand.shape
     K, E = K.double(), E.double()
     ray = C.pixel_rays(K[0], h, w).to(cand.dtype)  # [3,h,w]
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=cand.dtype, device=cand.device),
-                            torch.arange(w, dtype=cand.dtype, device=cand.device), indexing="ij")
     Ei = torch.linalg.inv(E[0])
     for j, dj in enumerate(src_depths, start=1):
         if dj is None:
@@ -85,17 +81,50 @@ def _round_trips(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depth
         R, t = rel_T[:3, :3], rel_T[:3, 3]
         a = torch.einsum("ij,jhw->ihw", (K[j] @ R).to(cand.dtype), ray)  # [3,h,w]
         b = (K[j] @ t).to(cand.dtype)
+        # back: X_ref = R^T (ds K_j^-1 [u,v,1] - t), pixel = K_ref X_ref
+        M = (K[0] @ R.T @ torch.linalg.inv(K[j])).to(cand.dtype)
+        c = (-(K[0] @ R.T @ t)).to(cand.dtype)
+        yield j - 1, dj, a, b, M, c
+
+
+def _round_trips(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list[torch.Tensor | None]):
+    """Forward-backward round trip of candidate depths through each available source.
+
+    Yields (j, err2, dz, ok) per source j (0-based): err2 [N,h,w] the squared reprojection error in
+    reference pixels, dz [N,h,w] the back-projected depth minus the candidate, ok [N,h,w] where the
+    source saw the point. See :func:`consistency`.
+    """
+    N, h, w = cand.shape
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=cand.dtype, device=cand.device),
+                            torch.arange(w, dtype=cand.dtype, device=cand.device), indexing="ij")
+    for j, dj, a, b, M, c in _trip_setup(cand, K, E, src_depths):
         hx, hy, hz = (a[i] * cand + b[i] for i in range(3))  # homogeneous source pixel, [N,h,w]
         zs = hz.clamp(min=1e-9)
         u, v = hx / zs, hy / zs
         ds, inside = _nearest(dj, u, v)
         ok = inside & (ds > 0) & (hz > 0) & (cand > 0)
-        # back: X_ref = R^T (ds K_j^-1 [u,v,1] - t), pixel = K_ref X_ref
-        M = (K[0] @ R.T @ torch.linalg.inv(K[j])).to(cand.dtype)
-        c = (-(K[0] @ R.T @ t)).to(cand.dtype)
         gx, gy, gz = (ds * (M[i, 0] * u + M[i, 1] * v + M[i, 2]) + c[i] for i in range(3))
         gzs = gz.clamp(min=1e-9)
-        yield j - 1, (gx / gzs - xs) ** 2 + (gy / gzs - ys) ** 2, gz - cand, ok
+        yield j, (gx / gzs - xs) ** 2 + (gy / gzs - ys) ** 2, gz - cand, ok
+
+
+def _trip_codes(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list[torch.Tensor | None],
+                px: float, rel: float) -> torch.Tensor | None:
+    """The round trips in C (geo_kernels.c, same arithmetic): [S,N,h,w] uint8, bit 0 = within `px`
+    pixels (the source saw the point), bit 1 = also within `rel` of depth; None without the kernel
+    (not CPU float32, no compiler, GOMVS_NATIVE=0)."""
+    lib = native.geo_lib() if cand.device.type == "cpu" and cand.dtype == torch.float32 else None
+    if lib is None:
+        return None
+    N, h, w = cand.shape
+    out = torch.zeros(len(src_depths), N, h, w, dtype=torch.uint8)
+    cand = cand.contiguous()
+    for j, dj, a, b, M, c in _trip_setup(cand, K, E, src_depths):
+        dj = dj.float().contiguous()
+        a, b, M, c = a.contiguous(), b.contiguous(), M.contiguous(), c.contiguous()
+        lib.round_trip(cand.data_ptr(), N, h, w, a.data_ptr(), b.data_ptr(), dj.data_ptr(), dj.shape[0],
+                       dj.shape[1], M.data_ptr(), c.data_ptr(), float(px * px), float(rel), out[j].data_ptr())
+    return out
 
 
 def consistency(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list[torch.Tensor | None],
@@ -110,6 +139,9 @@ def consistency(cand: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths
     is back-projected at the projected point itself (not the rounded pixel), so the round trip
     measures depth disagreement rather than rounding.
     """
+    codes = _trip_codes(cand, K, E, src_depths, px, rel)
+    if codes is not None:
+        return codes >= 2
     out = torch.zeros(len(src_depths), *cand.shape, dtype=torch.bool, device=cand.device)
     for j, err2, dz, ok in _round_trips(cand, K, E, src_depths):
         out[j] = ok & (err2 < px * px) & (dz.abs() < rel * cand)
@@ -127,6 +159,9 @@ def agreement(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths:
     of depth is a fraction of a pixel, finer than blurred frames match, and only the pixel test
     says whether the views saw the same surface.
     """
+    codes = _trip_codes(depth[None], K, E, src_depths, px, rel)
+    if codes is not None:
+        return codes[:, 0] >= 2, codes[:, 0] >= 1
     strict = torch.zeros(len(src_depths), *depth.shape, dtype=torch.bool, device=depth.device)
     pixel = torch.zeros_like(strict)
     for j, err2, dz, ok in _round_trips(depth[None], K, E, src_depths):

@@ -1,5 +1,6 @@
 """The training-free method's C kernels, compiled on first use and called through ctypes:
-PatchMatch's window cost (pm_kernels.c) and the sweep's windowed ZNCC (zncc_kernels.c).
+PatchMatch's window cost (pm_kernels.c), the sweep's windowed ZNCC (zncc_kernels.c) and pass 2's
+forward-backward round trips (geo_kernels.c).
 
 Why C: the torch path of `patchmatch.plane_cost` is ~12 elementwise passes over an [S,X,N] tensor
 per window row (homography, divide, sample, three weighted sums); grid_sample itself is a fifth of
@@ -50,6 +51,21 @@ def lib() -> ctypes.CDLL | None:
     return _kernels.lib()
 
 
+def _declare_geo(lib: ctypes.CDLL) -> ctypes.CDLL:
+    i, p, f = ctypes.c_int, ctypes.c_void_p, ctypes.c_float
+    lib.round_trip.argtypes = [p, i, i, i, p, p, p, i, i, p, p, f, f, p]
+    lib.round_trip.restype = None
+    return lib
+
+
+_geo = CKernels(SOURCE.with_name("geo_kernels.c"), FLAGS, _declare_geo, "round-trip kernel", "the torch path")
+
+
+def geo_lib() -> ctypes.CDLL | None:
+    """The loaded round-trip kernel (geo_kernels.c), or None (then geometric.py's torch path runs)."""
+    return _geo.lib()
+
+
 def zncc_lib() -> ctypes.CDLL | None:
     """The loaded ZNCC kernel (zncc_kernels.c), or None (then cost.zncc_volume's torch path runs)."""
     return _zncc.lib()
@@ -59,3 +75,4 @@ def reset() -> None:
     """Forget the loaded state (tests switch the path with GOMVS_NATIVE)."""
     _kernels.reset()
     _zncc.reset()
+    _geo.reset()
