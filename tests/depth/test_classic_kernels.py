@@ -74,3 +74,39 @@ def test_c_round_trips_match_the_torch_path(monkeypatch):
     assert share[0] > 0.5 and 0.1 < share[2] < share[0]  # the right depth agrees, the noisy one less
     assert not bool(t_cons[1].any())  # the None source never votes
     assert bool((t_pixel & ~t_strict).any())  # some votes are within the pixel only
+
+
+@pytest.mark.parametrize("inverse,with_normals,shared", [(True, False, True), (True, True, True), (False, True, False)])
+def test_c_gcp_aggregation_matches_the_torch_path(monkeypatch, inverse, with_normals, shared):
+    """gcp_kernels.c gives propagate.aggregate's volume (the three cases the cascade runs: stage 1's
+    fronto-parallel and normal-guided passes on a shared inverse-depth list, the finer stages'
+    per-pixel lists), dilations 1, 2, 4 reaching past the borders."""
+    from pipelines.depth.classic import propagate as P
+
+    if native.gcp_lib() is None:
+        pytest.skip("no C compiler: only the torch path exists here")
+    D, h, w = (12, 19, 26) if shared else (5, 21, 17)
+    gen = torch.Generator().manual_seed(D)
+    K = torch.tensor([[0.9 * w, 0, (w - 1) / 2], [0, 0.9 * w, (h - 1) / 2], [0, 0, 1.0]])
+    cost = torch.rand(D, h, w, generator=gen) * 2 - 1
+    if shared:
+        hyp = (1 / torch.linspace(1 / 2.0, 1 / 6.0, D)).view(D, 1, 1).expand(D, h, w)
+    else:
+        spread = 0.1 * (1 + torch.rand(h, w, generator=gen))
+        hyp = 3 + torch.rand(h, w, generator=gen) + torch.linspace(-1, 1, D).view(D, 1, 1) * spread
+    n = None
+    if with_normals:
+        tilt = torch.randn(3, h, w, generator=gen) * 0.4 + torch.tensor([0, 0, -1.0]).view(3, 1, 1)
+        n = torch.nn.functional.normalize(tilt, dim=0)
+    gray = torch.rand(1, h, w, generator=gen)
+    c_out = P.aggregate(cost, hyp, n, K, gray, (1, 2, 4), 0.08, inverse, shared)
+    monkeypatch.setenv("GOMVS_NATIVE", "0")
+    native.reset()
+    try:
+        t_out = P.aggregate(cost, hyp, n, K, gray, (1, 2, 4), 0.08, inverse, shared)
+    finally:
+        monkeypatch.undo()
+        native.reset()
+    # measured: max 3e-6 over three dilations (torch's vectorised exp and division order)
+    assert float((c_out - t_out).abs().max()) < 2e-5 and float((c_out - t_out).abs().mean()) < 1e-6
+    assert float(t_out.std()) > 0.05  # the volume is not trivially flat

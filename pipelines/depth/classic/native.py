@@ -1,6 +1,6 @@
 """The training-free method's C kernels, compiled on first use and called through ctypes:
 PatchMatch's window cost (pm_kernels.c), the sweep's windowed ZNCC (zncc_kernels.c) and pass 2's
-forward-backward round trips (geo_kernels.c).
+forward-backward round trips (geo_kernels.c), the GCP aggregation (gcp_kernels.c).
 
 Why C: the torch path of `patchmatch.plane_cost` is ~12 elementwise passes over an [S,X,N] tensor
 per window row (homography, divide, sample, three weighted sums); grid_sample itself is a fifth of
@@ -66,6 +66,21 @@ def geo_lib() -> ctypes.CDLL | None:
     return _geo.lib()
 
 
+def _declare_gcp(lib: ctypes.CDLL) -> ctypes.CDLL:
+    i, p, f = ctypes.c_int, ctypes.c_void_p, ctypes.c_float
+    lib.gcp_aggregate.argtypes = [p, i, i, i, p, p, p, p, p, i, f, i, i, p, p]
+    lib.gcp_aggregate.restype = None
+    return lib
+
+
+_gcp = CKernels(SOURCE.with_name("gcp_kernels.c"), FLAGS, _declare_gcp, "GCP aggregation kernel", "the torch path")
+
+
+def gcp_lib() -> ctypes.CDLL | None:
+    """The loaded GCP aggregation kernel (gcp_kernels.c), or None (then propagate.py's torch path runs)."""
+    return _gcp.lib()
+
+
 def zncc_lib() -> ctypes.CDLL | None:
     """The loaded ZNCC kernel (zncc_kernels.c), or None (then cost.zncc_volume's torch path runs)."""
     return _zncc.lib()
@@ -76,3 +91,4 @@ def reset() -> None:
     _kernels.reset()
     _zncc.reset()
     _geo.reset()
+    _gcp.reset()

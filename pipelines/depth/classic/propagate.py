@@ -18,6 +18,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from . import native
+
 try:
     from pipelines.normals.from_depth import normals_from_depth  # the normals helper's closed form
 except Exception:  # pragma: no cover - depends on the tree
@@ -127,6 +129,9 @@ def aggregate(cost: torch.Tensor, hyp: torch.Tensor, normal: torch.Tensor | None
     hypothesis list. Returns [D,h,w].
     """
     h, w = cost.shape[-2:]
+    lib = native.gcp_lib() if cost.device.type == "cpu" and cost.dtype == torch.float32 else None
+    if lib is not None and cost.shape[0] >= 2:
+        return _aggregate_c(lib, cost, hyp, normal, K, gray, dilations, gamma, inverse, shared)
     g = gray.reshape(1, h, w)
     for r in dilations:
         g_p = F.pad(g.unsqueeze(0), (r, r, r, r), mode="replicate")[0, 0]
@@ -137,6 +142,27 @@ def aggregate(cost: torch.Tensor, hyp: torch.Tensor, normal: torch.Tensor | None
             num.addcmul_(val, a)
             den.addcmul_(wt, a)
         cost = num.div_(den.add_(1e-6))
+    return cost
+
+
+def _aggregate_c(lib, cost, hyp, normal, K, gray, dilations, gamma, inverse, shared) -> torch.Tensor:
+    """aggregate in C (gcp_kernels.c, one call per dilation): the same inputs, [D,h,w] out."""
+    D, h, w = cost.shape
+    if inverse:
+        first, step = 1.0 / hyp[0], 1.0 / hyp[1] - 1.0 / hyp[0]
+    else:
+        first, step = hyp[0], hyp[1] - hyp[0]
+    first, step = first.contiguous(), step.contiguous()
+    ray = torch.cat([_ray_uv(K.unsqueeze(0), h, w)[0], torch.ones_like(cost[:1])], 0).contiguous()
+    nrm = None if normal is None else normal.float().contiguous()
+    g = gray.reshape(h, w).float().contiguous()
+    buf = torch.empty(h * w * (D + 3) + 2 * D, dtype=torch.float32)
+    plain = int(normal is None and shared)
+    for r in dilations:
+        src, cost = cost.contiguous(), torch.empty_like(cost)
+        lib.gcp_aggregate(src.data_ptr(), D, h, w, first.data_ptr(), step.data_ptr(),
+                          None if nrm is None else nrm.data_ptr(), ray.data_ptr(), g.data_ptr(), int(r),
+                          float(gamma), int(inverse), plain, cost.data_ptr(), buf.data_ptr())
     return cost
 
 
