@@ -73,8 +73,11 @@ def warp_sources(src: torch.Tensor, K_ref: torch.Tensor, E_ref: torch.Tensor, K_
     b = (P @ rel[:, :3, 3:]).view(S, 3, 1, 1)
     d = hyp.reshape(1, D, h * w)
     z = torch.addcmul(b[:, 2], d, A[:, 2]).clamp_(min=1e-6)  # behind the camera -> far outside
-    grid = torch.stack([torch.addcmul(b[:, 0], d, A[:, 0]).div_(z),
-                        torch.addcmul(b[:, 1], d, A[:, 1]).div_(z)], -1).view(S, D * h, w, 2)
+    # written in place into the interleaved grid (a stack of the two planes was a tenth of the warp)
+    grid = torch.empty(S, D, h * w, 2, dtype=z.dtype, device=z.device)
+    for i in (0, 1):
+        torch.addcmul(b[:, i], d, A[:, i], out=grid[..., i]).div_(z)
+    grid = grid.view(S, D * h, w, 2)
     src1 = torch.cat([src, torch.ones_like(src[:, :1])], 1)
     warped = F.grid_sample(src1, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     warped = warped.view(S, C + 1, D, h, w)
