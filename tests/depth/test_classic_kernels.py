@@ -110,3 +110,26 @@ def test_c_gcp_aggregation_matches_the_torch_path(monkeypatch, inverse, with_nor
     # measured: max 3e-6 over three dilations (torch's vectorised exp and division order)
     assert float((c_out - t_out).abs().max()) < 2e-5 and float((c_out - t_out).abs().mean()) < 1e-6
     assert float(t_out.std()) > 0.05  # the volume is not trivially flat
+
+
+@pytest.mark.parametrize("S,k", [(4, 2), (5, 4), (2, 2)])
+def test_c_best_k_mean_matches_the_torch_path(monkeypatch, S, k):
+    """zncc_kernels.c's best_k_mean: the mean of the k best sources over those that see the pixel,
+    with ties, unseen sources (-1) and pixels no source sees."""
+    if native.zncc_lib() is None:
+        pytest.skip("no C compiler: only the torch path exists here")
+    gen = torch.Generator().manual_seed(S)
+    sim = torch.rand(S, 3, 11, 13, generator=gen) * 2 - 1
+    sim[sim < -0.6] = -1.0
+    sim[:, :, :2] = -1.0  # seen by no source
+    sim[1, :, 4:6] = sim[0, :, 4:6]  # ties
+    c_out = C.best_k_mean(sim, k)
+    monkeypatch.setenv("GOMVS_NATIVE", "0")
+    native.reset()
+    try:
+        t_out = C.best_k_mean(sim, k)
+    finally:
+        monkeypatch.undo()
+        native.reset()
+    assert float((c_out - t_out).abs().max()) < 1e-6  # measured: equal for k = 2, 6e-8 for k = 4
+    assert bool((t_out[:, :2] == -1).all()) and float(t_out[:, 2:].min()) > -1

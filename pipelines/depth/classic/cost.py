@@ -143,6 +143,12 @@ def best_k_mean(sim: torch.Tensor, k: int) -> torch.Tensor:
     k = max(1, min(k, S))
     if k == 1:
         return sim.max(0).values
+    lib = native.zncc_lib() if sim.device.type == "cpu" and sim.dtype == torch.float32 and S <= 64 else None
+    if lib is not None:  # the same floats in one pass (zncc_kernels.c); topk was ~0.1 CPU-s per pass
+        sim = sim.contiguous()
+        out = torch.empty(sim.shape[1:], dtype=sim.dtype)
+        lib.best_k_mean(sim.data_ptr(), S, sim[0].numel(), k, out.data_ptr())
+        return out
     top = sim.topk(k, dim=0).values  # [k,D,h,w], descending
     seen = (top > -1).sum(0).clamp_(min=1)  # sources that see the pixel among the best k
     cs = top.cumsum(0)

@@ -40,6 +40,8 @@ def _declare_zncc(lib: ctypes.CDLL) -> ctypes.CDLL:
     i, li, p, f = ctypes.c_int, ctypes.c_long, ctypes.c_void_p, ctypes.c_float
     lib.zncc_box.argtypes = [p, li, i, i, i, i, p, p, p, p, i, f, p, p]
     lib.zncc_box.restype = None
+    lib.best_k_mean.argtypes = [p, i, li, i, p]
+    lib.best_k_mean.restype = None
     return lib
 
 

@@ -83,3 +83,32 @@ void zncc_box(const float *restrict J, long s_stride, int S, int D, int h, int w
         }
     }
 }
+
+/* cost.best_k_mean: per element of [D,h,w] the mean of the k best of S sources' values, over those
+   among the k that see the pixel (> -1; at least one). sim [S,M] (M = D*h*w), out [M]. The k best
+   in descending order (ties keep the lower source first, as a stable sort), summed in that order
+   as torch's cumsum does, so the result is the torch path's float. k <= S <= 64. */
+void best_k_mean(const float *restrict sim, int S, long M, int k, float *restrict out) {
+    for (long m = 0; m < M; m++) {
+        float top[64];
+        int n = 0;
+        for (int s = 0; s < S; s++) {
+            const float v = sim[(long)s * M + m];
+            /* insertion into the descending list of the best k so far */
+            int i = n < k ? n++ : k;
+            if (i == k && !(v > top[k - 1])) continue;
+            if (i == k) i = k - 1;
+            while (i > 0 && v > top[i - 1]) {
+                top[i] = top[i - 1];
+                i--;
+            }
+            top[i] = v;
+        }
+        int seen = 0;
+        for (int i = 0; i < k; i++) seen += top[i] > -1.0f;
+        if (seen < 1) seen = 1;
+        float sum = 0.0f;
+        for (int i = 0; i < seen; i++) sum += top[i];
+        out[m] = sum / (float)seen;
+    }
+}
