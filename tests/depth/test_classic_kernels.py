@@ -132,4 +132,5 @@ def test_c_best_k_mean_matches_the_torch_path(monkeypatch, S, k):
         monkeypatch.undo()
         native.reset()
     assert float((c_out - t_out).abs().max()) < 1e-6  # measured: equal for k = 2, 6e-8 for k = 4
-    assert bool((t_out[:, :2] == -1).all()) and float(t_out[:, 2:].min()) > -1
+    seen = (sim > -1).any(0)
+    assert bool((t_out[~seen] == -1).all()) and bool((t_out[seen] > -1).all()) and bool((~seen).any())
