@@ -36,9 +36,10 @@ class ConvBnReLU2d(nn.Module):
         super().__init__()
         self.conv = nn.Conv2d(cin, cout, k, stride=stride, padding=pad, bias=False)
         self.bn = nn.BatchNorm2d(cout, momentum=0.1)
+        self.release_ops = False  # True: conv, BN, ReLU as three passes, as the release (GoMVS.configure)
 
     def forward(self, x: Tensor) -> Tensor:
-        if (not self.training and x.device.type == "cpu" and self.bn.running_var is not None
+        if (not self.release_ops and not self.training and x.device.type == "cpu" and self.bn.running_var is not None
                 and self.conv.weight.dtype == torch.float32):
             # Eval BN folded into the convolution (weight * a, bias b): one pass and one full-resolution
             # map per layer less (the FPN's maps were half the forward's fresh pages); same values to
@@ -156,9 +157,10 @@ class PixelwiseNet(nn.Module):
         self.conv0 = ConvBnReLU3d(1, 16)
         self.conv1 = ConvBnReLU3d(16, 8)
         self.conv2 = nn.Conv3d(8, 1, 1, bias=True)
+        self.release_ops = False  # True: the release's conv3d / BN / ReLU volumes (GoMVS.configure)
 
     def forward(self, sim: Tensor) -> Tensor:
-        if self.training:  # BN batch statistics need the whole volume
+        if self.training or self.release_ops:  # BN batch statistics need the whole volume
             x = torch.sigmoid(self.conv2(self.conv1(self.conv0(sim))).squeeze(1))  # [B,D,H,W]
         else:
             x = self.per_voxel(sim)

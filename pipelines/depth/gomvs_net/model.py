@@ -36,7 +36,7 @@ BF16_FLOAT32_LAYERS = ("conv0", "conv11", "prob")
 
 # ------------------------------------------------------------------------------------ geometry
 def homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: Tensor, hyp: Tensor,
-                         max_elems: int | None = None) -> Tensor:
+                         max_elems: int | None = None, native_ok: bool = True) -> Tensor:
     """Channel-mean correlation of ref with the source warped at every hypothesis: [B,1,D,H,W].
 
     src, ref [B,C,H,W] (float32); *_proj [B,2,4,4] ([0] extrinsic, [1][:3,:3] K at this resolution);
@@ -45,10 +45,11 @@ def homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: T
 
     Always float32, also under autocast: in bf16 the projection moves sampled pixels by up to ~1 px
     at 320 px (the warped similarity changed by 0.5 against a mean of 0.2 in training).
+    native_ok False: grid_sample even where the C warping applies (the release's operations).
     """
     with torch.autocast(src.device.type, enabled=False):
         return _homo_warp_similarity(src.float(), ref.float(), src_proj.float(), ref_proj.float(), hyp.float(),
-                                     max_elems)
+                                     max_elems, native_ok)
 
 
 def _rotated_rays(src_proj: Tensor, ref_proj: Tensor, h: int, w: int) -> tuple[Tensor, Tensor]:
@@ -101,10 +102,10 @@ def warp_cost_native(srcs: list[Tensor], ref: Tensor, src_projs: list[Tensor], r
 
 
 def _homo_warp_similarity(src: Tensor, ref: Tensor, src_proj: Tensor, ref_proj: Tensor, hyp: Tensor,
-                          max_elems: int | None) -> Tensor:
+                          max_elems: int | None, native_ok: bool = True) -> Tensor:
     b, c, h, w = src.shape
     d = hyp.shape[1]
-    if _native_warp(src):  # warping + correlation in C
+    if native_ok and _native_warp(src):  # warping + correlation in C
         return warp_cost_native([src], ref, [src_proj], ref_proj, hyp, None)
     rot_xyz, trans = _rotated_rays(src_proj, ref_proj, h, w)
     chunk = d if max_elems is None else max(1, min(d, max_elems // max(b * c * h * w, 1)))
@@ -212,6 +213,7 @@ class GoMVS(nn.Module):
         self.DepthNet = DepthNet()
         self.compute_dtype = torch.float32
         self.warp_max_elems: int | None = gcp.DEFAULT_MAX_ELEMS
+        self.release_ops = False
         self.configure()
 
     def configure(self, impl: str = "banded", max_elems: int | None = gcp.DEFAULT_MAX_ELEMS,
@@ -229,7 +231,13 @@ class GoMVS(nn.Module):
         for m in self.modules():
             if isinstance(m, GoConv3D):
                 m.opts = GcpOptions(impl, max_elems, channels_last, self.inverse_depth)
-        self.feature.fused_tail = impl != "reference"  # "reference": the FPN's layers one by one, as the release
+        # "reference" (the benchmark's official): also the FPN, view weights and warping as the release
+        # computes them (torch layers one by one, grid_sample), not the fused forms the other impls use.
+        self.release_ops = impl == "reference"
+        self.feature.fused_tail = not self.release_ops
+        for m in self.modules():
+            if hasattr(m, "release_ops"):
+                m.release_ops = self.release_ops
         self.warp_max_elems = max_elems
         if dtype is not None:
             self.compute_dtype = dtype
@@ -258,7 +266,7 @@ class GoMVS(nn.Module):
         # cheap elementwise passes, and a bf16 cost volume (8-bit mantissa) rounded the U-Net's input
         # enough to flip near-tied depths (golden vector, stage 3: 96.6 % -> 97.0 % same depth as fp32).
         cdt = torch.float32 if ref.device.type == "cpu" else self.compute_dtype
-        if view_weights is not None and cdt == torch.float32 and _native_warp(ref):
+        if view_weights is not None and cdt == torch.float32 and not self.release_ops and _native_warp(ref):
             # All sources warped and weighted in one C pass: the same cost, no per-source volumes.
             with torch.autocast("cpu", enabled=False):
                 cost = warp_cost_native(feats[1:], ref, [proj[:, i] for i in range(1, len(feats))], proj[:, 0], hyp,
@@ -266,7 +274,7 @@ class GoMVS(nn.Module):
             return cost, view_weights
         for i in range(1, len(feats)):
             sim = homo_warp_similarity(feats[i].float(), ref, proj[:, i], proj[:, 0], hyp,
-                                       self.warp_max_elems).to(cdt)
+                                       self.warp_max_elems, not self.release_ops).to(cdt)
             if view_weights is None:
                 wgt = self.DepthNet.pixel_wise_net(sim).detach()  # [B,1,h,w]
                 new_weights.append(wgt)
