@@ -102,11 +102,12 @@ class FeatureNet(nn.Module):
             out["stage3"] = self.out3(_add_up2(self.inner2(c0), intra))
         return out
 
-    def _tail_weights(self, h: int, w: int) -> tuple[Tensor, Tensor, Tensor]:
+    def _tail_weights(self) -> tuple[Tensor, Tensor, Tensor]:
         """(out3 . inner2 [8,8,3,3], the polyphase out3 [4*8,32,3,3], inner2's bias through out3 with
-        zero padding [1,8,h,w]) for _tail_fused at full resolution h x w; cached per weights and size."""
+        zero padding [1,8,3,3]: at the top / middle / bottom rows x left / middle / right columns) for
+        _tail_fused; cached per weights (a few KB, whatever the image size)."""
         w3, w2, b2 = self.out3.weight, self.inner2.weight[:, :, 0, 0], self.inner2.bias
-        key = (h, w, w3.data_ptr(), w3._version, w2.data_ptr(), self.inner2.weight._version, b2._version)
+        key = (w3.data_ptr(), w3._version, w2.data_ptr(), self.inner2.weight._version, b2._version)
         if self._tail_cache is None or self._tail_cache[0] != key:
             composed = torch.einsum("ocyx,ci->oiyx", w3, w2).contiguous(memory_format=torch.channels_last)
             # Nearest 2x upsampling then a 3x3 conv = per output phase (a, b) a conv of the coarse map:
@@ -120,8 +121,10 @@ class FeatureNet(nn.Module):
                         for dx in (-1, 0, 1):
                             poly[:, a, b, :, (a + dy) // 2 + 1, (b + dx) // 2 + 1] += w3[:, :, dy + 1, dx + 1]
             poly = poly.reshape(o * 4, c, 3, 3).contiguous(memory_format=torch.channels_last)  # pixel_shuffle order
-            bias = F.conv2d(w3.new_ones(1, 1, h, w), torch.einsum("ocyx,c->oyx", w3, b2)[:, None], padding=1)
-            self._tail_cache = (key, composed, poly, bias.contiguous(memory_format=torch.channels_last))
+            # The bias map depends only on which taps fall outside the image: a 3x3 image has one
+            # pixel of each of the nine kinds.
+            table = F.conv2d(w3.new_ones(1, 1, 3, 3), torch.einsum("ocyx,c->oyx", w3, b2)[:, None], padding=1)
+            self._tail_cache = (key, composed, poly, table)
         return self._tail_cache[1:]
 
     def _tail_fused(self, c0: Tensor, intra: Tensor) -> Tensor:
@@ -131,9 +134,19 @@ class FeatureNet(nn.Module):
         -> [B,8,H,W]. Same values to float rounding (~1e-6 of the map's range); the two 32-channel
         full-resolution passes (inner2, out3: ~0.3 CPU-s of 0.6 in the FPN at 640x512, 5 views)
         become one 8-channel conv and a 32-channel one at a quarter of the pixels (~0.12 CPU-s)."""
-        composed, poly, bias = self._tail_weights(c0.shape[2], c0.shape[3])
+        composed, poly, t = self._tail_weights()
         y = F.conv2d(c0, composed, None, padding=1)
-        return y.add_(F.pixel_shuffle(F.conv2d(intra, poly, None, padding=1), 2)).add_(bias)
+        y.add_(F.pixel_shuffle(F.conv2d(intra, poly, None, padding=1), 2))
+        # The bias map from its nine kinds of pixel: the interior value everywhere, then the border
+        # rows and columns' differences, then the corners' (what the two differences missed).
+        mid = t[:, :, 1:2, 1:2]
+        y.add_(mid)
+        for r, rows in ((0, slice(0, 1)), (2, slice(-1, None))):
+            y[:, :, rows, :] += t[:, :, r:r + 1, 1:2] - mid
+            y[:, :, :, rows] += t[:, :, 1:2, r:r + 1] - mid
+            for q, cols in ((0, slice(0, 1)), (2, slice(-1, None))):
+                y[:, :, rows, cols] += (t[:, :, r:r + 1, q:q + 1] - t[:, :, r:r + 1, 1:2]) - (t[:, :, 1:2, q:q + 1] - mid)
+        return y
 
 
 # ------------------------------------------------------------------------------------ view weights
