@@ -20,7 +20,10 @@ frames with sensor depth), runs ``gomvs sfm`` in a fresh process (synthetic: --m
   f ratio and error of the model mapping reached from COLMAP's own start (what the code before
   the focal starts kept; its depth is not measured, the model is not kept), and every start's
   f ratio and error ("calibrated": the self-calibrated start, held during mapping), and whether the
-  starts stopped early, ran on every k-th frame, or the principal-point escape step was kept.
+  starts stopped early, ran on every k-th frame, or the principal-point escape step was kept; "!"
+  marks a degenerate model (a focal length no camera has, or no point: never chosen), "at 16 deg"
+  the first round of starts when the starts ran again at a 2-deg first pair; on "hololens-K" (the
+  recorded K given) the starts' focal lengths while they looked for a structure ("free").
 
 ``--code DIR`` (repeatable) runs the command with another checkout's code on the same frames, so
 before and after are one invocation. Scenes are rendered once (by this checkout) and kept in --keep.
@@ -42,7 +45,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipelines import log  # noqa: E402
-from pipelines.io import read_pfm  # noqa: E402
+from pipelines.io import read_cam, read_pfm  # noqa: E402
 from tests.cameras.test_video import depth_scale  # noqa: E402  (the measure the tests assert)
 
 HOLO = Path(__file__).resolve().parents[2] / "shared" / "data" / "hololens-office-video"
@@ -52,7 +55,12 @@ CASES = {  # name: (scene kind, camera path, seed)
     "straight-s3": ("object", "forward", 3),
     "slow": ("object", "forward:travel=0.08", 1),
     "slow-s2": ("object", "forward:travel=0.08", 2),  # held out: not looked at while the escape step was built
-    "slow-street": ("street", "forward:travel=0.1", 3),  # held out
+    "slow-street": ("street", "forward:travel=0.1", 3),  # held out (the degenerate-model rule was built on it)
+    # held out: not looked at while the degenerate-model rule was built (wv14)
+    "slow-street-s4": ("street", "forward:travel=0.1", 4),
+    "slow-room-s5": ("room", "forward:travel=0.1", 5),
+    "curved-street-s6": ("street", "forward:turn=30", 6),
+    "slow-pan-s7": ("object", "forward:travel=0.12,pan=15", 7),
     "fast": ("object", "forward:travel=0.5", 1),
     "curved": ("object", "forward:turn=45", 1),
     "pan": ("object", "forward:pan=25", 1),
@@ -60,6 +68,7 @@ CASES = {  # name: (scene kind, camera path, seed)
     "street": ("street", "forward", 1),
     "room": ("room", "forward", 1),
     "hololens": None,
+    "hololens-K": None,  # the same video with its recorded K given (--intrinsics): a known, held camera
 }
 
 
@@ -107,6 +116,10 @@ def main() -> None:
                 print(f"{name} | skipped: {HOLO} absent")
                 continue
             scene, runs, path = HOLO, {"auto": []}, "real, 20 frames 540x360"
+            if name == "hololens-K":
+                K = read_cam(HOLO / "cams" / "00000000_cam.txt").K
+                runs = {"auto": ["--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"]}
+                path += ", recorded K"
         else:
             kind, path, seed = CASES[name]
             scene = root / f"scene-{name}"
@@ -128,11 +141,16 @@ def main() -> None:
                 mapping = json.loads((ws / "sfm" / "manifest.json").read_text()).get("steps", {}).get("mapping", {})
                 starts = mapping.get("focal_starts") or {}
                 # the model the mapper reached from COLMAP's own start ("none": no model, the other starts ran)
-                first = next((t for t in starts.get("tried") or [] if t["start"] == "colmap"), None)
+                first = next((t for t in starts.get("tried") or [] if t["start"] in ("colmap", "given, held")), None)
                 colmap = ("none" if starts else "-") if first is None else (f"{first['focal'] * m['max_side'] / m['f_true']:.3f}, "
                                                     f"{first['error']:.3f}")
-                every = " ".join(f"{t['start']}:{t['focal'] * m['max_side'] / m['f_true']:.3f}/{t['error']:.3f}"
-                                 for t in starts.get("tried") or [])
+                def show(t, r=m["max_side"] / m["f_true"]):  # "!": a degenerate model, never chosen
+                    return (f"{t['start']}:{t['focal'] * r:.3f}/{t['error']:.3f}" + ("!" if "implausible" in t else "")
+                            + (f"(free {t['focal_free'] * r:.3f})" if "focal_free" in t else ""))
+
+                every = " ".join(show(t) for t in starts.get("tried") or [])
+                if starts.get("tried_at_16_deg") is not None:  # the first round, before the 2-deg first pair
+                    every = f"at 16 deg: {' '.join(show(t) for t in starts['tried_at_16_deg'])}; at 2 deg: {every}"
                 if starts.get("stopped_early"):  # COLMAP's and the calibrated start agreed: no free starts
                     every += " (stopped early)"
                 if (starts.get("principal_point_escape") or {}).get("kept"):  # left a wrong model

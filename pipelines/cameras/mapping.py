@@ -23,6 +23,16 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import GomvsError
+from .refine import (
+    decide_distortion,
+    escape_via_principal_point,
+    free_sizes,
+    implausible,
+    never_degenerate,
+    parallax,
+    refined,
+    with_camera,
+)
 
 FOCAL_STARTS = (0.6, 0.87, 1.7)
 """Focal lengths (x the longest image side) mapping also starts from on a weak-parallax sequence,
@@ -44,7 +54,10 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
 
     If incremental mapping leaves images out, it is retried once with relaxed registration
     thresholds (weakly linked views, e.g. a sparse ring) and the better model is kept. A model
-    with little parallax is mapped again from other focal lengths (:func:`focal_starts`).
+    with little parallax is mapped again from other focal lengths (:func:`focal_starts`); with the
+    camera given, from other focal lengths only to find other structures for it
+    (:func:`known_camera_structures`). A degenerate model (:func:`.refine.implausible`) is never kept:
+    one error line instead.
 
     Lens distortion is decided after mapping, not during it (:func:`decide_distortion`): with the
     distortion held at zero the mapper refines the focal length only; a final bundle adjustment
@@ -55,11 +68,12 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     """
     import pycolmap
 
-    def options(relaxed: bool, hold_distortion: bool = True, hold_focal: bool = False, low_angle: bool = False):
+    def options(relaxed: bool, hold_distortion: bool = True, hold_focal: bool = False, low_angle: bool = False,
+                free_focal: bool = False):
         o = pycolmap.IncrementalPipelineOptions()
         o.num_threads = num_threads
         o.random_seed = seed
-        if fixed_intrinsics or hold_focal:
+        if (fixed_intrinsics and not free_focal) or hold_focal:
             o.ba_refine_focal_length = o.ba_refine_principal_point = o.ba_refine_extra_params = False
         elif hold_distortion:
             o.ba_refine_extra_params = False
@@ -71,9 +85,9 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
         return o
 
     def incremental(relaxed: bool, hold_distortion: bool = True, db: str = database, hold_focal: bool = False,
-                    names: list[str] | None = None, low_angle: bool = False):
+                    names: list[str] | None = None, low_angle: bool = False, free_focal: bool = False):
         pycolmap.set_random_seed(seed)
-        o = options(relaxed, hold_distortion, hold_focal, low_angle)
+        o = options(relaxed, hold_distortion, hold_focal, low_angle, free_focal)
         if names is not None:  # a focal start on every k-th frame of a long video
             o.image_names = names
         recs = pycolmap.incremental_mapping(db, image_dir, str(out_try), options=o)
@@ -108,12 +122,17 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     if mapper == "incremental" and fixed_intrinsics and best is None and verified:
         best, relaxed, low = incremental(True, low_angle=True)[0], True, True
     distortion = starts = None
+    if mapper == "incremental" and fixed_intrinsics and best is not None:
+        best, starts = known_camera_structures(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
+                                               lambda copy, rel=relaxed, low=low: incremental(
+                                                   rel, db=copy, low_angle=low, free_focal=True)[0])
     if mapper == "incremental" and not fixed_intrinsics:
         if best is not None and best.num_reg_images() < n_images:  # held distortion may stop a distorted lens
             free, _ = incremental(relaxed, hold_distortion=False)
             if free is not None and free.num_reg_images() > best.num_reg_images():
                 best = free
         # also when no model came out: the initial-pair search depends on the focal length it assumes
+        first_round = None
         for low in (False, True):
             found, starts = focal_starts(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
                                          lambda copy, hold=False, names=None, low=low, rel=relaxed: incremental(
@@ -121,13 +140,18 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
                                          seed, start_images)
             if found is not None or not verified or low:
                 break
-            # no start found a first pair: again, with every first pair's angle allowed down to 2 deg
+            # no start found a first pair, or only degenerate models (:func:`implausible`): again, with
+            # every first pair's angle allowed down to 2 deg
+            first_round = None if starts is None else starts["tried"]
             best, relaxed = incremental(True, low_angle=True)[0], True
         best = found
+        if starts is not None and first_round is not None:
+            starts["tried_at_16_deg"] = first_round
         if best is not None and starts is not None:  # weak parallax: the mapper may sit in a wrong structure
             best, starts["principal_point_escape"] = escape_via_principal_point(best)
         if best is not None:
             best, distortion = decide_distortion(best)
+        never_degenerate(best, starts, free_sizes(database))
     if best is None or best.num_reg_images() < 2:
         got = 0 if best is None else best.num_reg_images()
         if verified:  # the photos do overlap: the geometry, not the content, is the problem
@@ -142,21 +166,6 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     return {"registered": best.num_reg_images(), "images": n_images, "points": best.num_points3D(),
             "reprojection_error": float(best.compute_mean_reprojection_error()), "relaxed_retry": relaxed,
             "models": models, "distortion": distortion, "focal_starts": starts, "low_first_angle": low}
-
-
-def parallax(rec) -> float:
-    """Median over the model's points of the widest angle between two of the rays that see it
-    (degrees): what the camera path lets triangulation work with."""
-    centres = {i: np.asarray(rec.image(i).projection_center()) for i in rec.reg_image_ids()}
-    angles = []
-    for p in rec.points3D.values():
-        ids = sorted({e.image_id for e in p.track.elements})
-        if len(ids) < 2:
-            continue
-        rays = np.array([centres[i] for i in ids]) - p.xyz
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        angles.append(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
-    return float(np.median(angles)) if angles else 0.0
 
 
 def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed: int = 0,
@@ -180,14 +189,13 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
     import pycolmap
 
     angle = 0.0 if rec is None else parallax(rec)
+    sizes = free_sizes(database)
     db = pycolmap.Database.open(database)
     try:
-        cameras = db.read_all_cameras()
-        sizes = {c.camera_id: max(c.width, c.height) for c in cameras if not c.has_prior_focal_length}
         names = sorted(im.name for im in db.read_all_images())
     finally:
         db.close()
-    if angle >= min_angle or not sizes:
+    if not sizes or (angle >= min_angle and implausible(rec, sizes) is None):
         return rec, None
     subset = strided(names, max_images)
 
@@ -204,7 +212,10 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
         if r is None:
             return
         tried.append(summary(r, start))
-        if best_try is None or ((tried[-1]["registered"], -tried[-1]["error"])
+        why = implausible(r, sizes)
+        if why is not None:  # recorded, never chosen
+            tried[-1]["implausible"] = why
+        elif best_try is None or ((tried[-1]["registered"], -tried[-1]["error"])
                                 > (best_try["registered"], -best_try["error"])):
             best, best_try = r, tried[-1]
 
@@ -222,16 +233,63 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
               "tried": tried, "stopped_early": stopped, "start_images": len(subset or names)}
     if subset is not None:  # the starts saw every k-th image: map all of them from the winner's focal length
         won, won_try = best, best_try
-        best, record["chosen"] = rec, "colmap"
+        best, record["chosen"] = (None, None) if rec is None or implausible(rec, sizes) else (rec, "colmap")
         if won_try is not None and won_try["start"] != "colmap":
             focal = {i: float(c.params[c.focal_length_idxs()[0]]) for i, c in won.cameras.items()}
             full = _map_held(database, folder, focal, lambda copy: remap(copy, True, None), "winner")
             if full is not None:
                 record["all_images"] = summary(full, won_try["start"])
                 ours = (record["all_images"]["registered"], -record["all_images"]["error"])
-                if rec is None or ours > (rec.num_reg_images(), -float(rec.compute_mean_reprojection_error())):
+                if implausible(full, sizes) is not None:
+                    record["all_images"]["implausible"] = implausible(full, sizes)
+                elif best is None or ours > (best.num_reg_images(), -float(best.compute_mean_reprojection_error())):
                     best, record["chosen"] = full, won_try["start"]
     return best, record
+
+
+def known_camera_structures(rec, database: str, folder: Path, min_angle: float, remap):
+    """With the camera given (``--intrinsics``), a weak-parallax model mapped with it held may still
+    sit in a wrong structure, and the camera cannot be started elsewhere. So map again from each
+    focal length in FOCAL_STARTS with the focal length free (the given principal point held:
+    ``remap(db)``), only to find other structures; in each, put the given camera back and bundle-
+    adjust with it held (:func:`.refine.with_camera`), and keep the model of lowest error (most
+    registered images first), the held mapping's included. Measured on the HoloLens video with its
+    recorded K: held mapping 0.92 px, every depth 0.60-1.22x the sensor's; from the 0.6 start the
+    structure with the recorded K held 0.69 px, depth 1.01-1.06x. Returns (model, record or None
+    when the parallax is not weak)."""
+    angle = parallax(rec)
+    if angle >= min_angle:
+        return rec, None
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        given = {c.camera_id: np.array(c.params) for c in db.read_all_cameras()}
+        sides = {c.camera_id: max(c.width, c.height) for c in db.read_all_cameras()}
+    finally:
+        db.close()
+
+    def summary(r, start):
+        c = next(iter(r.cameras.values()))
+        return {"start": start, "focal": round(float(c.params[c.focal_length_idxs()[0]]) / sides[c.camera_id], 4),
+                "registered": r.num_reg_images(), "error": round(float(r.compute_mean_reprojection_error()), 4)}
+
+    best, tried = rec, [summary(rec, "given, held")]
+    chosen = tried[0]
+    for start in FOCAL_STARTS:
+        copy = folder / f"known-{start}.db"
+        shutil.copy2(database, copy)
+        _set_focal(str(copy), {i: start * side for i, side in sides.items()})
+        r = remap(str(copy))
+        copy.unlink(missing_ok=True)
+        if r is None:
+            continue
+        free = summary(r, start)["focal"]
+        r = with_camera(r, given)
+        tried.append({**summary(r, start), "focal_free": free})
+        if (tried[-1]["registered"], -tried[-1]["error"]) > (chosen["registered"], -chosen["error"]):
+            best, chosen = r, tried[-1]
+    return best, {"parallax_deg": round(angle, 2), "chosen": chosen["start"], "tried": tried, "known_camera": True}
 
 
 def self_calibrated(database: str, folder: Path, sizes: dict, remap, seed: int):
@@ -257,12 +315,12 @@ def self_calibrated(database: str, folder: Path, sizes: dict, remap, seed: int):
         r = remap(str(copy), True)  # this copy: calibration may also have re-weighed its pairs
     finally:
         copy.unlink(missing_ok=True)
-    return _refined(r), "calibrated"
+    return refined(r), "calibrated"
 
 
 def _map_held(database: str, folder: Path, focal: dict, remap, tag: str):
     """Map a copy of the database with the focal lengths ``focal`` (camera id -> px) held
-    (``remap(db)``), then refined (:func:`_refined`)."""
+    (``remap(db)``), then refined (:func:`.refine.refined`)."""
     copy = folder / f"{tag}.db"
     shutil.copy2(database, copy)
     try:
@@ -270,19 +328,7 @@ def _map_held(database: str, folder: Path, focal: dict, remap, tag: str):
         r = remap(str(copy))
     finally:
         copy.unlink(missing_ok=True)
-    return _refined(r)
-
-
-def _refined(r):
-    """A model mapped with its focal length held, after one bundle adjustment that frees it
-    (principal point and distortion held); None stays None."""
-    import pycolmap
-
-    if r is not None:
-        ba = pycolmap.BundleAdjustmentOptions()
-        ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = True, False, False
-        pycolmap.bundle_adjustment(r, ba)
-    return r
+    return refined(r)
 
 
 def strided(names: list[str], max_images: int) -> list[str] | None:
@@ -303,7 +349,7 @@ def _agree(tried: list[dict], n_images: int, focal_tol: float = 0.01, error_tol:
     disagreed on every walk where a free start was wrong (straight 1.29x/1.00x, pan 1.00x/1.20x, the
     HoloLens video 0.95x/0.99x)."""
     got = {t["start"]: t for t in tried}
-    if "colmap" not in got or "calibrated" not in got:
+    if "colmap" not in got or "calibrated" not in got or any("implausible" in got[k] for k in ("colmap", "calibrated")):
         return False
     a, b = got["colmap"], got["calibrated"]
     return (a["registered"] == b["registered"] == n_images and abs(a["focal"] / b["focal"] - 1) < focal_tol
@@ -334,65 +380,3 @@ def _set_focal(database: str, focal: dict) -> None:
                 db.update_camera(cam)
     finally:
         db.close()
-
-
-def escape_via_principal_point(rec, min_gain: float = 0.1):
-    """Leave a wrong structure that the focal length alone cannot leave: one bundle adjustment with
-    the principal point free too, then the principal point put back where it was (held, as COLMAP
-    holds it: images rarely constrain it) and a second one; points left over 4 px or under 1.5 deg
-    (the mapper's own filter) or behind a camera are dropped, and the model is kept only if its
-    mean reprojection error is ``min_gain`` (10 %) lower, as :func:`decide_distortion` decides.
-
-    Why: on a slow walk (travel 8 % of the distance) every focal start ended in one wrong model
-    (f 1.15x, every depth 0.72-0.77x, 0.315 px), and with the true camera given mapping found no
-    first pair at all. The free principal point gives bundle adjustment a way out of that model
-    (it moved 40 px, then f 0.99x); held again, the model settles at f 1.004x, depth 0.993-0.994x,
-    0.168 px. On the straight, curved, panning and fast walks and the HoloLens video, whose models
-    were right, it came back to the same model (errors equal to 4 digits). Returns (model, record)."""
-    import pycolmap
-
-    held = float(rec.compute_mean_reprojection_error())
-    r = pycolmap.Reconstruction(rec)
-    where = {i: np.array(c.params)[c.principal_point_idxs()] for i, c in r.cameras.items()}
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = True, True, False
-    pycolmap.bundle_adjustment(r, ba)
-    for i, c in r.cameras.items():
-        p = np.array(c.params)
-        p[c.principal_point_idxs()] = where[i]
-        c.params = p
-    ba.refine_principal_point = False
-    pycolmap.bundle_adjustment(r, ba)
-    mapper = pycolmap.IncrementalPipelineOptions().mapper
-    om = pycolmap.ObservationManager(r)
-    om.filter_observations_with_negative_depth()
-    om.filter_all_points3D(mapper.filter_max_reproj_error, mapper.filter_min_tri_angle)
-    pycolmap.bundle_adjustment(r, ba)
-    err = float(r.compute_mean_reprojection_error())
-    keep = r.num_reg_images() == rec.num_reg_images() and err < (1 - min_gain) * held
-    return (r if keep else rec), {"kept": bool(keep), "error_held": round(held, 4), "error_after": round(err, 4),
-                                  "points_after": r.num_points3D()}
-
-
-def decide_distortion(rec, min_gain: float = 0.1):
-    """Free the distortion parameters of a model mapped with them held at zero, in one global
-    bundle adjustment, and keep them only if they lower the mean reprojection error by at least
-    ``min_gain`` (10 %): a real lens distortion explains a clear share of the residual, a
-    distortion that only trades against the focal length (forward motion) does not.
-    Returns (model, {"kept", "error_held", "error_free", "params"})."""
-    import pycolmap
-
-    if not any(len(c.extra_params_idxs()) for c in rec.cameras.values()):
-        return rec, None
-    held = float(rec.compute_mean_reprojection_error())
-    free = pycolmap.Reconstruction(rec)
-    o = pycolmap.BundleAdjustmentOptions()
-    o.refine_extra_params = True
-    o.refine_focal_length = True
-    o.refine_principal_point = False
-    pycolmap.bundle_adjustment(free, o)
-    err = float(free.compute_mean_reprojection_error())
-    keep = err < (1 - min_gain) * held
-    out = free if keep else rec
-    return out, {"kept": bool(keep), "error_held": held, "error_free": err,
-                 "params": [list(map(float, c.params)) for c in free.cameras.values()]}

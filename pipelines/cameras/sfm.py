@@ -117,7 +117,7 @@ def check_images(files: list[Path]) -> tuple[list[Path], dict[str, tuple[int, in
 
 # ----------------------------------------------------------------------------------------- step plan
 FOCAL_STARTS_RULE = ("below 16 deg parallax, self-calibrated, early stop, 40-image starts, principal-point escape, "
-                     "2-deg first pair")
+                     "2-deg first pair, degenerate models dropped, known-camera structures")
 """What mapping.focal_starts and the steps after it do, in the stage's options AND the mapping step's
 key: a workspace mapped by older rules must be mapped again, not have its mapping step reused."""
 

@@ -120,13 +120,13 @@ def test_forward_video_without_camera_finds_focal_and_depth_scale(forward_walk, 
     assert starts["parallax_deg"] < 16 and "calibrated" in [t["start"] for t in starts["tried"]], starts
 
 
-def _slow_walk(tmp_path: Path, seed: int) -> dict:
-    """`gomvs sfm` (one COLMAP thread, no camera) of a walk of 8 % of the distance (object scene, 12
-    frames 400x300): the focal length within 3 % and every view's depth within 4 %; the mapping record."""
+def _slow_walk(tmp_path: Path, seed: int, kind: str = "object", travel: float = 0.08) -> dict:
+    """`gomvs sfm` (one COLMAP thread, no camera) of a walk of ``travel`` (8 %) of the distance (12 frames
+    400x300): the focal length within 3 % and every view's depth within 4 %; the mapping record."""
     from pipelines.synth import render_scene
 
-    scene = render_scene(tmp_path / "scene", kind="object", views=12, size=(400, 300), seed=seed,
-                         path="forward:travel=0.08", points=1000)
+    scene = render_scene(tmp_path / "scene", kind=kind, views=12, size=(400, 300), seed=seed,
+                         path=f"forward:travel={travel}", points=1000)
     _sfm(scene, tmp_path / "ws", "--threads", "1")
     m = depth_scale(tmp_path / "ws", scene, lambda stem: read_pfm(scene / "gt" / "depth" / f"{stem}.pfm"))
     assert len(m["views"]) == 12
@@ -148,6 +148,49 @@ def test_slow_walk_without_a_first_pair_maps_at_a_low_first_angle(tmp_path):
     given): "SfM registered 0 of 12 images". Mapping again with the first pair's angle allowed down
     to 2 deg must register all 12 with the right focal length and depth."""
     assert _slow_walk(tmp_path, 2)["low_first_angle"] is True
+
+
+@pytest.mark.slow
+def test_slow_street_walk_drops_degenerate_models(tmp_path):
+    """A street walk of 10 % of the distance, seed 3 (held out last session). Before: the only full
+    model had f 0.17x the truth and every depth 0.12x (0.229 px), the 1.7 start's 5 frames no point.
+    Models with a focal length no camera has, or no point, are now never chosen; with none left, the
+    starts run again at a 2 deg first pair, where the 1.7 start finds the right model (0.176 px)."""
+    mapping = _slow_walk(tmp_path, 3, kind="street", travel=0.1)
+    first = mapping["focal_starts"]["tried_at_16_deg"]
+    assert mapping["low_first_angle"] is True and any("implausible" in t for t in first), mapping
+
+
+def test_degenerate_models_are_named_and_never_kept():
+    """implausible: a focal length outside 0.25-8x the longest side, or no point; never_degenerate
+    raises one line naming why, both for a degenerate model kept and for every start degenerate."""
+    from pipelines.cameras.refine import implausible, never_degenerate
+    from pipelines.errors import GomvsError
+
+    pycolmap.set_random_seed(1)
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 6, 100
+    o.camera_params = [1000.0, 512.0, 384.0, 0.0]  # 1024x768: f 0.98x the side
+    rec = pycolmap.synthesize_dataset(o)
+    sides = {i: max(c.width, c.height) for i, c in rec.cameras.items()}
+    assert implausible(rec, sides) is None and implausible(rec, {}) is None
+    never_degenerate(rec, None, sides)
+    for f, ok in ((0.24 * 1024, False), (0.26 * 1024, True), (7.9 * 1024, True), (8.1 * 1024, False)):
+        wide = pycolmap.Reconstruction(rec)
+        for c in wide.cameras.values():
+            c.params = [f, 512.0, 384.0, 0.0]
+        assert (implausible(wide, sides) is None) == ok, f
+    with pytest.raises(GomvsError, match=r"only degenerate models \(the best: focal length 8.10x"):
+        never_degenerate(wide, None, sides)
+    empty = pycolmap.Reconstruction(rec)
+    for i in list(empty.point3D_ids()):
+        empty.delete_point3D(i)
+    assert implausible(empty, sides) == "no 3D points"
+    starts = {"tried": [{"start": 0.6, "registered": 12, "implausible": "focal length 0.18x the image side"}],
+              "tried_at_16_deg": [{"start": 1.7, "registered": 5, "implausible": "no 3D points"}]}
+    with pytest.raises(GomvsError, match="focal length 0.18x.*--intrinsics"):
+        never_degenerate(None, starts, sides)
+    never_degenerate(None, {"tried": []}, sides)  # no model at all: the caller's "no first pair" line
 
 
 def test_long_video_starts_map_every_kth_frame_then_all(forward_walk, walk_without_camera, tmp_path):
@@ -275,3 +318,29 @@ def test_hololens_video_depth_scale(tmp_path):
     ratios = m["views"][np.isfinite(m["views"])]
     assert len(ratios) >= 10 and abs(np.median(ratios) - 1) < 0.08 and np.all(np.abs(ratios - 1) < 0.12), ratios
     assert abs(m["f_ratio"] - 1) < 0.06, m["f_ratio"]
+
+
+@pytest.mark.shared
+@pytest.mark.slow
+def test_hololens_video_with_its_recorded_camera(tmp_path):
+    """The real video with its recorded K given (`--intrinsics`, one COLMAP thread). Before: mapping
+    with it held ended in a wrong structure, 0.92 px, every depth 0.60-1.22x the sensor's. Now the
+    free-focal starts find other structures, each re-adjusted with the given K held, and the lowest
+    error is kept: 0.69 px, depth 1.01-1.06x (the images fit a 2.7 % shorter focal length than the
+    recorded one). Asserted: the given K kept exactly, error under 0.75 px, the median view's depth
+    within 4 % and every view's within 8 %."""
+    if not HOLO.is_dir():
+        pytest.skip("../shared/data/hololens-office-video absent")
+    K = read_cam(HOLO / "cams" / "00000000_cam.txt").K
+    r = CliRunner().invoke(cli, ["-q", "sfm", str(HOLO / "images"), "-w", str(tmp_path / "ws"), "--threads", "1",
+                                 "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"])
+    assert r.exit_code == 0, r.output
+
+    def sensor(stem):
+        return cv2.imread(str(HOLO / "gt_depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED).astype(float) / 1000
+
+    m = depth_scale(tmp_path / "ws", HOLO, sensor)
+    ratios = m["views"][np.isfinite(m["views"])]
+    assert len(ratios) == 20 and m["error"] < 0.75, (m["error"], ratios)
+    assert abs(np.median(ratios) - 1) < 0.04 and np.all(np.abs(ratios - 1) < 0.08), ratios
+    assert abs(m["f_ratio"] - 1) < 1e-6
