@@ -1,5 +1,7 @@
 """The training-free method's C kernels (pipelines/depth/classic/*.c) against the torch paths they
-replace: the same figures to float rounding, on inputs that exercise every border and layout case."""
+replace, on inputs that exercise every border and layout case: the sweep's ZNCC and best-k mean,
+the GCP aggregation and pass 2's round trips give the torch path's floats bit for bit, so the
+depth maps are the same (PatchMatch's window cost agrees to rounding: test_classic_patchmatch)."""
 
 from __future__ import annotations
 
@@ -12,8 +14,8 @@ from pipelines.depth.classic import native
 
 @pytest.mark.parametrize("S,D,h,w,k", [(4, 5, 37, 53, 5), (3, 2, 20, 31, 9), (2, 3, 6, 7, 5), (1, 1, 4, 3, 3)])
 def test_c_zncc_matches_the_torch_path(S, D, h, w, k):
-    """zncc_kernels.c gives zncc_volume's ZNCC: windows larger than the image, borders, a
-    non-contiguous warp slice (as warp_sources returns it), invalid pixels and flat patches."""
+    """zncc_kernels.c gives zncc_volume's ZNCC bit for bit: windows larger than the image, borders,
+    a non-contiguous warp slice (as warp_sources returns it), invalid pixels and flat patches."""
     if native.zncc_lib() is None:
         pytest.skip("no C compiler: only the torch path exists here")
     gen = torch.Generator().manual_seed(S * 1000 + h)
@@ -26,11 +28,8 @@ def test_c_zncc_matches_the_torch_path(S, D, h, w, k):
     a = C.zncc_volume(ref, warped, valid, k, 1e-4, use_native=False)
     b = C.zncc_volume(ref, warped, valid, k, 1e-4)
     assert b.shape == (S, D, h, w)
-    assert torch.equal(b == -1, a == -1) and bool((~valid).any())
-    # torch's vectorised sqrt is not correctly rounded (AVX512: 0.6 % of values 1 ulp off); the C
-    # kernel's is, so the two differ by at most an ulp or two of the ZNCC
-    assert float((a - b).abs().max()) < 1e-6
-    assert float(b[valid].abs().max()) <= 1.0
+    assert torch.equal(a, b)
+    assert bool((b == -1)[~valid].all()) and bool((~valid).any()) and float(b[valid].abs().max()) <= 1.0
 
 
 def test_c_round_trips_match_the_torch_path(monkeypatch):
@@ -78,7 +77,7 @@ def test_c_round_trips_match_the_torch_path(monkeypatch):
 
 @pytest.mark.parametrize("inverse,with_normals,shared", [(True, False, True), (True, True, True), (False, True, False)])
 def test_c_gcp_aggregation_matches_the_torch_path(monkeypatch, inverse, with_normals, shared):
-    """gcp_kernels.c gives propagate.aggregate's volume (the three cases the cascade runs: stage 1's
+    """gcp_kernels.c gives propagate.aggregate's volume bit for bit (the three cases the cascade runs: stage 1's
     fronto-parallel and normal-guided passes on a shared inverse-depth list, the finer stages'
     per-pixel lists), dilations 1, 2, 4 reaching past the borders."""
     from pipelines.depth.classic import propagate as P
@@ -107,8 +106,7 @@ def test_c_gcp_aggregation_matches_the_torch_path(monkeypatch, inverse, with_nor
     finally:
         monkeypatch.undo()
         native.reset()
-    # measured: max 3e-6 over three dilations (torch's vectorised exp and division order)
-    assert float((c_out - t_out).abs().max()) < 2e-5 and float((c_out - t_out).abs().mean()) < 1e-6
+    assert torch.equal(c_out, t_out)
     assert float(t_out.std()) > 0.05  # the volume is not trivially flat
 
 
@@ -131,6 +129,8 @@ def test_c_best_k_mean_matches_the_torch_path(monkeypatch, S, k):
     finally:
         monkeypatch.undo()
         native.reset()
-    assert float((c_out - t_out).abs().max()) < 1e-6  # measured: equal for k = 2, 6e-8 for k = 4
+    if k == 2:  # the default: the same floats
+        assert torch.equal(c_out, t_out)
+    assert float((c_out - t_out).abs().max()) < 1e-6  # measured 6e-8 for k = 4 (torch's cumsum order)
     seen = (sim > -1).any(0)
     assert bool((t_out[~seen] == -1).all()) and bool((t_out[seen] > -1).all()) and bool((~seen).any())

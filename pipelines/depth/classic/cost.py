@@ -100,8 +100,8 @@ def zncc_volume(ref: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor, k:
     less texture than ~sqrt(eps) score near 0 instead of amplifying noise, which is what makes
     textureless regions come out with low confidence. Pixels whose centre projects outside the
     source (or behind it) score -1; windows straddling the border see zero padding and score low.
-    Returns [S,D,h,w] in [-1,1]. On CPU in float32 the C kernel (native.py) computes the same
-    floats when it builds, else this torch code.
+    Returns [S,D,h,w] in [-1,1]. On CPU in float32 the window sums run in C (native.py) when it
+    builds, with the same floats as this torch code.
     """
     S, _, D, h, w = warped.shape
     mu_r, var_r = ref_stats(ref, k)
@@ -118,16 +118,17 @@ def zncc_volume(ref: torch.Tensor, warped: torch.Tensor, valid: torch.Tensor, k:
 
 
 def _zncc_c(lib, ref, warped, valid, mu_r, var_r, k, eps) -> torch.Tensor:
-    """zncc_volume in C (zncc_kernels.c): warped [S,1,D,h,w] with contiguous planes (any source
-    stride, e.g. warp_sources' slice), the rest as zncc_volume takes them."""
+    """zncc_volume with the window sums in C (zncc_kernels.c): warped [S,1,D,h,w] with contiguous
+    planes (any source stride, e.g. warp_sources' slice), the rest as zncc_volume takes them. The
+    last steps stay in torch (in place), so the result is the torch path's floats."""
     S, _, D, h, w = warped.shape
     ref_c, mu_c, var_c = ref.reshape(h, w).contiguous(), mu_r.contiguous(), var_r.contiguous()
-    ok = valid.contiguous()
-    out = torch.empty(S, D, h, w, dtype=torch.float32)
+    ncc, den = torch.empty(S, D, h, w, dtype=torch.float32), torch.empty(S, D, h, w, dtype=torch.float32)
     buf = torch.empty(3 * h * w + 3 * w, dtype=torch.float32)
-    lib.zncc_box(warped.data_ptr(), warped.stride(0), S, D, h, w, ok.data_ptr(), ref_c.data_ptr(),
-                 mu_c.data_ptr(), var_c.data_ptr(), k, float(eps), out.data_ptr(), buf.data_ptr())
-    return out
+    lib.zncc_box(warped.data_ptr(), warped.stride(0), S, D, h, w, ref_c.data_ptr(), mu_c.data_ptr(),
+                 var_c.data_ptr(), k, float(eps), ncc.data_ptr(), den.data_ptr(), buf.data_ptr())
+    ncc.div_(den.sqrt_()).clamp_(-1, 1)
+    return ncc.masked_fill_(~valid, -1.0)
 
 
 def best_k_mean(sim: torch.Tensor, k: int) -> torch.Tensor:

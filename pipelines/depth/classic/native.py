@@ -38,7 +38,7 @@ _kernels = CKernels(SOURCE, FLAGS, _declare, "PatchMatch kernel", "the torch pat
 
 def _declare_zncc(lib: ctypes.CDLL) -> ctypes.CDLL:
     i, li, p, f = ctypes.c_int, ctypes.c_long, ctypes.c_void_p, ctypes.c_float
-    lib.zncc_box.argtypes = [p, li, i, i, i, i, p, p, p, p, i, f, p, p]
+    lib.zncc_box.argtypes = [p, li, i, i, i, i, p, p, p, i, f, p, p, p]
     lib.zncc_box.restype = None
     lib.best_k_mean.argtypes = [p, i, li, i, p]
     lib.best_k_mean.restype = None
@@ -69,8 +69,8 @@ def geo_lib() -> ctypes.CDLL | None:
 
 
 def _declare_gcp(lib: ctypes.CDLL) -> ctypes.CDLL:
-    i, p, f = ctypes.c_int, ctypes.c_void_p, ctypes.c_float
-    lib.gcp_aggregate.argtypes = [p, i, i, i, p, p, p, p, p, i, f, i, i, p, p]
+    i, p = ctypes.c_int, ctypes.c_void_p
+    lib.gcp_aggregate.argtypes = [p, i, i, i, p, p, p, p, p, i, i, i, p, p]
     lib.gcp_aggregate.restype = None
     return lib
 

@@ -55,8 +55,11 @@ __attribute__((noinline)) static void window_sample(const float *restrict img, i
         const float fx = ix - (float)xi, fy = iy - (float)yi;
         const int i = yi * w + xi;
         const float v00 = img[i], v01 = img[i + 1], v10 = img[i + w], v11 = img[i + w + 1];
-        const float top = v00 + fx * (v01 - v00), bot = v10 + fx * (v11 - v10);
-        const float J = top + fy * (bot - top);
+        /* on the last column / row (fx or fy 1 after the clamp) the sample is that pixel itself,
+           exactly as an unclamped cell with weight 0 on its outside neighbour gives it */
+        const float top = fx == 1.0f ? v01 : v00 + fx * (v01 - v00);
+        const float bot = fx == 1.0f ? v11 : v10 + fx * (v11 - v10);
+        const float J = fy == 1.0f ? bot : top + fy * (bot - top);
         const float wJ = wto[n] * J;
         sJ[n] += wJ;
         sJJ[n] += wJ * J;

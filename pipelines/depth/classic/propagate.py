@@ -155,14 +155,18 @@ def _aggregate_c(lib, cost, hyp, normal, K, gray, dilations, gamma, inverse, sha
     first, step = first.contiguous(), step.contiguous()
     ray = torch.cat([_ray_uv(K.unsqueeze(0), h, w)[0], torch.ones_like(cost[:1])], 0).contiguous()
     nrm = None if normal is None else normal.float().contiguous()
-    g = gray.reshape(h, w).float().contiguous()
+    g = gray.reshape(1, h, w)
     buf = torch.empty(h * w * (D + 3) + 2 * D, dtype=torch.float32)
     plain = int(normal is None and shared)
     for r in dilations:
+        # the edge weights as the torch path computes them (its exp is not C's expf)
+        g_p = F.pad(g.unsqueeze(0), (r, r, r, r), mode="replicate")[0, 0]
+        aw = torch.stack([torch.exp(-(g_p[r + dy * r: r + dy * r + h, r + dx * r: r + dx * r + w] - g[0]).abs() / gamma)
+                          for dy, dx in _OFFSETS]).float().contiguous()
         src, cost = cost.contiguous(), torch.empty_like(cost)
         lib.gcp_aggregate(src.data_ptr(), D, h, w, first.data_ptr(), step.data_ptr(),
-                          None if nrm is None else nrm.data_ptr(), ray.data_ptr(), g.data_ptr(), int(r),
-                          float(gamma), int(inverse), plain, cost.data_ptr(), buf.data_ptr())
+                          None if nrm is None else nrm.data_ptr(), ray.data_ptr(), aw.data_ptr(), int(r),
+                          int(inverse), plain, cost.data_ptr(), buf.data_ptr())
     return cost
 
 

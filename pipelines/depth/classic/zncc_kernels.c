@@ -3,16 +3,18 @@
 The torch path concatenates [J, J*J, J*ref] (3 planes per source and hypothesis), box-filters them
 with two avg_pool2d calls and combines the window sums in ~8 more elementwise passes; here each
 plane is read once, its three row sums are kept in a scratch plane and the column sums and the
-ZNCC are computed row by row. The sums run in the order avg_pool2d's CPU kernel uses (left to right,
-then top to bottom, each divided by its count of in-image pixels, count_include_pad=False) and the
-final formula is the torch path's, so with -ffp-contract=off the two give the same floats
-(tests/depth/test_classic.py checks it).
+ZNCC's numerator and squared denominator are computed row by row. The sums run in the order
+avg_pool2d's CPU kernel uses (left to right, then top to bottom, each divided by its count of
+in-image pixels, count_include_pad=False) and the formula is the torch path's, so with
+-ffp-contract=off the two are the same floats; the square root, the division, the clamp and the
+invalid pixels are left to torch (its vectorised sqrt is not sqrtf), so the ZNCC is the same too
+(tests/depth/test_classic_kernels.py).
 
 Layouts (float32 / uint8, rows contiguous):
   J      plane (s, d) at J + s * s_stride + d * h * w, [h,w] each (the warp's output, sliced)
-  valid  [S,D,h,w] uint8 (bool): the centre projects inside the source
   ref    [h,w] reference luma; mu_r, var_r [h,w] its window mean and variance (cost.ref_stats)
-  out    [S,D,h,w] ZNCC in [-1,1], -1 where not valid
+  cov    [S,D,h,w] window covariance of reference and source
+  den    [S,D,h,w] (var_r + eps) (var_j + eps), the ZNCC's squared denominator
   buf    [3,h,w] + [3,w] scratch
 */
 #include <math.h>
@@ -40,9 +42,9 @@ static void row_sums(const float *restrict a, const float *restrict r, int w, in
     }
 }
 
-void zncc_box(const float *restrict J, long s_stride, int S, int D, int h, int w,
-              const unsigned char *restrict valid, const float *restrict ref, const float *restrict mu_r,
-              const float *restrict var_r, int k, float eps, float *restrict out, float *restrict buf) {
+void zncc_box(const float *restrict J, long s_stride, int S, int D, int h, int w, const float *restrict ref,
+              const float *restrict mu_r, const float *restrict var_r, int k, float eps, float *restrict cov,
+              float *restrict den, float *restrict buf) {
     const int p = k / 2;
     const long hw = (long)h * w;
     float *restrict h1 = buf, *restrict h2 = buf + hw, *restrict h3 = buf + 2 * hw;
@@ -68,16 +70,13 @@ void zncc_box(const float *restrict J, long s_stride, int S, int D, int h, int w
                 }
                 const float n = (float)(y1 - y0 + 1);
                 const float *restrict mr = mu_r + (long)y * w, *restrict vr = var_r + (long)y * w;
-                const unsigned char *restrict ok = valid + plane + (long)y * w;
-                float *restrict o = out + plane + (long)y * w;
+                float *restrict co = cov + plane + (long)y * w, *restrict dn = den + plane + (long)y * w;
                 for (int x = 0; x < w; x++) {
                     const float mu = c1[x] / n, ejj = c2[x] / n, erj = c3[x] / n;
                     float var_j = ejj - mu * mu;
                     var_j = var_j > 0.0f ? var_j : 0.0f;
-                    const float cov = erj - mr[x] * mu;
-                    float ncc = cov / sqrtf((vr[x] + eps) * (var_j + eps));
-                    ncc = ncc < -1.0f ? -1.0f : (ncc > 1.0f ? 1.0f : ncc);
-                    o[x] = ok[x] ? ncc : -1.0f;
+                    co[x] = erj - mr[x] * mu;
+                    dn[x] = (vr[x] + eps) * (var_j + eps);
                 }
             }
         }
