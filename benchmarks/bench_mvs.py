@@ -149,14 +149,19 @@ def conf_thresh(ws: Path) -> float:
 
 
 # ----------------------------------------------------------------------------- metrics
-def pixel_metrics(ws: Path, gt_of, views: list[int], thr: float) -> dict:
+def pixel_metrics(ws: Path, gt_of, views: list[int], thr: float, best_scale: bool = False) -> dict:
     """Pooled over views: share of GT pixels within 1 % / 5 %, median rel error (missing = inf),
-    confident coverage and the median / within-5 % over the confident pixels."""
+    confident coverage and the median / within-5 % over the confident pixels. best_scale: each
+    view's depth first times the median GT / depth ratio of its confident pixels (an oracle: the
+    figures a view would get if its images agreed with its pose up to scale)."""
     rel_all, rel_conf, n_gt = [], [], 0
     for v in views:
         d, c = depth_maps(ws, v)
         g = gt_of(v, d.shape)
         m = g > 0
+        k = m & (c > thr) & (d > 0)
+        if best_scale and k.any():
+            d = d * np.median(g[k] / d[k])
         rel = np.where(d[m] > 0, np.abs(d[m] - g[m]) / g[m], np.inf)
         rel_all.append(rel)
         rel_conf.append(rel[c[m] > thr])
@@ -326,6 +331,13 @@ def real_rows(args, methods) -> list[dict]:
                      mb=fig["maxrss_mb"], load=fig["load"])
             rows.append(r)
             _print_row(r)
+            # How much is the data's: on 11 of the 20 frames the images disagree with the recorded poses
+            # by 3-8 % of depth (bench_pose_photo.py), which no photometric depth can undo.
+            for name, sub, scaled in (("frames 13-19 (images agree with poses)", range(13, 20), False),
+                                      ("per-frame best scale (oracle)", views, True)):
+                o = pixel_metrics(ws, gt, [v for v in views if v in sub], conf_thresh(ws), scaled)
+                print(f"  {name:<40} confident {o['cover']:.3f}, median error {o['conf_med']:.2f} %, "
+                      f"within 5 % {o['conf5']:.3f}", flush=True)
             # the fused cloud too, with the default (parallax-aware) levels and the release's fixed ones
             for name, over in (("default", {}), ("release levels", {"dyn_depth_cap": 0.0})):
                 f = fused_gt_metrics(ws, gt, views, **over)
