@@ -20,9 +20,13 @@ from .common import force_option, open_workspace, workspace_option
 @click.option("--trim-spacings", type=float, default=None,
               help="Also keep surface within this many local sample spacings of a point where the cloud is "
                    "sparse (more complete, more invented surface; 0 = off).")
+@click.option("--trim-normals", type=float, default=None,
+              help="Also drop surface whose nearby fused normals disagree with it: mean |cos| below this "
+                   "(0.5 = 60 degrees; 0 = off).")
 @click.option("--simplify", type=int, default=None, metavar="N", help="Decimate to at most N triangles.")
 @force_option
-def command(workspace, depth, max_depth, density_drop, trim_cells, trim_spacings, simplify, force) -> None:
+def command(workspace, depth, max_depth, density_drop, trim_cells, trim_spacings, trim_normals, simplify,
+            force) -> None:
     """Screened Poisson surface of WS/fused.ply, trimmed to where views looked -> WS/mesh.ply.
 
     Uses the fused point normals. The octree depth follows the scene's scale; surface the points
@@ -31,7 +35,8 @@ def command(workspace, depth, max_depth, density_drop, trim_cells, trim_spacings
     """
     from pipelines import mesh
 
-    given = dict(density_drop=density_drop, trim_cells=trim_cells, trim_spacings=trim_spacings)
+    given = dict(density_drop=density_drop, trim_cells=trim_cells, trim_spacings=trim_spacings,
+                 trim_normals=trim_normals)
     conf = mesh.MeshConf(depth=depth, max_depth=max_depth, simplify=simplify,
                          **{k: v for k, v in given.items() if v is not None})
     mesh.run(open_workspace(workspace), conf, force=force)

@@ -15,8 +15,10 @@
    fully seen surface), and so does every vertex farther than ``trim_cells`` cells from the nearest
    input point (what Poisson got: the points or their per-cell averages); with ``trim_spacings``
    a point in a sparse part also keeps surface out to its own sample spacing (more complete, and
-   more invented surface where the sparse points are wrong: off by default); then pieces with
-   fewer than ``min_piece`` triangles.
+   more invented surface where the sparse points are wrong: off by default); with ``trim_normals``
+   also every vertex whose surface the nearby points' fused normals do not agree with (mean
+   |cos| below it: surface bridged across points that face elsewhere, or a patch of scattered
+   normals); then pieces with fewer than ``min_piece`` triangles.
 5. Optional quadric decimation to a triangle budget.
 """
 
@@ -53,6 +55,10 @@ class SurfaceParams:
     its local sample spacings (1/sqrt of the density around it, from its 8th neighbour), up to
     ``trim_max_cells`` cells; 0 = the fixed radius only."""
     trim_max_cells: float = 4.0
+    trim_normals: float = 0.0
+    """Drop vertices where the fused points within ``normal_cells`` cells agree with the surface's
+    normal by less than this mean |cos| (0.7: ~45 degrees); 0 = off."""
+    normal_cells: float = 3.0
     min_piece: int = 10
     """Drop connected pieces with fewer triangles than this (specks left by the trims)."""
     simplify: int | None = None
@@ -171,6 +177,14 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     sparse = dens < np.median(dens) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)
     mesh = _o3d_mesh(verts, tris, vcol)
     mesh.remove_vertices_by_mask(far | sparse)
+    askew = 0
+    if p.trim_normals > 0 and len(mesh.triangles):
+        # on the trimmed surface: its vertex normals no longer lean towards cut-away sheets
+        mesh.compute_vertex_normals()
+        bad = _normal_agreement(np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals), pts, keep(normals),
+                                p.normal_cells * cell) < p.trim_normals
+        mesh.remove_vertices_by_mask(bad)
+        askew = int(bad.sum())
     if p.min_piece > 0 and len(mesh.triangles):
         piece, size, _ = mesh.cluster_connected_triangles()
         piece, size = np.asarray(piece), np.asarray(size)
@@ -197,7 +211,8 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
         points=int(len(xyz)), points_outside_box=int((~inside).sum()), points_used=int(len(tx)),
         spacing=spacing, extent=extent, depth=depth, depth_from_scale=wanted, cell=cell,
         poisson_vertices=v_poisson, poisson_triangles=t_poisson,
-        trimmed_far=int(far.sum()), trimmed_sparse=int((sparse & ~far).sum()), triangles_after_trim=t_trimmed,
+        trimmed_far=int(far.sum()), trimmed_sparse=int((sparse & ~far).sum()), trimmed_askew=askew,
+        triangles_after_trim=t_trimmed,
         vertices=len(out["vertices"]), triangles=len(out["triangles"]), seconds=seconds)
     return out
 
@@ -218,6 +233,27 @@ def _far_from_points(verts: np.ndarray, pts: np.ndarray, cell: float, p: Surface
     d, i = tree.query(verts, k=8, distance_upper_bound=reach.max(), workers=-1)  # [V,8]
     ok = np.isfinite(d)
     return ~np.any(ok & (d <= reach[np.where(ok, i, 0)]), axis=1)
+
+
+def _normal_agreement(verts: np.ndarray, vnormals: np.ndarray, pts: np.ndarray, normals: np.ndarray,
+                      radius: float, k: int = 16, budget: int = 1_000_000) -> np.ndarray:
+    """[V] mean |cos| between each vertex normal [V,3] and the fused normals of its (up to k) input
+    points within ``radius`` (pts/normals [N,3]; every n-th point when there are more than
+    ``budget``: a mean over 16 needs no more); 0 where none is that near. The raw points, not
+    the per-cell averages: an average of disagreeing normals hides the disagreement."""
+    from scipy.spatial import cKDTree
+
+    step = max(1, len(pts) // budget)
+    sub = pts[::step]
+    nsub = np.asarray(normals[::step], np.float64)
+    nsub /= np.maximum(np.linalg.norm(nsub, axis=1, keepdims=True), 1e-12)
+    tree, out = cKDTree(sub), np.zeros(len(verts))
+    for a in range(0, len(verts), 200_000):  # in chunks: [chunk,k,3] temporaries, not [V,k,3]
+        d, i = tree.query(verts[a:a + 200_000], k=k, distance_upper_bound=radius, workers=-1)  # [c,k]
+        ok = np.isfinite(d)
+        cos = np.abs(np.einsum("vkj,vj->vk", nsub[np.where(ok, i, 0)], vnormals[a:a + 200_000]))
+        out[a:a + 200_000] = np.where(ok, cos, 0).sum(1) / np.maximum(ok.sum(1), 1)
+    return out
 
 
 def _o3d_mesh(verts: np.ndarray, tris: np.ndarray, colors: np.ndarray | None):

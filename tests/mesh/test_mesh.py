@@ -89,6 +89,23 @@ def test_trim_spacings_covers_a_sparse_patch_without_inventing_surface():
     assert s["far_area"] <= 0.02 and s["accuracy_median"] <= 1.1 * cloud["accuracy_median"], (s, cloud)
 
 
+def test_trim_normals_cuts_surface_the_fused_normals_do_not_face():
+    """Exact-surface points (2 mm noise) of an object scene: Poisson still closes narrow gaps and
+    rounds into concave corners, surface no point faces (its points' normals point elsewhere). The
+    normal-agreement trim (mean |cos| >= 0.5 over the points within 3 cells) removes most of that far
+    area and little else. Measured: far area 1.05 % -> 0.07 %, completeness 90.4 -> 88.9 %."""
+    scene = make_scene("object", 8)
+    xyz, nrm, rgb = sample_surface(scene, 60_000, seed=8)
+    xyz = xyz + nrm * np.random.default_rng(8).normal(0, 0.002, (len(xyz), 1))
+    gt = sample_surface(scene, 20_000, seed=9)[0]
+    plain, cut = (surface(xyz, nrm, rgb, SurfaceParams(trim_normals=t)) for t in (0.0, 0.5))
+    p, c = (metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, TOL, 50_000)
+            for m in (plain, cut))
+    assert plain["stats"]["trimmed_askew"] == 0 < cut["stats"]["trimmed_askew"]
+    assert p["far_area"] > 0.005 and c["far_area"] <= 0.3 * p["far_area"], (p, c)
+    assert c["completeness"] >= p["completeness"] - 0.03, (p, c)
+
+
 def test_simplify_keeps_to_the_budget():
     scene = make_scene("object", 2)
     xyz, nrm, rgb = sample_surface(scene, 60_000, seed=2)
@@ -143,6 +160,10 @@ def test_mesh_cache_and_option_change(mesh_chain, tmp_path):
     r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000", "--trim-spacings", "1"])
     man = json.loads((ws / "mesh" / "manifest.json").read_text())
     assert r.exit_code == 0 and man["options"]["trim_spacings"] == 1.0 and man["key"] != key, r.output
+    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000", "--trim-spacings", "1",
+                                 "--trim-normals", "0.5"])
+    man2 = json.loads((ws / "mesh" / "manifest.json").read_text())
+    assert r.exit_code == 0 and man2["options"]["trim_normals"] == 0.5 and man2["key"] != man["key"], r.output
 
 
 def _one_error_line(r) -> str:
