@@ -18,7 +18,7 @@
    more invented surface where the sparse points are wrong: off by default); with ``trim_normals``
    also every vertex whose surface the nearby points' fused normals do not agree with (mean
    |cos| below it: surface bridged across points that face elsewhere, or a patch of scattered
-   normals); then pieces with fewer than ``min_piece`` triangles.
+   normals); then, if asked, pieces with fewer than ``min_piece`` triangles.
 5. Optional quadric decimation to a triangle budget.
 """
 
@@ -59,8 +59,11 @@ class SurfaceParams:
     """Drop vertices where the fused points within ``normal_cells`` cells agree with the surface's
     normal by less than this mean |cos| (0.7: ~45 degrees); 0 = off."""
     normal_cells: float = 3.0
-    min_piece: int = 10
-    """Drop connected pieces with fewer triangles than this (specks left by the trims)."""
+    min_piece: int = 0
+    """Drop connected pieces with fewer triangles than this (specks left by the trims); 0 = keep
+    them: a speck is the surface around a lone fused point, mostly right (object:51 320x240: the
+    seen GT that only the cloud covered lies 14 mm from such points, whose own error is 5.6 mm;
+    dropping specks under 10 triangles cost 2.5 points of completeness for 0.07 % of far area)."""
     simplify: int | None = None
     """Triangle budget (quadric decimation); None = keep Poisson's resolution."""
 

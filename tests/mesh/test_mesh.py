@@ -82,8 +82,9 @@ def test_trim_spacings_covers_a_sparse_patch_without_inventing_surface():
     cloud = metrics.cloud_scores(pts, scene.vertices, scene.triangles, gt, tol)
     f, s = (metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, tol, 30_000)
             for m in (fixed, spaced))
-    # Measured: completeness within one cell 0.07 (fixed) / 0.82 (spaced) / 0.18 (points).
-    assert s["completeness"] >= cloud["completeness"] > f["completeness"] + 0.05, (f, s, cloud)
+    # Measured: completeness within one cell 0.16 (fixed; 0.07 when pieces under 10 triangles were
+    # dropped) / 0.82 (spaced) / 0.18 (points).
+    assert s["completeness"] >= cloud["completeness"] > f["completeness"] + 0.01, (f, s, cloud)
     # What it adds lies on the surface, to within a cell (the sparse slab's points are ~3 cells apart, so
     # finer than that nothing is claimed): far area 1.2 % (fixed 0.8 %), accuracy 1.26 mm vs the points' 1.34.
     assert s["far_area"] <= 0.02 and s["accuracy_median"] <= 1.1 * cloud["accuracy_median"], (s, cloud)
@@ -93,7 +94,8 @@ def test_trim_normals_cuts_surface_the_fused_normals_do_not_face():
     """Exact-surface points (2 mm noise) of an object scene: Poisson still closes narrow gaps and
     rounds into concave corners, surface no point faces (its points' normals point elsewhere). The
     normal-agreement trim (mean |cos| >= 0.5 over the points within 3 cells) removes most of that far
-    area and little else. Measured: far area 1.05 % -> 0.07 %, completeness 90.4 -> 88.9 %."""
+    area and little else. Measured (when pieces under 10 triangles were dropped): far area 1.05 % -> 0.07 %,
+    completeness 90.4 -> 88.9 %."""
     scene = make_scene("object", 8)
     xyz, nrm, rgb = sample_surface(scene, 60_000, seed=8)
     xyz = xyz + nrm * np.random.default_rng(8).normal(0, 0.002, (len(xyz), 1))
