@@ -18,6 +18,7 @@ from pipelines.depth.classic.geometric import (
     no_signal,
     noise_sigma,
     refine,
+    signal_gate,
     splat,
     vote_confidence,
 )
@@ -132,6 +133,32 @@ def test_clipped_pixels_get_no_confidence_beside_texture(scene):
     outside = torch.ones_like(sig)
     outside[36:84, 56:104] = False
     assert (out["confidence"][outside] >= 0.5).float().mean() > 0.9
+
+
+def test_flat_windows_get_confidence_only_from_strict_votes(scene):
+    """flat_votes: a window without texture (uniform, not clipped) keeps the confidence of a depth
+    that enough views confirm strictly; 0 is the rule before (never); a clipped pixel never gets any,
+    and a flat pixel with fewer strict votes than asked gets none."""
+    d, K, E = scene["depth"], scene["K"], scene["E"]
+    imgs = scene["imgs"].clone()
+    imgs[0, :, 30:70, 20:60] = 0.5  # flat, not clipped
+    imgs[0, :, 40:80, 100:140] = 1.0  # clipped
+    gray = imgs[:1].float().mean(1, keepdim=True)
+    assert flat_windows(gray, 5)[34:66, 24:56].all()
+    flat_in, clip_in = (slice(34, 66), slice(24, 56)), (slice(40, 80), slice(100, 140))
+    old = refine(imgs, K, E, d[0], list(d[1:]), ClassicConf(windows=(5, 5, 5)))
+    new = refine(imgs, K, E, d[0], list(d[1:]), ClassicConf(windows=(5, 5, 5), flat_votes=2))
+    assert (old["confidence"][flat_in] == 0).all()
+    assert (new["confidence"][flat_in] >= 0.5).float().mean() > 0.9  # the sources' exact depth agrees
+    assert (new["confidence"][clip_in] == 0).all()
+    assert torch.equal(old["confidence"][~new["flat"]], new["confidence"][~new["flat"]])
+    c = torch.ones(2, 2)
+    strict = torch.tensor([[[True, True], [False, True]], [[True, False], [False, True]]])  # [S=2,2,2]
+    flat = torch.tensor([[True, True], [True, False]])
+    clipped = torch.tensor([[False, False], [False, True]])
+    got = signal_gate(c, strict, flat, clipped, 2)
+    assert got.tolist() == [[1.0, 0.0], [0.0, 0.0]]  # 2 votes kept; 1 and 0 votes dropped; clipped dropped
+    assert signal_gate(c, strict, flat, clipped, 0).tolist() == [[0.0, 0.0], [0.0, 0.0]]
 
 
 def test_flat_windows_are_relative_to_the_image_noise():

@@ -265,6 +265,20 @@ def no_signal(gray: torch.Tensor, window: int, valid_hw: tuple[int, int] | None 
     return flat_windows(gray, window, valid_hw) | clipped_pixels(gray)[0, 0]
 
 
+def signal_gate(confidence: torch.Tensor, strict: torch.Tensor, flat: torch.Tensor, clipped: torch.Tensor,
+                flat_votes: int) -> torch.Tensor:
+    """Confidence [h,w] where the reference pixel carries no signal of its own: a clipped pixel gets
+    none; a flat window (:func:`flat_windows`) keeps its confidence only where at least
+    ``flat_votes`` views confirm its depth strictly (strict [S',h,w] bool; 0 = never, the rule
+    before). On a near-textureless ground the sweep still finds the right depth from the coarse
+    stages and the plane through its textured surroundings, and the other views' independent
+    maps then agree on it; a window's own texture is not the only evidence a depth is right."""
+    if flat_votes <= 0:
+        return confidence * ~(flat | clipped)
+    weak = clipped | (flat & (strict.sum(0) < flat_votes))
+    return torch.where(weak, torch.zeros_like(confidence), confidence)
+
+
 @torch.inference_mode()
 def refine(imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth1: torch.Tensor,
            src_depths: list[torch.Tensor | None], conf, valid_hw: tuple[int, int] | None = None) -> dict:
@@ -306,7 +320,8 @@ def refine(imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth1: torch.T
     n_agree = strict.sum(0)
     avail = sum(d is not None for d in src_depths)
     need = max(1, min(conf.geo_views, avail))
-    flat = no_signal(gray[:1], win, valid_hw)
-    confidence = vote_confidence(strict, pixel, need, conf.geo_pixel_vote) * (depth > 0) * ~flat
+    flat, clipped = flat_windows(gray[:1], win, valid_hw), clipped_pixels(gray[:1])[0, 0]
+    confidence = signal_gate(vote_confidence(strict, pixel, need, conf.geo_pixel_vote) * (depth > 0),
+                             strict, flat, clipped, conf.flat_votes)
     return {"depth": depth, "confidence": confidence, "agree": n_agree, "choice": best[0],
-            "photo": photo_best, "flat": flat}
+            "photo": photo_best, "flat": flat, "clipped": clipped}

@@ -248,12 +248,11 @@ def complete_planar(sample: dict, out: dict, src_depths: list, conf: ClassicConf
     need = max(1, min(conf.geo_views, sum(d is not None for d in src_depths)))
     c_geo = geometric.vote_confidence(strict, pixel, need, conf.geo_pixel_vote)
     c_new = torch.where(c_geo > 0, c_geo, torch.full_like(confidence, conf.planar_conf))
-    flat = out.get("flat")
-    if flat is not None:
-        # geometric.py gives no confidence where the reference window holds nothing above the
-        # image's noise (a saturated background must not fuse): the plane may fill such pixels'
-        # depth, but not their confidence.
-        c_new = torch.where(flat, torch.zeros_like(c_new), c_new)
+    if "flat" in out:
+        # where the reference window holds nothing above the image's noise (a saturated background
+        # must not fuse) the plane may fill the depth, but its confidence needs conf.flat_votes
+        # strict votes (geometric.signal_gate)
+        c_new = geometric.signal_gate(c_new, strict, out["flat"], out["clipped"], conf.flat_votes)
     out["depth"] = torch.where(take, dp, depth)
     out["confidence"] = torch.where(take, torch.maximum(c_new, confidence), confidence)
     out["planar"] = take
@@ -299,7 +298,7 @@ def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: lis
     strict, pixel = geometric.view_votes(d, depth1, K, E, src_depths, proposer, conf)
     need = max(1, min(conf.geo_views, sum(s is not None for s in src_depths)))
     c = geometric.vote_confidence(strict, pixel, need, conf.geo_pixel_vote) * (d > 0)
-    out["confidence"] = c * ~out["flat"] if "flat" in out else c
+    out["confidence"] = geometric.signal_gate(c, strict, out["flat"], out["clipped"], conf.flat_votes) if "flat" in out else c
     out["pm_cost"] = pm["cost"]
     return out
 

@@ -73,6 +73,10 @@ class ClassicConf:
     agrees" (a plane a source confirms gets the geometric confidence). On 6 development scenes
     0.5 raised the confident coverage 0.74 -> 0.84 but changed no fused F-score (fusion's
     multi-view check drops them), so the honest 0 is the default."""
+    flat_votes: int = 0
+    """Pass 2: a pixel whose reference window is flatter than the image's noise (geometric.flat_windows)
+    gets confidence only where at least this many views confirm its depth strictly (within geo_px
+    and geo_rel); 0 = never (the rule before). Clipped pixels never get any."""
     refine: bool = True
     """Pass 2 ends with ACMM-style PatchMatch refinement (patchmatch.py): slanted windows, checkerboard
     propagation, view selection, perturbation. False = the method before it (ablation)."""
