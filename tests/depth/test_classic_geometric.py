@@ -146,7 +146,7 @@ def test_flat_windows_get_confidence_only_from_strict_votes(scene):
     gray = imgs[:1].float().mean(1, keepdim=True)
     assert flat_windows(gray, 5)[34:66, 24:56].all()
     flat_in, clip_in = (slice(34, 66), slice(24, 56)), (slice(40, 80), slice(100, 140))
-    old = refine(imgs, K, E, d[0], list(d[1:]), ClassicConf(windows=(5, 5, 5)))
+    old = refine(imgs, K, E, d[0], list(d[1:]), ClassicConf(windows=(5, 5, 5), flat_votes=0))
     new = refine(imgs, K, E, d[0], list(d[1:]), ClassicConf(windows=(5, 5, 5), flat_votes=2))
     assert (old["confidence"][flat_in] == 0).all()
     assert (new["confidence"][flat_in] >= 0.5).float().mean() > 0.9  # the sources' exact depth agrees

@@ -108,8 +108,10 @@ def test_dtu_scan24_masks(shared_dir, tmp_path):
     meta = json.loads((data / "meta.json").read_text())
     assert len(meta["views"]) == 20
     precision, coverage = inside.mean(), hit / total
-    # measured at 400x300: precision 0.949, coverage 0.952 (0.943 / 0.951 while clipped pixels still
-    # got confidence, 0.927 / 0.955 before flat windows lost it; pass 1 alone, the previous method:
-    # 0.960 / 0.771). The issue asks 0.99 / 0.95: precision not met (fattened silhouettes and the
-    # table beside the model's base; with the masks grown by 2 px it is 0.989).
-    assert precision > 0.945 and coverage > 0.945, (precision, coverage)
+    # measured at 400x300: precision 0.959, coverage 0.962 (flat windows confident with 3 strict
+    # votes; 0.957 / 0.958 with no flat window confident, 0.949 / 0.952 when the floors were first
+    # set, 0.943 / 0.951 while clipped pixels still got confidence, 0.927 / 0.955 with flat
+    # windows confident on any vote; pass 1 alone, the previous method: 0.960 / 0.771). The issue
+    # asks 0.99 / 0.95: precision not met (fattened silhouettes and the table beside the model's
+    # base; with the masks grown by 2 px it is 0.989).
+    assert precision > 0.95 and coverage > 0.955, (precision, coverage)

@@ -25,7 +25,9 @@ knowing its sources' pass-1 depths:
    masks lay on a saturated or flat background), or the pixel is clipped, where the window's
    texture is its neighbours' and carries their depth outwards. The flat test is relative to each
    image's own noise, so a dark or low-contrast surface whose texture stands above its noise keeps
-   its depth.
+   its depth. A flat window keeps its confidence where `flat_votes` views confirm its depth strictly
+   (:func:`signal_gate`): the sweep's coarse stages and the planes through the textured surroundings
+   find a near-textureless ground's depth, and independent views agreeing on it is the evidence.
 
 Every step is a pure function of (sample, source depth maps): deterministic, no random numbers.
 Shapes: S sources, N candidates, h x w the reference resolution (all maps at the sample's size).

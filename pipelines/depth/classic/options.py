@@ -73,10 +73,17 @@ class ClassicConf:
     agrees" (a plane a source confirms gets the geometric confidence). On 6 development scenes
     0.5 raised the confident coverage 0.74 -> 0.84 but changed no fused F-score (fusion's
     multi-view check drops them), so the honest 0 is the default."""
-    flat_votes: int = 0
+    flat_votes: int = 3
     """Pass 2: a pixel whose reference window is flatter than the image's noise (geometric.flat_windows)
-    gets confidence only where at least this many views confirm its depth strictly (within geo_px
-    and geo_rel); 0 = never (the rule before). Clipped pixels never get any."""
+    gets confidence only where at least this many views (the reference's pass-1 depth among them)
+    confirm its depth strictly (within geo_px and geo_rel); 0 = never (the rule before). Clipped
+    pixels never get any. Against 0, at 640x480 with 16 views, F@1/2/5 and P@2: street hard 8511
+    0.393/0.562/0.718, 0.903 -> 0.416/0.583/0.725, 0.889 (2: 0.424/0.587/0.729, 0.868);
+    object hard 8501 0.614/0.717/0.826, 0.992 -> 0.619/0.720/0.829, 0.991 (2: 0.624/0.726/0.833,
+    0.987); room hard 8521 (2: +0.001-0.003, 0.972 both) and street plain 8510 (2: identical)
+    unchanged. DTU scan 24 at 400x300, mask precision / coverage
+    0.957/0.958 -> 0.959/0.962 (2: 0.958/0.964): the clipped-pixel rule now keeps the saturated
+    background out, which the flat rule first did."""
     refine: bool = True
     """Pass 2 ends with ACMM-style PatchMatch refinement (patchmatch.py): slanted windows, checkerboard
     propagation, view selection, perturbation. False = the method before it (ablation)."""
