@@ -318,6 +318,15 @@ def options_of(conf: DepthConf, method: str) -> dict:
     opts["method"] = method
     opts["weights_sha256"] = file_digest(conf.weights) if method == "gomvs" else None
     opts["weights"] = str(Path(conf.weights).name) if conf.weights else None
+    if method in ("classic", "classic-sweep"):
+        # The resolved options, defaults included: a new default in a later release must re-key the
+        # maps an older one cached (method_options holds only what the user typed).
+        from .classic.options import ClassicConf  # not .mvs: a cache hit must not load torch
+
+        given = dict(conf.method_options, **({"passes": 1} if method == "classic-sweep" else {}))
+        resolved = asdict(ClassicConf.from_options(given))
+        resolved.pop("threads")  # how many threads compute it, not what is computed
+        opts["classic"] = resolved
     return opts
 
 

@@ -274,3 +274,25 @@ def test_resume_keeps_finished_views(shared_dir, tmp_path, monkeypatch):
     m = depth_stage.run(ws, conf).manifest
     assert m["resumed_views"] == 1 and ws.path("depth", "00000001.pfm").exists()
     assert calls == [0, 1] and second == [1]  # view 0 was kept, not recomputed
+
+
+def test_a_changed_classic_default_rekeys_the_depth_stage(monkeypatch):
+    """The depth key holds the training-free method's resolved options, defaults included, so maps
+    cached under an older default are not returned as a hit after the default changes."""
+    from dataclasses import dataclass
+
+    from pipelines.depth.classic import options as classic_options
+
+    conf = depth_stage.DepthConf(method="classic")
+    before = depth_stage.options_of(conf, "classic")
+    assert before["classic"]["pm_reach"] == classic_options.ClassicConf().pm_reach
+    assert "threads" not in before["classic"]  # how it is computed, not what
+
+    @dataclass
+    class Newer(classic_options.ClassicConf):
+        pm_reach: int = classic_options.ClassicConf().pm_reach + 1
+
+    monkeypatch.setattr(classic_options, "ClassicConf", Newer)
+    after = depth_stage.options_of(conf, "classic")
+    assert after != before and after["method_options"] == before["method_options"] == {}
+    assert depth_stage.options_of(replace(conf, method="classic-sweep"), "classic-sweep")["classic"]["passes"] == 1

@@ -94,11 +94,13 @@ class ClassicConf:
     most pm_pixels pixels (its cost grows with the pixels: ~2.3 us per pixel and candidate on one
     core of this box). Above 1, its planes are carried to the full-res rays and kept where the
     sweep's full-res window scores them no worse (pm_check)."""
-    pm_pixels: int = 80_000
-    """Pixel budget of the automatic pm_factor: 320x240 runs at full resolution, 640x480 and 540x360
-    at 1/2, 800x600 at 1/4. 30k (1/4 at 640x480) gave, on two development scenes at 640x480 (object
-    and street, look hard), F@1 0.423 -> 0.443, P@2 0.939 -> 0.952, pixels within 1 % 0.673 -> 0.687
-    for ~0.8 CPU-s more per view."""
+    pm_pixels: int = 120_000
+    """Pixel budget of the automatic pm_factor: 320x240 and 400x300 run at full resolution, 640x480,
+    540x360 and 800x600 at 1/2, 1152x864 at 1/4. 30k (1/4 at 640x480) gave, on two development scenes
+    at 640x480 (object and street, look hard), F@1 0.423 -> 0.443, P@2 0.939 -> 0.952, pixels within
+    1 % 0.673 -> 0.687 for ~0.8 CPU-s more per view. 80k (1/4 at 800x600) left DTU scan 24's
+    800x600 mask coverage at 0.931 (precision 0.972); 120k gives 0.956 (0.967), affordable since
+    the C kernels (`bench_mvs.py --no-synth --real dtu --methods 'classic;classic:pm_pixels=80000'`)."""
     pm_check: bool = False
     """pm_factor > 1: keep a carried plane only where its full-res ZNCC is >= the current depth's
     minus pm_margin. Off: the fronto-parallel 5x5 window prefers the sweep's depth on slanted
