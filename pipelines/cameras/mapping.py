@@ -286,6 +286,8 @@ def known_camera_structures(rec, database: str, folder: Path, min_angle: float, 
             continue
         free = summary(r, start)["focal"]
         r = with_camera(r, given)
+        if implausible(r, {}) is not None:  # no 3D point left: COLMAP's error 0 would win the comparison
+            continue
         tried.append({**summary(r, start), "focal_free": free})
         if (tried[-1]["registered"], -tried[-1]["error"]) > (chosen["registered"], -chosen["error"]):
             best, chosen = r, tried[-1]

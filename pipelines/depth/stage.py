@@ -338,16 +338,7 @@ def validate(conf: DepthConf) -> None:
                              "training-free methods (classic, classic-sweep), not to the GoMVS network")
         from .classic.options import ClassicConf
 
-        ClassicConf.from_options(conf.method_options)  # unknown names: one line
-        default = ClassicConf()
-        for key, value in conf.method_options.items():  # a wrong type would fail deep inside the method
-            want = type(getattr(default, key))
-            number = (int,) if want is int else (int, float)
-            ok = (isinstance(value, bool) if want is bool else
-                  isinstance(value, number) and not isinstance(value, bool) if want in (int, float) else
-                  isinstance(value, str) if want is str else True)
-            if not ok:
-                raise GomvsError(f"--option {key}={value!r}: expected a {want.__name__} (now {getattr(default, key)!r})")
+        ClassicConf.checked(conf.method_options)  # names, types, the method's own rules: one line each
     if conf.precision not in PRECISIONS:
         raise GomvsError(f"--precision '{conf.precision}': choose fp32, bf16 or fp16")
     if conf.num_views < 2:

@@ -248,7 +248,7 @@ def _normal_agreement(verts: np.ndarray, vnormals: np.ndarray, pts: np.ndarray, 
 
     step = max(1, len(pts) // budget)
     sub = pts[::step]
-    nsub = np.asarray(normals[::step], np.float64)
+    nsub = np.array(normals[::step], np.float64)  # a copy: normalised below, the caller's array is left as it is
     nsub /= np.maximum(np.linalg.norm(nsub, axis=1, keepdims=True), 1e-12)
     tree, out = cKDTree(sub), np.zeros(len(verts))
     for a in range(0, len(verts), 200_000):  # in chunks: [chunk,k,3] temporaries, not [V,k,3]

@@ -75,7 +75,8 @@ def test_c_round_trips_match_the_torch_path(monkeypatch):
     assert bool((t_pixel & ~t_strict).any())  # some votes are within the pixel only
 
 
-@pytest.mark.parametrize("inverse,with_normals,shared", [(True, False, True), (True, True, True), (False, True, False)])
+@pytest.mark.parametrize("inverse,with_normals,shared", [(True, False, True), (True, True, True), (False, True, False),
+                                                        (False, False, False)])
 def test_c_gcp_aggregation_matches_the_torch_path(monkeypatch, inverse, with_normals, shared):
     """gcp_kernels.c gives propagate.aggregate's volume bit for bit (the three cases the cascade runs: stage 1's
     fronto-parallel and normal-guided passes on a shared inverse-depth list, the finer stages'

@@ -236,8 +236,11 @@ def test_method_options_from_the_cli(shared_dir, tmp_path):
     small = ("-w", ws.root, "--method", "classic-sweep", "--views", "0", "--num-views", 3, "--max-size", "96x77",
              "--device", "cpu", "--workers", 1)
     for bad, says in [(("--option", "nope=1"), "unknown method option(s) nope"),
-                      (("--option", "pm_pixels=many"), "pm_pixels='many': expected a int"),
-                      (("--option", "pm_check=1"), "pm_check=1: expected a bool"),
+                      (("--option", "pm_pixels=many"), "pm_pixels='many': expected an integer"),
+                      (("--option", "pm_check=1"), "pm_check=1: expected true or false"),
+                      (("--option", "windows=5"), "windows=5: expected a list"),
+                      (("--option", "dilations=[1,2,4]"), "expected a list of lists"),
+                      (("--option", "windows=[5,5]"), "one entry per stage"),
                       (("--option", "pm_pixels"), "expected NAME=VALUE")]:
         r = invoke(*small, *bad)
         assert r.exit_code == 1 and r.output.count("\n") == 1 and says in r.output, r.output

@@ -179,6 +179,12 @@ def test_mesh_before_fusion_says_what_to_run(tmp_path):
     assert "gomvs fuse" in line
 
 
+def test_trim_normals_out_of_range_is_one_line(tmp_path):
+    """A mean |cos| above 1 would drop every triangle and then blame --trim-cells: say so up front."""
+    line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(tmp_path / "ws"), "--trim-normals", "1.5"]))
+    assert "--trim-normals 1.5" in line and "between 0" in line
+
+
 def test_cloud_without_normals_says_what_to_run(mesh_chain, tmp_path):
     _, ws = mesh_chain
     ws2 = tmp_path / "ws"

@@ -76,7 +76,8 @@ class ClassicConf:
     flat_votes: int = 3
     """Pass 2: a pixel whose reference window is flatter than the image's noise (geometric.flat_windows)
     gets confidence only where at least this many views (the reference's pass-1 depth among them)
-    confirm its depth strictly (within geo_px and geo_rel); 0 = never (the rule before). Clipped
+    confirm its depth strictly (within geo_px and geo_rel; in planar completion, where the candidate is
+    a plane's depth and not the pixel's own, source views only); 0 = never (the rule before). Clipped
     pixels never get any. Against 0, at 640x480 with 16 views, F@1/2/5 and P@2: street hard 8511
     0.393/0.562/0.718, 0.903 -> 0.416/0.583/0.725, 0.889 (2: 0.424/0.587/0.729, 0.868);
     object hard 8501 0.614/0.717/0.826, 0.992 -> 0.619/0.720/0.829, 0.991 (2: 0.624/0.726/0.833,
@@ -166,6 +167,34 @@ class ClassicConf:
             raise GomvsError("classic depth: every stage needs at least 3 hypotheses")
         if self.passes not in (1, 2) or self.geo_views < 1:
             raise GomvsError("classic depth: passes must be 1 or 2 and geo_views at least 1")
+
+    @classmethod
+    def checked(cls, options: dict | None) -> "ClassicConf":
+        """from_options for options a user typed (`--option NAME=VALUE`): an unknown name, a value of
+        the wrong type or shape, or a rule of the method broken is one line (GomvsError), not an error
+        deep inside the method (the dataclass itself checks no types)."""
+        options = dict(options or {})
+        default = cls()
+        unknown = sorted(set(options) - set(default.__dataclass_fields__))
+        if unknown:
+            cls.from_options({k: None for k in unknown})  # its one line naming them and the known ones
+        for key, value in options.items():
+            now = getattr(default, key)
+            want, number = type(now), (int,) if isinstance(now, int) else (int, float)
+            nested = want is tuple and bool(now) and isinstance(now[0], tuple)
+            ok = (isinstance(value, bool) if want is bool else
+                  isinstance(value, number) and not isinstance(value, bool) if want in (int, float) else
+                  isinstance(value, str) if want is str else
+                  isinstance(value, (list, tuple)) and (not nested or all(isinstance(v, (list, tuple)) for v in value))
+                  if want is tuple else True)
+            if not ok:
+                what = {"int": "an integer", "float": "a number", "bool": "true or false", "str": "a string",
+                        "tuple": "a list of lists" if nested else "a list"}.get(want.__name__, want.__name__)
+                raise GomvsError(f"--option {key}={value!r}: expected {what} (now {list(now) if nested else now!r})")
+        try:
+            return cls.from_options(options)  # the method's own checks (one entry per stage ...)
+        except (TypeError, ValueError) as e:
+            raise GomvsError(f"--option: {e}") from None
 
     @classmethod
     def from_options(cls, options: dict | None) -> "ClassicConf":

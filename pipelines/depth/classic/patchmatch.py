@@ -38,6 +38,9 @@ from . import native
 _DIRS = ((0, -1), (0, 1), (-1, 0), (1, 0))  # (dy, dx): up, down, left, right
 
 
+# Pixels per tile of pm_kernels.c (its TILE): plane_cost's scratch holds 3 x this floats. Change both together.
+PM_TILE = 256
+
 def _window(side: int, stride: int) -> list[tuple[int, int]]:
     r = side // 2
     return [(dy * stride, dx * stride) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
@@ -141,7 +144,7 @@ def _plane_cost_c(lib, col: _Colour, src, d, h0, hx, hy) -> torch.Tensor:
     dy, dx, wt, wi, mI, varI = col.c_args
     srcc = src.reshape(S, h, w).contiguous()
     h0, hx, hy, d = h0.contiguous(), hx.contiguous(), hy.contiguous(), d.contiguous()
-    out, buf = torch.empty(S, N, dtype=torch.float32), torch.empty(3 * 256, dtype=torch.float32)  # 3 x TILE
+    out, buf = torch.empty(S, N, dtype=torch.float32), torch.empty(3 * PM_TILE, dtype=torch.float32)
     ptr = lambda t: t.data_ptr()  # noqa: E731
     lib.plane_cost(ptr(srcc), S, h, w, N, ptr(h0), ptr(hx), ptr(hy), dy.numel(), ptr(dy), ptr(dx),
                    ptr(wt), ptr(wi), ptr(mI), ptr(varI), float(col.eps), ptr(d), ptr(out), ptr(buf))

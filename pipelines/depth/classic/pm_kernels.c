@@ -25,7 +25,7 @@ Layouts (float32, C-contiguous):
 
 /* Pixels per tile: a tile's rows of h0/hx/hy, weights and sums (~17 x TILE floats) stay in L1
    while its 4 x 25 (source, offset) passes run; untiled, each pass streamed ~2.6 MB at 320x240. */
-#define TILE 256
+#define TILE 256  /* = PM_TILE in patchmatch.py, which sizes buf: change both together */
 /* max/min as comparisons: GCC 12 vectorises these where fmaxf/fminf block the loop (a NaN
    gives the second operand either way, as fmaxf(NaN, y) = y). */
 #define MAX(a, b) ((a) > (b) ? (a) : (b))

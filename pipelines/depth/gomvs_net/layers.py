@@ -107,7 +107,7 @@ class FeatureNet(nn.Module):
         zero padding [1,8,3,3]: at the top / middle / bottom rows x left / middle / right columns) for
         _tail_fused; cached per weights (a few KB, whatever the image size)."""
         w3, w2, b2 = self.out3.weight, self.inner2.weight[:, :, 0, 0], self.inner2.bias
-        key = (w3.data_ptr(), w3._version, w2.data_ptr(), self.inner2.weight._version, b2._version)
+        key = (w3.data_ptr(), w3._version, w2.data_ptr(), self.inner2.weight._version, b2.data_ptr(), b2._version)
         if self._tail_cache is None or self._tail_cache[0] != key:
             composed = torch.einsum("ocyx,ci->oiyx", w3, w2).contiguous(memory_format=torch.channels_last)
             # Nearest 2x upsampling then a 3x3 conv = per output phase (a, b) a conv of the coarse map:
