@@ -21,66 +21,38 @@ from pathlib import Path
 
 from ...native_build import CKernels
 
-SOURCE = Path(__file__).with_name("pm_kernels.c")
+HERE = Path(__file__).parent
 # -ffp-contract=off: no FMA contraction, so the roundings are the torch path's
 FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared"]
 
 
-def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
-    i, p, f = ctypes.c_int, ctypes.c_void_p, ctypes.c_float
-    lib.plane_cost.argtypes = [p, i, i, i, i, p, p, p, i, p, p, p, p, p, p, f, p, p, p]
-    lib.plane_cost.restype = None
-    return lib
+def _kernels(file: str, what: str, signatures: dict) -> CKernels:
+    """One C file's kernels: ``signatures`` maps each function to its ctypes argument types (all
+    return void); built on first use by native_build.CKernels."""
+    def declare(lib: ctypes.CDLL) -> ctypes.CDLL:
+        for name, argtypes in signatures.items():
+            fn = getattr(lib, name)
+            fn.argtypes, fn.restype = argtypes, None
+        return lib
+
+    return CKernels(HERE / file, FLAGS, declare, what, "the torch path")
 
 
-_kernels = CKernels(SOURCE, FLAGS, _declare, "PatchMatch kernel", "the torch path")
-
-
-def _declare_zncc(lib: ctypes.CDLL) -> ctypes.CDLL:
-    i, li, p, f = ctypes.c_int, ctypes.c_long, ctypes.c_void_p, ctypes.c_float
-    lib.zncc_box.argtypes = [p, li, i, i, i, i, p, p, p, i, f, p, p, p]
-    lib.zncc_box.restype = None
-    lib.best_k_mean.argtypes = [p, i, li, i, p]
-    lib.best_k_mean.restype = None
-    return lib
-
-
-_zncc = CKernels(SOURCE.with_name("zncc_kernels.c"), FLAGS, _declare_zncc, "ZNCC kernel", "the torch path")
+_i, _li, _p, _f = ctypes.c_int, ctypes.c_long, ctypes.c_void_p, ctypes.c_float
+_pm = _kernels("pm_kernels.c", "PatchMatch kernel",
+               {"plane_cost": [_p, _i, _i, _i, _i, _p, _p, _p, _i, _p, _p, _p, _p, _p, _p, _f, _p, _p, _p]})
+_zncc = _kernels("zncc_kernels.c", "ZNCC kernel",
+                 {"zncc_box": [_p, _li, _i, _i, _i, _i, _p, _p, _p, _i, _f, _p, _p, _p],
+                  "best_k_mean": [_p, _i, _li, _i, _p]})
+_geo = _kernels("geo_kernels.c", "round-trip kernel",
+                {"round_trip": [_p, _i, _i, _i, _p, _p, _p, _i, _i, _p, _p, _f, _f, _p]})
+_gcp = _kernels("gcp_kernels.c", "GCP aggregation kernel",
+                {"gcp_aggregate": [_p, _i, _i, _i, _p, _p, _p, _p, _p, _i, _i, _i, _p, _p]})
 
 
 def lib() -> ctypes.CDLL | None:
-    """The loaded kernel library, or None where it cannot be built (then the torch path runs)."""
-    return _kernels.lib()
-
-
-def _declare_geo(lib: ctypes.CDLL) -> ctypes.CDLL:
-    i, p, f = ctypes.c_int, ctypes.c_void_p, ctypes.c_float
-    lib.round_trip.argtypes = [p, i, i, i, p, p, p, i, i, p, p, f, f, p]
-    lib.round_trip.restype = None
-    return lib
-
-
-_geo = CKernels(SOURCE.with_name("geo_kernels.c"), FLAGS, _declare_geo, "round-trip kernel", "the torch path")
-
-
-def geo_lib() -> ctypes.CDLL | None:
-    """The loaded round-trip kernel (geo_kernels.c), or None (then geometric.py's torch path runs)."""
-    return _geo.lib()
-
-
-def _declare_gcp(lib: ctypes.CDLL) -> ctypes.CDLL:
-    i, p = ctypes.c_int, ctypes.c_void_p
-    lib.gcp_aggregate.argtypes = [p, i, i, i, p, p, p, p, p, i, i, i, p, p]
-    lib.gcp_aggregate.restype = None
-    return lib
-
-
-_gcp = CKernels(SOURCE.with_name("gcp_kernels.c"), FLAGS, _declare_gcp, "GCP aggregation kernel", "the torch path")
-
-
-def gcp_lib() -> ctypes.CDLL | None:
-    """The loaded GCP aggregation kernel (gcp_kernels.c), or None (then propagate.py's torch path runs)."""
-    return _gcp.lib()
+    """The loaded PatchMatch kernel (pm_kernels.c), or None where it cannot be built (then the torch path runs)."""
+    return _pm.lib()
 
 
 def zncc_lib() -> ctypes.CDLL | None:
@@ -88,9 +60,17 @@ def zncc_lib() -> ctypes.CDLL | None:
     return _zncc.lib()
 
 
+def geo_lib() -> ctypes.CDLL | None:
+    """The loaded round-trip kernel (geo_kernels.c), or None (then geometric.py's torch path runs)."""
+    return _geo.lib()
+
+
+def gcp_lib() -> ctypes.CDLL | None:
+    """The loaded GCP aggregation kernel (gcp_kernels.c), or None (then propagate.py's torch path runs)."""
+    return _gcp.lib()
+
+
 def reset() -> None:
     """Forget the loaded state (tests switch the path with GOMVS_NATIVE)."""
-    _kernels.reset()
-    _zncc.reset()
-    _geo.reset()
-    _gcp.reset()
+    for k in (_pm, _zncc, _geo, _gcp):
+        k.reset()
