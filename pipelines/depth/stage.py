@@ -119,7 +119,7 @@ GOMVS_FUSION_CONF = 0.03
 def fusion_conf_thresh(conf: DepthConf, method: str) -> float:
     """The confidence threshold fusion should default to for this method's maps (in the manifest)."""
     if method in ("classic", "classic-sweep"):
-        from .classic.mvs import conf_for
+        from .classic.options import conf_for
 
         return conf_for(replace(conf, method=method)).fusion_thresh
     return GOMVS_FUSION_CONF
@@ -321,10 +321,9 @@ def options_of(conf: DepthConf, method: str) -> dict:
     if method in ("classic", "classic-sweep"):
         # The resolved options, defaults included: a new default in a later release must re-key the
         # maps an older one cached (method_options holds only what the user typed).
-        from .classic.options import ClassicConf  # not .mvs: a cache hit must not load torch
+        from .classic.options import conf_for  # not .mvs: a cache hit must not load torch
 
-        given = dict(conf.method_options, **({"passes": 1} if method == "classic-sweep" else {}))
-        resolved = asdict(ClassicConf.from_options(given))
+        resolved = asdict(conf_for(replace(conf, method=method)))
         resolved.pop("threads")  # how many threads compute it, not what is computed
         opts["classic"] = resolved
     return opts

@@ -24,7 +24,7 @@ from pipelines.errors import GomvsError
 
 from . import cost as C
 from . import geometric, patchmatch, planar
-from .options import ClassicConf
+from .options import ClassicConf, conf_for
 from .propagate import aggregate, normals
 
 
@@ -333,16 +333,6 @@ def predict(sample: dict, conf: ClassicConf | None = None) -> dict:
                        None if sample.get("normal") is None else torch.as_tensor(sample["normal"]))
     return _mask_padding({"depth": out["depth"], "confidence": out["confidence"],
                           "confidence_stages": out["confidence_stages"]}, sample)
-
-
-def conf_for(depth_conf) -> ClassicConf:
-    """The ClassicConf of a depth-stage conf: `method_options`, and passes=1 for `classic-sweep`."""
-    options = dict(getattr(depth_conf, "method_options", None) or {})
-    if getattr(depth_conf, "method", None) == "classic-sweep":
-        if options.get("passes", 1) != 1:
-            raise GomvsError("--method classic-sweep is the one-pass method; drop the passes option")
-        options["passes"] = 1
-    return ClassicConf.from_options(options)
 
 
 def make_backend(depth_conf, device: torch.device | None = None):

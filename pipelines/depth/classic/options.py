@@ -209,3 +209,13 @@ class ClassicConf:
             if isinstance(v, list):
                 options[k] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
         return cls(**options)
+
+
+def conf_for(depth_conf) -> ClassicConf:
+    """The ClassicConf of a depth-stage conf: `method_options`, and passes=1 for `classic-sweep`."""
+    options = dict(getattr(depth_conf, "method_options", None) or {})
+    if getattr(depth_conf, "method", None) == "classic-sweep":
+        if options.get("passes", 1) != 1:
+            raise GomvsError("--method classic-sweep is the one-pass method; drop the passes option")
+        options["passes"] = 1
+    return ClassicConf.from_options(options)
