@@ -218,6 +218,7 @@ def test_normals_subset_run_adds_to_the_others(ws):
 
 # ------------------------------------------------------------------------------------- case 5: staging
 def test_failing_run_keeps_another_runs_resumable_views(ws, monkeypatch, tmp_path):
+    from pipelines.depth import job as depth_job
     from pipelines.depth import stage as depth_stage
 
     real, calls = depth_stage.write_result, []
@@ -228,11 +229,11 @@ def test_failing_run_keeps_another_runs_resumable_views(ws, monkeypatch, tmp_pat
         calls.append(sample["view_id"])
         real(run, sample, result)
 
-    monkeypatch.setattr(depth_stage, "write_result", interrupted_after_two)
+    monkeypatch.setattr(depth_job, "write_result", interrupted_after_two)
     # --workers 1: the patched writer exists only in this process, so the views must be written here.
     r = gomvs("depth", "-w", ws, *ARGS, "--num-views", "4", "--workers", "1")
     assert r.exit_code == 130, r.output
-    monkeypatch.setattr(depth_stage, "write_result", real)
+    monkeypatch.setattr(depth_job, "write_result", real)
     staged = sorted((ws / ".staging").glob("depth-*"))
     assert len(staged) == 1 and len(list((staged[0] / "depth").glob("*.pfm"))) == 2
     broken = tmp_path / "broken.ckpt"

@@ -18,7 +18,7 @@ from ..lazy import lazy_import
 from ..workspace import Workspace
 
 if TYPE_CHECKING:
-    from .stage import DepthConf
+    from .options import DepthConf
 
 cv2 = lazy_import("cv2")
 torch = lazy_import("torch")

@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from helpers import forget_file_records
 
 from gomvs_cli.main import cli
+from pipelines.depth import job as depth_job
 from pipelines.depth import stage as depth_stage
 from pipelines.errors import GomvsError
 from pipelines.io import Camera, read_cam, read_pfm, write_cam, write_image, write_normal, write_pair
@@ -268,12 +269,12 @@ def test_resume_keeps_finished_views(shared_dir, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         real(run, sample, result)
 
-    monkeypatch.setattr(depth_stage, "write_result", flaky)
+    monkeypatch.setattr(depth_job, "write_result", flaky)
     with pytest.raises(KeyboardInterrupt):
         depth_stage.run(ws, conf)
     assert ws.key("depth") is None and not ws.path("depth").exists()  # nothing half-committed
     second = []
-    monkeypatch.setattr(depth_stage, "write_result", lambda run, s, r: (second.append(s["view_id"]), real(run, s, r)))
+    monkeypatch.setattr(depth_job, "write_result", lambda run, s, r: (second.append(s["view_id"]), real(run, s, r)))
     m = depth_stage.run(ws, conf).manifest
     assert m["resumed_views"] == 1 and ws.path("depth", "00000001.pfm").exists()
     assert calls == [0, 1] and second == [1]  # view 0 was kept, not recomputed

@@ -1,0 +1,180 @@
+"""The depth stage's per-view job: one batch of reference views -> their files in staging.
+
+:class:`DepthJob` runs wherever :mod:`pipelines.parallel` sends it (this process, local workers, a
+Ray node). Two-pass methods run it twice: ``phase="pass1"`` writes each view's pass-1 depth into
+staging, ``phase="pass2"`` refines each view against its own and its sources' pass-1 maps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .. import parallel, preview
+from ..errors import GomvsError
+from ..io import pfm_is_complete, read_pfm, view_name, write_pfm
+from ..lazy import lazy_import
+from ..workspace import Workspace
+from .options import DepthConf
+from .views import ViewPlan, prepare_sample
+
+cv2 = lazy_import("cv2")
+torch = lazy_import("torch")
+
+
+def make_backend(conf: DepthConf, method: str, device: torch.device):
+    """The predict callable of the chosen method."""
+    if method == "gomvs":
+        from .gomvs_net.backend import make_backend as make
+    else:
+        from .classic.mvs import make_backend as make
+    return make(replace(conf, method=method), device)
+
+
+def _files(v: int) -> list[str]:
+    return [f"depth/{view_name(v)}.pfm", f"confidence/{view_name(v)}.pfm"]
+
+
+def _pass1_file(v: int) -> str:
+    """Pass-1 depth of a two-pass method, kept in staging (not an output; gone at commit)."""
+    return f"pass1/{view_name(v)}.pfm"
+
+
+def read_pass1(staging: Path, v: int, hw: tuple[int, int], padded: tuple[int, int], device) -> torch.Tensor | None:
+    """A view's pass-1 depth resized (nearest) to the sample's real size and zero-padded: [H,W] or None."""
+    p = Path(staging) / _pass1_file(v)
+    if not pfm_is_complete(p):
+        return None
+    d = read_pfm(p)
+    h, w = hw
+    if d.shape != (h, w):
+        d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
+    out = np.zeros(padded, np.float32)
+    out[:h, :w] = d
+    return torch.from_numpy(out).to(device)
+
+
+def pass1_todo(staging: Path, todo: list[ViewPlan], plans: list[ViewPlan]) -> list[ViewPlan]:
+    """The views pass 1 still has to compute: each pending view and its sources (also outside
+    --views, when they have a plan), without a pass-1 map in staging yet. A source without a plan
+    (no sources of its own) goes without: pass 2 then runs without its depth."""
+    by_id = {p.view: p for p in plans}
+    need = list(dict.fromkeys(v for p in todo for v in [p.view, *p.sources] if v in by_id))
+    return [by_id[v] for v in need if not pfm_is_complete(Path(staging) / _pass1_file(v))]
+
+
+def write_result(run, sample: dict, result: dict) -> None:
+    """Crop back to the real pixels and write confidences, previews, then the depth PFM last."""
+    h, w = sample["valid_hw"]
+    name = view_name(sample["view_id"])
+
+    def crop(t) -> np.ndarray:
+        a = t.detach().float().cpu().numpy() if torch.is_tensor(t) else np.asarray(t, np.float32)
+        return np.ascontiguousarray(a[:h, :w]).astype(np.float32)
+
+    depth = np.nan_to_num(crop(result["depth"]), nan=0.0, posinf=0.0, neginf=0.0)
+    depth[depth < 0] = 0.0
+    conf = np.clip(np.nan_to_num(crop(result["confidence"])), 0.0, 1.0)
+    for s, c in enumerate(result.get("confidence_stages") or [], start=1):
+        c = np.clip(np.nan_to_num(crop(c)), 0.0, 1.0)
+        write_pfm(run.out("confidence", f"{name}_{s}.pfm"), c)
+        preview.confidence_png(run.out("confidence", f"{name}_{s}.png"), c)
+    preview.confidence_png(run.out("confidence", f"{name}.png"), conf)
+    preview.depth_png(run.out("depth", f"{name}.png"), depth)
+    write_pfm(run.out("confidence", f"{name}.pfm"), conf)
+    write_pfm(run.out("depth", f"{name}.pfm"), depth)
+
+
+# ------------------------------------------------------------------------------------ the per-view job
+@dataclass
+class DepthJob:
+    """One batch of reference views -> their files in staging, wherever it runs (parallel.py).
+
+    Picklable: it carries paths and options; the backend (a loaded checkpoint) is built on first
+    use in the process that runs it and kept there for the next batch.
+    """
+
+    root: str
+    staging: str
+    conf: DepthConf
+    method: str
+    device: str
+    """cpu | cuda[:N] | auto (Ray: the task's node decides; a GPU task sees its GPU as cuda)."""
+    threads: int | None = None
+    """torch threads of this worker; the training-free method follows it unless its options fix one."""
+    phase: str | None = None
+    """Two-pass methods: "pass1" writes pass-1 depth into staging, "pass2" refines with it; None = one pass."""
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
+
+    def backend(self, device: torch.device):
+        if getattr(self, "_predict", None) is None:
+            conf = self.conf
+            if self.method in ("classic", "classic-sweep") and self.threads and "threads" not in conf.method_options:
+                conf = replace(conf, method_options={**conf.method_options, "threads": self.threads})
+            self._predict = make_backend(conf, self.method, device)
+        return self._predict
+
+    def __call__(self, batch: list[ViewPlan]) -> list[int]:
+        spec = self.device
+        if spec == "auto":
+            spec = "cuda" if torch.cuda.is_available() else "cpu"
+        device = torch.device(spec)
+        predict = self.backend(device)
+        if getattr(self, "_ws", None) is None:  # one per worker: it caches the sfm manifest's layout
+            self._ws = Workspace(self.root)
+        ws, out = self._ws, parallel.StagingDir(self.staging)
+        if self.phase is not None:
+            for p in batch:
+                self._two_pass(ws, out, predict, p, device)
+            return [p.view for p in batch]
+        batched = getattr(predict, "predict_batch", None) if len(batch) > 1 else None
+        samples = [prepare_sample(ws, p, self.conf, device) for p in batch]
+        results = batched(samples) if batched else [predict(s) for s in samples]
+        for s, r in zip(samples, results):
+            write_result(out, s, r)
+        return [p.view for p in batch]
+
+
+    def _two_pass(self, ws: Workspace, out, predict, p: ViewPlan, device: torch.device) -> None:
+        s = prepare_sample(ws, p, self.conf, device)
+        if self.phase == "pass1":
+            h, w = s["valid_hw"]
+            d = np.nan_to_num(predict(s)["depth"].detach().float().cpu().numpy()[:h, :w], nan=0.0, posinf=0.0,
+                              neginf=0.0)
+            write_pfm(out.out(_pass1_file(p.view)), np.ascontiguousarray(np.maximum(d, 0)).astype(np.float32))
+            return
+        padded = tuple(s["imgs"].shape[-2:])
+        depth1 = read_pass1(self.staging, p.view, s["valid_hw"], padded, device)
+        if depth1 is None:
+            raise GomvsError(f"{self.staging}: pass-1 depth of view {view_name(p.view)} is missing; rerun")
+        srcs = [read_pass1(self.staging, u, s["valid_hw"], padded, device) for u in p.sources]
+        write_result(out, s, predict.refine(s, depth1, srcs))
+
+
+def job_device(conf: DepthConf, plan: parallel.Plan, device: torch.device) -> str:
+    """The device a job asks for: the driver's choice locally; on Ray "auto" is left to each node."""
+    if plan.backend == "ray":
+        return "auto" if conf.device == "auto" else device.type
+    return str(device)
+
+
+def wants_gpu(conf: DepthConf, plan: parallel.Plan, device: torch.device) -> bool | None:
+    if plan.backend == "ray" and conf.device == "auto":
+        return None  # a GPU per task when the cluster has GPUs
+    return device.type == "cuda"
+
+
+def check_complete(staging: Path, views: list[int]) -> None:
+    """Every view's PFMs are whole where the driver reads them (a node's write on shared storage
+    that did not arrive is recomputed by the rerun, never committed)."""
+    bad = [v for v in views if not all(pfm_is_complete(Path(staging) / f) for f in _files(v))]
+    for v in bad:
+        for f in _files(v):
+            (Path(staging) / f).unlink(missing_ok=True)
+    if bad:
+        raise GomvsError(f"{staging}: the depth of {len(bad)} view(s) (e.g. {view_name(bad[0])}) did not arrive "
+                         "complete; is the workspace on storage every node shares? rerun to compute them")
