@@ -119,10 +119,11 @@ def _per_area(m: dict, far: bool) -> str:
 
 def _sources(m: dict) -> str:
     """Where a mesh's errors come from (mesh_scores with cloud=): the cloud's error at the point nearest
-    each vertex, and the far area that lies on right points (made by the mesher; the rest is on wrong ones)."""
+    each vertex, the vertex median weighted like the points (a mesh sampled as densely as the cloud), and the far area that lies on right points (made by the mesher; the rest is on wrong ones)."""
     if "far_area_own" not in m:
         return ""
-    return (f"; cloud at the vertices {1000 * m['accuracy_median_cloud_at_vertices']:.2f} mm, far on right points "
+    return (f"; cloud at the vertices {1000 * m['accuracy_median_cloud_at_vertices']:.2f} mm, vertices weighted like "
+            f"the points {1000 * m['accuracy_median_point_weighted']:.2f} mm, far on right points "
             f"{100 * m['far_area_own']:.2f} %")
 
 

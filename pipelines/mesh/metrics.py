@@ -84,8 +84,12 @@ def mesh_scores(vertices, triangles, gt_vertices, gt_triangles, gt_points, tol: 
     With ``cloud`` = (xyz [N,3], distance of each point to GT [N]), the points the mesh was made
     from, also where its errors come from: far_area_own, the area farther than ``tol`` whose
     nearest point is itself within ``tol`` (surface the mesher made wrong; the rest of far_area
-    lies on points that are wrong already), and accuracy_median_cloud_at_vertices, the median GT
-    distance of the point nearest each vertex (the cloud as the mesh samples it)."""
+    lies on points that are wrong already), accuracy_median_cloud_at_vertices, the median GT
+    distance of the point nearest each vertex (the cloud as the mesh samples it), and
+    accuracy_median_point_weighted, the vertex median with each vertex weighted by the points within
+    one median edge length of it: what a mesh of the same surface whose vertices were spread like the
+    points (dense where the cloud is) would score; beside the cloud's per-point median it says how
+    much of a per-vertex gap is where the vertices are rather than where the surface is."""
     v_dist = distance_to_mesh(vertices, gt_vertices, gt_triangles)
     on_mesh = sample_triangles(np.asarray(vertices), np.asarray(triangles), samples)
     s_dist = distance_to_mesh(on_mesh, gt_vertices, gt_triangles)
@@ -104,8 +108,12 @@ def mesh_scores(vertices, triangles, gt_vertices, gt_triangles, gt_points, tol: 
         tree = cKDTree(np.asarray(xyz, np.float64))
         near_far = np.asarray(p_dist)[tree.query(on_mesh[far], workers=-1)[1]] > tol
         out["far_area_own"] = float((~near_far).sum() / len(s_dist))
-        out["accuracy_median_cloud_at_vertices"] = float(np.median(
-            np.asarray(p_dist)[tree.query(np.asarray(vertices, np.float64), workers=-1)[1]]))
+        vv = np.asarray(vertices, np.float64)
+        out["accuracy_median_cloud_at_vertices"] = float(np.median(np.asarray(p_dist)[tree.query(vv, workers=-1)[1]]))
+        e = vv[np.asarray(triangles)[:, [0, 1, 2]]] - vv[np.asarray(triangles)[:, [1, 2, 0]]]  # [T,3,3] edges
+        edge = float(np.median(np.linalg.norm(e, axis=2)))
+        w = tree.query_ball_point(vv, edge, workers=-1, return_length=True)  # [V] points near each vertex
+        out["accuracy_median_point_weighted"] = weighted_median(v_dist, w) if w.sum() > 0 else float("nan")
     return out
 
 

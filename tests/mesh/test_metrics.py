@@ -95,3 +95,25 @@ def test_far_area_is_split_by_whether_the_points_under_it_are_wrong():
                              cloud=(pts, metrics.distance_to_mesh(pts, gv, gt)))
     assert abs(ms["far_area"] - 0.31) < 0.01 and abs(ms["far_area_own"] - 0.139) < 0.01, ms
     assert ms["accuracy_median_cloud_at_vertices"] < 1e-6, ms
+
+
+def test_point_weighted_vertex_median_samples_the_surface_like_the_cloud():
+    """One even grid over the GT plane, 0.5 mm above it on x < -0.2 (40 % of the area) and 5 mm above
+    on the rest; the points lie on the GT, 16x denser on the left part. Per vertex the median is the
+    right part's 5 mm (60 % of the vertices); weighted by the points near each vertex, the left part
+    holds 0.4 * 16 / (0.4 * 16 + 0.6) = 91 % of the weight, so the median is its 0.5 mm: the same
+    surface, scored as if its vertices were spread like the points."""
+    gv, gt = _plane()
+    n = 201
+    x, y = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))
+    V = np.column_stack([x.ravel(), y.ravel(), np.where(x < -0.2 + 1e-9, 0.0005, 0.005).ravel()])
+    i = np.arange(n * n).reshape(n, n)[:-1, :-1].ravel()
+    T = np.vstack([np.column_stack([i, i + 1, i + n + 1]), np.column_stack([i, i + n + 1, i + n])]).astype(np.int32)
+    rng = np.random.default_rng(3)
+    left = np.column_stack([rng.uniform([-1, -1], [-0.2, 1], (64_000, 2)), np.zeros(64_000)])
+    right = np.column_stack([rng.uniform([-0.2, -1], [1, 1], (6_000, 2)), np.zeros(6_000)])
+    pts = np.vstack([left, right])
+    gp = np.column_stack([rng.uniform(-1, 1, (5_000, 2)), np.zeros(5_000)])
+    ms = metrics.mesh_scores(V, T, gv, gt, gp, TOL, samples=20_000, cloud=(pts, np.zeros(len(pts))))
+    assert abs(ms["accuracy_median"] - 0.005) < 1e-6, ms
+    assert abs(ms["accuracy_median_point_weighted"] - 0.0005) < 1e-6, ms
