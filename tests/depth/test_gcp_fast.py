@@ -268,3 +268,129 @@ print(before, rss())
     p = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
     before, after = (float(x) for x in p.stdout.split()[-2:])
     assert before - after > 20, (before, after)  # most of the 32 MB of holes went back to the OS
+
+
+@pytest.mark.skipif(not Path("/proc/self/statm").exists() or platform.libc_ver()[0] != "glibc",
+                    reason="glibc heap policy, read through /proc")
+def test_reuse_freed_reuses_pages_then_returns_them():
+    """gomvs_net.heap.reuse_freed: inside, an 8 MB block freed and allocated again reuses its pages
+    (about one block's worth of minor faults for 12 rounds; with the policy alone each round faults
+    in a fresh mmap); after it, the free pages are back with the OS."""
+    script = r'''
+import os, resource
+import torch
+from pipelines.depth.gomvs_net import heap
+def rss():
+    return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+def rounds():
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(12):
+        t = torch.ones(2 << 20); del t  # 8 MB, written, freed
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+assert heap.bound_heap()
+plain = rounds()
+base = rss()
+with heap.reuse_freed():
+    reused = rounds()
+    held = rss()
+after = rss()
+print(plain, reused, held - base, after - base)
+'''
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    p = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+    plain, reused, held, after = (float(x) for x in p.stdout.split()[-4:])
+    page_faults_per_block = (8 << 20) / os.sysconf("SC_PAGE_SIZE")
+    assert plain > 10 * page_faults_per_block, plain
+    assert reused < 3 * page_faults_per_block, reused
+    assert held > 6 and after < 2, (held, after)  # the freed block stayed resident only inside
+
+
+def _unet_inputs(d=5, h=24, w=40):
+    x, hyp, n, K = _inputs(b=1, c=1, d=d, h=h, w=w)
+    return x, hyp, n, K
+
+
+def _random_bn(net):
+    g = torch.Generator().manual_seed(4)
+    for m in net.modules():
+        if isinstance(m, GoConv3D) and m.bn is not None:
+            m.bn.running_mean.copy_(torch.rand(m.bn.num_features, generator=g) * 0.2 - 0.1)
+            m.bn.running_var.copy_(torch.rand(m.bn.num_features, generator=g) + 0.5)
+
+
+@needs_native
+def test_unet_volumes_in_the_arena_give_the_same_logits(monkeypatch):
+    """GCACostRegNet with an arena.VolumeArena (the encoder's volumes placed in one buffer, regions
+    reused as volumes die) gives the logits bit for bit, twice over the same buffer, and the buffer
+    is the c0 + conv1 + c2 volumes, i.e. what is live at the U-Net's peak. A slot that overlaps a
+    live volume (c4 over t3, which conv4 reads) changes the result."""
+    from pipelines.depth.gomvs_net import arena as arena_mod
+    from pipelines.depth.gomvs_net.layers import GCACostRegNet
+
+    torch.manual_seed(0)
+    net = GCACostRegNet().eval()
+    _random_bn(net)
+    x, hyp, n, K = _unet_inputs()
+    a = arena_mod.VolumeArena()
+    with torch.inference_mode():
+        want = net(x, hyp, n, K)
+        got = net(x, hyp, n, K, a)
+        again = net(x, hyp, n, K, a)
+    assert torch.equal(got, want) and torch.equal(again, want)
+    s = net.out_shapes(x)
+    assert a._buf.numel() == sum(torch.Size(s[k]).numel() for k in ("c0", "t1", "c2"))
+    assert got.data_ptr() != a._buf.data_ptr()  # the logits are not in the buffer
+
+    import pipelines.depth.gomvs_net.layers as layers_mod
+
+    def overlapping(arena, shapes):  # c4 placed over t3 (the layer that writes c4 reads t3)
+        slots = arena_mod.unet_slots(arena, shapes)
+        slots["c4"] = slots["t3"].reshape(-1)[:torch.Size(shapes["c4"]).numel()].view(shapes["c4"])
+        return slots
+
+    monkeypatch.setattr(layers_mod, "unet_slots", overlapping)
+    with torch.inference_mode():
+        bad = net(x, hyp, n, K, arena_mod.VolumeArena())
+    assert not torch.equal(bad, want)
+
+
+@pytest.mark.parametrize("h, w", [(24, 40), (20, 36), (9, 13)])
+def test_unet_slots_never_overlap_two_live_volumes(h, w):
+    """arena.unet_slots: every pair of volumes live at the same time occupies disjoint memory, also
+    for sizes whose strided levels round up."""
+    from pipelines.depth.gomvs_net import arena as arena_mod
+    from pipelines.depth.gomvs_net.layers import GCACostRegNet
+
+    net = GCACostRegNet()
+    shapes = net.out_shapes(torch.empty(1, 1, 4, h, w))
+    slots = arena_mod.unet_slots(arena_mod.VolumeArena(), shapes)
+
+    def span(t):
+        return t.data_ptr(), t.data_ptr() + t.numel() * t.element_size()
+
+    # Layer by layer, what is live while it writes its output (its input, the skips, the output).
+    live = [("c0",), ("c0", "t1"), ("c0", "t1", "c2"), ("c0", "c2", "t3"), ("c0", "c2", "t3", "c4"),
+            ("c0", "c2", "c4", "t5"), ("c0", "c2", "c4", "t5", "x6"), ("c0", "c2", "c4", "x6")]
+    for group in live:
+        for i, p in enumerate(group):
+            for q in group[i + 1:]:
+                (a0, a1), (b0, b1) = span(slots[p]), span(slots[q])
+                assert a1 <= b0 or b1 <= a0, (p, q, h, w)
+
+
+@pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="RSS read through /proc")
+def test_arena_discard_returns_a_dead_regions_pages():
+    """VolumeArena.discard: the pages inside a dead region leave the resident set at once (so the
+    U-Net's last layers hold what freeing its volumes held); the rest of the buffer is untouched."""
+    from pipelines.depth.gomvs_net.arena import VolumeArena
+
+    def rss():
+        return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    a = VolumeArena()
+    buf = a.flat(6 << 20)  # 24 MB
+    buf.fill_(1.0)
+    before = rss()
+    a.discard(buf[1 << 20:5 << 20])  # 16 MB in the middle
+    assert before - rss() > 12
+    assert float(buf[: 1 << 20].sum()) == 1 << 20 and float(buf[5 << 20:].sum()) == 1 << 20

@@ -175,7 +175,8 @@ def native_applies(x: Tensor, weight: Tensor) -> bool:
 def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: Tensor, stride: int = 1,
                     inverse: bool = False, max_elems: int | None = None, scale: Tensor | None = None,
                     shift: Tensor | None = None, relu: bool = False, shuffle: bool = False,
-                    res: Tensor | None = None, res_inplace: bool = False, label: str | None = None) -> Tensor:
+                    res: Tensor | None = None, res_inplace: bool = False, label: str | None = None,
+                    out: Tensor | None = None) -> Tensor:
     """:func:`gcp_conv_fast` with the gather and the epilogue in C (native/gcp_kernels.c), per band:
     gather [M, 9C] -> GEMM [M, 3 C_out] (torch) -> depth taps, BN affine, ReLU, pixel shuffle
     (``shuffle``: physical output [B,2h',2w',D,C_out/4]) and skip addition (``res``, physical like the
@@ -183,7 +184,8 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
     in weight's dtype. ``res_inplace``: the sum is written over ``res`` (when it is a contiguous
     float32 tensor), which the caller no longer needs; the U-Net's skips at full resolution are its
     largest volumes, so this saves one of them at the memory peak. ``label``: the layer's name in the
-    per-layer profile (profile.layer; with its input's D and size).
+    per-layer profile (profile.layer; with its input's D and size). ``out``: a contiguous float32
+    buffer of the output's physical shape to write into (arena.unet_slots; not with an in-place res).
     """
     lib = native.lib()
     b, c, d, h, w = x.shape
@@ -208,7 +210,12 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
         assert res.shape == shape, (res.shape, shape)
         inplace = res_inplace and res.dtype == torch.float32 and res.is_contiguous()
         res = res.float().contiguous()
-    out = res if res is not None and inplace else torch.empty(shape, dtype=torch.float32)
+    if res is not None and inplace:
+        out = res
+    elif out is not None:
+        assert out.shape == shape and out.dtype == torch.float32 and out.is_contiguous(), (out.shape, shape)
+    else:
+        out = torch.empty(shape, dtype=torch.float32)
     sc = None if scale is None else scale.float().contiguous()
     sh = None if shift is None else shift.float().contiguous()
     geo = [(hyp[i].data_ptr(), normal[i].data_ptr(), kf[i][0][0], kf[i][1][1], kf[i][0][2], kf[i][1][2])

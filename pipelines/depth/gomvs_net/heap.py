@@ -20,12 +20,17 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+from contextlib import contextmanager
 
 DEFAULT_THRESHOLD = 4 << 20
-M_MMAP_THRESHOLD = -3  # mallopt parameter (malloc.h)
+M_TRIM_THRESHOLD = -1  # mallopt parameters (malloc.h)
+M_MMAP_THRESHOLD = -3
+TRIM_DEFAULT = 128 * 1024  # glibc's M_TRIM_THRESHOLD default
+REUSE_MMAP = 32 << 20  # glibc's largest mmap threshold (64-bit)
 
 _done = False
 _on = False  # the policy was set (glibc, threshold > 0)
+_threshold = DEFAULT_THRESHOLD
 _libc = None
 
 
@@ -45,7 +50,7 @@ def _glibc():
 
 def bound_heap() -> bool:
     """Set the mmap threshold once per process (glibc only); True when it was set."""
-    global _done, _on
+    global _done, _on, _threshold
     if _done:
         return False
     _done = True
@@ -57,7 +62,34 @@ def bound_heap() -> bool:
         return False
     libc = _glibc()
     _on = libc is not None and bool(libc.mallopt(M_MMAP_THRESHOLD, threshold))
+    _threshold = threshold
     return _on
+
+
+@contextmanager
+def reuse_freed():
+    """Within the block, blocks up to 32 MB come from the heap and freed ones stay there, so the next
+    allocation of the same size reuses their pages instead of faulting in fresh ones; at the end the
+    policy is restored and the free pages go back to the OS (:func:`trim`).
+
+    For phases far below the forward's memory peak that allocate and free the same sizes over and
+    over: the feature net (5 views, 3 passes per layer in bf16) faulted in ~290 MB of fresh pages per
+    640x512 forward, a fifth of the forward's minor faults (now ~50 MB). A no-op where the policy
+    is off. Cost: a freed block left between live ones is a hole in the heap after the block; glibc
+    may serve a later large block from it, which then stays resident when freed until the next
+    :func:`trim` (the forward trims before each U-Net): +7 MB at the 640x512 peak."""
+    if not _on:
+        yield
+        return
+    libc = _glibc()
+    libc.mallopt(M_MMAP_THRESHOLD, REUSE_MMAP)
+    libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+    try:
+        yield
+    finally:
+        libc.mallopt(M_TRIM_THRESHOLD, TRIM_DEFAULT)
+        libc.mallopt(M_MMAP_THRESHOLD, _threshold)
+        trim()
 
 
 def trim() -> bool:

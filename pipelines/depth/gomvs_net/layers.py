@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from . import gcp, gcp_fast, native, profile
+from .arena import unet_slots
 
 
 @dataclass
@@ -250,11 +251,13 @@ class GoConv3D(nn.Module):
         return scale.repeat_interleave(repeat), shift.repeat_interleave(repeat)
 
     def fast_forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, repeat: int = 1,
-                     shuffle: bool = False, res: Tensor | None = None, consume_res: bool = False) -> Tensor | None:
+                     shuffle: bool = False, res: Tensor | None = None, consume_res: bool = False,
+                     out: Tensor | None = None) -> Tensor | None:
         """The "banded" path in eval mode with BN + ReLU (+ pixel shuffle, + skip ``res``, logical
         [B,C,D,H,W]) fused into each band: physical [B,h',w',D,C_out*repeat] (shuffled: [B,2h',2w',D,C_out]);
         None where it does not apply (training, other impls). ``consume_res``: the C path may write
-        the result over res's storage."""
+        the result over res's storage. ``out``: the C path writes into this physical buffer
+        (arena.unet_slots); the other paths ignore it."""
         scale, shift = self.bn_affine(repeat)
         if self.opts.impl != "banded" or (self.bn is not None and scale is None):
             return None
@@ -263,7 +266,7 @@ class GoConv3D(nn.Module):
         # ReLU commutes with the pixel shuffle, so the up-conv can fuse it too.
         if gcp_fast.native_applies(x, w):
             return gcp_fast.gcp_conv_native(x, hyp, normal, K, w, self.stride, o.inverse, o.max_elems, scale, shift,
-                                            self.relu, shuffle, res_pm, consume_res, self.label)
+                                            self.relu, shuffle, res_pm, consume_res, self.label, out)
         y = gcp_fast.gcp_conv_fast(x, hyp, normal, K, w, self.stride, o.inverse, o.max_elems, scale, shift, self.relu)
         if shuffle:
             y = gcp_fast.pixel_shuffle_pixel_major(y)
@@ -274,8 +277,9 @@ class GoConv3D(nn.Module):
             y = self.bn(y)
         return F.relu(y, inplace=True) if self.relu else y
 
-    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
-        y = self.fast_forward(x, hyp, normal, K)
+    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, out: Tensor | None = None) -> Tensor:
+        """``out``: physical [B,h',w',D,C_out] buffer the C path writes into (else a new volume)."""
+        y = self.fast_forward(x, hyp, normal, K, out=out)
         if y is not None:
             return gcp_fast.to_logical(y)
         return self.post(self.aggregate(x, hyp, normal, K))
@@ -348,17 +352,36 @@ class GCACostRegNet(nn.Module):
         for name, m in self.named_children():
             m.label = name
 
-    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor) -> Tensor:
+    def out_shapes(self, x: Tensor) -> dict[str, tuple[int, ...]]:
+        """Physical [B,h',w',D,C_out] shapes of the encoder's outputs for input x [B,C,D,h,w]: c0, t1
+        (conv1), c2, t3 (conv3), c4, t5 (conv5), x6 (conv6)."""
+        b, _, d, h, w = x.shape
+        shapes = {}
+        for key, layer in zip(("c0", "t1", "c2", "t3", "c4", "t5", "x6"),
+                              (self.conv0, self.conv1, self.conv2, self.conv3, self.conv4, self.conv5, self.conv6)):
+            h, w = gcp._out_size(h, layer.stride), gcp._out_size(w, layer.stride)
+            shapes[key] = (b, h, w, d, layer.conv3d.weight.shape[0])
+        return shapes
+
+    def forward(self, x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, arena=None) -> Tensor:
+        """``arena``: an arena.VolumeArena; in eval on CPU the encoder's volumes are then placed in it
+        (arena.py: the pages of one forward's volumes are faulted in once, not per layer)."""
         g = geometry_pyramid(hyp, normal, K)
-        c0 = self.conv0(x, *g[0])
-        c2 = self.conv2(self.conv1(c0, *g[0]), *g[1])
-        c4 = self.conv4(self.conv3(c2, *g[1]), *g[2])
-        x = self.conv6(self.conv5(c4, *g[2]), *g[3])
+        use = arena is not None and x.device.type == "cpu" and not torch.is_grad_enabled() and not self.training
+        o = unet_slots(arena, self.out_shapes(x)) if use else {}
+        c0 = self.conv0(x, *g[0], out=o.get("c0"))
+        c2 = self.conv2(self.conv1(c0, *g[0], out=o.get("t1")), *g[1], out=o.get("c2"))
+        c4 = self.conv4(self.conv3(c2, *g[1], out=o.get("t3")), *g[2], out=o.get("c4"))
+        x = self.conv6(self.conv5(c4, *g[2], out=o.get("t5")), *g[3], out=o.get("x6"))
         # The skips are dropped right after: the sums may overwrite them (one full-size volume less).
         x = self.conv7(x, *g[3], res=c4, consume_res=True)
         del c4
         x = self.conv9(x, *g[2], res=c2, consume_res=True)
         del c2
+        if use:
+            arena.discard(o["B"])  # t1 .. x6 and c4 are dead
         x = self.conv11(x, *g[1], res=c0, consume_res=True)
         del c0
+        if use:
+            arena.discard(o["C"])  # conv9's sum is read
         return self.prob(x, *g[0])

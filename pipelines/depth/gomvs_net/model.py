@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from . import gcp, heap, native, profile
+from .arena import VolumeArena
 from .layers import FeatureNet, GCACostRegNet, GcpOptions, GoConv3D, PixelwiseNet
 
 STAGE_SCALES = (4, 2, 1)  # stage s works at 1/scale of the input
@@ -315,10 +316,11 @@ class GoMVS(nn.Module):
         # Official: interval computed in double from the list's ends; divisor = the list length.
         interval = (dmax.double() - dmin.double()) / dv.shape[1]
         inv_interval = (1.0 / dmin.double() - 1.0 / dmax.double()) / dv.shape[1]
-        with profile.conv_flops(self.feature, "feature"):
+        with profile.conv_flops(self.feature, "feature"), heap.reuse_freed():
             feats = [self.feature(imgs[:, i].to(dt)) for i in range(v)]
         outputs: dict = {}
         depth = view_weights = None
+        arena = VolumeArena()  # each U-Net's volumes in one buffer (arena.py)
         for s in range(3):
             key = f"stage{s + 1}"
             scale = STAGE_SCALES[s]
@@ -350,7 +352,10 @@ class GoMVS(nn.Module):
             if imgs.device.type == "cpu":  # the free heap pages of the last stage go back before the peak
                 heap.trim()
             with profile.section("regularisation"):  # less the gathers and convs it contains (bench)
-                logits = self.cost_regularization[s](cost, hyp, n_s, K).squeeze(1).float()
+                logits = self.cost_regularization[s](cost, hyp, n_s, K, arena).squeeze(1).float()
+                # Not kept for the next stage: held through its warping, the buffer raised the
+                # forward's peak (640x512 bf16: 563 -> 686 MB at stage 3's warping).
+                arena.release()
                 del cost
                 prob = torch.exp(F.log_softmax(logits, dim=1))
                 depth, conf = winner_take_all(prob, hyp)
