@@ -23,7 +23,9 @@ frames with sensor depth), runs ``gomvs sfm`` in a fresh process (synthetic: --m
   starts stopped early, ran on every k-th frame, or the principal-point escape step was kept; "!"
   marks a degenerate model (a focal length no camera has, or no point: never chosen), "at 16 deg"
   the first round of starts when the starts ran again at a 2-deg first pair; on "hololens-K" (the
-  recorded K given) the starts' focal lengths while they looked for a structure ("free").
+  recorded K given) the starts' focal lengths while they looked for a structure ("free"); "WARNED"
+  where SfM warned that the images do not fix the focal length (too few pairs with a fundamental
+  matrix: :func:`pipelines.cameras.mapping.unreliable_focal`).
 
 ``--code DIR`` (repeatable) runs the command with another checkout's code on the same frames, so
 before and after are one invocation. Scenes are rendered once (by this checkout) and kept in --keep.
@@ -61,6 +63,12 @@ CASES = {  # name: (scene kind, camera path, seed)
     "slow-room-s5": ("room", "forward:travel=0.1", 5),
     "curved-street-s6": ("street", "forward:turn=30", 6),
     "slow-pan-s7": ("object", "forward:travel=0.12,pan=15", 7),
+    # held out: fresh seeds for pp14's rules (the unreliable-focal warning, the refined given camera)
+    "slow-room-s8": ("room", "forward:travel=0.1", 8),
+    "street-s9": ("street", "forward", 9),
+    "slow-pan-s10": ("object", "forward:travel=0.12,pan=15", 10),
+    "curved-room-s11": ("room", "forward:turn=30", 11),
+    "straight-s12": ("object", "forward", 12),
     "fast": ("object", "forward:travel=0.5", 1),
     "curved": ("object", "forward:turn=45", 1),
     "pan": ("object", "forward:pan=25", 1),
@@ -69,6 +77,7 @@ CASES = {  # name: (scene kind, camera path, seed)
     "room": ("room", "forward", 1),
     "hololens": None,
     "hololens-K": None,  # the same video with its recorded K given (--intrinsics): a known, held camera
+    "hololens-K-refined": None,  # the recorded K as a start, its focal length refined (--refine-intrinsics)
 }
 
 
@@ -116,10 +125,11 @@ def main() -> None:
                 print(f"{name} | skipped: {HOLO} absent")
                 continue
             scene, runs, path = HOLO, {"auto": []}, "real, 20 frames 540x360"
-            if name == "hololens-K":
+            if name.startswith("hololens-K"):
                 K = read_cam(HOLO / "cams" / "00000000_cam.txt").K
-                runs = {"auto": ["--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"]}
-                path += ", recorded K"
+                refine = ["--refine-intrinsics"] if name == "hololens-K-refined" else []
+                runs = {"auto": ["--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}", *refine]}
+                path += ", recorded K" + (" refined" if refine else "")
         else:
             kind, path, seed = CASES[name]
             scene = root / f"scene-{name}"
@@ -138,10 +148,12 @@ def main() -> None:
                     continue
                 m = depth_scale(ws, scene, gt_depth_loader(scene))
                 v = m["views"][np.isfinite(m["views"])]
-                mapping = json.loads((ws / "sfm" / "manifest.json").read_text()).get("steps", {}).get("mapping", {})
+                manifest = json.loads((ws / "sfm" / "manifest.json").read_text())
+                mapping = manifest.get("steps", {}).get("mapping", {})
                 starts = mapping.get("focal_starts") or {}
                 # the model the mapper reached from COLMAP's own start ("none": no model, the other starts ran)
-                first = next((t for t in starts.get("tried") or [] if t["start"] in ("colmap", "given, held")), None)
+                first = next((t for t in starts.get("tried") or [] if t["start"] in ("colmap", "given, held", "given")),
+                             None)
                 colmap = ("none" if starts else "-") if first is None else (f"{first['focal'] * m['max_side'] / m['f_true']:.3f}, "
                                                     f"{first['error']:.3f}")
                 def show(t, r=m["max_side"] / m["f_true"]):  # "!": a degenerate model, never chosen
@@ -156,6 +168,8 @@ def main() -> None:
                 if (starts.get("principal_point_escape") or {}).get("kept"):  # left a wrong model
                     esc = starts["principal_point_escape"]
                     every += f" (principal-point escape kept: {esc['error_held']:.3f} -> {esc['error_after']:.3f} px)"
+                if starts.get("unreliable"):  # SfM warned: the images do not fix the focal length
+                    every += " (WARNED: focal unreliable)"
                 if "all_images" in starts:  # the starts mapped every k-th frame; the winner then all of them
                     every += f" (starts on {starts['start_images']} frames)"
                 print(" | ".join([name, path, matcher, code.name, f"{len(m['views'])}", f"{m['f_ratio']:.3f}",

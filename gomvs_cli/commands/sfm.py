@@ -49,6 +49,12 @@ def parse_intrinsics(spec: str | None) -> tuple[float, float, float, float] | No
               show_default=True, help="One shared camera or one per photo; auto shares when all sizes agree.")
 @click.option("--intrinsics", default=None, metavar="FX,FY,CX,CY",
               help="Known intrinsics in pixels at the photos' size: a fixed PINHOLE camera for all photos.")
+@click.option("--refine-intrinsics", is_flag=True,
+              help="With --intrinsics: take the camera as a start and refine its focal length (fx, fy) to the "
+              "images (fx, fy scaled together when the pixels are square), principal point held; given and refined "
+              "camera in WS/sfm/manifest.json.")
+@click.option("--refine-principal-point", is_flag=True,
+              help="With --refine-intrinsics: refine the principal point too (images rarely constrain it).")
 @click.option("--max-features", type=int, default=_D.max_features, show_default=True, help="SIFT features per image.")
 @click.option("--peak-threshold", type=float, default=_D.peak_threshold, show_default=True,
               help="SIFT detection threshold (lower: more features on small or smooth images).")
@@ -62,8 +68,8 @@ def parse_intrinsics(spec: str | None) -> tuple[float, float, float, float] | No
 @click.option("--threads", type=int, default=_D.num_threads, show_default=True,
               help="COLMAP threads (-1: all cores); does not change the cache key.")
 def command(images: Path, workspace: Path, force: bool, matcher: str, overlap: int, exhaustive_max: int, mapper: str,
-            camera_model: str, camera_mode: str, intrinsics: str | None, max_features: int, peak_threshold: float,
-            max_size: int,
+            camera_model: str, camera_mode: str, intrinsics: str | None, refine_intrinsics: bool,
+            refine_principal_point: bool, max_features: int, peak_threshold: float, max_size: int,
             num_src: int, depth_margin: float, seed: int, threads: int) -> None:
     """Structure from motion on the photos in IMAGES (pycolmap, CPU).
 
@@ -78,7 +84,10 @@ def command(images: Path, workspace: Path, force: bool, matcher: str, overlap: i
     sel = replace(SelectionConf(), num_src=num_src, depth_margin=depth_margin)
     if overlap < 1:
         raise GomvsError(f"--overlap {overlap}: need at least 1 neighbour")
-    conf = replace(_D, images=images, matcher=matcher, overlap=overlap, exhaustive_max=exhaustive_max, mapper=mapper, camera_model=camera_model,
+    if refine_principal_point and not refine_intrinsics:
+        raise GomvsError("--refine-principal-point goes with --refine-intrinsics (the focal length is refined too)")
+    refine = "none" if not refine_intrinsics else "focal+principal-point" if refine_principal_point else "focal"
+    conf = replace(_D, refine_intrinsics=refine, images=images, matcher=matcher, overlap=overlap, exhaustive_max=exhaustive_max, mapper=mapper, camera_model=camera_model,
                    camera_mode=camera_mode, intrinsics=parse_intrinsics(intrinsics), max_features=max_features, peak_threshold=peak_threshold,
                    max_size=max_size, seed=seed, selection=sel, num_threads=threads)
     sfm.run(open_workspace(workspace), conf, force=force)

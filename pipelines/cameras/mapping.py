@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import GomvsError
+from .given_camera import camera_record, given_camera_model
 from .refine import (
     decide_distortion,
     escape_via_principal_point,
@@ -31,7 +32,7 @@ from .refine import (
     never_degenerate,
     parallax,
     refined,
-    with_camera,
+    set_focal,
 )
 
 FOCAL_STARTS = (0.6, 0.87, 1.7)
@@ -49,14 +50,15 @@ START_IMAGES = 40
 
 
 def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_intrinsics: bool,
-                num_threads: int, seed: int, start_images: int = START_IMAGES) -> dict:
+                num_threads: int, seed: int, start_images: int = START_IMAGES, refine: str = "none") -> dict:
     """Map, keep the model with the most registered images, write it to ``output`` (binary).
 
     If incremental mapping leaves images out, it is retried once with relaxed registration
     thresholds (weakly linked views, e.g. a sparse ring) and the better model is kept. A model
     with little parallax is mapped again from other focal lengths (:func:`focal_starts`); with the
-    camera given, from other focal lengths only to find other structures for it
-    (:func:`known_camera_structures`). A degenerate model (:func:`.refine.implausible`) is never kept:
+    camera given, from other focal lengths only to find other structures for it, where the given
+    camera is then held or, with ``refine`` ("focal", "focal+principal-point"), refined from
+    (:func:`.given_camera.given_camera_model`). A degenerate model (:func:`.refine.implausible`) is never kept:
     one error line instead.
 
     Lens distortion is decided after mapping, not during it (:func:`decide_distortion`): with the
@@ -108,6 +110,9 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     n_images = db.num_images()
     _, geoms = db.read_two_view_geometries()
     verified = sum(len(g.inlier_matches) >= 15 for g in geoms)
+    kinds = pycolmap.TwoViewGeometryConfiguration
+    epipolar = sum(len(g.inlier_matches) >= 15 and g.config in (kinds.CALIBRATED, kinds.UNCALIBRATED,
+                                                                 kinds.CALIBRATED_RIG) for g in geoms)
     db.close()
     out = Path(output)
     out_try = out.parent / (out.name + ".try")
@@ -121,11 +126,24 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     low = False
     if mapper == "incremental" and fixed_intrinsics and best is None and verified:
         best, relaxed, low = incremental(True, low_angle=True)[0], True, True
-    distortion = starts = None
-    if mapper == "incremental" and fixed_intrinsics and best is not None:
-        best, starts = known_camera_structures(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
-                                               lambda copy, rel=relaxed, low=low: incremental(
-                                                   rel, db=copy, low_angle=low, free_focal=True)[0])
+    distortion = starts = camera = None
+    if fixed_intrinsics:
+        db = pycolmap.Database.open(database)
+        given = {c.camera_id: np.array(c.params) for c in db.read_all_cameras()}
+        db.close()
+    if fixed_intrinsics and best is not None and (mapper == "incremental" or refine != "none"):
+        # GLOMAP's model gets no other structures, only the refinement asked for
+        starts_from = FOCAL_STARTS if mapper == "incremental" else ()
+        best, starts = given_camera_model(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
+                                          lambda copy, rel=relaxed, low=low: incremental(
+                                              rel, db=copy, low_angle=low, free_focal=True)[0], starts_from, refine)
+        never_degenerate(best, starts, free_sizes(database) if refine != "none" else {},
+                         advice="hold the given camera (drop --refine-intrinsics)" if refine != "none" else
+                         "check the given camera, or use frames taken further apart")
+        if refine != "none" and best is not None and starts is not None and "parallax_deg" in starts:
+            starts["unreliable"] = unreliable_focal(starts["parallax_deg"], epipolar, verified)
+    if fixed_intrinsics:
+        camera = camera_record(given, best, refine)
     if mapper == "incremental" and not fixed_intrinsics:
         if best is not None and best.num_reg_images() < n_images:  # held distortion may stop a distorted lens
             free, _ = incremental(relaxed, hold_distortion=False)
@@ -152,6 +170,8 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
         if best is not None:
             best, distortion = decide_distortion(best)
         never_degenerate(best, starts, free_sizes(database))
+        if best is not None and starts is not None:
+            starts["unreliable"] = unreliable_focal(starts["parallax_deg"], epipolar, verified)
     if best is None or best.num_reg_images() < 2:
         got = 0 if best is None else best.num_reg_images()
         if verified:  # the photos do overlap: the geometry, not the content, is the problem
@@ -165,7 +185,29 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     shutil.rmtree(out_try, ignore_errors=True)
     return {"registered": best.num_reg_images(), "images": n_images, "points": best.num_points3D(),
             "reprojection_error": float(best.compute_mean_reprojection_error()), "relaxed_retry": relaxed,
-            "models": models, "distortion": distortion, "focal_starts": starts, "low_first_angle": low}
+            "models": models, "distortion": distortion, "focal_starts": starts, "low_first_angle": low,
+            "camera": camera}
+
+
+UNRELIABLE_EPIPOLAR = 0.1
+"""Below this share of verified image pairs with a fundamental matrix (the rest explained by a
+homography), a weak-parallax model's focal length and depth scale are flagged as not fixed by the
+images (:func:`unreliable_focal`). Measured (`--threads 1`): the straight walk, 6 of 33 pairs, is
+self-calibrated from them (f 1.000x); on every slower walk (travel 8-12 % of the distance: slow,
+slow-s2, slow-street, slow-street-s4, slow-pan-s7) it is 0 of 33, and the focal starts found the
+right model on three, f 1.006x with depth 0.96x on one, and f 1.18x with depth 0.58x on the last."""
+
+
+def unreliable_focal(parallax_deg: float, epipolar: int, verified: int) -> str | None:
+    """Why a weak-parallax model's focal length (hence its depth scale) is not fixed by the images,
+    or None: too few image pairs have a fundamental matrix (UNRELIABLE_EPIPOLAR) for self-calibration,
+    so the focal length comes only from which start mapping settled in, and a wrong structure can
+    keep a wrong one at a low error (a held-out panning walk: f 1.18x, every depth 0.58x)."""
+    if verified == 0 or epipolar >= UNRELIABLE_EPIPOLAR * verified:
+        return None
+    return (f"low parallax ({parallax_deg:.1f} deg median ray angle; {epipolar} of {verified} image pairs with "
+            "a fundamental matrix, the rest explained by a homography): the focal length and depth scale are not "
+            "fixed by the images and may be wrong")
 
 
 def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed: int = 0,
@@ -225,7 +267,7 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
     for start in () if stopped else FOCAL_STARTS:
         copy = folder / f"focal-{start}.db"
         shutil.copy2(database, copy)
-        _set_focal(str(copy), {i: start * side for i, side in sizes.items()})
+        set_focal(str(copy), {i: start * side for i, side in sizes.items()})
         r = remap(str(copy), False, subset)
         copy.unlink(missing_ok=True)
         consider(r, start)
@@ -245,53 +287,6 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
                 elif best is None or ours > (best.num_reg_images(), -float(best.compute_mean_reprojection_error())):
                     best, record["chosen"] = full, won_try["start"]
     return best, record
-
-
-def known_camera_structures(rec, database: str, folder: Path, min_angle: float, remap):
-    """With the camera given (``--intrinsics``), a weak-parallax model mapped with it held may still
-    sit in a wrong structure, and the camera cannot be started elsewhere. So map again from each
-    focal length in FOCAL_STARTS with the focal length free (the given principal point held:
-    ``remap(db)``), only to find other structures; in each, put the given camera back and bundle-
-    adjust with it held (:func:`.refine.with_camera`), and keep the model of lowest error (most
-    registered images first), the held mapping's included. Measured on the HoloLens video with its
-    recorded K: held mapping 0.92 px, every depth 0.60-1.22x the sensor's; from the 0.6 start the
-    structure with the recorded K held 0.69 px, depth 1.01-1.06x. Returns (model, record or None
-    when the parallax is not weak)."""
-    angle = parallax(rec)
-    if angle >= min_angle:
-        return rec, None
-    import pycolmap
-
-    db = pycolmap.Database.open(database)
-    try:
-        given = {c.camera_id: np.array(c.params) for c in db.read_all_cameras()}
-        sides = {c.camera_id: max(c.width, c.height) for c in db.read_all_cameras()}
-    finally:
-        db.close()
-
-    def summary(r, start):
-        c = next(iter(r.cameras.values()))
-        return {"start": start, "focal": round(float(c.params[c.focal_length_idxs()[0]]) / sides[c.camera_id], 4),
-                "registered": r.num_reg_images(), "error": round(float(r.compute_mean_reprojection_error()), 4)}
-
-    best, tried = rec, [summary(rec, "given, held")]
-    chosen = tried[0]
-    for start in FOCAL_STARTS:
-        copy = folder / f"known-{start}.db"
-        shutil.copy2(database, copy)
-        _set_focal(str(copy), {i: start * side for i, side in sides.items()})
-        r = remap(str(copy))
-        copy.unlink(missing_ok=True)
-        if r is None:
-            continue
-        free = summary(r, start)["focal"]
-        r = with_camera(r, given)
-        if implausible(r, {}) is not None:  # no 3D point left: COLMAP's error 0 would win the comparison
-            continue
-        tried.append({**summary(r, start), "focal_free": free})
-        if (tried[-1]["registered"], -tried[-1]["error"]) > (chosen["registered"], -chosen["error"]):
-            best, chosen = r, tried[-1]
-    return best, {"parallax_deg": round(angle, 2), "chosen": chosen["start"], "tried": tried, "known_camera": True}
 
 
 def self_calibrated(database: str, folder: Path, sizes: dict, remap, seed: int):
@@ -326,7 +321,7 @@ def _map_held(database: str, folder: Path, focal: dict, remap, tag: str):
     copy = folder / f"{tag}.db"
     shutil.copy2(database, copy)
     try:
-        _set_focal(str(copy), focal)
+        set_focal(str(copy), focal)
         r = remap(str(copy))
     finally:
         copy.unlink(missing_ok=True)
@@ -364,21 +359,5 @@ def _focals(database: str) -> dict:
     db = pycolmap.Database.open(database)
     try:
         return {c.camera_id: float(c.params[c.focal_length_idxs()[0]]) for c in db.read_all_cameras()}
-    finally:
-        db.close()
-
-
-def _set_focal(database: str, focal: dict) -> None:
-    """Set the focal length(s) of the cameras named in ``focal`` (camera id -> px) in a database."""
-    import pycolmap
-
-    db = pycolmap.Database.open(database)
-    try:
-        for cam in db.read_all_cameras():
-            if cam.camera_id in focal:
-                p = np.array(cam.params)
-                p[cam.focal_length_idxs()] = focal[cam.camera_id]
-                cam.params = p
-                db.update_camera(cam)
     finally:
         db.close()

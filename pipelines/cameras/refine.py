@@ -55,9 +55,26 @@ def free_sizes(database: str) -> dict:
         db.close()
 
 
-def never_degenerate(best, starts: dict | None, sizes: dict) -> None:
+def set_focal(database: str, focal: dict) -> None:
+    """Set the focal length(s) of the cameras named in ``focal`` (camera id -> px) in a database."""
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        for cam in db.read_all_cameras():
+            if cam.camera_id in focal:
+                p = np.array(cam.params)
+                p[cam.focal_length_idxs()] = focal[cam.camera_id]
+                cam.params = p
+                db.update_camera(cam)
+    finally:
+        db.close()
+
+
+def never_degenerate(best, starts: dict | None, sizes: dict, advice: str = "give the camera with --intrinsics "
+                     "fx,fy,cx,cy, or use frames taken further apart") -> None:
     """One error line rather than a degenerate model kept, or 'no first pair' said where mapping did
-    make models but every one was degenerate."""
+    make models but every one was degenerate; ``advice`` ends it."""
     why = None if best is None else implausible(best, sizes)
     if best is None and starts is not None:
         seen = sorted((t for t in starts["tried"] + starts.get("tried_at_16_deg", []) if "implausible" in t),
@@ -65,8 +82,7 @@ def never_degenerate(best, starts: dict | None, sizes: dict) -> None:
         why = seen[0]["implausible"] if seen else None
     if why is not None:
         raise GomvsError(f"SfM made only degenerate models (the best: {why}); the camera path is too short "
-                         "to find the focal length from: give the camera with --intrinsics fx,fy,cx,cy, or "
-                         "use frames taken further apart")
+                         f"to find the focal length from: {advice}")
 
 
 def refined(r):

@@ -60,6 +60,11 @@ class SfmConf:
     """auto = one shared camera when all images have the same size, else one per image."""
     intrinsics: tuple[float, float, float, float] | None = None
     """Known fx, fy, cx, cy at the photos' resolution: a fixed PINHOLE camera shared by all."""
+    refine_intrinsics: Literal["none", "focal", "focal+principal-point"] = "none"
+    """With ``intrinsics``: "none" holds the given camera; "focal" takes it as a start and refines
+    its focal length (COLMAP's refine_focal_length; fx, fy scaled together for square pixels),
+    "focal+principal-point" the principal point too
+    (refine_principal_point). The given and refined cameras are in the manifest."""
     max_features: int = 8192
     """SIFT features per image."""
     peak_threshold: float = 0.002
@@ -122,6 +127,11 @@ FOCAL_STARTS_RULE = ("below 16 deg parallax, self-calibrated, early stop, 40-ima
 key: a workspace mapped by older rules must be mapped again, not have its mapping step reused."""
 
 
+REFINED_FOCAL_WARN = 0.1
+"""A refined given camera whose focal length moved more than this (10 %) is warned about: a
+calibration is rarely that far off; the images may not constrain it (a short, forward path)."""
+
+
 def _h(*parts) -> str:
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
@@ -130,7 +140,8 @@ def step_keys(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dic
     feat = _h("features", inputs, conf.camera_model, camera_mode, conf.intrinsics, conf.max_features,
               conf.peak_threshold, conf.max_image_size, conf.seed)
     match = _h("matches", feat, matcher, conf.overlap, conf.retrieval_k)
-    mapping = _h("mapping", match, conf.mapper, "distortion decided after mapping", FOCAL_STARTS_RULE)
+    mapping = _h("mapping", match, conf.mapper, "distortion decided after mapping", FOCAL_STARTS_RULE,
+                 *([conf.refine_intrinsics] if conf.refine_intrinsics != "none" else []))
     undist = _h("undistort", mapping, conf.max_size)
     return {"features": feat, "matches": match, "mapping": mapping, "undistort": undist}
 
@@ -194,6 +205,8 @@ def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict
     d = asdict(conf)
     d.pop("num_threads")
     d.pop("images")
+    if d["refine_intrinsics"] == "none":  # the default: workspaces mapped before the option keep their key
+        d.pop("refine_intrinsics")
     # "distortion": lens distortion is decided after mapping (mapping.decide_distortion), "focal
     # starts": weak-parallax models are mapped again from a self-calibrated focal length and others
     # (mapping.focal_starts);
@@ -206,6 +219,9 @@ def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict
 def _check_conf(conf: SfmConf) -> None:
     if conf.max_features < 16 or conf.peak_threshold <= 0:
         raise GomvsError("--max-features must be >= 16 and --peak-threshold > 0")
+    if conf.refine_intrinsics != "none" and not conf.intrinsics:
+        raise GomvsError("--refine-intrinsics refines a given camera: give it with --intrinsics fx,fy,cx,cy "
+                         "(without a camera the focal length is found and refined anyway)")
 
 
 def _check_camera_model(conf: SfmConf) -> None:
@@ -331,11 +347,14 @@ def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: st
             stats["mapping"] = run_isolated(
                 "mapping_job", log_path, verbose, database=db, image_dir=str(images),
                 output=str(sfm_dir / "sparse_raw"), mapper=conf.mapper, fixed_intrinsics=bool(conf.intrinsics),
-                seed=conf.seed, **common)
+                seed=conf.seed, refine=conf.refine_intrinsics, **common)
         finished("mapping")
         m = stats["mapping"]
         if m["registered"] < m["images"]:
             log.warn(f"SfM registered {m['registered']} of {m['images']} images; the others are left out")
+    warnings = camera_warnings(stats["mapping"] if "mapping" in stats else _last_mapping(ws))
+    for w in warnings:
+        log.warn(w)
     if "undistort" not in reused:
         _clean(sfm_dir, ["undistorted"])
         with log.status("undistorting to PINHOLE"):
@@ -357,5 +376,31 @@ def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: st
     registered = {rec.image(i).name for i in rec.reg_image_ids()}
     return {**info, "registered": len(registered), "images": len(names),
             "unregistered": sorted(set(names) - registered), "reused_steps": reused, "steps": stats, "step_seconds": seconds,
-            "reprojection_error": float(rec.compute_mean_reprojection_error())}
+            "reprojection_error": float(rec.compute_mean_reprojection_error()), "warnings": warnings}
+
+
+def camera_warnings(mapping: dict) -> list[str]:
+    """What the user of these cameras must know (warned, and kept in the manifest's ``warnings``):
+    a focal length (so a depth scale) the images do not fix, or a given camera refined far from itself."""
+    out = []
+    unreliable = (mapping.get("focal_starts") or {}).get("unreliable")
+    cam = mapping.get("camera") or {}
+    refined = cam.get("refine", "none") != "none"
+    if unreliable:
+        out.append(f"SfM: {unreliable}; " + ("hold a camera you trust (drop --refine-intrinsics)" if refined else
+                                             "give the camera with --intrinsics fx,fy,cx,cy, or use frames taken "
+                                             "further apart"))
+    if refined and abs(cam.get("focal_ratio", 1.0) - 1) > REFINED_FOCAL_WARN:
+        out.append(f"SfM: --refine-intrinsics moved the focal length {100 * (cam['focal_ratio'] - 1):+.1f} % from "
+                   "the given one (fx, fy, cx, cy now " + ", ".join(f"{v:g}" for v in cam["final"][0]) + "); "
+                   "check the given camera, or hold it (drop --refine-intrinsics)")
+    return out
+
+
+def _last_mapping(ws: Workspace) -> dict:
+    """The mapping record of the run whose mapping step is reused (its manifest), or {}."""
+    try:
+        return json.loads(ws.path("sfm", "manifest.json").read_text()).get("steps", {}).get("mapping") or {}
+    except (OSError, json.JSONDecodeError):
+        return {}
 

@@ -9,10 +9,12 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 from click.testing import CliRunner
 from helpers import ws_digest
@@ -356,6 +358,38 @@ def test_bad_options_are_one_line(small, tmp_path):
     assert not (tmp_path / "ws").exists()
 
 
+def test_given_camera_refined_on_request(small, tmp_path):
+    """--refine-intrinsics: the given camera (here 5 % too long) is the start, bundle adjustment moves
+    its focal length to the images' (within 1 % of the truth; square pixels: fx and fy scaled together),
+    the principal point stays as given, and the manifest record says given and final. On a photo
+    set (wide parallax) that is one mapping and one adjustment. Without --intrinsics: one line."""
+    from pipelines.cameras.mapping import mapping_job
+
+    assert small["result"].exit_code == 0
+    K = read_cam(small["scene"] / "cams" / "00000000_cam.txt").K
+    db = tmp_path / "database.db"
+    shutil.copy2(small["ws"] / "sfm" / "database.db", db)
+    d = pycolmap.Database.open(str(db))
+    for c in d.read_all_cameras():  # what --intrinsics writes: a PINHOLE prior (COLMAP's centres at .5)
+        c.model, c.has_prior_focal_length = pycolmap.CameraModelId.PINHOLE, True
+        c.params = [1.05 * K[0, 0], 1.05 * K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
+        d.update_camera(c)
+    d.close()
+    info = mapping_job(str(db), str(small["photos"]), str(tmp_path / "sparse"), "incremental", True, 1, 0,
+                       refine="focal")
+    cam = info["camera"]
+    assert cam["refine"] == "focal" and cam["given"][0] == pytest.approx([1.05 * K[0, 0], 1.05 * K[1, 1],
+                                                                           K[0, 2], K[1, 2]], abs=1e-3)
+    fx, fy, cx, cy = cam["final"][0]
+    assert abs(fx / K[0, 0] - 1) < 0.01 and fy / fx == pytest.approx(K[1, 1] / K[0, 0], rel=1e-6), cam
+    assert (cx, cy) == pytest.approx((K[0, 2], K[1, 2]), abs=1e-3) and cam["focal_ratio"] < 0.97
+    rec = pycolmap.Reconstruction(str(tmp_path / "sparse"))
+    assert next(iter(rec.cameras.values())).params[0] == pytest.approx(fx, abs=1e-3)  # what was written
+    assert "--intrinsics" in one_error_line(sfm(small["photos"], tmp_path / "ws", "--refine-intrinsics"))
+    assert "--refine-intrinsics" in one_error_line(sfm(small["photos"], tmp_path / "ws", "--intrinsics",
+                                                       "300,300,160,120", "--refine-principal-point"))
+
+
 def test_retrieval_pairs_find_true_neighbours(small):
     """Retrieval (the matcher for large sets) on the small run's database: most proposed pairs are
     real neighbours, i.e. score at least 0.3 of the view's best source in the GT pair file. A hard
@@ -388,3 +422,9 @@ def test_new_mapping_rules_remap_old_workspaces(monkeypatch, tmp_path):
     assert new["features"] == old["features"] and new["matches"] == old["matches"]
     assert new["mapping"] != old["mapping"] and new["undistort"] != old["undistort"]
     assert sfm._options(conf, "inputs", "single", "sequential")["focal_starts"] == sfm.FOCAL_STARTS_RULE
+    # refining a given camera maps again (features and matches reused); holding it keeps the old keys
+    known = sfm.SfmConf(images=tmp_path, intrinsics=(300.0, 300.0, 160.0, 120.0))
+    held, refined = (sfm.step_keys(replace(known, refine_intrinsics=r), "inputs", "single", "sequential")
+                     for r in ("none", "focal"))
+    assert refined["matches"] == held["matches"] and refined["mapping"] != held["mapping"]
+    assert "refine_intrinsics" not in sfm._options(known, "inputs", "single", "sequential")

@@ -118,6 +118,7 @@ def test_forward_video_without_camera_finds_focal_and_depth_scale(forward_walk, 
     mapping = json.loads((walk_without_camera / "sfm" / "manifest.json").read_text())["steps"]["mapping"]
     starts = mapping["focal_starts"]
     assert starts["parallax_deg"] < 16 and "calibrated" in [t["start"] for t in starts["tried"]], starts
+    assert starts["unreliable"] is None, starts  # 6 of its 33 pairs have a fundamental matrix: self-calibrated
 
 
 def _slow_walk(tmp_path: Path, seed: int, kind: str = "object", travel: float = 0.08) -> dict:
@@ -132,7 +133,12 @@ def _slow_walk(tmp_path: Path, seed: int, kind: str = "object", travel: float = 
     assert len(m["views"]) == 12
     assert abs(m["f_ratio"] - 1) < 0.03, m["f_ratio"]
     assert np.all(np.abs(m["views"] - 1) < 0.04), m["views"]
-    return json.loads((tmp_path / "ws" / "sfm" / "manifest.json").read_text())["steps"]["mapping"]
+    manifest = json.loads((tmp_path / "ws" / "sfm" / "manifest.json").read_text())
+    # every pair of these walks is explained by a homography: the focal length is not fixed by the images,
+    # and the user is told so, even where the starts found the right one
+    assert "0 of" in manifest["steps"]["mapping"]["focal_starts"]["unreliable"], manifest["steps"]["mapping"]
+    assert len(manifest["warnings"]) == 1 and "--intrinsics" in manifest["warnings"][0], manifest["warnings"]
+    return manifest["steps"]["mapping"]
 
 
 def test_slow_walk_leaves_the_wrong_model_through_the_principal_point(tmp_path):
@@ -191,6 +197,27 @@ def test_degenerate_models_are_named_and_never_kept():
     with pytest.raises(GomvsError, match="focal length 0.18x.*--intrinsics"):
         never_degenerate(None, starts, sides)
     never_degenerate(None, {"tried": []}, sides)  # no model at all: the caller's "no first pair" line
+
+
+def test_unreliable_focal_length_is_named():
+    """unreliable_focal: under 10 % of the verified pairs with a fundamental matrix (the slow walks:
+    0 of 33; the straight walk, self-calibrated: 6 of 33) flags the focal length and depth scale;
+    camera_warnings turns it, and a refined given camera moved over 10 %, into the warning lines."""
+    from pipelines.cameras.mapping import unreliable_focal
+    from pipelines.cameras.sfm import camera_warnings
+
+    assert unreliable_focal(6.2, 6, 33) is None and unreliable_focal(3.0, 0, 0) is None
+    why = unreliable_focal(1.7, 0, 33)
+    assert "1.7 deg" in why and "0 of 33" in why and "may be wrong" in why
+    assert unreliable_focal(2.0, 3, 33) is not None and unreliable_focal(2.0, 4, 33) is None
+    assert camera_warnings({"focal_starts": {"unreliable": None}}) == []
+    free = camera_warnings({"focal_starts": {"unreliable": why}})
+    assert len(free) == 1 and "--intrinsics fx,fy,cx,cy" in free[0]
+    cam = {"refine": "focal", "focal_ratio": 0.85, "given": [[400, 400, 200, 150]], "final": [[340, 340, 200, 150]]}
+    both = camera_warnings({"focal_starts": {"unreliable": why}, "camera": cam})
+    assert len(both) == 2 and "drop --refine-intrinsics" in both[0] and "-15.0 %" in both[1], both
+    assert camera_warnings({"camera": {**cam, "focal_ratio": 0.95}}) == []
+    assert camera_warnings({"camera": {**cam, "refine": "none"}}) == []
 
 
 def test_long_video_starts_map_every_kth_frame_then_all(forward_walk, walk_without_camera, tmp_path):
