@@ -21,7 +21,8 @@ frames with sensor depth), runs ``gomvs sfm`` in a fresh process (synthetic: --m
   the focal starts kept; its depth is not measured, the model is not kept), and every start's
   f ratio and error ("calibrated": the self-calibrated start, held during mapping), and whether the
   starts stopped early, ran on every k-th frame, or the principal-point escape step was kept; "!"
-  marks a degenerate model (a focal length no camera has, or no point: never chosen), "at 16 deg"
+  marks a degenerate model (a focal length no camera has or the image pairs contradict, or no
+  point: never chosen), "[N fr]" one that registered only N frames, "at 16 deg"
   the first round of starts when the starts ran again at a 2-deg first pair; on "hololens-K" (the
   recorded K given) the starts' focal lengths while they looked for a structure ("free"); "WARNED"
   where SfM warned that the images do not fix the focal length (too few pairs with a fundamental
@@ -156,8 +157,9 @@ def main() -> None:
                              None)
                 colmap = ("none" if starts else "-") if first is None else (f"{first['focal'] * m['max_side'] / m['f_true']:.3f}, "
                                                     f"{first['error']:.3f}")
-                def show(t, r=m["max_side"] / m["f_true"]):  # "!": a degenerate model, never chosen
+                def show(t, r=m["max_side"] / m["f_true"], n=mapping.get("images", 0)):  # "!": degenerate, never chosen
                     return (f"{t['start']}:{t['focal'] * r:.3f}/{t['error']:.3f}" + ("!" if "implausible" in t else "")
+                            + (f"[{t['registered']} fr]" if t["registered"] < n else "")
                             + (f"(free {t['focal_free'] * r:.3f})" if "focal_free" in t else ""))
 
                 every = " ".join(show(t) for t in starts.get("tried") or [])

@@ -114,7 +114,7 @@ def given_camera_model(rec, database: str, folder: Path, min_angle: float, remap
     c = next(iter(free.cameras.values()))
     tried[0]["focal_free"] = round(float(c.params[0]) / sides[c.camera_id], 4)
     moved = abs(float(c.params[0]) / given[c.camera_id][0] - 1)
-    stopped = moved < AGREE and implausible(best, bounds) is None
+    stopped = bool(moved < AGREE) and implausible(best, bounds) is None
     if implausible(best, bounds) is not None:
         tried[0]["implausible"] = implausible(best, bounds)
         best, chosen = None, None

@@ -150,17 +150,22 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
             if free is not None and free.num_reg_images() > best.num_reg_images():
                 best = free
         # also when no model came out: the initial-pair search depends on the focal length it assumes
-        first_round = None
+        first_round = kept = None
         for low in (False, True):
             found, starts = focal_starts(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
                                          lambda copy, hold=False, names=None, low=low, rel=relaxed: incremental(
                                              rel, db=copy, hold_focal=hold, names=names, low_angle=low)[0],
-                                         seed, start_images)
-            if found is not None or not verified or low:
+                                         seed, start_images, epipolar >= UNRELIABLE_EPIPOLAR * verified)
+            if kept is not None and (found is None or kept[0].num_reg_images() > found.num_reg_images()):
+                found = kept[0]  # the first round's model registered more
+                if starts is not None:
+                    starts["chosen"] = f"{kept[1]} at 16 deg"
+            if (found is not None and 2 * found.num_reg_images() > n_images) or not verified or low:
                 break
-            # no start found a first pair, or only degenerate models (:func:`implausible`): again, with
-            # every first pair's angle allowed down to 2 deg
+            # no start found a first pair, only degenerate models (:func:`implausible`), or none that
+            # registers half the frames: again, with every first pair's angle allowed down to 2 deg
             first_round = None if starts is None else starts["tried"]
+            kept = None if found is None else (found, None if starts is None else starts["chosen"])
             best, relaxed = incremental(True, low_angle=True)[0], True
         best = found
         if starts is not None and first_round is not None:
@@ -211,7 +216,7 @@ def unreliable_focal(parallax_deg: float, epipolar: int, verified: int) -> str |
 
 
 def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed: int = 0,
-                 max_images: int = START_IMAGES):
+                 max_images: int = START_IMAGES, epipolar: bool = True):
     """Map a weak-parallax model again from a self-calibrated focal length and from each one in
     FOCAL_STARTS, and keep the best: most registered images, then the lowest mean reprojection
     error (a wrong model left 3x the error of the right one in every case measured; the error
@@ -227,7 +232,10 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
     agree (:func:`_agree`), two different kinds of start reaching one model. Above ``max_images``
     images the starts map every k-th image only (:func:`strided`) and the winning focal length is
     then mapped once on all of them (held, then refined), so a long video pays about two full
-    mappings, not five. Returns (model, record of the starts or None when not tried)."""
+    mappings, not five. Where ``epipolar`` (enough pairs with a fundamental matrix: not
+    :func:`unreliable_focal`), a model whose focal length is over CALIBRATION_SPAN times from the
+    self-calibrated one is degenerate too (recorded, never chosen). Returns (model, record of the
+    starts or None when not tried)."""
     import pycolmap
 
     angle = 0.0 if rec is None else parallax(rec)
@@ -249,12 +257,15 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
 
     tried, best, best_try = [], None, None
 
+    calibrated, _, reference = self_calibrated(database, folder, sizes, lambda copy, hold: remap(copy, hold, subset),
+                                               seed)
+
     def consider(r, start):
         nonlocal best, best_try
         if r is None:
             return
         tried.append(summary(r, start))
-        why = implausible(r, sizes)
+        why = implausible(r, sizes) or (disagrees(r, reference) if epipolar else None)
         if why is not None:  # recorded, never chosen
             tried[-1]["implausible"] = why
         elif best_try is None or ((tried[-1]["registered"], -tried[-1]["error"])
@@ -262,7 +273,7 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
             best, best_try = r, tried[-1]
 
     consider(rec if subset is None else remap(database, False, subset), "colmap")
-    consider(*self_calibrated(database, folder, sizes, lambda copy, hold: remap(copy, hold, subset), seed))
+    consider(calibrated, "calibrated")
     stopped = _agree(tried, len(subset or names))
     for start in () if stopped else FOCAL_STARTS:
         copy = folder / f"focal-{start}.db"
@@ -275,15 +286,17 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
               "tried": tried, "stopped_early": stopped, "start_images": len(subset or names)}
     if subset is not None:  # the starts saw every k-th image: map all of them from the winner's focal length
         won, won_try = best, best_try
-        best, record["chosen"] = (None, None) if rec is None or implausible(rec, sizes) else (rec, "colmap")
+        wrong = rec is None or implausible(rec, sizes) or (disagrees(rec, reference) if epipolar else None)
+        best, record["chosen"] = (None, None) if wrong else (rec, "colmap")
         if won_try is not None and won_try["start"] != "colmap":
             focal = {i: float(c.params[c.focal_length_idxs()[0]]) for i, c in won.cameras.items()}
             full = _map_held(database, folder, focal, lambda copy: remap(copy, True, None), "winner")
             if full is not None:
                 record["all_images"] = summary(full, won_try["start"])
                 ours = (record["all_images"]["registered"], -record["all_images"]["error"])
-                if implausible(full, sizes) is not None:
-                    record["all_images"]["implausible"] = implausible(full, sizes)
+                why = implausible(full, sizes) or (disagrees(full, reference) if epipolar else None)
+                if why is not None:
+                    record["all_images"]["implausible"] = why
                 elif best is None or ours > (best.num_reg_images(), -float(best.compute_mean_reprojection_error())):
                     best, record["chosen"] = full, won_try["start"]
     return best, record
@@ -296,7 +309,8 @@ def self_calibrated(database: str, folder: Path, sizes: dict, remap, seed: int):
     (true f 323 px) mapping with f held at 0.7-1.0x the truth ended in the right model every time
     and at >= 1.1x in the wrong one; with f free, starts at 1.0x and 1.5x both ended in the wrong one
     (1.29x) and 1.2x in the right one (`--threads 1`). The refinement afterwards finds the truth:
-    the calibration's 0.985x became 1.000x. ``remap(db, hold)``. Returns (model or None, "calibrated")."""
+    the calibration's 0.985x became 1.000x. ``remap(db, hold)``. Returns (model or None, "calibrated",
+    the calibrated focal lengths: camera id -> px, or None)."""
     import pycolmap
 
     copy = folder / "calibrated.db"
@@ -308,11 +322,32 @@ def self_calibrated(database: str, folder: Path, sizes: dict, remap, seed: int):
         # false, or focal lengths unchanged: no pair had a fundamental matrix to calibrate from (on a
         # very short walk every pair is explained by a homography)
         if not pycolmap.calibrate_view_graph(str(copy), o) or _focals(str(copy)) == before:
-            return None, "calibrated"
+            return None, "calibrated", None
+        reference = _focals(str(copy))
         r = remap(str(copy), True)  # this copy: calibration may also have re-weighed its pairs
     finally:
         copy.unlink(missing_ok=True)
-    return refined(r), "calibrated"
+    return refined(r), "calibrated", reference
+
+
+CALIBRATION_SPAN = 2.0
+"""Most factor a free model's focal length may lie from the self-calibrated one (the image pairs'
+fundamental matrices) where enough pairs have one. Measured (`--threads 1` unless said): the right
+model against the calibration: straight walk 1.000x vs 0.985x, curved 1.001x vs 0.689x (2 threads),
+pan 0.999x vs 1.199x, HoloLens 0.963x vs 1.075x; a held-out room walk (travel 10 %, seed 8): COLMAP's
+model 6.2x the truth (0.77 px, every depth 0.37x) against a calibration of 1.30x."""
+
+
+def disagrees(rec, reference: dict | None) -> str | None:
+    """Why ``rec``'s focal lengths contradict the self-calibrated ``reference`` (camera id -> px) by
+    more than CALIBRATION_SPAN, or None."""
+    for i, f in (reference or {}).items():
+        if i in rec.cameras:
+            c = rec.cameras[i]
+            k = float(c.params[c.focal_length_idxs()[0]]) / f
+            if not 1 / CALIBRATION_SPAN <= k <= CALIBRATION_SPAN:
+                return f"focal length {k:.2f}x the one the image pairs' fundamental matrices give"
+    return None
 
 
 def _map_held(database: str, folder: Path, focal: dict, remap, tag: str):

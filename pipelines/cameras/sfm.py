@@ -122,9 +122,12 @@ def check_images(files: list[Path]) -> tuple[list[Path], dict[str, tuple[int, in
 
 # ----------------------------------------------------------------------------------------- step plan
 FOCAL_STARTS_RULE = ("below 16 deg parallax, self-calibrated, early stop, 40-image starts, principal-point escape, "
-                     "2-deg first pair, degenerate models dropped, known-camera structures")
+                     "2-deg first pair, degenerate models dropped, known-camera structures, focal lengths the pairs "
+                     "contradict dropped, 2-deg round under half the frames")
 """What mapping.focal_starts and the steps after it do, in the stage's options AND the mapping step's
 key: a workspace mapped by older rules must be mapped again, not have its mapping step reused."""
+KNOWN_CAMERA_RULE = "a held structure whose freed focal length agrees is kept"
+"""The same for a given camera's mapping (given_camera.AGREE), keyed only where a camera is given."""
 
 
 REFINED_FOCAL_WARN = 0.1
@@ -141,6 +144,7 @@ def step_keys(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dic
               conf.peak_threshold, conf.max_image_size, conf.seed)
     match = _h("matches", feat, matcher, conf.overlap, conf.retrieval_k)
     mapping = _h("mapping", match, conf.mapper, "distortion decided after mapping", FOCAL_STARTS_RULE,
+                 *([KNOWN_CAMERA_RULE] if conf.intrinsics else []),
                  *([conf.refine_intrinsics] if conf.refine_intrinsics != "none" else []))
     undist = _h("undistort", mapping, conf.max_size)
     return {"features": feat, "matches": match, "mapping": mapping, "undistort": undist}
@@ -213,7 +217,7 @@ def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict
     # recorded so that workspaces mapped by the older rules are mapped again
     return {**d, "source": "sfm", "inputs": inputs, "camera_mode": camera_mode, "matcher": matcher,
             "distortion": "decided after mapping",
-            "focal_starts": FOCAL_STARTS_RULE}
+            "focal_starts": FOCAL_STARTS_RULE + (f", {KNOWN_CAMERA_RULE}" if conf.intrinsics else "")}
 
 
 def _check_conf(conf: SfmConf) -> None:

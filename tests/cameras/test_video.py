@@ -199,6 +199,25 @@ def test_degenerate_models_are_named_and_never_kept():
     never_degenerate(None, {"tried": []}, sides)  # no model at all: the caller's "no first pair" line
 
 
+def test_models_the_image_pairs_contradict_are_degenerate():
+    """disagrees: a focal length more than CALIBRATION_SPAN (2x) from the self-calibrated one (the pairs'
+    fundamental matrices) is named; within it, or with no calibration, nothing. A held-out room walk
+    (seed 8) kept COLMAP's model at 6.2x the true focal length (every depth 0.37x) against a
+    calibration of 1.30x: now f 0.98x, depth 1.00x (bench_video --cases slow-room-s8)."""
+    from pipelines.cameras.mapping import CALIBRATION_SPAN, disagrees
+
+    pycolmap.set_random_seed(1)
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 4, 20
+    o.camera_params = [1000.0, 512.0, 384.0, 0.0]
+    rec = pycolmap.synthesize_dataset(o)
+    cam = next(iter(rec.cameras))
+    assert disagrees(rec, None) is None and disagrees(rec, {}) is None
+    for ref, ok in ((1000.0, True), (1000 / 1.99, True), (1000 * 1.99, True), (1000 / 2.01, False), (2010.0, False)):
+        assert (disagrees(rec, {cam: ref}) is None) == ok, ref
+    assert "fundamental matrices" in disagrees(rec, {cam: 1000 / 6.24}) and CALIBRATION_SPAN == 2.0
+
+
 def test_unreliable_focal_length_is_named():
     """unreliable_focal: under 10 % of the verified pairs with a fundamental matrix (the slow walks:
     0 of 33; the straight walk, self-calibrated: 6 of 33) flags the focal length and depth scale;
