@@ -198,6 +198,25 @@ def test_bf16_channels_last_agrees_with_fp32(random_model):
     assert (err <= step + 1e-6).float().mean() >= 0.8
 
 
+@pytest.mark.parametrize("inverse", [False, True])
+def test_next_stage_grid_in_chunks_equals_the_whole_grid(inverse, monkeypatch):
+    """next_stage_hypotheses builds the full-resolution grid in chunks of GRID_CHUNK elements (their
+    pages reused by the heap); every chunking gives the whole grid's values bit for bit, and so do
+    the uneven last chunks (32 hypotheses, 3 per chunk)."""
+    from pipelines.depth.gomvs_net import model as model_mod
+
+    g = torch.Generator().manual_seed(0)
+    prev = torch.rand(2, 8, 12, generator=g) * 3 + 2
+    interval, inv_interval = torch.tensor([0.05, 0.08], dtype=torch.float64), torch.tensor([0.002, 0.003],
+                                                                                           dtype=torch.float64)
+    args = (prev, 32, 1.0, interval, (32, 48), 2, inverse, inv_interval)
+    whole = model_mod.next_stage_hypotheses(*args, max_elems=None)
+    for cap in (2 * 32 * 48 * 3, 1, 10**9):
+        monkeypatch.setattr(model_mod, "GRID_CHUNK", cap)
+        assert torch.equal(model_mod.next_stage_hypotheses(*args, max_elems=64 << 20), whole), cap
+    assert whole.shape == (2, 32, 16, 24) and bool(torch.all(whole[:, 1:] > whole[:, :-1]))  # near to far
+
+
 def test_inverse_depth_cascade_runs_and_stays_inverse_uniform():
     torch.manual_seed(0)
     m = GoMVS(inverse_depth=True).eval().configure()

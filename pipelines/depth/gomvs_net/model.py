@@ -22,6 +22,7 @@ from .arena import VolumeArena
 from .layers import FeatureNet, GCACostRegNet, GcpOptions, GoConv3D, PixelwiseNet
 
 STAGE_SCALES = (4, 2, 1)  # stage s works at 1/scale of the input
+GRID_CHUNK = 1 << 20  # elements of the next stage's full-resolution hypothesis grid built at once
 
 # Under bf16 these U-Net layers keep their float32 weights and GEMMs. Where bf16 loses the near-tied
 # depths (benchmarks/bench_gomvs_bf16.py; flipped pixels have a fp32 top-2 probability gap ~20x
@@ -165,15 +166,26 @@ def next_stage_hypotheses(prev_depth: Tensor, n: int, ratio: float, interval: Te
         lo = cur - half
         step = ((cur + half) - lo) / (n - 1)
     out = torch.empty(b, n, h, w, dtype=torch.float32, device=cur.device)
-    chunk = n if max_elems is None else max(1, min(n, max_elems // max(b * H * W, 1)))
+    # Chunks of at most GRID_CHUNK elements (a 4 MB block, under heap.py's mmap threshold), so the heap
+    # hands one chunk's pages to the next instead of faulting in a fresh full-resolution grid: the
+    # [32, H, W] grid of stage 2, built in two passes, was ~14 % of a 640x512 forward's minor faults.
+    # max_elems None (the release's formulation) keeps the whole grid.
+    cap = None if max_elems is None else min(max_elems, GRID_CHUNK)
+    chunk = n if cap is None else max(1, min(n, cap // max(b * H * W, 1)))
     for k0 in range(0, n, chunk):
         k = torch.arange(k0, min(n, k0 + chunk), dtype=torch.float32, device=cur.device).view(1, -1, 1, 1)
         # Inverse mode resizes the inverse depths, so the stage's lists stay exactly uniform in 1/d.
-        grid = inv_near[:, None] - k * inv_step[:, None] if inverse else lo[:, None] + k * step[:, None]
+        if inverse:
+            grid = inv_near[:, None] - k * inv_step[:, None]
+        else:  # lo + k * step with the sum in place (the same rounding)
+            grid = (k * step[:, None]).add_(lo[:, None])
         if scale != 1:
             grid = F.interpolate(grid[:, None], size=(grid.shape[1], h, w), mode="trilinear",
                                  align_corners=False)[:, 0]
-        out[:, k0:k0 + grid.shape[1]] = 1.0 / grid if inverse else grid
+        if inverse:
+            torch.reciprocal(grid, out=out[:, k0:k0 + grid.shape[1]])
+        else:
+            out[:, k0:k0 + grid.shape[1]] = grid
     return out
 
 
@@ -357,7 +369,7 @@ class GoMVS(nn.Module):
                 # forward's peak (640x512 bf16: 563 -> 686 MB at stage 3's warping).
                 arena.release()
                 del cost
-                prob = torch.exp(F.log_softmax(logits, dim=1))
+                prob = F.log_softmax(logits, dim=1).exp_()  # in place: one full volume less to fault in
                 depth, conf = winner_take_all(prob, hyp)
             outputs[key] = {"depth": depth, "photometric_confidence": conf, "prob_volume": prob,
                             "depth_values": hyp}
