@@ -31,6 +31,8 @@ from .sfm import parse_intrinsics
                    "the coarse depth.")
 @click.option("--intrinsics", default=None, metavar="FX,FY,CX,CY",
               help="Known intrinsics in pixels at the photos' size (else EXIF or self-calibration).")
+@click.option("--refine-intrinsics", is_flag=True,
+              help="With --intrinsics: a start, its focal length refined to the images (see `gomvs sfm --help`).")
 @click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential", "retrieval"]), default="auto",
               show_default=True, help="SfM image pairs: exhaustive for small sets, retrieval for large ones.")
 @click.option("--max-size", default="1152x864", show_default=True,
@@ -48,7 +50,7 @@ from .sfm import parse_intrinsics
 @parallel_options
 @force_option
 @verify_option
-def command(images, workspace, weights, normal_weights, intrinsics, matcher, max_size, num_views, precision, device,
+def command(images, workspace, weights, normal_weights, intrinsics, refine_intrinsics, matcher, max_size, num_views, precision, device,
             fuse_preset, with_mesh, simplify, method_options, workers, threads, ray_address, force) -> None:
     """Photos in IMAGES -> WS/fused.ply: sfm, normals, depth, fuse (and mesh with --mesh).
 
@@ -63,7 +65,8 @@ def command(images, workspace, weights, normal_weights, intrinsics, matcher, max
 
     par = parallel_conf(workers, threads, ray_address)  # normals and depth fan out the same way
     conf = reconstruct.ReconstructConf(
-        sfm=replace(sfm.SfmConf(), intrinsics=parse_intrinsics(intrinsics), matcher=matcher),
+        sfm=replace(sfm.SfmConf(), intrinsics=parse_intrinsics(intrinsics), matcher=matcher,
+                    refine_intrinsics="focal" if refine_intrinsics else "none"),
         normals=NormalsConf(source="mono" if normal_weights else "auto", weights=normal_weights, parallel=par),
         depth=depth.DepthConf(weights=str(weights) if weights else None, num_views=num_views,
                               max_size=_size(max_size), precision=precision, device=device,

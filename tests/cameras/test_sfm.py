@@ -386,6 +386,8 @@ def test_given_camera_refined_on_request(small, tmp_path):
     rec = pycolmap.Reconstruction(str(tmp_path / "sparse"))
     assert next(iter(rec.cameras.values())).params[0] == pytest.approx(fx, abs=1e-3)  # what was written
     assert "--intrinsics" in one_error_line(sfm(small["photos"], tmp_path / "ws", "--refine-intrinsics"))
+    assert "--intrinsics" in one_error_line(gomvs("reconstruct", small["photos"], "-w", tmp_path / "ws2",
+                                                  "--refine-intrinsics"))
     assert "--refine-intrinsics" in one_error_line(sfm(small["photos"], tmp_path / "ws", "--intrinsics",
                                                        "300,300,160,120", "--refine-principal-point"))
 
