@@ -75,7 +75,39 @@ def quality(kind: str, seed: int, size, views: int, root: Path) -> dict:
                 seconds=man["seconds"], peak_rss_mb=man.get("peak_rss_mb"), depth=man["stats"]["depth"], ws=str(ws))
 
 
+class _ReuseSolves:
+    """While scoring one workspace, a variant that changes only the trims hands Poisson the same
+    input at the same depth as the stage's mesh did: that solve is reused (keyed by a digest of the
+    input and the depth) instead of redone, so variants cost their trims and scoring only."""
+
+    def __enter__(self):
+        import hashlib
+
+        import pipelines.mesh.solve as solve
+
+        self.module, self.solve, memo = solve, solve.poisson, {}
+
+        def poisson(xyz, normals, rgb, depth, threads=None):
+            key = (hashlib.sha1(np.ascontiguousarray(xyz).tobytes() + np.ascontiguousarray(normals).tobytes())
+                   .hexdigest(), int(depth))
+            hit = memo.get(key)
+            if hit is None or (rgb is not None and hit[2] is None):
+                hit = memo[key] = self.solve(xyz, normals, rgb, depth, threads)
+            return hit[0], hit[1], (hit[2] if rgb is not None else None), hit[3]
+
+        solve.poisson = poisson
+        return self
+
+    def __exit__(self, *exc):
+        self.module.poisson = self.solve
+
+
 def score_workspace(ws: Path, scene: Path, variants: list[dict]) -> dict:
+    with _ReuseSolves():
+        return _score_workspace(ws, scene, variants)
+
+
+def _score_workspace(ws: Path, scene: Path, variants: list[dict]) -> dict:
     """Mesh an existing workspace's fused.ply again (the stage, --force) and score cloud and mesh;
     then each variant (MeshConf fields that differ from the defaults) on the same cloud, in memory."""
     from pipelines import mesh as mesh_stage

@@ -23,10 +23,13 @@ from .common import force_option, open_workspace, workspace_option
 @click.option("--trim-normals", type=float, default=None,
               help="Also drop surface whose nearby fused normals disagree with it: mean |cos| below this "
                    "(0.5 = 60 degrees; 0 = off).")
+@click.option("--trim-split/--no-trim-split", default=None,
+              help="Split Poisson's long edges before the distance trim, so the coarse surface through sparse "
+                   "points is kept within the trim radius (default on; --no-trim-split: trim Poisson's vertices).")
 @click.option("--simplify", type=int, default=None, metavar="N", help="Decimate to at most N triangles.")
 @force_option
-def command(workspace, depth, max_depth, density_drop, trim_cells, trim_spacings, trim_normals, simplify,
-            force) -> None:
+def command(workspace, depth, max_depth, density_drop, trim_cells, trim_spacings, trim_normals, trim_split,
+            simplify, force) -> None:
     """Screened Poisson surface of WS/fused.ply, trimmed to where views looked -> WS/mesh.ply.
 
     Uses the fused point normals. The octree depth follows the scene's scale; surface the points
@@ -36,7 +39,7 @@ def command(workspace, depth, max_depth, density_drop, trim_cells, trim_spacings
     from pipelines import mesh
 
     given = dict(density_drop=density_drop, trim_cells=trim_cells, trim_spacings=trim_spacings,
-                 trim_normals=trim_normals)
+                 trim_normals=trim_normals, trim_split=trim_split)
     conf = mesh.MeshConf(depth=depth, max_depth=max_depth, simplify=simplify,
                          **{k: v for k, v in given.items() if v is not None})
     mesh.run(open_workspace(workspace), conf, force=force)

@@ -13,7 +13,9 @@
    Poisson density (the octree depth of the samples that support them) is ``density_drop`` levels
    below the median go (a relative test: a fixed quantile would always cut that share, even off a
    fully seen surface), and so does every vertex farther than ``trim_cells`` cells from the nearest
-   input point (what Poisson got: the points or their per-cell averages); with ``trim_spacings``
+   input point (what Poisson got: the points or their per-cell averages), after Poisson's edges
+   longer than that radius are split (its octree is coarse where points are sparse, and a vertex
+   test on triangles several cells wide would drop the surface through those points); with ``trim_spacings``
    a point in a sparse part also keeps surface out to its own sample spacing (more complete, and
    more invented surface where the sparse points are wrong: off by default); with ``trim_normals``
    also every vertex whose surface the nearby points' fused normals do not agree with (mean
@@ -50,6 +52,13 @@ class SurfaceParams:
     ~4x sparser than typical); 0 = no density trim."""
     trim_cells: float = 1.5
     """Drop vertices farther than this many cells from the nearest input point."""
+    trim_split: bool = True
+    """Before the distance trim, split every Poisson edge longer than the trim radius (midpoints,
+    colours and densities interpolated), so the trim decides at that resolution. Where points are
+    sparse Poisson's octree is coarse and its triangles span several cells: a point's ball then
+    holds no vertex, and the surface through it went with its far vertices (object:71 320x240:
+    57 % of the sparse points next to GT only the cloud covered had no vertex within 1.5 cells,
+    though the surface passed 4 mm from them). False = trim Poisson's vertices as they come."""
     trim_spacings: float = 0.0
     """Where the points are sparser than the cell, a point also keeps surface within this many of
     its local sample spacings (1/sqrt of the density around it, from its 8th neighbour), up to
@@ -174,10 +183,13 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     v_poisson, t_poisson = len(verts), len(tris)
     lap("poisson")
 
+    if p.trim_split:
+        verts, tris, vcol, dens = _split_long_edges(verts, tris, vcol, dens, p.trim_cells * cell)
+    v_split = len(verts) - v_poisson
     # Trim against what Poisson was given: the points, or their per-cell averages (each within a
     # cell's diagonal of the points it stands for; a k-d tree of all 5 M points would cost more).
     far = _far_from_points(verts, tx, cell, p)
-    sparse = dens < np.median(dens) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)
+    sparse = dens < np.median(dens[:v_poisson]) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)
     mesh = _o3d_mesh(verts, tris, vcol)
     mesh.remove_vertices_by_mask(far | sparse)
     askew = 0
@@ -213,11 +225,51 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     out["stats"] = dict(
         points=int(len(xyz)), points_outside_box=int((~inside).sum()), points_used=int(len(tx)),
         spacing=spacing, extent=extent, depth=depth, depth_from_scale=wanted, cell=cell,
-        poisson_vertices=v_poisson, poisson_triangles=t_poisson,
+        poisson_vertices=v_poisson, poisson_triangles=t_poisson, split_vertices=v_split,
         trimmed_far=int(far.sum()), trimmed_sparse=int((sparse & ~far).sum()), trimmed_askew=askew,
         triangles_after_trim=t_trimmed,
         vertices=len(out["vertices"]), triangles=len(out["triangles"]), seconds=seconds)
     return out
+
+
+def _split_long_edges(verts: np.ndarray, tris: np.ndarray, colors: np.ndarray | None, dens: np.ndarray,
+                      length: float, rounds: int = 8):
+    """Split every edge longer than ``length`` at its midpoint until none is (at most ``rounds``
+    halvings). Per edge, not per triangle, so both triangles on an edge split it and the mesh stays
+    conforming (no T-junctions): a triangle with 1, 2 or 3 split edges becomes 2, 3 or 4.
+    verts [V,3], tris [T,3], colors [V,3] or None, dens [V] -> the same, with new vertices appended
+    (colours and densities the mean of the edge's ends); untouched triangles keep their order."""
+    verts = np.asarray(verts, np.float64)
+    tris = np.asarray(tris, np.int64)
+    attrs = [np.asarray(dens, np.float64)[:, None]] + ([np.asarray(colors, np.float64)] if colors is not None else [])
+    for _ in range(rounds):
+        e = np.stack([tris, np.roll(tris, -1, axis=1)], 2)  # [T,3,2]: edge j joins corner j and j+1
+        long_ = np.linalg.norm(verts[e[..., 0]] - verts[e[..., 1]], axis=2) > length  # [T,3]
+        hit = long_.any(1)
+        if not hit.any():
+            break
+        sub, se, sl = tris[hit], e[hit], long_[hit]  # a long edge's two triangles both have it: closed set
+        lo_, hi_ = se.min(2), se.max(2)
+        key = lo_ * len(verts) + hi_  # [S,3] edge id
+        uk, inv = np.unique(key[sl], return_inverse=True)
+        a, b = uk // len(verts), uk % len(verts)
+        mid = np.full(sl.shape, -1, np.int64)
+        mid[sl] = len(verts) + inv.ravel()
+        verts = np.vstack([verts, 0.5 * (verts[a] + verts[b])])
+        attrs = [np.vstack([x, 0.5 * (x[a] + x[b])]) for x in attrs]
+        n = sl.sum(1)
+        # rotate each triangle so one split edge is edge 0 (one split) or the unsplit one is edge 2 (two)
+        r = np.where(n == 2, (np.argmin(sl, 1) + 1) % 3, np.where(n == 1, np.argmax(sl, 1), 0))
+        idx = (np.arange(3)[None] + r[:, None]) % 3
+        v, m = np.take_along_axis(sub, idx, 1), np.take_along_axis(mid, idx, 1)
+        A, B, C, M0, M1, M2 = v[:, 0], v[:, 1], v[:, 2], m[:, 0], m[:, 1], m[:, 2]
+        one, two, three = n == 1, n == 2, n == 3
+        new = [np.stack(t, 1)[w] for w, ts in (
+            (one, [(A, M0, C), (M0, B, C)]),
+            (two, [(M0, B, M1), (A, M0, M1), (A, M1, C)]),
+            (three, [(A, M0, M2), (M0, B, M1), (M2, M1, C), (M0, M1, M2)])) for t in ts]
+        tris = np.vstack([tris[~hit], *new])
+    return (verts, tris.astype(np.int32), attrs[1] if colors is not None else None, attrs[0][:, 0])
 
 
 def _far_from_points(verts: np.ndarray, pts: np.ndarray, cell: float, p: SurfaceParams) -> np.ndarray:

@@ -63,10 +63,14 @@ def test_surface_is_closer_than_points_and_invents_nothing(kind, seed, n):
     assert np.abs(m["colors"][::20].astype(int) - rgb[near].astype(int)).mean() < 40
 
 
-def test_trim_spacings_covers_a_sparse_patch_without_inventing_surface():
-    """A slab of the scene sampled 10x sparser (a part fewer views agreed on): the fixed trim radius
-    (1.5 cells) leaves holes between its points; trim_spacings=1 keeps surface as far as each point's
-    neighbours are, so the patch is as complete as its points, and what it adds is still on the GT."""
+def test_sparse_patch_keeps_its_surface_without_inventing_any():
+    """A slab of the scene sampled 10x sparser (a part fewer views agreed on). There Poisson's octree
+    is coarse and its triangles span several cells, so trimming Poisson's vertices at 1.5 cells
+    (trim_split=False, the rule before) drops the surface that passes through the sparse points and
+    leaves the patch less complete than its points; splitting long edges first (the default) keeps
+    it within 1.5 cells of every point, and trim_spacings=1 out to each point's own spacing. What
+    either keeps lies on the surface, to within a cell (finer than that nothing is claimed: the
+    slab's points are ~3 cells apart)."""
     scene = make_scene("object", 6)
     xyz, nrm, rgb = sample_surface(scene, 60_000, seed=6)
     xyz = xyz + nrm * np.random.default_rng(6).normal(0, 0.002, (len(xyz), 1))
@@ -77,17 +81,20 @@ def test_trim_spacings_covers_a_sparse_patch_without_inventing_surface():
     pts, nrm, rgb = xyz[keep], nrm[keep], rgb[keep]
     gt = sample_surface(scene, 20_000, seed=7)[0]
     gt = gt[(gt[:, 0] > a + 0.05) & (gt[:, 0] < b - 0.05)]  # GT inside the sparse slab
-    fixed, spaced = (surface(pts, nrm, rgb, SurfaceParams(trim_spacings=t)) for t in (0.0, 1.0))
-    tol = fixed["stats"]["cell"]  # one cell: the fixed radius is 1.5 of them
+    runs = [surface(pts, nrm, rgb, SurfaceParams(**o)) for o in ({"trim_split": False}, {}, {"trim_spacings": 1.0})]
+    tol = runs[0]["stats"]["cell"]  # one cell: the fixed radius is 1.5 of them
     cloud = metrics.cloud_scores(pts, scene.vertices, scene.triangles, gt, tol)
-    f, s = (metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, tol, 30_000)
-            for m in (fixed, spaced))
-    # Measured: completeness within one cell 0.16 (fixed; 0.07 when pieces under 10 triangles were
-    # dropped) / 0.82 (spaced) / 0.18 (points).
-    assert s["completeness"] >= cloud["completeness"] > f["completeness"] + 0.01, (f, s, cloud)
-    # What it adds lies on the surface, to within a cell (the sparse slab's points are ~3 cells apart, so
-    # finer than that nothing is claimed): far area 1.2 % (fixed 0.8 %), accuracy 1.26 mm vs the points' 1.34.
-    assert s["far_area"] <= 0.02 and s["accuracy_median"] <= 1.1 * cloud["accuracy_median"], (s, cloud)
+    old, split, spaced = (metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, tol,
+                                              30_000) for m in runs)
+    # Measured: completeness within one cell 0.16 (vertices trimmed as they come) / 0.48 (split) /
+    # 0.82 (spaced) / 0.18 (points).
+    assert runs[0]["stats"]["split_vertices"] == 0 < runs[1]["stats"]["split_vertices"]
+    assert split["completeness"] >= cloud["completeness"] > old["completeness"] + 0.01, (old, split, cloud)
+    assert spaced["completeness"] >= split["completeness"], (split, spaced)
+    # far area within one cell: 0.8 % (old) / 0.8 % (split) / 1.5 % (spaced); accuracy 1.22 / 1.36 / 1.68 mm
+    # vs the points' 1.34 (the kept sparse surface is the coarse octree's, less accurate than its points)
+    assert split["far_area"] <= 0.02 and split["accuracy_median"] <= 1.1 * cloud["accuracy_median"], (split, cloud)
+    assert spaced["far_area"] <= 0.02 and spaced["accuracy_median"] <= 1.4 * cloud["accuracy_median"], (spaced, cloud)
 
 
 def test_trim_normals_cuts_surface_the_fused_normals_do_not_face():
@@ -166,6 +173,11 @@ def test_mesh_cache_and_option_change(mesh_chain, tmp_path):
                                  "--trim-normals", "0.5"])
     man2 = json.loads((ws / "mesh" / "manifest.json").read_text())
     assert r.exit_code == 0 and man2["options"]["trim_normals"] == 0.5 and man2["key"] != man["key"], r.output
+    assert man2["options"]["trim_split"] is True  # the default; the rule before is one flag away
+    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000", "--no-trim-split"])
+    man3 = json.loads((ws / "mesh" / "manifest.json").read_text())
+    assert r.exit_code == 0 and man3["options"]["trim_split"] is False and man3["key"] not in (key, man2["key"]), r.output
+    assert man3["stats"]["split_vertices"] == 0
 
 
 def _one_error_line(r) -> str:
