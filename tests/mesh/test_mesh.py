@@ -137,7 +137,10 @@ def test_mesh_on_a_real_chain_against_gt(mesh_chain):
     # per-point median moves with what fusion keeps (0.94x before fusion kept two-view surface, 1.24x
     # after, with the mesh better per area both times); the claim is the per-area one below.
     assert ms["accuracy_median"] <= 1.5 * cs["accuracy_median"], (ms, cs)
-    assert ms["far_area"] <= max(0.05, 1.2 * cs["far_points"]), (ms, cs)
+    # Far area vs the cloud's per-point far share, also a loose guard (unlike with unlike): 7.4 % vs
+    # 6.6 % with Poisson's vertices trimmed as they come, 7.9-8.1 % since the trim splits long edges
+    # first (the surface through sparse points is kept: completeness 34.9 -> 36.5 %).
+    assert ms["far_area"] <= max(0.05, 1.3 * cs["far_points"]), (ms, cs)
     assert ms["completeness"] >= 0.8 * cs["completeness"], (ms, cs)
     # Per unit of area (the cloud's points weighted by the area each stands for): the mesh is no less
     # accurate than its cloud and has no more surface far from GT (measured 4.1 vs 5.3 mm, 3.9 vs 9.3 %;
