@@ -183,12 +183,14 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     v_poisson, t_poisson = len(verts), len(tris)
     lap("poisson")
 
-    if p.trim_split:
-        verts, tris, vcol, dens = _split_long_edges(verts, tris, vcol, dens, p.trim_cells * cell)
-    v_split = len(verts) - v_poisson
     # Trim against what Poisson was given: the points, or their per-cell averages (each within a
     # cell's diagonal of the points it stands for; a k-d tree of all 5 M points would cost more).
-    far = _far_from_points(verts, tx, cell, p)
+    tree = cKDTree(tx)
+    if p.trim_split:
+        reach = max(p.trim_cells, p.trim_max_cells if p.trim_spacings > 0 else 0) * cell  # the widest a point keeps
+        verts, tris, vcol, dens = _split_long_edges(verts, tris, vcol, dens, p.trim_cells * cell, tree, reach)
+    v_split = len(verts) - v_poisson
+    far = _far_from_points(verts, tx, cell, p, tree)
     sparse = dens < np.median(dens[:v_poisson]) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)
     mesh = _o3d_mesh(verts, tris, vcol)
     mesh.remove_vertices_by_mask(far | sparse)
@@ -233,24 +235,36 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
 
 
 def _split_long_edges(verts: np.ndarray, tris: np.ndarray, colors: np.ndarray | None, dens: np.ndarray,
-                      length: float, rounds: int = 8):
+                      length: float, tree=None, reach: float = 0.0, rounds: int = 8):
     """Split every edge longer than ``length`` at its midpoint until none is (at most ``rounds``
     halvings). Per edge, not per triangle, so both triangles on an edge split it and the mesh stays
     conforming (no T-junctions): a triangle with 1, 2 or 3 split edges becomes 2, 3 or 4.
+    With ``tree`` (a k-d tree of the trim's points), only triangles some point is within ``reach``
+    of are split: the others lie wholly beyond the trim, go whole, and are not worth refining
+    (Poisson's closing sheets far from the points are its largest triangles); so a T-junction can
+    only face a triangle the trim removes.
     verts [V,3], tris [T,3], colors [V,3] or None, dens [V] -> the same, with new vertices appended
-    (colours and densities the mean of the edge's ends); untouched triangles keep their order."""
+    (colours and densities the mean of the edge's ends); untouched triangles come first, in order."""
     verts = np.asarray(verts, np.float64)
-    tris = np.asarray(tris, np.int64)
+    active = np.asarray(tris, np.int64)  # triangles that may still need splitting
+    done = []  # triangles that never will: short edges, or beyond the trim
     attrs = [np.asarray(dens, np.float64)[:, None]] + ([np.asarray(colors, np.float64)] if colors is not None else [])
     for _ in range(rounds):
-        e = np.stack([tris, np.roll(tris, -1, axis=1)], 2)  # [T,3,2]: edge j joins corner j and j+1
+        e = np.stack([active, np.roll(active, -1, axis=1)], 2)  # [T,3,2]: edge j joins corner j and j+1
         long_ = np.linalg.norm(verts[e[..., 0]] - verts[e[..., 1]], axis=2) > length  # [T,3]
         hit = long_.any(1)
+        if tree is not None and hit.any():
+            corners = verts[active[hit]]  # [H,3,3]
+            mid_ = corners.mean(1)
+            rc = np.linalg.norm(corners - mid_[:, None], axis=2).max(1)  # [H] centre to farthest corner
+            d = tree.query(mid_, k=1, distance_upper_bound=reach + rc.max(), workers=-1)[0]
+            hit[np.flatnonzero(hit)[~(d <= reach + rc)]] = False
+        done.append(active[~hit])
         if not hit.any():
+            active = active[:0]
             break
-        sub, se, sl = tris[hit], e[hit], long_[hit]  # a long edge's two triangles both have it: closed set
-        lo_, hi_ = se.min(2), se.max(2)
-        key = lo_ * len(verts) + hi_  # [S,3] edge id
+        sub, se, sl = active[hit], e[hit], long_[hit]  # a long edge's near triangles all have it
+        key = se.min(2) * len(verts) + se.max(2)  # [S,3] edge id
         uk, inv = np.unique(key[sl], return_inverse=True)
         a, b = uk // len(verts), uk % len(verts)
         mid = np.full(sl.shape, -1, np.int64)
@@ -264,21 +278,21 @@ def _split_long_edges(verts: np.ndarray, tris: np.ndarray, colors: np.ndarray | 
         v, m = np.take_along_axis(sub, idx, 1), np.take_along_axis(mid, idx, 1)
         A, B, C, M0, M1, M2 = v[:, 0], v[:, 1], v[:, 2], m[:, 0], m[:, 1], m[:, 2]
         one, two, three = n == 1, n == 2, n == 3
-        new = [np.stack(t, 1)[w] for w, ts in (
+        active = np.vstack([np.stack(t, 1)[w] for w, ts in (
             (one, [(A, M0, C), (M0, B, C)]),
             (two, [(M0, B, M1), (A, M0, M1), (A, M1, C)]),
-            (three, [(A, M0, M2), (M0, B, M1), (M2, M1, C), (M0, M1, M2)])) for t in ts]
-        tris = np.vstack([tris[~hit], *new])
+            (three, [(A, M0, M2), (M0, B, M1), (M2, M1, C), (M0, M1, M2)])) for t in ts])
+    tris = np.vstack([*done, active])
     return (verts, tris.astype(np.int32), attrs[1] if colors is not None else None, attrs[0][:, 0])
 
 
-def _far_from_points(verts: np.ndarray, pts: np.ndarray, cell: float, p: SurfaceParams) -> np.ndarray:
+def _far_from_points(verts: np.ndarray, pts: np.ndarray, cell: float, p: SurfaceParams, tree=None) -> np.ndarray:
     """[V] bool: vertices no point supports. A point supports surface within trim_cells cells, or
     within trim_spacings of its own sample spacing where the points are sparse (up to trim_max_cells
     cells): an isolated point stands for the patch around it, as far as its neighbours are away."""
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(pts)
+    tree = cKDTree(pts) if tree is None else tree
     r0 = p.trim_cells * cell
     if p.trim_spacings <= 0:
         return tree.query(verts, k=1, distance_upper_bound=r0, workers=-1)[0] > r0
