@@ -26,7 +26,12 @@ Real sets (../shared/data; skipped when absent):
                      frames it, seen or occluded: no visibility test is needed, and one (a depth test
                      against each view's own map) only drops views (0.960 -> 0.967 on the same cloud).
                      The test is strict at the silhouette: a point 1-2 px outside one view's mask
-                     counts as out (the same cloud with masks grown by 2 px: 0.960 -> 0.991);
+                     counts as out (the same cloud with masks grown by 2 px: 0.960 -> 0.991).
+                     mPrcV: the same against only the views that see the point (issue #12's
+                     wording, "the masks of the views that see them"): those whose own depth map
+                     holds it, within 1 % of depth. The previous method (classic-sweep), whose day's
+                     figure the issue quotes as "over 99 %", scores 0.962 strict and 0.968 this way
+                     at 800x600, so neither is the issue's measure; the target is reported on both;
   hololens-office-video  20 video frames with sensor depth: share of GT pixels with a confident depth
                      (confidence above the method's fusion threshold), median relative error and
                      share within 5 % over those. The recorded poses are used as given (import keeps
@@ -216,9 +221,11 @@ def fused_gt_metrics(ws: Path, gt_of, views: list[int], **fuse_options) -> dict:
 
 
 def mask_metrics(ws: Path, data: Path) -> dict:
-    """DTU masks: precision of the fused points against every view's mask, and mask coverage."""
+    """DTU masks: precision of the fused points against every view's mask (and against the masks of
+    the views whose depth map holds the point, within 1 %), and mask coverage."""
     pts = io.read_ply(ws / "fused.ply")["xyz"].astype(np.float64)
     inside_all = np.ones(len(pts), bool)
+    inside_seen = np.ones(len(pts), bool)
     hit, total = 0, 0
     for cam_path in sorted((data / "cams").glob("*_cam.txt")):
         v = int(cam_path.name[:8])
@@ -233,11 +240,18 @@ def mask_metrics(ws: Path, data: Path) -> dict:
             x, y = np.round(uv[:, 0] / z).astype(np.int64), np.round(uv[:, 1] / z).astype(np.int64)
         frame = (z > 0) & (x >= 0) & (x < W) & (y >= 0) & (y < H)
         inside_all[frame] &= mask[y[frame], x[frame]]
+        depth = io.read_pfm(ws / "depth" / f"{v:08d}.pfm")
+        f = np.flatnonzero(frame)
+        xs, ys = (x[f] * depth.shape[1]) // W, (y[f] * depth.shape[0]) // H  # the map may be smaller
+        d = depth[ys, xs]
+        seen = f[(d > 0) & (np.abs(z[f] - d) < 0.01 * d)]
+        inside_seen[seen] &= mask[y[seen], x[seen]]
         covered = np.zeros_like(mask)
         covered[y[frame], x[frame]] = True
         hit += int((covered & mask).sum())
         total += int(mask.sum())
     return {"mask_prec": float(inside_all.mean()) if len(pts) else 0.0, "mask_cover": hit / max(total, 1),
+            "mask_prec_seen": float(inside_seen.mean()) if len(pts) else 0.0,
             "points": len(pts)}
 
 
@@ -348,7 +362,7 @@ def real_rows(args, methods) -> list[dict]:
 
 
 HEADER = (f"{'scene':<24}{'method':<15}{'F@1':>6}{'F@2':>6}{'F@5':>6}{'P@2':>6}{'px<1%':>7}{'med%':>7}"
-          f"{'cover':>7}{'cmed%':>7}{'c<5%':>6}{'mPrec':>7}{'mCov':>6}{'s/view':>7}{'cpu/v':>6}{'load':>6}{'MB':>6}")
+          f"{'cover':>7}{'cmed%':>7}{'c<5%':>6}{'mPrec':>7}{'mPrcV':>6}{'mCov':>6}{'s/view':>7}{'cpu/v':>6}{'load':>6}{'MB':>6}")
 
 
 def _print_row(r: dict) -> None:
@@ -358,7 +372,7 @@ def _print_row(r: dict) -> None:
 
     print(f"{r['scene']:<24}{r['method']:<15}{g('f1', '6.3f')}{g('f2', '6.3f')}{g('f5', '6.3f')}{g('p2', '6.3f')}"
           f"{g('px1', '7.3f')}{g('med', '7.3f')}{g('cover', '7.3f')}{g('conf_med', '7.2f')}{g('conf5', '6.3f')}"
-          f"{g('mask_prec', '7.3f')}{g('mask_cover', '6.3f')}{g('spv', '7.2f')}{g('cpv', '6.2f')}{g('load', '6.1f')}{g('mb', '6.0f')}",
+          f"{g('mask_prec', '7.3f')}{g('mask_prec_seen', '6.3f')}{g('mask_cover', '6.3f')}{g('spv', '7.2f')}{g('cpv', '6.2f')}{g('load', '6.1f')}{g('mb', '6.0f')}",
           flush=True)
 
 

@@ -2,7 +2,9 @@
 
 :class:`DepthJob` runs wherever :mod:`pipelines.parallel` sends it (this process, local workers, a
 Ray node). Two-pass methods run it twice: ``phase="pass1"`` writes each view's pass-1 depth into
-staging, ``phase="pass2"`` refines each view against its own and its sources' pass-1 maps.
+staging, ``phase="pass2"`` refines each view against its own and its sources' pass-1 maps. A third
+pass (the classic method's ``recount``): pass 2 writes into staging too, and ``phase="pass3"``
+recounts each view's confidence against its neighbours' pass-2 maps.
 """
 
 from __future__ import annotations
@@ -42,18 +44,27 @@ def _pass1_file(v: int) -> str:
     return f"pass1/{view_name(v)}.pfm"
 
 
-def read_pass1(staging: Path, v: int, hw: tuple[int, int], padded: tuple[int, int], device) -> torch.Tensor | None:
-    """A view's pass-1 depth resized (nearest) to the sample's real size and zero-padded: [H,W] or None."""
-    p = Path(staging) / _pass1_file(v)
-    if not pfm_is_complete(p):
+def _pass2_files(v: int) -> list[str]:
+    """Pass-2 depth and confidence of a three-pass method, kept in staging like pass 1's."""
+    return [f"pass2/{view_name(v)}.pfm", f"pass2/{view_name(v)}_conf.pfm"]
+
+
+def read_padded(path: Path, hw: tuple[int, int], padded: tuple[int, int], device) -> torch.Tensor | None:
+    """A map resized (nearest) to the sample's real size and zero-padded: [H,W], or None when absent."""
+    if not pfm_is_complete(path):
         return None
-    d = read_pfm(p)
+    d = read_pfm(path)
     h, w = hw
     if d.shape != (h, w):
         d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
     out = np.zeros(padded, np.float32)
     out[:h, :w] = d
     return torch.from_numpy(out).to(device)
+
+
+def read_pass1(staging: Path, v: int, hw: tuple[int, int], padded: tuple[int, int], device) -> torch.Tensor | None:
+    """A view's pass-1 depth resized (nearest) to the sample's real size and zero-padded: [H,W] or None."""
+    return read_padded(Path(staging) / _pass1_file(v), hw, padded, device)
 
 
 def pass1_todo(staging: Path, todo: list[ViewPlan], plans: list[ViewPlan]) -> list[ViewPlan]:
@@ -63,6 +74,30 @@ def pass1_todo(staging: Path, todo: list[ViewPlan], plans: list[ViewPlan]) -> li
     by_id = {p.view: p for p in plans}
     need = list(dict.fromkeys(v for p in todo for v in [p.view, *p.sources] if v in by_id))
     return [by_id[v] for v in need if not pfm_is_complete(Path(staging) / _pass1_file(v))]
+
+
+def recount_plans(ws: Workspace, todo: list[ViewPlan], plans: list[ViewPlan], n: int) -> list[ViewPlan]:
+    """Pass 3's plans: each pending view with, as its sources, its ``n`` best pair.txt views that
+    have a plan (their final maps vote; classic/recount.neighbours)."""
+    from .classic.recount import neighbours
+
+    by_id = {p.view: p for p in plans}
+    pairs = ws.pairs()
+    out = []
+    for p in todo:
+        nb = neighbours([s for s, _ in pairs.get(p.view, [])], p.view, by_id, n)
+        views = [p.view, *nb]
+        out.append(replace(p, sources=nb, cams={u: by_id[u].cams[u] for u in views},
+                           sizes={u: by_id[u].sizes[u] for u in views}))
+    return out
+
+
+def pass2_todo(staging: Path, third: list[ViewPlan], plans: list[ViewPlan]) -> list[ViewPlan]:
+    """The views pass 2 of a three-pass method still has to compute: each pending view and its
+    pass-3 neighbours, without pass-2 maps in staging yet."""
+    by_id = {p.view: p for p in plans}
+    need = list(dict.fromkeys(v for p in third for v in [p.view, *p.sources]))
+    return [by_id[v] for v in need if not all(pfm_is_complete(Path(staging) / f) for f in _pass2_files(v))]
 
 
 def write_result(run, sample: dict, result: dict) -> None:
@@ -105,7 +140,8 @@ class DepthJob:
     threads: int | None = None
     """torch threads of this worker; the training-free method follows it unless its options fix one."""
     phase: str | None = None
-    """Two-pass methods: "pass1" writes pass-1 depth into staging, "pass2" refines with it; None = one pass."""
+    """Two-pass methods: "pass1" writes pass-1 depth into staging, "pass2" refines with it (into staging
+    when a "pass3" recounts the confidence against the neighbours' pass-2 maps); None = one pass."""
 
     def __getstate__(self) -> dict:
         return {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
@@ -148,11 +184,25 @@ class DepthJob:
             write_pfm(out.out(_pass1_file(p.view)), np.ascontiguousarray(np.maximum(d, 0)).astype(np.float32))
             return
         padded = tuple(s["imgs"].shape[-2:])
+        if self.phase == "pass3":  # the sources are the neighbours whose pass-2 maps vote
+            depth, conf2 = (read_padded(Path(self.staging) / f, s["valid_hw"], padded, device) for f in _pass2_files(p.view))
+            if depth is None or conf2 is None:
+                raise GomvsError(f"{self.staging}: pass-2 maps of view {view_name(p.view)} are missing; rerun")
+            nbs = [read_padded(Path(self.staging) / _pass2_files(u)[0], s["valid_hw"], padded, device) for u in p.sources]
+            write_result(out, s, predict.recount(s, depth, conf2, nbs))
+            return
         depth1 = read_pass1(self.staging, p.view, s["valid_hw"], padded, device)
         if depth1 is None:
             raise GomvsError(f"{self.staging}: pass-1 depth of view {view_name(p.view)} is missing; rerun")
         srcs = [read_pass1(self.staging, u, s["valid_hw"], padded, device) for u in p.sources]
-        write_result(out, s, predict.refine(s, depth1, srcs))
+        r = predict.refine(s, depth1, srcs)
+        if getattr(predict, "recount", None) is None:
+            write_result(out, s, r)
+            return
+        h, w = s["valid_hw"]  # pass 3 follows: the maps stay in staging, confidence first, depth last
+        for f, t in zip(_pass2_files(p.view)[::-1], (r["confidence"], r["depth"])):
+            a = np.nan_to_num(t.detach().float().cpu().numpy()[:h, :w], nan=0.0, posinf=0.0, neginf=0.0)
+            write_pfm(out.out(f), np.ascontiguousarray(np.maximum(a, 0)).astype(np.float32))
 
 
 def job_device(conf: DepthConf, plan: parallel.Plan, device: torch.device) -> str:

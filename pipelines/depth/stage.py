@@ -7,6 +7,8 @@ one *sample* per reference view and hands it to a method backend (``conf.method`
 - ``"classic"``: the training-free method (pipelines/depth/classic, imported lazily) in two passes:
   a photometric plane sweep of every view, then each view refined against its sources' pass-1
   depths with a geometric-consistency confidence (pass-1 maps live in staging, so they resume too);
+  optionally a third (``recount``): each view's confidence recounted against its neighbours' final
+  maps (then pass-2 maps live in staging too);
 - ``"classic-sweep"``: the photometric sweep alone (the previous default, one pass);
 - ``"auto"``: gomvs when weights are given, else classic.
 
@@ -44,7 +46,9 @@ from .job import (  # noqa: F401  (re-exported: the stage's one namespace for te
     job_device,
     make_backend,
     pass1_todo,
+    pass2_todo,
     read_pass1,
+    recount_plans,
     wants_gpu,
     write_result,
 )
@@ -123,7 +127,7 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
         conf = replace(conf, parallel=parallel.for_device(conf.parallel, device.type))
     parallel.prestart(conf.parallel, -(-len(todo) // conf.batch_size), __name__)  # overlaps the driver's torch import
     infos: list[dict] = []
-    infos1: list[dict] = []  # pass 1 of a two-pass method (its own workers)
+    infos1: list[dict] = []  # pass 1 of a two-pass method, and pass 2 of a three-pass one (their own workers)
     if todo:
         batches = [todo[i:i + conf.batch_size] for i in range(0, len(todo), conf.batch_size)]
         plan = parallel.resolve(conf.parallel, len(batches))
@@ -141,16 +145,28 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
     if todo:
         label = f"depth ({method}, {device.type}, {conf.precision}, {plan.describe()})"
         gpu = wants_gpu(conf, plan, device)
-        if getattr(job.backend(device if plan.backend != "ray" else torch.device("cpu")), "refine", None):
+        predict = job.backend(device if plan.backend != "ray" else torch.device("cpu"))
+        if getattr(predict, "refine", None):
             # Two passes (docs/depth_backends.md): pass 1 on every view a pending view needs, into staging.
             all_plans = plans if conf.views is None else plan_views(ws, replace(conf, views=None))[0]
-            first = pass1_todo(stage.dir, todo, all_plans)
+            third = None
+            if getattr(predict, "recount", None):
+                # A third: pass 2 (into staging) on the pending views and the neighbours whose maps vote.
+                third = recount_plans(ws, todo, all_plans, predict.conf.recount_views)
+                second = pass2_todo(stage.dir, third, all_plans)
+            first = pass1_todo(stage.dir, todo if third is None else second, all_plans)
+            n = 2 if third is None else 3
             runs = parallel.map_unordered(replace(job, phase="pass1"), [[p] for p in first], conf.parallel,
                                           stage.dir, gpu=gpu)
-            for _, _, info in log.track(runs, f"{label}, pass 1/2", total=len(first)):
+            for _, _, info in log.track(runs, f"{label}, pass 1/{n}", total=len(first)):
                 infos1.append(info)
             job = replace(job, phase="pass2")
-            label += ", pass 2/2"
+            if third is not None:
+                runs = parallel.map_unordered(job, [[p] for p in second], conf.parallel, stage.dir, gpu=gpu)
+                for _, _, info in log.track(runs, f"{label}, pass 2/3", total=len(second)):
+                    infos1.append(info)
+                job, batches = replace(job, phase="pass3"), [[p] for p in third]
+            label += f", pass {n}/{n}"
         runs = parallel.map_unordered(job, batches, conf.parallel, stage.dir, gpu=gpu)
         for _, _, info in log.track(runs, label, total=len(batches)):
             infos.append(info)

@@ -351,4 +351,12 @@ def make_backend(depth_conf, device: torch.device | None = None):
     _predict.conf = conf
     if conf.passes == 2:
         _predict.refine = lambda sample, depth1, src_depths: refine(sample, depth1, src_depths, conf)
+        if conf.recount != "off":  # a third pass (recount.py): confidence from the neighbours' final maps
+            from .recount import recount_sample
+
+            def _recount(sample: dict, depth, confidence, nbs: list) -> dict:
+                with _threads(conf.threads):
+                    return recount_sample(sample, depth, confidence, nbs, conf)
+
+            _predict.recount = _recount
     return _predict

@@ -85,6 +85,21 @@ class ClassicConf:
     unchanged. DTU scan 24 at 400x300, mask precision / coverage
     0.957/0.958 -> 0.959/0.962 (2: 0.958/0.964): the clipped-pixel rule now keeps the saturated
     background out, which the flat rule first did."""
+    recount: str = "off"
+    """Pass 3 (recount.py): after pass 2 of every view, recount each view's confidence against its
+    recount_views neighbours' final depth maps (ACMM's geometric pass; the depth is unchanged).
+    "max" keeps the larger of pass 2's and the recounted confidence, "replace" the recount alone,
+    "off" = no third pass (the method before it)."""
+    recount_views: int = 8
+    """Pass 3: the reference's best pair.txt views whose final maps vote."""
+    recount_px: float = 1.0
+    """Pass 3: a neighbour votes when the round trip lands within this many pixels ..."""
+    recount_rel: float = 0.01
+    """... and within this fraction of depth (a vote within the pixels only counts recount_pixel_vote)."""
+    recount_pixel_vote: float = 1.0
+    """Pass 3: weight of a vote within recount_px but not recount_rel."""
+    recount_need: int = 3
+    """Pass 3: votes for full confidence (confidence = min(votes, need) / need, as pass 2)."""
     refine: bool = True
     """Pass 2 ends with ACMM-style PatchMatch refinement (patchmatch.py): slanted windows, checkerboard
     propagation, view selection, perturbation. False = the method before it (ablation)."""
@@ -167,6 +182,9 @@ class ClassicConf:
             raise GomvsError("classic depth: every stage needs at least 3 hypotheses")
         if self.passes not in (1, 2) or self.geo_views < 1:
             raise GomvsError("classic depth: passes must be 1 or 2 and geo_views at least 1")
+        if self.recount not in ("off", "max", "replace") or self.recount_views < 1 or self.recount_need < 1:
+            raise GomvsError("classic depth: recount must be off, max or replace, recount_views and recount_need "
+                             "at least 1")
 
     @classmethod
     def checked(cls, options: dict | None) -> "ClassicConf":
