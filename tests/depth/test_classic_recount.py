@@ -47,7 +47,7 @@ def _maps(ws, v):
 
 def test_third_pass_recounts_confidence_and_keeps_pass2_depth(scene, tmp_path, monkeypatch):
     off, on = _ws(tmp_path / "off", scene), _ws(tmp_path / "on", scene)
-    depth_stage.run(off, _conf())
+    depth_stage.run(off, _conf(recount="off"))
     calls, failed = [], []
     real = R.recount_sample
 
@@ -124,7 +124,7 @@ def test_recount_votes_need_agreeing_neighbours(monkeypatch):
     kept = torch.full((h, w), 0.75)
     assert (R.recount(img, K, E, dr, kept, [far], strict) == 0.75).all()  # max keeps pass 2's
     assert (R.recount(img, K, E, dr, kept, [far], ClassicConf(recount="replace", recount_need=1)) == 0).all()
-    assert (R.recount(img, K, E, dr, kept, [dn], ClassicConf()) == 0.75).all()  # off: pass 2's
+    assert (R.recount(img, K, E, dr, kept, [dn], ClassicConf(recount="off")) == 0.75).all()  # off: pass 2's
     monkeypatch.setattr(native, "geo_lib", lambda: None)  # the torch path counts the same votes
     assert torch.equal(R.recount(img, K, E, dr, low, [near], ClassicConf(recount="max", recount_need=1,
                                                                        recount_pixel_vote=0.5)), half)

@@ -13,7 +13,8 @@ from pipelines.depth.classic import mvs
 from pipelines.io import read_pfm
 from pipelines.workspace import Workspace
 
-TINY = {"factors": [2, 1], "ndepths": [32, 6], "range_steps": [2.0], "windows": [5, 5], "dilations": [[1, 2], [1]]}
+TINY = {"factors": [2, 1], "ndepths": [32, 6], "range_steps": [2.0], "windows": [5, 5], "dilations": [[1, 2], [1]],
+        "recount": "off"}  # pass 2's confidence (tests/depth/test_classic_recount.py: pass 3)
 
 
 @pytest.fixture(scope="module")

@@ -85,21 +85,36 @@ class ClassicConf:
     unchanged. DTU scan 24 at 400x300, mask precision / coverage
     0.957/0.958 -> 0.959/0.962 (2: 0.958/0.964): the clipped-pixel rule now keeps the saturated
     background out, which the flat rule first did."""
-    recount: str = "off"
+    recount: str = "max"
     """Pass 3 (recount.py): after pass 2 of every view, recount each view's confidence against its
     recount_views neighbours' final depth maps (ACMM's geometric pass; the depth is unchanged).
     "max" keeps the larger of pass 2's and the recounted confidence, "replace" the recount alone,
-    "off" = no third pass (the method before it)."""
+    "off" = no third pass (the method before it). "max" against "off" (8 neighbours, 2 votes within
+    1 px and 2 % of depth; in-memory fusion of the same maps, `python benchmarks/bench_mvs.py`'s rules):
+    HoloLens video confident 0.457 -> 0.593, median error 3.00 -> 3.02 %, within 5 % 0.644 -> 0.651
+    (frames 13-19: 0.544 / 1.48 % / 0.866 -> 0.707 / 1.60 % / 0.861); DTU scan 24 at 800x600 mask
+    precision / coverage 0.967 / 0.957 -> 0.966 / 0.961; development scenes at 640x480, F@1/2/5 and
+    P@2: object hard 8501 0.619/0.720/0.829, 0.991 -> 0.636/0.737/0.841, 0.987; object hard 8600
+    0.745/0.844/0.920, 0.983 -> 0.751/0.849/0.923, 0.976; street hard 8511 0.416/0.583/0.725, 0.889
+    -> 0.440/0.600/0.741, 0.836 (at the issue's scale P@2 0.997 -> 0.994); street hard 8610
+    0.354/0.525/0.714, 0.853 -> 0.388/0.562/0.743, 0.822 (0.994 -> 0.988). "replace" was more accurate
+    on the video but lost F (object hard 8501 F@1 0.611, street hard 8511 0.420, F@5 0.672)."""
     recount_views: int = 8
     """Pass 3: the reference's best pair.txt views whose final maps vote."""
     recount_px: float = 1.0
     """Pass 3: a neighbour votes when the round trip lands within this many pixels ..."""
-    recount_rel: float = 0.01
-    """... and within this fraction of depth (a vote within the pixels only counts recount_pixel_vote)."""
-    recount_pixel_vote: float = 1.0
-    """Pass 3: weight of a vote within recount_px but not recount_rel."""
+    recount_rel: float = 0.02
+    """... and within this fraction of depth (a vote within the pixels only counts recount_pixel_vote).
+    On a wide baseline 1 px is well under 1 % of depth and this changes nothing (object hard 8600: the
+    same figures at 0.01, 0.02, 0.03); on the HoloLens video, confident / median / within 5 %: 0.01
+    0.519 / 2.92 % / 0.655, 0.02 0.593 / 3.02 % / 0.651, 0.03 0.646 / 3.17 % / 0.641, no depth test
+    (pixels only) 0.766 / 3.67 % / 0.597."""
+    recount_pixel_vote: float = 0.0
+    """Pass 3: weight of a vote within recount_px but not recount_rel (pass 2's geo_pixel_vote; here
+    0: eight neighbours give enough strict votes)."""
     recount_need: int = 3
-    """Pass 3: votes for full confidence (confidence = min(votes, need) / need, as pass 2)."""
+    """Pass 3: votes for full confidence (confidence = min(votes, need) / need, as pass 2's), so with
+    fusion's threshold 0.4 two votes make a depth confident, as one of pass 2's (need 2) does."""
     refine: bool = True
     """Pass 2 ends with ACMM-style PatchMatch refinement (patchmatch.py): slanted windows, checkerboard
     propagation, view selection, perturbation. False = the method before it (ablation)."""
