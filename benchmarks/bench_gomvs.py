@@ -14,7 +14,8 @@ configs of one size are interleaved round by round and the median time is report
 - ``fp16``: CUDA only.
 Each config also prints its per-part profile (pipelines/depth/gomvs_net/profile.py: wall and CPU
 seconds and achieved GFLOP/s or GB/s of the feature net, warping, GCP gathers, GCA GEMMs (the
-3-D aggregation convs), the rest of the regularisation, upsampling), a per-layer profile of the
+3-D aggregation convs), the rest of the regularisation, upsampling; then the forward's system CPU
+seconds and minor page faults, i.e. fresh pages of freed volumes), a per-layer profile of the
 U-Nets' GoConv3D layers (the costliest LAYER_ROWS: CPU time split gather / GEMM / epilogue, GEMM
 GFLOP/s), and its stage-3 agreement on the golden vector (shared/reference/golden).
 On CUDA (auto-detected, or --device cuda) the same configs report GPU time and peak GPU memory.
@@ -142,17 +143,21 @@ def one(config: str, size: str, device: str, views: int, repeat: int, out: str |
     with torch.inference_mode():
         for _ in range(repeat):
             profile.start()  # the last pass's profile is kept (it costs a clock read per band)
+            ru = resource.getrusage(resource.RUSAGE_SELF)
             t, c = time.perf_counter(), time.process_time()
             res = model(*args)
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             times.append((time.perf_counter() - t, time.process_time() - c))
+            ru1 = resource.getrusage(resource.RUSAGE_SELF)  # page faults: the kernel's share of the CPU time
+            kernel = (ru1.ru_stime - ru.ru_stime, ru1.ru_minflt - ru.ru_minflt)
             parts = profile.stop()
             layers = profile.layers()
     fig = {"config": config, "size": size, "device": device, "threads": torch.get_num_threads(),
            "seconds": min(t for t, _ in times), "cpu_seconds": min(c for _, c in times),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_mb": rss0,
-           "profile": parts, "layers": layers, "loadavg": os.getloadavg()[0]}
+           "profile": parts, "layers": layers, "loadavg": os.getloadavg()[0],
+           "system_seconds": kernel[0], "minor_faults": kernel[1]}
     if golden:
         fig["golden_same"] = golden_agreement(model, dev)
     if dev.type == "cuda":
@@ -243,6 +248,9 @@ def main() -> None:
             unit, work = ("GFLOP/s", v["flops"] / 1e9) if v["flops"] else ("GB/s", v["bytes"] / 1e9)
             rate = f", {work / sec:.1f} / {work / max(cpu, 1e-9):.1f} {unit}" if work else ""
             cells.append(f"{part} {v['seconds']:.2f} / {cpu:.2f} s ({100 * cpu / tot:.0f} %{rate})")
+        if "minor_faults" in f:  # included in the parts' CPU time above
+            cells.append(f"of all that, in the kernel {f['system_seconds']:.2f} CPU s, "
+                         f"{f['minor_faults'] / 1e3:.0f}k minor page faults")
         print(f"- {f['size']} {f['config']}: " + "; ".join(cells))
     print("\n## per-layer profile (the U-Nets' GoConv3D layers of one forward, by CPU time: wall s / CPU s of "
           "all threads, the CPU split gather / GEMM / epilogue, GEMM GFLOP/s per CPU second; a layer name with "
