@@ -203,7 +203,7 @@ def test_models_the_image_pairs_contradict_are_degenerate():
     """disagrees: a focal length more than CALIBRATION_SPAN (2x) from the self-calibrated one (the pairs'
     fundamental matrices) is named; within it, or with no calibration, nothing. A held-out room walk
     (seed 8) kept COLMAP's model at 6.2x the true focal length (every depth 0.37x) against a
-    calibration of 1.30x: now f 0.98x, depth 1.00x (bench_video --cases slow-room-s8)."""
+    calibration of 1.30x: now f 1.00x, depth 1.00x (bench_video --cases slow-room-s8)."""
     from pipelines.cameras.mapping import CALIBRATION_SPAN, disagrees
 
     pycolmap.set_random_seed(1)
