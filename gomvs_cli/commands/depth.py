@@ -50,8 +50,9 @@ def _size(spec: str) -> tuple[int, int]:
                    "multi-view geometric consistency; classic-sweep = the sweep alone (previous default); "
                    "auto = gomvs when --weights is given, else classic.")
 @click.option("--views", default=None, help="Reference views to compute, e.g. 0,3,5-8 (default: all).")
-@click.option("--num-views", type=int, default=5, show_default=True,
-              help="Views per sample: the reference plus N-1 sources from pair.txt.")
+@click.option("--num-views", type=int, default=None,
+              help="Views per sample: the reference plus N-1 sources from pair.txt (default: 5 for the network; "
+                   "for the training-free method 1 + its `sources` option, of which pass 1 sweeps the best few).")
 @click.option("--max-size", default="1152x864", show_default=True,
               help="Largest WxH fed to the network; bigger images are downscaled keeping their aspect.")
 @click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="fp32", show_default=True,

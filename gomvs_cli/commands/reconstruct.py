@@ -37,8 +37,9 @@ from .sfm import parse_intrinsics
               show_default=True, help="SfM image pairs: exhaustive for small sets, retrieval for large ones.")
 @click.option("--max-size", default="1152x864", show_default=True,
               help="Largest WxH the depth stage works at; bigger images are downscaled keeping their aspect.")
-@click.option("--num-views", type=int, default=5, show_default=True,
-              help="Views per depth estimate: the reference plus N-1 sources.")
+@click.option("--num-views", type=int, default=None,
+              help="Views per depth estimate: the reference plus N-1 sources (default: 5 for the network; "
+                   "for the training-free method 1 + its `sources` option, of which pass 1 sweeps the best few).")
 @click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="fp32", show_default=True,
               help="Depth network precision (bf16 is several times faster on AMX CPUs).")
 @click.option("--device", default="auto", show_default=True, help="auto (CUDA when present), cpu or cuda.")

@@ -28,8 +28,9 @@ class DepthConf:
     """GoMVS checkpoint ({"model": state_dict}, official names)."""
     views: list[int] | None = None
     """Reference views to compute (None = every view with a cam file)."""
-    num_views: int = 5
-    """Views per sample: the reference plus num_views-1 sources from pair.txt (official test: 5)."""
+    num_views: int | None = None
+    """Views per sample: the reference plus num_views-1 sources from pair.txt. None = the method's
+    own: 5 for the network (official test), 1 + ClassicConf.sources for the training-free ones."""
     max_size: tuple[int, int] = (1152, 864)
     """Largest (W, H) fed to the network; larger images are downscaled keeping their aspect."""
     precision: str = "fp32"
@@ -64,6 +65,17 @@ def resolve_method(conf: DepthConf) -> str:
 
 # The release thresholds the product of the three stage probabilities at 0.03 (gomvs.md 3.4).
 GOMVS_FUSION_CONF = 0.03
+
+
+def views_per_sample(conf: DepthConf, method: str) -> int:
+    """conf.num_views, or the method's own when it is None (see DepthConf.num_views)."""
+    if conf.num_views is not None:
+        return conf.num_views
+    if method in ("classic", "classic-sweep"):
+        from .classic.options import conf_for  # not .mvs: a cache hit must not load torch
+
+        return 1 + conf_for(replace(conf, method=method)).sources
+    return 5
 
 
 def fusion_conf_thresh(conf: DepthConf, method: str) -> float:
@@ -122,7 +134,7 @@ def validate(conf: DepthConf) -> None:
         ClassicConf.checked(conf.method_options)  # names, types, the method's own rules: one line each
     if conf.precision not in PRECISIONS:
         raise GomvsError(f"--precision '{conf.precision}': choose fp32, bf16 or fp16")
-    if conf.num_views < 2:
+    if conf.num_views is not None and conf.num_views < 2:
         raise GomvsError("--num-views must be at least 2 (the reference and one source)")
     if conf.batch_size < 1:
         raise GomvsError("--batch-size must be at least 1")

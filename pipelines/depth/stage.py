@@ -62,6 +62,7 @@ from .options import (  # noqa: F401  (re-exported)
     options_of,
     resolve_method,
     validate,
+    views_per_sample,
 )
 from .views import (  # noqa: F401  (re-exported)
     BASE,
@@ -98,6 +99,7 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
     ws.require_scene()
     sfm_key = ws.require_key("sfm", f"run `gomvs sfm IMAGES -w {ws.root}` or `gomvs import SCENE -w {ws.root}` first")
     method = resolve_method(conf)
+    conf = replace(conf, num_views=views_per_sample(conf, method))
     # On Ray the GPUs are the cluster's: the driver need not have one. An explicit device (or fp16,
     # which needs CUDA) is checked before anything else; "auto" is resolved only when there is
     # work, so a cache hit never loads torch.

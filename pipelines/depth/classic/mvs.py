@@ -303,10 +303,28 @@ def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: lis
     return out
 
 
+def _distinct_sources(sample: dict, src_depths: list, keep: int) -> tuple[dict, list]:
+    """The sample without repeats of a source after its first `keep` sources: the stage pads a view
+    with fewer pair.txt sources than asked by repeating its first one (the network's fixed view
+    count), and in pass 2 a repeat would vote twice. The first `keep` (pass 1's) stay as they are."""
+    E, K = torch.as_tensor(sample["extrinsics"]), torch.as_tensor(sample["intrinsics"])
+    views = [0]
+    for j in range(1, E.shape[0]):
+        if j > keep and any(torch.equal(E[j], E[i]) and torch.equal(K[j], K[i]) for i in views[1:]):
+            continue
+        views.append(j)
+    if len(views) == E.shape[0]:
+        return sample, src_depths
+    pick = torch.tensor(views)
+    out = {**sample, "imgs": torch.as_tensor(sample["imgs"])[pick], "extrinsics": E[pick], "intrinsics": K[pick]}
+    return out, [src_depths[j - 1] for j in views[1:]]
+
+
 def refine(sample: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicConf | None = None) -> dict:
     """Pass 2 of one prepared sample (geometric.refine): depth1 [H,W] the reference's pass-1 depth,
     src_depths per source [H,W] pass-1 depth at the sample's size (0 = none) or None."""
     conf = conf or ClassicConf()
+    sample, src_depths = _distinct_sources(sample, src_depths, conf.sweep_sources or len(src_depths))
     with _threads(conf.threads):
         out = geometric.refine(torch.as_tensor(sample["imgs"]), torch.as_tensor(sample["intrinsics"]).float(),
                                torch.as_tensor(sample["extrinsics"]).float(), depth1.float(),
@@ -325,11 +343,13 @@ def predict(sample: dict, conf: ClassicConf | None = None) -> dict:
 
     See docs/depth_backends.md: imgs [V,3,H,W] in [0,1] ref first, extrinsics [V,4,4],
     intrinsics [V,3,3], depth_range (dmin, dmax), normal [3,H,W] or None, valid_hw (h, w) optional.
+    The sweep uses the reference and its first `sweep_sources` sources (the best; 0 = all).
     """
     conf = conf or ClassicConf()
+    n = 1 + conf.sweep_sources if conf.sweep_sources > 0 else None
     with _threads(conf.threads):
-        out = estimate(torch.as_tensor(sample["imgs"]), torch.as_tensor(sample["extrinsics"]),
-                       torch.as_tensor(sample["intrinsics"]), sample["depth_range"], conf,
+        out = estimate(torch.as_tensor(sample["imgs"])[:n], torch.as_tensor(sample["extrinsics"])[:n],
+                       torch.as_tensor(sample["intrinsics"])[:n], sample["depth_range"], conf,
                        None if sample.get("normal") is None else torch.as_tensor(sample["normal"]))
     return _mask_padding({"depth": out["depth"], "confidence": out["confidence"],
                           "confidence_stages": out["confidence_stages"]}, sample)

@@ -25,6 +25,20 @@ class ClassicConf:
     """Propagate neighbours' costs along their local planes; False = fronto-parallel (ablation)."""
     topk: int = 2
     """Average the k best source views per pixel and hypothesis (occlusion robustness)."""
+    sources: int = 8
+    """Source views per reference (pair.txt's best first) the depth stage gives the method when
+    --num-views is not set; 4 = the samples before (the network's official 5 views). Pass 1 sweeps
+    only the best `sweep_sources` of them; pass 2 (candidates, votes, PatchMatch's view selection)
+    uses all, so surface the best few sources miss is found from another view's pass-1 depth.
+    Against 4 on development room hard 8521 (640x480, 16 views), where 21 % of the GT pixels are
+    seen by at most one of the best 4 sources and 12 % of the best 8: F@1/2/5 0.560/0.710/0.831
+    -> 0.582/0.721/0.837 (6: 0.574/0.716/0.835), P@2 0.972 -> 0.977, pixels within 1 % 0.757 ->
+    0.772, median 0.241 -> 0.199 %; pass 2 costs ~0.4 CPU-s more per source at 640x480."""
+    sweep_sources: int = 4
+    """Pass 1 (the sweep) uses the best this many of the sample's sources (0 = all). Sweeping all 6
+    of `sources`=6 on room hard 8521 lost more where the extra views do not see the surface than it
+    gained where they do (F@2 0.710 -> 0.703, pixels within 1 % 0.757 -> 0.750) and cost a third
+    more per source than pass 2."""
     var_floor: float = 1e-4
     """Variance floor of ZNCC (intensities in [0,1]); patches flatter than ~sqrt of it score ~0."""
     edge_gamma: float = 0.08
@@ -200,6 +214,8 @@ class ClassicConf:
         if self.recount not in ("off", "max", "replace") or self.recount_views < 1 or self.recount_need < 1:
             raise GomvsError("classic depth: recount must be off, max or replace, recount_views and recount_need "
                              "at least 1")
+        if self.sources < 1 or self.sweep_sources < 0:
+            raise GomvsError("classic depth: sources must be at least 1 and sweep_sources at least 0")
 
     @classmethod
     def checked(cls, options: dict | None) -> "ClassicConf":
