@@ -97,6 +97,7 @@ def test_the_sweep_takes_the_best_sources_and_pass_2_all(scene, tmp_path, monkey
     assert depth_stage.views_per_sample(depth_stage.DepthConf(method_options={"sources": 5}), "classic") == 6
     assert depth_stage.views_per_sample(depth_stage.DepthConf(num_views=3), "classic") == 3
     assert depth_stage.views_per_sample(depth_stage.DepthConf(), "gomvs") == 5  # the network's official 5
+    assert depth_stage.views_per_sample(depth_stage.DepthConf(), "classic") == 5  # the default: as before
 
 
 def test_repeated_sources_vote_once_after_the_sweeps_own():

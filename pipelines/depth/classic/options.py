@@ -25,20 +25,27 @@ class ClassicConf:
     """Propagate neighbours' costs along their local planes; False = fronto-parallel (ablation)."""
     topk: int = 2
     """Average the k best source views per pixel and hypothesis (occlusion robustness)."""
-    sources: int = 8
+    sources: int = 4
     """Source views per reference (pair.txt's best first) the depth stage gives the method when
-    --num-views is not set; 4 = the samples before (the network's official 5 views). Pass 1 sweeps
-    only the best `sweep_sources` of them; pass 2 (candidates, votes, PatchMatch's view selection)
-    uses all, so surface the best few sources miss is found from another view's pass-1 depth.
-    Against 4 on development room hard 8521 (640x480, 16 views), where 21 % of the GT pixels are
-    seen by at most one of the best 4 sources and 12 % of the best 8: F@1/2/5 0.560/0.710/0.831
-    -> 0.582/0.721/0.837 (6: 0.574/0.716/0.835), P@2 0.972 -> 0.977, pixels within 1 % 0.757 ->
-    0.772, median 0.241 -> 0.199 %; pass 2 costs ~0.4 CPU-s more per source at 640x480."""
+    --num-views is not set (4: the network's official 5 views, the samples before this option).
+    Pass 1 sweeps only the best `sweep_sources` of them; pass 2 (candidates from their pass-1
+    depths, votes, PatchMatch's view selection) uses all, so surface the best few miss can be
+    found from another view. Not the default: extra views that do not see a pixel's surface cost
+    accuracy there in pass 2 (ZNCC best-k, splatted candidates, votes), and that loss outweighs the
+    gain on some looks. At 640x480, 16 views, sources 4 -> 8 (F@1/2/5, P@2, pixels within 1 %,
+    median): development room hard 8521 0.560/0.710/0.831, 0.972, 0.757, 0.241 % ->
+    0.582/0.721/0.837, 0.977, 0.772, 0.199 % (6: 0.574/0.716/0.835); street hard 8511
+    0.416/0.583/0.725, 0.889, 0.704, 0.421 % -> 0.453/0.604/0.735, 0.902, 0.749, 0.319 %; object
+    hard 8501 0.619/0.720/0.829, 0.991, 0.692 -> 0.623/0.718/0.819, 0.991, 0.712 (6:
+    0.621/0.719/0.827). But the `walls` room of test_classic_planar (320x240, 8 views, where views
+    5-7 see almost nothing of the reference) 0.485 / 1.22 % / F 0.451/0.568/0.665 -> 0.455 /
+    2.17 % / 0.430/0.537/0.624 (6: 0.468 / 1.64 %), and DTU scan 24 at 800x600 peaks at 1265 MB.
+    Pass 2 costs ~0.4 CPU-s more per added source at 640x480."""
     sweep_sources: int = 4
-    """Pass 1 (the sweep) uses the best this many of the sample's sources (0 = all). Sweeping all 6
-    of `sources`=6 on room hard 8521 lost more where the extra views do not see the surface than it
-    gained where they do (F@2 0.710 -> 0.703, pixels within 1 % 0.757 -> 0.750) and cost a third
-    more per source than pass 2."""
+    """Pass 1 (the sweep) uses the best this many of the sample's sources (0 = all). With 6 sources,
+    sweeping all of them on room hard 8521 lost more where the extra views do not see the surface
+    than it gained where they do (F@2 0.710 -> 0.703, pixels within 1 % 0.757 -> 0.750, against
+    0.716 / 0.764 when only pass 2 gets them)."""
     var_floor: float = 1e-4
     """Variance floor of ZNCC (intensities in [0,1]); patches flatter than ~sqrt of it score ~0."""
     edge_gamma: float = 0.08
