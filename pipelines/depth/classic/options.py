@@ -39,7 +39,9 @@ class ClassicConf:
     hard 8501 0.619/0.720/0.829, 0.991, 0.692 -> 0.623/0.718/0.819, 0.991, 0.712 (6:
     0.621/0.719/0.827). But the `walls` room of test_classic_planar (320x240, 8 views, where views
     5-7 see almost nothing of the reference) 0.485 / 1.22 % / F 0.451/0.568/0.665 -> 0.455 /
-    2.17 % / 0.430/0.537/0.624 (6: 0.468 / 1.64 %), and DTU scan 24 at 800x600 peaks at 1265 MB.
+    2.17 % / 0.430/0.537/0.624 (6: 0.468 / 1.64 %); DTU scan 24 at 800x600 mask precision /
+    coverage 0.967 / 0.957 -> 0.965 / 0.961, peak 708 -> 1265 MB; HoloLens (20 frames, 540x360) confident
+    0.458 -> 0.667, median 3.00 -> 3.45 %, within 5 % 0.644 -> 0.621.
     Pass 2 costs ~0.4 CPU-s more per added source at 640x480."""
     sweep_sources: int = 4
     """Pass 1 (the sweep) uses the best this many of the sample's sources (0 = all). With 6 sources,
