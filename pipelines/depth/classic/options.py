@@ -120,7 +120,8 @@ class ClassicConf:
     P@2: object hard 8501 0.619/0.720/0.829, 0.991 -> 0.636/0.737/0.841, 0.987; object hard 8600
     0.745/0.844/0.920, 0.983 -> 0.751/0.849/0.923, 0.976; street hard 8511 0.416/0.583/0.725, 0.889
     -> 0.440/0.600/0.741, 0.836 (at the issue's scale P@2 0.997 -> 0.994); street hard 8610
-    0.354/0.525/0.714, 0.853 -> 0.388/0.562/0.743, 0.822 (0.994 -> 0.988). "replace" was more accurate
+    0.354/0.525/0.714, 0.853 -> 0.388/0.562/0.743, 0.822 (0.994 -> 0.988); room hard 8620
+    0.590/0.778/0.899, 0.969 -> 0.615/0.797/0.905, 0.966. "replace" was more accurate
     on the video but lost F (object hard 8501 F@1 0.611, street hard 8511 0.420, F@5 0.672)."""
     recount_views: int = 8
     """Pass 3: the reference's best pair.txt views whose final maps vote."""
