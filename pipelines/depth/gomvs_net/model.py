@@ -369,7 +369,9 @@ class GoMVS(nn.Module):
                 # forward's peak (640x512 bf16: 563 -> 686 MB at stage 3's warping).
                 arena.release()
                 del cost
-                prob = F.log_softmax(logits, dim=1).exp_()  # in place: one full volume less to fault in
+                prob = F.log_softmax(logits, dim=1)
+                # In place at inference (one full volume less to fault in); autograd needs exp's input.
+                prob = torch.exp(prob) if prob.requires_grad else prob.exp_()
                 depth, conf = winner_take_all(prob, hyp)
             outputs[key] = {"depth": depth, "photometric_confidence": conf, "prob_volume": prob,
                             "depth_values": hyp}
