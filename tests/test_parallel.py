@@ -294,8 +294,9 @@ def test_ray_two_nodes_match_serial(scene, tmp_path, ray_cluster):
     depth_stage.run(ws, depth_stage.DepthConf(parallel=ParallelConf(ray=ray_cluster.address)))
     assert_same(scene, ws)
     m = ws.manifest("depth")
-    nodes = {w["node"] for w in m["workers"].values()}
-    assert len(nodes) == 2, m["workers"]  # both nodes computed views
+    # both nodes computed views (a three-pass method's last pass is quick: count every pass)
+    nodes = {w["node"] for k in ("workers_pass1", "workers_pass2", "workers") for w in m.get(k, {}).values()}
+    assert len(nodes) == 2, m["workers"]
     assert sum(w["items"] for w in m["workers"].values()) == VIEWS
 
 

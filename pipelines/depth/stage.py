@@ -130,7 +130,7 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
     parallel.prestart(conf.parallel, -(-len(todo) // conf.batch_size), __name__)  # overlaps the driver's torch import
     infos: list[dict] = []
     infos1: list[dict] = []  # pass 1 of a two-pass method (its own workers)
-    infos3: list[dict] = []  # pass 3 of a three-pass one ("workers" then holds pass 2, the refinement)
+    infos2: list[dict] = []  # pass 2 of a three-pass one ("workers" holds the last pass)
     if todo:
         batches = [todo[i:i + conf.batch_size] for i in range(0, len(todo), conf.batch_size)]
         plan = parallel.resolve(conf.parallel, len(batches))
@@ -167,20 +167,19 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
             if third is not None:
                 runs = parallel.map_unordered(job, [[p] for p in second], conf.parallel, stage.dir, gpu=gpu)
                 for _, _, info in log.track(runs, f"{label}, pass 2/3", total=len(second)):
-                    infos.append(info)
+                    infos2.append(info)
                 job, batches = replace(job, phase="pass3"), [[p] for p in third]
             label += f", pass {n}/{n}"
         runs = parallel.map_unordered(job, batches, conf.parallel, stage.dir, gpu=gpu)
-        last = infos3 if job.phase == "pass3" else infos
         for _, _, info in log.track(runs, label, total=len(batches)):
-            last.append(info)
+            infos.append(info)
         check_complete(stage.dir, [p.view for p in todo])
     result = stage.commit({"skipped_views": lonely,
                              "views_without_normals": no_normal, "device": str(device), "method": method,
                              "fusion_conf_thresh": fusion_conf_thresh(conf, method),
                              "workers": parallel.summarize(infos),
                              **({"workers_pass1": parallel.summarize(infos1)} if infos1 else {}),
-                             **({"workers_pass3": parallel.summarize(infos3)} if infos3 else {})})
+                             **({"workers_pass2": parallel.summarize(infos2)} if infos2 else {})})
     kept = f", {stage.kept} kept" if stage.kept else ""
     log.summary("depth", f"{len(todo)} views computed, {stage.resumed} resumed{kept} ({method})", timer.elapsed,
                 str(ws.path("depth")))
