@@ -103,7 +103,7 @@ def worker_figures(manifest: dict, own_pid: int) -> tuple[float, float]:
     items run in this process (serial) are already in RUSAGE_SELF and are skipped. Worker start-up
     (imports before the first item) is not counted."""
     cpu, rss = 0.0, 0.0
-    for key in ("workers", "workers_pass1"):
+    for key in [k for k in manifest if k.startswith("workers")]:  # every pass: workers_pass1, _pass2, workers
         for name, w in (manifest.get(key) or {}).items():
             if name.rsplit(":", 1)[-1] == str(own_pid):
                 continue

@@ -51,7 +51,7 @@ def timed(base: Path, work: Path, par: ParallelConf) -> tuple[float, float, list
     depth_stage.run(ws, depth_stage.DepthConf(parallel=par))
     wall, driver = time.perf_counter() - t0, time.process_time() - c0
     m = ws.manifest("depth")
-    passes = [m[k] for k in ("workers_pass1", "workers") if m.get(k)]  # a two-pass method has both
+    passes = [m[k] for k in m if k.startswith("workers") and m.get(k)]  # one entry per pass (pass1, pass2, last)
     busiest = sum(max(w["cpu_seconds"] for w in p.values()) for p in passes)
     return wall, driver, [w for p in passes for w in p.values()], busiest, files(work)
 

@@ -156,8 +156,8 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
                                          lambda copy, hold=False, names=None, low=low, rel=relaxed: incremental(
                                              rel, db=copy, hold_focal=hold, names=names, low_angle=low)[0],
                                          seed, start_images, epipolar >= UNRELIABLE_EPIPOLAR * verified)
-            if kept is not None and (found is None or kept[0].num_reg_images() > found.num_reg_images()):
-                found = kept[0]  # the first round's model registered more
+            if kept is not None and (found is None or kept[0].num_reg_images() >= found.num_reg_images()):
+                found = kept[0]  # the first round's (16 deg) model registered as many or more: it wins a tie
                 if starts is not None:
                     starts["chosen"] = f"{kept[1]} at 16 deg"
             if (found is not None and 2 * found.num_reg_images() > n_images) or not verified or low:

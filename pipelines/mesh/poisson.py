@@ -188,7 +188,8 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     tree = cKDTree(tx)
     if p.trim_split:
         reach = max(p.trim_cells, p.trim_max_cells if p.trim_spacings > 0 else 0) * cell  # the widest a point keeps
-        verts, tris, vcol, dens = _split_long_edges(verts, tris, vcol, dens, p.trim_cells * cell, tree, reach)
+        verts, tris, vcol, dens = _split_long_edges(verts, tris, vcol, dens, max(p.trim_cells, 1.0) * cell, tree,
+                                                      reach)  # never finer than a cell: a small radius would multiply the mesh
     v_split = len(verts) - v_poisson
     far = _far_from_points(verts, tx, cell, p, tree)
     sparse = dens < np.median(dens[:v_poisson]) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)

@@ -71,6 +71,8 @@ def run(ws: Workspace, conf: MeshConf | None = None, force: bool = False) -> Sta
         raise GomvsError(f"--simplify {conf.simplify}: give a triangle budget of at least 4")
     if conf.depth is not None and not 3 <= conf.depth <= 14:
         raise GomvsError(f"--depth {conf.depth}: the octree depth must be between 3 and 14")
+    if not conf.trim_cells > 0:  # 0 trims every vertex, and the edge split would multiply the mesh first
+        raise GomvsError(f"--trim-cells {conf.trim_cells}: give a positive radius in cells (default 1.5)")
     if not 0 <= conf.trim_normals <= 1:  # a mean |cos|: above 1 would drop every triangle
         raise GomvsError(f"--trim-normals {conf.trim_normals}: give a mean |cos| between 0 (off) and 1")
     fuse_key = ws.require_key("fuse", f"there is no fused cloud to mesh; run `gomvs fuse -w {ws.root}` first")

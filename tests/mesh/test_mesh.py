@@ -200,6 +200,13 @@ def test_trim_normals_out_of_range_is_one_line(tmp_path):
     assert "--trim-normals 1.5" in line and "between 0" in line
 
 
+@pytest.mark.parametrize("radius", ["0", "-1"])
+def test_trim_radius_not_positive_is_one_line(tmp_path, radius):
+    """A radius of 0 trims every vertex; before that the edge split would cut the mesh ~40x finer."""
+    line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(tmp_path / "ws"), "--trim-cells", radius]))
+    assert f"--trim-cells {float(radius)}" in line and "positive" in line
+
+
 def test_cloud_without_normals_says_what_to_run(mesh_chain, tmp_path):
     _, ws = mesh_chain
     ws2 = tmp_path / "ws"

@@ -343,10 +343,12 @@ def predict(sample: dict, conf: ClassicConf | None = None) -> dict:
 
     See docs/depth_backends.md: imgs [V,3,H,W] in [0,1] ref first, extrinsics [V,4,4],
     intrinsics [V,3,3], depth_range (dmin, dmax), normal [3,H,W] or None, valid_hw (h, w) optional.
-    The sweep uses the reference and its first `sweep_sources` sources (the best; 0 = all).
+    With two passes the sweep uses the reference and its first `sweep_sources` sources (the best;
+    0 = all), pass 2 all of them; the one-pass method sweeps every source.
     """
     conf = conf or ClassicConf()
-    n = 1 + conf.sweep_sources if conf.sweep_sources > 0 else None
+    # Only a two-pass method sweeps a subset: the one-pass sweep (classic-sweep) is the whole method.
+    n = 1 + conf.sweep_sources if conf.sweep_sources > 0 and conf.passes > 1 else None
     with _threads(conf.threads):
         out = estimate(torch.as_tensor(sample["imgs"])[:n], torch.as_tensor(sample["extrinsics"])[:n],
                        torch.as_tensor(sample["intrinsics"])[:n], sample["depth_range"], conf,
