@@ -218,13 +218,14 @@ def wants_gpu(conf: DepthConf, plan: parallel.Plan, device: torch.device) -> boo
     return device.type == "cuda"
 
 
-def check_complete(staging: Path, views: list[int]) -> None:
-    """Every view's PFMs are whole where the driver reads them (a node's write on shared storage
-    that did not arrive is recomputed by the rerun, never committed)."""
-    bad = [v for v in views if not all(pfm_is_complete(Path(staging) / f) for f in _files(v))]
+def check_complete(staging: Path, views: list[int], files=_files, what: str = "the depth") -> None:
+    """Every view's PFMs (``files(v)``) are whole where the driver reads them (a node's write on shared
+    storage that did not arrive is recomputed by the rerun, never committed). Also run between the
+    passes of the training-free method: the next pass would otherwise go on without a missing map."""
+    bad = [v for v in views if not all(pfm_is_complete(Path(staging) / f) for f in files(v))]
     for v in bad:
-        for f in _files(v):
+        for f in files(v):
             (Path(staging) / f).unlink(missing_ok=True)
     if bad:
-        raise GomvsError(f"{staging}: the depth of {len(bad)} view(s) (e.g. {view_name(bad[0])}) did not arrive "
+        raise GomvsError(f"{staging}: {what} of {len(bad)} view(s) (e.g. {view_name(bad[0])}) did not arrive "
                          "complete; is the workspace on storage every node shares? rerun to compute them")

@@ -42,6 +42,8 @@ from ..workspace import StageResult, Workspace, exclusive
 from .job import (  # noqa: F401  (re-exported: the stage's one namespace for tests and tools)
     DepthJob,
     _files,
+    _pass1_file,
+    _pass2_files,
     check_complete,
     job_device,
     make_backend,
@@ -163,11 +165,13 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
                                           stage.dir, gpu=gpu)
             for _, _, info in log.track(runs, f"{label}, pass 1/{n}", total=len(first)):
                 infos1.append(info)
+            check_complete(stage.dir, [p.view for p in first], lambda v: [_pass1_file(v)], "the pass-1 depth")
             job = replace(job, phase="pass2")
             if third is not None:
                 runs = parallel.map_unordered(job, [[p] for p in second], conf.parallel, stage.dir, gpu=gpu)
                 for _, _, info in log.track(runs, f"{label}, pass 2/3", total=len(second)):
                     infos2.append(info)
+                check_complete(stage.dir, [p.view for p in second], _pass2_files, "the pass-2 maps")
                 job, batches = replace(job, phase="pass3"), [[p] for p in third]
             label += f", pass {n}/{n}"
         runs = parallel.map_unordered(job, batches, conf.parallel, stage.dir, gpu=gpu)

@@ -138,3 +138,30 @@ def test_recount_options_are_checked():
     with pytest.raises(GomvsError, match="recount"):
         ClassicConf.checked({"recount_need": 0})
     assert R.neighbours([3, 3, 0, 5, 1, 2], 0, {1, 2, 3, 5}, 3) == [3, 5, 1]
+
+
+def test_a_staged_map_that_did_not_arrive_stops_the_next_pass(scene, tmp_path, monkeypatch):
+    """A pass-2 map missing from staging (a node's write that never reached shared storage) must not
+    leave pass 3 counting one vote fewer: one line, nothing committed, and the rerun computes it."""
+    from pipelines.depth import job as depth_job
+
+    ws = _ws(tmp_path, scene)
+    real = depth_job.DepthJob._two_pass
+
+    def lost(self, ws_, out, predict, p, device):
+        real(self, ws_, out, predict, p, device)
+        if self.phase == "pass2" and p.view == 2:
+            for f in depth_job._pass2_files(2):
+                (out.dir / f).unlink()
+
+    monkeypatch.setattr(depth_job.DepthJob, "_two_pass", lost)
+    with pytest.raises(GomvsError, match="pass-2 maps of 1 view.*00000002"):
+        depth_stage.run(ws, _conf(**MAX))
+    assert ws.key("depth") is None
+    monkeypatch.setattr(depth_job.DepthJob, "_two_pass", real)
+    depth_stage.run(ws, _conf(**MAX))
+    clean = _ws(tmp_path / "clean", scene)
+    depth_stage.run(clean, _conf(**MAX))
+    for v in range(6):
+        for a, b in zip(_maps(ws, v), _maps(clean, v)):
+            assert np.array_equal(a, b)
