@@ -349,12 +349,14 @@ def test_hololens_video_depth_scale(tmp_path):
     """The real hand-held video: first SfM made f 33 % too long with k1 = 0.26 and every depth
     0.8x the sensor's; with the distortion held, f +3.7 % at 0.86 px (the model from COLMAP's
     start); with the focal starts f -3.4 % at 0.65 px and the views' depth 0.94-0.98x. Asserted:
-    the focal length within 6 %, the median view's depth within 8 %, every view's within 12 %."""
+    the focal length within 6 %, the median view's depth within 8 %, every view's within 12 %. On one
+    COLMAP thread, so the model is the same every run: with two threads a CI run once kept a model
+    with 9 frames at 0.58x depth (bench_video runs this video on one thread too)."""
     if not HOLO.is_dir():
         pytest.skip("../shared/data/hololens-office-video absent")
     images = tmp_path / "images"
     shutil.copytree(HOLO / "images", images)
-    r = CliRunner().invoke(cli, ["-q", "sfm", str(images), "-w", str(tmp_path / "ws"), "--threads", "2"])
+    r = CliRunner().invoke(cli, ["-q", "sfm", str(images), "-w", str(tmp_path / "ws"), "--threads", "1"])
     assert r.exit_code == 0, r.output
 
     def sensor(stem):
