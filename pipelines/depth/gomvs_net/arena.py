@@ -21,25 +21,27 @@ logits and everything leaving the U-Net are separate tensors.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import mmap
 from math import prod
 
 import torch
 from torch import Tensor
 
+from . import heap
+
 MADV_DONTNEED = 4  # sys/mman.h (Linux)
 _libc = None
 
 
 def _madvise():
+    """madvise via ctypes (the C library heap.py loads), or None."""
     global _libc
     if _libc is None:
         try:
-            lib = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            lib = heap.libc()
             lib.madvise.argtypes, lib.madvise.restype = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int], ctypes.c_int
             _libc = lib
-        except (OSError, AttributeError):
+        except AttributeError:  # no C library, or one without madvise
             _libc = False
     return _libc.madvise if _libc else None
 

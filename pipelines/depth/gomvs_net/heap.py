@@ -31,19 +31,31 @@ REUSE_MMAP = 32 << 20  # glibc's largest mmap threshold (64-bit)
 _done = False
 _on = False  # the policy was set (glibc, threshold > 0)
 _threshold = DEFAULT_THRESHOLD
+_cdll = None
 _libc = None
 
 
+def libc():
+    """The C library via ctypes (loaded once; arena.py's madvise uses it too), or None."""
+    global _cdll
+    if _cdll is None:
+        try:
+            _cdll = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        except OSError:
+            _cdll = False
+    return _cdll or None
+
+
 def _glibc():
-    """glibc via ctypes, or None (musl, macOS: keep the platform's policy)."""
+    """glibc's malloc controls via ctypes, or None (musl, macOS: keep the platform's policy)."""
     global _libc
     if _libc is None:
         try:
-            lib = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            lib = libc()
             lib.mallopt.argtypes, lib.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
             lib.malloc_trim.argtypes, lib.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
             _libc = lib
-        except (OSError, AttributeError):
+        except AttributeError:  # no C library, or one without mallopt / malloc_trim
             _libc = False
     return _libc or None
 
