@@ -165,7 +165,7 @@ class DepthJob:
         ws, out = self._ws, parallel.StagingDir(self.staging)
         if self.phase is not None:
             for p in batch:
-                self._two_pass(ws, out, predict, p, device)
+                self._run_phase(ws, out, predict, p, device)
             return [p.view for p in batch]
         batched = getattr(predict, "predict_batch", None) if len(batch) > 1 else None
         samples = [prepare_sample(ws, p, self.conf, device) for p in batch]
@@ -175,7 +175,7 @@ class DepthJob:
         return [p.view for p in batch]
 
 
-    def _two_pass(self, ws: Workspace, out, predict, p: ViewPlan, device: torch.device) -> None:
+    def _run_phase(self, ws: Workspace, out, predict, p: ViewPlan, device: torch.device) -> None:
         s = prepare_sample(ws, p, self.conf, device)
         if self.phase == "pass1":
             h, w = s["valid_hw"]

@@ -146,7 +146,7 @@ def test_a_staged_map_that_did_not_arrive_stops_the_next_pass(scene, tmp_path, m
     from pipelines.depth import job as depth_job
 
     ws = _ws(tmp_path, scene)
-    real = depth_job.DepthJob._two_pass
+    real = depth_job.DepthJob._run_phase
 
     def lost(self, ws_, out, predict, p, device):
         real(self, ws_, out, predict, p, device)
@@ -154,11 +154,11 @@ def test_a_staged_map_that_did_not_arrive_stops_the_next_pass(scene, tmp_path, m
             for f in depth_job._pass2_files(2):
                 (out.dir / f).unlink()
 
-    monkeypatch.setattr(depth_job.DepthJob, "_two_pass", lost)
+    monkeypatch.setattr(depth_job.DepthJob, "_run_phase", lost)
     with pytest.raises(GomvsError, match="pass-2 maps of 1 view.*00000002"):
         depth_stage.run(ws, _conf(**MAX))
     assert ws.key("depth") is None
-    monkeypatch.setattr(depth_job.DepthJob, "_two_pass", real)
+    monkeypatch.setattr(depth_job.DepthJob, "_run_phase", real)
     depth_stage.run(ws, _conf(**MAX))
     clean = _ws(tmp_path / "clean", scene)
     depth_stage.run(clean, _conf(**MAX))
