@@ -119,8 +119,29 @@ def options_of(conf: DepthConf, method: str) -> dict:
 
         resolved = asdict(conf_for(replace(conf, method=method)))
         resolved.pop("threads")  # how many threads compute it, not what is computed
-        opts["classic"] = resolved
+        opts["classic"] = _read_fields(resolved, views_per_sample(conf, method) - 1)
+        # What was typed is in the resolved options; typing a default (or an unread field) is a hit.
+        opts["method_options"] = {}
     return opts
+
+
+def _read_fields(resolved: dict, n_sources: int) -> dict:
+    """The resolved ClassicConf with each field the method does not read under these options set to
+    its default, and each field it reads as its effective value, so that two runs that compute the
+    same maps share one key and the defaults' key stays as it was (review 7, item 7)."""
+    from .classic.options import ClassicConf
+
+    default = asdict(ClassicConf())
+    out = dict(resolved)
+    out["sources"] = n_sources  # sources only sizes the sample, and num_views (in the key) is that size
+    if out["passes"] == 1:  # the one-pass sweep: no subset to sweep, no third pass
+        unread = [k for k in out if k == "sweep_sources" or k.startswith("recount")]
+    else:  # the sweep takes the first sweep_sources (0 or more than there are: all of them)
+        out["sweep_sources"] = min(out["sweep_sources"] or n_sources, n_sources)
+        unread = [k for k in out if k.startswith("recount_")] if out["recount"] == "off" else []
+    for k in unread:
+        out[k] = default[k]
+    return out
 
 
 def validate(conf: DepthConf) -> None:

@@ -180,6 +180,7 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
         check_complete(stage.dir, [p.view for p in todo])
     result = stage.commit({"skipped_views": lonely,
                              "views_without_normals": no_normal, "device": str(device), "method": method,
+                             "method_options": conf.method_options,  # as typed (the key holds what they resolve to)
                              "fusion_conf_thresh": fusion_conf_thresh(conf, method),
                              "workers": parallel.summarize(infos),
                              **({"workers_pass1": parallel.summarize(infos1)} if infos1 else {}),

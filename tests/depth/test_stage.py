@@ -252,7 +252,8 @@ def test_method_options_from_the_cli(shared_dir, tmp_path):
     plain = ws.key("depth")
     assert invoke(*small, "--option", "ndepths=[24,8,4]").exit_code == 0
     assert ws.key("depth") != plain  # the option changed what is computed, so the cache re-keyed
-    assert ws.manifest("depth")["options"]["method_options"] == {"ndepths": [24, 8, 4]}
+    assert ws.manifest("depth")["method_options"] == {"ndepths": [24, 8, 4]}  # what was typed
+    assert ws.manifest("depth")["options"]["classic"]["ndepths"] == [24, 8, 4]  # what it resolved to
 
 
 def test_resume_keeps_finished_views(shared_dir, tmp_path, monkeypatch):
@@ -300,3 +301,35 @@ def test_a_changed_classic_default_rekeys_the_depth_stage(monkeypatch):
     after = depth_stage.options_of(conf, "classic")
     assert after != before and after["method_options"] == before["method_options"] == {}
     assert depth_stage.options_of(replace(conf, method="classic-sweep"), "classic-sweep")["classic"]["passes"] == 1
+
+
+def test_options_the_method_does_not_read_share_one_depth_key():
+    """Two runs that compute the same maps must hit one cache (the brief: an option that cannot change
+    the results must not re-key); one option that is read must still re-key."""
+
+    def key(method="classic", num_views=None, **options):
+        conf = depth_stage.DepthConf(method=method, num_views=num_views, method_options=options)
+        conf = replace(conf, num_views=depth_stage.views_per_sample(conf, method))
+        return depth_stage.options_of(conf, method)
+
+    # sources only sizes the sample: --num-views 5 fixes that size, and 9 views = 8 sources either way
+    assert key(num_views=5) == key(num_views=5, sources=8)
+    assert key(num_views=9) == key(sources=8)
+    # the sweep takes all sources when sweep_sources is 0 or more than there are
+    assert key(sweep_sources=0) == key() == key(sweep_sources=6)
+    # no third pass: its options are not read; the one-pass sweep reads neither them nor sweep_sources
+    assert key(recount="off") == key(recount="off", recount_views=4, recount_need=2)
+    assert key("classic-sweep") == key("classic-sweep", recount_need=2, sweep_sources=2, recount="off")
+    # typing a default is the default
+    assert key(pm_reach=classic_default("pm_reach")) == key()
+    # ...and what is read still re-keys
+    assert key(recount_views=4) != key()
+    assert key(sweep_sources=2) != key()
+    assert key(sources=8) != key()
+    assert key("classic-sweep", num_views=9) != key("classic-sweep")
+
+
+def classic_default(name: str):
+    from pipelines.depth.classic.options import ClassicConf
+
+    return getattr(ClassicConf(), name)
