@@ -36,8 +36,10 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -189,8 +191,8 @@ def main() -> None:
         print("RESULT " + json.dumps(one(config, size, device, a.views, 1, a.out, a.golden)), flush=True)
         return
     configs = a.configs.split(",") if a.configs else (["official", "fp32", "bf16"] + (["fp16"] if device == "cuda" else []))
-    tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"bench_gomvs_{os.getpid()}"
-    tmp.mkdir(parents=True, exist_ok=True)
+    # The configs' depth maps, for the agreement columns; removed at the end (also on an error).
+    tmp = Path(tempfile.mkdtemp(prefix="bench_gomvs_"))
     rows = []
     cpu = torch.backends.cpu.get_cpu_capability()
     # Each busy process spins until the benchmark ends, and stops by itself once its parent is gone
@@ -216,6 +218,7 @@ def main() -> None:
                 if runs[config]:
                     rows.append(_median(runs[config], tmp / f"official_{size}.npz", tmp / f"{config}_{size}.npz"))
     finally:
+        shutil.rmtree(tmp, ignore_errors=True)
         busy_cpu = 0.0
         for p in busy:  # their own CPU seconds show the load was real (the scheduler gave them a core)
             p.kill()

@@ -202,6 +202,26 @@ def test_native_epilogue_bn_relu_shuffle_skip_and_bf16():
     torch.testing.assert_close(low, y, atol=0.05 * y.abs().max().item(), rtol=0)
 
 
+
+@pytest.mark.skipif(native.lib() is None, reason="needs the C kernels")
+def test_native_conv_refuses_a_buffer_of_the_wrong_shape():
+    """The C kernel writes through out's (and reads through res's) pointer, so a buffer or skip that
+    does not match the output is an error (a real check: python -O removes asserts), not a write
+    past its end; the right buffer is written in place."""
+    x, hyp, n, K = _inputs(b=1, c=2)
+    weight = _weight(3, 2)
+    with torch.inference_mode():
+        want = gcp_fast.gcp_conv_native(x, hyp, n, K, weight)
+        for bad in (torch.empty(1, 11, 13, 7, 2), torch.empty(1, 11, 12, 7, 3), torch.empty(1, 11, 13, 7, 3).double(),
+                    torch.empty(1, 11, 7, 13, 3).transpose(2, 3)):
+            with pytest.raises(ValueError, match="output buffer"):
+                gcp_fast.gcp_conv_native(x, hyp, n, K, weight, out=bad)
+        with pytest.raises(ValueError, match="skip volume"):
+            gcp_fast.gcp_conv_native(x, hyp, n, K, weight, res=torch.zeros(1, 11, 13, 6, 3))
+        buf = torch.full((1, 11, 13, 7, 3), float("nan"))
+        got = gcp_fast.gcp_conv_native(x, hyp, n, K, weight, out=buf)
+    assert got.data_ptr() == buf.data_ptr() and torch.equal(got, want)
+
 def test_model_without_native_kernels_takes_the_torch_path(monkeypatch):
     """No compiler (or GOMVS_NATIVE=0): the banded layers fall back to the torch path, same result."""
     torch.manual_seed(3)

@@ -207,13 +207,17 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
     # reads float32 (its fast path), and the U-Net carries no bf16 rounding from layer to layer.
     if res is not None:
         # Each element of res is read once, by the thread that then writes the same element of out.
-        assert res.shape == shape, (res.shape, shape)
+        if tuple(res.shape) != shape:  # the C kernel reads res[i] through its pointer: never past its end
+            raise ValueError(f"gcp_conv_native: skip volume of shape {tuple(res.shape)}, the output is {shape}")
         inplace = res_inplace and res.dtype == torch.float32 and res.is_contiguous()
         res = res.float().contiguous()
     if res is not None and inplace:
         out = res
     elif out is not None:
-        assert out.shape == shape and out.dtype == torch.float32 and out.is_contiguous(), (out.shape, shape)
+        # A real check, not an assert (python -O drops those): the C kernel writes through out[i]'s pointer.
+        if tuple(out.shape) != shape or out.dtype != torch.float32 or not out.is_contiguous():
+            raise ValueError(f"gcp_conv_native: output buffer {tuple(out.shape)} {out.dtype} "
+                             f"(contiguous {out.is_contiguous()}), want a contiguous float32 {shape}")
     else:
         out = torch.empty(shape, dtype=torch.float32)
     sc = None if scale is None else scale.float().contiguous()
