@@ -284,6 +284,39 @@ def test_native_warp_cost_of_all_sources_equals_per_source_sum(random_model):
     torch.testing.assert_close(got, want.detach(), atol=1e-6, rtol=0)
 
 
+
+@pytest.mark.parametrize("c", [8, 12, 32])
+def test_native_warp_reads_bf16_features_as_their_float32_copies(c, random_model):
+    """bf16 features go to the C warping as they are (no float32 copies): similarities (stage 1) and
+    the weighted cost of all sources (stages 2-3) equal those of the features' float32 copies bit
+    for bit; C = 8, 32 the vector form, 12 the scalar one. _matching_cost passes bf16 features
+    straight through (a float32 copy of the reference would no longer be made)."""
+    from pipelines.depth.gomvs_net import model as M
+    from pipelines.depth.gomvs_net import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler")
+    g = torch.Generator().manual_seed(4)
+    h, w, d = 20, 37, 4
+    K = torch.tensor([[30.0, 0, 18], [0, 30, 10], [0, 0, 1]])
+    feats = [torch.randn(1, c, h, w, generator=g).bfloat16().contiguous(memory_format=torch.channels_last)
+             for _ in range(3)]
+    proj = torch.stack([_pose(0.0, 0.0, K), _pose(0.3, 0.1, K), _pose(-0.5, -0.2, K)], 1)
+    hyp = torch.linspace(0.5, 3, d).view(1, d, 1, 1) + 0.2 * torch.rand(1, 1, h, w, generator=g)
+    hyp[0, :, :2] = -0.5  # behind the sources
+    weights = [torch.rand(1, 1, h, w, generator=g) for _ in range(2)]
+    f32 = [f.float() for f in feats]
+    with torch.inference_mode():
+        sims = M.warp_cost_native(feats[1:], feats[0], [proj[:, 1], proj[:, 2]], proj[:, 0], hyp, None)
+        want = M.warp_cost_native(f32[1:], f32[0], [proj[:, 1], proj[:, 2]], proj[:, 0], hyp, None)
+        assert torch.equal(sims, want) and (want != 0).float().mean() > 0.5
+        cost, _ = random_model._matching_cost(feats, proj, hyp, weights)
+        want_cost, _ = random_model._matching_cost(f32, proj, hyp, weights)
+        assert cost.dtype == torch.float32 and torch.equal(cost, want_cost)
+        _, vw = random_model._matching_cost(feats, proj, hyp, None)  # stage 1: per-source similarities
+        _, want_vw = random_model._matching_cost(f32, proj, hyp, None)
+    assert all(torch.equal(a, b) for a, b in zip(vw, want_vw))
+
 def test_pixelwise_net_eval_equals_official_layers(random_model):
     """The per-voxel view-weight net (eval, C loop on CPU) equals conv3d -> BN -> ReLU ... -> max.
     99 pixels: six 16-pixel vector blocks and a remainder of 3 (the C path takes the max before the

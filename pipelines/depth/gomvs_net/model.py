@@ -79,7 +79,7 @@ def warp_cost_native(srcs: list[Tensor], ref: Tensor, src_projs: list[Tensor], r
                      weights: list[Tensor] | None) -> Tensor:
     """The C warping (native/gcp_kernels.c warp_cost) of all sources in one pass, float32 on CPU.
 
-    srcs, ref [B,C,H,W], src_projs [B,2,4,4] each, hyp [B,D,H,W]. weights None: the similarities
+    srcs, ref [B,C,H,W] (float32, or all bfloat16: read as they are), src_projs [B,2,4,4] each, hyp [B,D,H,W]. weights None: the similarities
     [B,V-1,D,H,W] (the view-weight net needs them whole); else the view weights [B,1,H,W] per
     source, and the result is their weighted mean [B,1,D,H,W] with _matching_cost's operations in its
     order, so no per-source similarity volume is written or read back.
@@ -87,8 +87,11 @@ def warp_cost_native(srcs: list[Tensor], ref: Tensor, src_projs: list[Tensor], r
     lib = native.lib()
     b, c, h, w = ref.shape
     d, n = hyp.shape[1], len(srcs)
-    pm = [s.float().permute(0, 2, 3, 1).contiguous() for s in srcs]  # no copy for channels-last features
-    ref_pm = ref.float().permute(0, 2, 3, 1).contiguous()
+    # bf16 features are read as they are (the kernel widens each value exactly, so the cost is the one
+    # of their float32 copies): at 1152x864 the copies were 280 MB of fresh pages per forward.
+    fdt = torch.bfloat16 if all(x.dtype == torch.bfloat16 for x in (ref, *srcs)) else torch.float32
+    pm = [s.to(fdt).permute(0, 2, 3, 1).contiguous() for s in srcs]  # no copy for channels-last features
+    ref_pm = ref.to(fdt).permute(0, 2, 3, 1).contiguous()
     rays = [_rotated_rays(p.float(), ref_proj.float(), h, w) for p in src_projs]
     rot_xyz = torch.stack([r for r, _ in rays], 1).contiguous()  # [B,n,3,HW]
     trans = torch.stack([t[:, :, 0] for _, t in rays], 1).contiguous()  # [B,n,3]
@@ -97,7 +100,8 @@ def warp_cost_native(srcs: list[Tensor], ref: Tensor, src_projs: list[Tensor], r
     out = torch.empty((b, n, d, h, w) if weights is None else (b, 1, d, h, w), dtype=torch.float32)
     for i in range(b):
         ptrs = (ctypes.c_void_p * n)(*[x[i].data_ptr() for x in pm])
-        lib.warp_cost(ptrs, n, ref_pm[i].data_ptr(), h, w, c, rot_xyz[i].data_ptr(), trans[i].data_ptr(),
+        lib.warp_cost(ptrs, n, ref_pm[i].data_ptr(), int(fdt == torch.bfloat16), h, w, c, rot_xyz[i].data_ptr(),
+                      trans[i].data_ptr(),
                       hyp[i].data_ptr(), d, None if wgt is None else wgt[i].data_ptr(), out[i].data_ptr(),
                       torch.get_num_threads())
     return out
@@ -272,22 +276,28 @@ class GoMVS(nn.Module):
         """Weighted mean of the source views' similarities (gomvs.md 1.4, 1.5): cost [B,1,D,h,w] in the
         compute dtype, and the per-view weights [B,1,h,w] (computed here when ``view_weights`` is None,
         i.e. at stage 1, else the given ones)."""
-        ref = feats[0].float()
         cost = wsum = None
         new_weights = []
         # On CPU the similarity, view weights and weighted mean stay float32 also under bf16: they are
         # cheap elementwise passes, and a bf16 cost volume (8-bit mantissa) rounded the U-Net's input
         # enough to flip near-tied depths (golden vector, stage 3: 96.6 % -> 97.0 % same depth as fp32).
-        cdt = torch.float32 if ref.device.type == "cpu" else self.compute_dtype
-        if view_weights is not None and cdt == torch.float32 and not self.release_ops and _native_warp(ref):
+        cdt = torch.float32 if feats[0].device.type == "cpu" else self.compute_dtype
+        # The C warping takes the features as they are (bf16 too: no float32 copies, the same cost).
+        c_path = cdt == torch.float32 and not self.release_ops and _native_warp(feats[0])
+        if view_weights is not None and c_path:
             # All sources warped and weighted in one C pass: the same cost, no per-source volumes.
             with torch.autocast("cpu", enabled=False):
-                cost = warp_cost_native(feats[1:], ref, [proj[:, i] for i in range(1, len(feats))], proj[:, 0], hyp,
-                                        view_weights)
+                cost = warp_cost_native(feats[1:], feats[0], [proj[:, i] for i in range(1, len(feats))], proj[:, 0],
+                                        hyp, view_weights)
             return cost, view_weights
+        ref = None if c_path else feats[0].float()
         for i in range(1, len(feats)):
-            sim = homo_warp_similarity(feats[i].float(), ref, proj[:, i], proj[:, 0], hyp,
-                                       self.warp_max_elems, not self.release_ops).to(cdt)
+            if c_path:
+                with torch.autocast("cpu", enabled=False):
+                    sim = warp_cost_native([feats[i]], feats[0], [proj[:, i]], proj[:, 0], hyp, None)
+            else:
+                sim = homo_warp_similarity(feats[i].float(), ref, proj[:, i], proj[:, 0], hyp,
+                                           self.warp_max_elems, not self.release_ops).to(cdt)
             if view_weights is None:
                 wgt = self.DepthNet.pixel_wise_net(sim).detach()  # [B,1,h,w]
                 new_weights.append(wgt)

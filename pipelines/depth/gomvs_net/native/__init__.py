@@ -37,7 +37,7 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.gcp_gather.restype = None
     lib.gcp_epilogue.argtypes = [p, i, i, i, i, i, i, p, p, i, i, p, p, i, i]
     lib.gcp_epilogue.restype = None
-    lib.warp_cost.argtypes = [p, i, p, i, i, i, p, p, p, i, p, p, i]
+    lib.warp_cost.argtypes = [p, i, p, i, i, i, i, p, p, p, i, p, p, i]
     lib.warp_cost.restype = None
     lib.pixelwise_weight.argtypes = [p, i, ctypes.c_long, i, i, p, p, p, p, p, p, p, f, p, i]
     lib.pixelwise_weight.restype = None

@@ -424,7 +424,8 @@ void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int 
  * sim_i[k, y, x] = mean_c(src_i(bilinear at the projection of pixel (x, y) at depth hyp[k, y, x]) * ref[y, x, c]),
  * with rot_xyz_i = R_i [x, y, 1] per pixel (computed by torch, [3, h*w]), p = rot_xyz_i * d + t_i, zero
  * padding, align_corners=True and points with z < 1e-6 sampling zero, as the official. srcs[i], ref are
- * pixel-major [h, w, C]; hyp [D, h, w]. The bilinear weights and their sum follow torch's CPU
+ * pixel-major [h, w, C], float32, or bfloat16 when feat_bf16 (read as they are: no float32 copies of
+ * the features, the same values); hyp [D, h, w]. The bilinear weights and their sum follow torch's CPU
  * grid_sample kernel, so the warped values are the ones the official computes; the warped volume
  * itself is never written.
  *
@@ -438,9 +439,22 @@ void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int 
  * channels, into a tile; (3) the channel sum in its sequential order for 16 pixels at once. The
  * per-pixel sequential channel sum was a chain of dependent scalar adds that bounded the loop. */
 #define WB 16
-static void warp_row_block(const float *src, const float *ref, int h, int w, int c, const float *rot_xyz,
-                           const float *trans, const float *dep, long hw, long y, int x0, int n, const float *zero,
-                           float *tile, float *sim) {
+/* One feature value as float32: bf16 features (bf = 1, uint16 bits) are widened exactly, so every
+ * product below is the one the float32 copy of the features gave. */
+#define FEAT(P, I) (bf ? bf16_to_f32(((const uint16_t *)(P))[I]) : ((const float *)(P))[I])
+#define FEAT_AT(BASE, OFF) ((const char *)(BASE) + (long)(OFF) * (bf ? 2 : 4))
+#if defined(__AVX512F__)
+static inline __m256 feat8(const void *p, int i, const int bf) {
+    if (bf)  /* 8 bf16 -> float32: the bits shifted into the upper half (exact) */
+        return _mm256_castsi256_ps(_mm256_slli_epi32(
+            _mm256_cvtepu16_epi32(_mm_loadu_si128((const __m128i *)((const uint16_t *)p + i))), 16));
+    return _mm256_loadu_ps((const float *)p + i);
+}
+#endif
+static inline __attribute__((always_inline)) void warp_row_block(
+        const void *src, const void *ref, const int bf, int h, int w, int c, const float *rot_xyz,
+        const float *trans, const float *dep, long hw, long y, int x0, int n, const void *zero, float *tile,
+        float *sim) {
     const float sx = (float)(w - 1) / 2.0f, sy = (float)(h - 1) / 2.0f;  /* exact: (n - 1) / 2 */
     const float *rx = rot_xyz + y * w + x0, *ry = rot_xyz + hw + y * w + x0, *rz = rot_xyz + 2 * hw + y * w + x0;
     float wt[4][WB];
@@ -516,7 +530,7 @@ static void warp_row_block(const float *src, const float *ref, int h, int w, int
         wt[3][p] = oky1 & okx1 ? fn * fw : 0.0f;
     }
 #endif
-    const float *rv = ref + (y * w + x0) * (long)c;
+    const void *rv = FEAT_AT(ref, (y * w + x0) * (long)c);
 #if defined(__AVX512F__)
     if (c % 8 == 0) {
         /* The same operations in registers: the products 8 channels per vector (gcc had left the
@@ -525,18 +539,20 @@ static void warp_row_block(const float *src, const float *ref, int h, int w, int
          * pixel's channels in order from 0, as the scalar form. */
         const __m256 z8 = _mm256_setzero_ps();
         for (int p = 0; p < n; p++) {
-            const float *a = off[0][p] >= 0 ? src + off[0][p] : zero, *b = off[1][p] >= 0 ? src + off[1][p] : zero;
-            const float *e = off[2][p] >= 0 ? src + off[2][p] : zero, *f = off[3][p] >= 0 ? src + off[3][p] : zero;
+            const void *a = off[0][p] >= 0 ? FEAT_AT(src, off[0][p]) : zero;
+            const void *b = off[1][p] >= 0 ? FEAT_AT(src, off[1][p]) : zero;
+            const void *e = off[2][p] >= 0 ? FEAT_AT(src, off[2][p]) : zero;
+            const void *f = off[3][p] >= 0 ? FEAT_AT(src, off[3][p]) : zero;
             const __m256 w0 = _mm256_set1_ps(wt[0][p]), w1 = _mm256_set1_ps(wt[1][p]);
             const __m256 w2 = _mm256_set1_ps(wt[2][p]), w3 = _mm256_set1_ps(wt[3][p]);
             float *t = tile + p * c;
-            const float *r = rv + (long)p * c;
+            const void *r = FEAT_AT(rv, (long)p * c);
             for (int ch = 0; ch < c; ch += 8) {
-                __m256 v = _mm256_add_ps(z8, _mm256_mul_ps(w0, _mm256_loadu_ps(a + ch)));
-                v = _mm256_add_ps(v, _mm256_mul_ps(w1, _mm256_loadu_ps(b + ch)));
-                v = _mm256_add_ps(v, _mm256_mul_ps(w2, _mm256_loadu_ps(e + ch)));
-                v = _mm256_add_ps(v, _mm256_mul_ps(w3, _mm256_loadu_ps(f + ch)));
-                _mm256_storeu_ps(t + ch, _mm256_mul_ps(v, _mm256_loadu_ps(r + ch)));
+                __m256 v = _mm256_add_ps(z8, _mm256_mul_ps(w0, feat8(a, ch, bf)));
+                v = _mm256_add_ps(v, _mm256_mul_ps(w1, feat8(b, ch, bf)));
+                v = _mm256_add_ps(v, _mm256_mul_ps(w2, feat8(e, ch, bf)));
+                v = _mm256_add_ps(v, _mm256_mul_ps(w3, feat8(f, ch, bf)));
+                _mm256_storeu_ps(t + ch, _mm256_mul_ps(v, feat8(r, ch, bf)));
             }
         }
         /* rows n..WB-1 of the tile hold stale or zero values; their sums are never stored */
@@ -554,14 +570,16 @@ static void warp_row_block(const float *src, const float *ref, int h, int w, int
     }
 #endif
     for (int p = 0; p < n; p++) {
-        const float *a = off[0][p] >= 0 ? src + off[0][p] : zero, *b = off[1][p] >= 0 ? src + off[1][p] : zero;
-        const float *e = off[2][p] >= 0 ? src + off[2][p] : zero, *f = off[3][p] >= 0 ? src + off[3][p] : zero;
+        const void *a = off[0][p] >= 0 ? FEAT_AT(src, off[0][p]) : zero;
+        const void *b = off[1][p] >= 0 ? FEAT_AT(src, off[1][p]) : zero;
+        const void *e = off[2][p] >= 0 ? FEAT_AT(src, off[2][p]) : zero;
+        const void *f = off[3][p] >= 0 ? FEAT_AT(src, off[3][p]) : zero;
         const float w0 = wt[0][p], w1 = wt[1][p], w2 = wt[2][p], w3 = wt[3][p];
         float *t = tile + p * c;
-        const float *r = rv + (long)p * c;
+        const void *r = FEAT_AT(rv, (long)p * c);
         /* ((((0 + nw*a) + ne*b) + sw*c) + se*d) * ref, as the scalar form */
 #define WARP_PROD(CC) for (int ch = 0; ch < (CC); ch++) \
-        t[ch] = ((((0.0f + w0 * a[ch]) + w1 * b[ch]) + w2 * e[ch]) + w3 * f[ch]) * r[ch]
+        t[ch] = ((((0.0f + w0 * FEAT(a, ch)) + w1 * FEAT(b, ch)) + w2 * FEAT(e, ch)) + w3 * FEAT(f, ch)) * FEAT(r, ch)
         switch (c) {
             case 8: WARP_PROD(8); break;
             case 16: WARP_PROD(16); break;
@@ -586,8 +604,9 @@ static void warp_row_block(const float *src, const float *ref, int h, int w, int
     for (int p = 0; p < n; p++) sim[p] = accs[p] / (float)c;
 }
 
-void warp_cost(const float *const *srcs, int nsrc, const float *ref, int h, int w, int c, const float *rot_xyz,
-               const float *trans, const float *hyp, int d, const float *wgt, float *out, int nthreads) {
+void warp_cost(const void *const *srcs, int nsrc, const void *ref, int feat_bf16, int h, int w, int c,
+               const float *rot_xyz, const float *trans, const float *hyp, int d, const float *wgt, float *out,
+               int nthreads) {
     const long hw = (long)h * w;
 #pragma omp parallel if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
     {
@@ -609,8 +628,13 @@ void warp_cost(const float *const *srcs, int nsrc, const float *ref, int h, int 
                 const long q0 = y * w + x0;
                 for (int i = 0; i < nsrc; i++) {
                     float *sim = wgt ? sims[i % 16] : out + ((long)i * d + k) * hw + q0;
-                    warp_row_block(srcs[i], ref, h, w, c, rot_xyz + (long)i * 3 * hw, trans + 3 * i, hyp + k * hw + q0,
-                                   hw, y, x0, n, zero, tile, sim);
+                    /* a constant flag per call, so each dtype gets its own inlined loop */
+                    if (feat_bf16)
+                        warp_row_block(srcs[i], ref, 1, h, w, c, rot_xyz + (long)i * 3 * hw, trans + 3 * i,
+                                       hyp + k * hw + q0, hw, y, x0, n, zero, tile, sim);
+                    else
+                        warp_row_block(srcs[i], ref, 0, h, w, c, rot_xyz + (long)i * 3 * hw, trans + 3 * i,
+                                       hyp + k * hw + q0, hw, y, x0, n, zero, tile, sim);
                     if (wgt && (i % 16 == 15 || i == nsrc - 1)) {
                         /* fold the finished sources into the running sum, in source order */
                         float *o = out + k * hw + q0;
