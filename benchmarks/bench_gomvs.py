@@ -15,7 +15,10 @@ configs of one size are interleaved round by round and the median time is report
 Each config also prints its per-part profile (pipelines/depth/gomvs_net/profile.py: wall and CPU
 seconds and achieved GFLOP/s or GB/s of the feature net, warping, GCP gathers, GCA GEMMs (the
 3-D aggregation convs), the rest of the regularisation, upsampling; then the forward's system CPU
-seconds and minor page faults, i.e. fresh pages of freed volumes), a per-layer profile of the
+seconds and minor page faults, i.e. fresh pages of freed volumes; then the cores its threads ran
+on and the cores' worth of time they were runnable but waiting for a CPU, and with --busy the
+cores the busy processes got meanwhile: under load, threads blocked on each other show as on-CPU
+plus waiting well under the thread count), a per-layer profile of the
 U-Nets' GoConv3D layers (the costliest LAYER_ROWS: CPU time split gather / GEMM / epilogue, GEMM
 GFLOP/s), and its stage-3 agreement on the golden vector (shared/reference/golden).
 On CUDA (auto-detected, or --device cuda) the same configs report GPU time and peak GPU memory.
@@ -121,6 +124,31 @@ def same_fraction(depth: np.ndarray, ref: np.ndarray) -> float:
     return float((np.abs(depth - ref) <= 1e-4 * np.abs(ref)).mean())
 
 
+def thread_times() -> tuple[float, float]:
+    """(seconds on a CPU, seconds runnable but waiting for one), summed over this process's threads
+    (Linux /proc/self/task/*/schedstat; zeros elsewhere)."""
+    on = wait = 0
+    for f in Path("/proc/self/task").glob("*/schedstat"):
+        try:
+            a, b = f.read_text().split()[:2]
+        except (OSError, ValueError):  # a thread that ended meanwhile
+            continue
+        on, wait = on + int(a), wait + int(b)
+    return on / 1e9, wait / 1e9
+
+
+def busy_seconds() -> float:
+    """CPU seconds so far of the busy processes the parent runs (GOMVS_BENCH_BUSY: their pids)."""
+    tot = 0.0
+    for pid in filter(None, os.environ.get("GOMVS_BENCH_BUSY", "").split(",")):
+        try:
+            f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            tot += (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            pass
+    return tot
+
+
 def one(config: str, size: str, device: str, views: int, repeat: int, out: str | None, golden: bool) -> dict:
     """Run one config in this process and return its figures (peak RSS / GPU memory included)."""
     from pipelines.depth.gomvs_net import heap, profile, stage_projections
@@ -146,20 +174,27 @@ def one(config: str, size: str, device: str, views: int, repeat: int, out: str |
         for _ in range(repeat):
             profile.start()  # the last pass's profile is kept (it costs a clock read per band)
             ru = resource.getrusage(resource.RUSAGE_SELF)
+            (on0, wait0), b0 = thread_times(), busy_seconds()
             t, c = time.perf_counter(), time.process_time()
             res = model(*args)
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             times.append((time.perf_counter() - t, time.process_time() - c))
+            (on1, wait1), b1 = thread_times(), busy_seconds()
             ru1 = resource.getrusage(resource.RUSAGE_SELF)  # page faults: the kernel's share of the CPU time
             kernel = (ru1.ru_stime - ru.ru_stime, ru1.ru_minflt - ru.ru_minflt)
+            # Where the threads' time went (under load: waiting for a CPU, or blocked on each other),
+            # as cores over the forward's wall time; and the busy processes' cores meanwhile.
+            wall = max(times[-1][0], 1e-9)
+            sched = {"on_cpu_cores": (on1 - on0) / wall, "waiting_cores": (wait1 - wait0) / wall,
+                     "busy_cores": (b1 - b0) / wall}
             parts = profile.stop()
             layers = profile.layers()
     fig = {"config": config, "size": size, "device": device, "threads": torch.get_num_threads(),
            "seconds": min(t for t, _ in times), "cpu_seconds": min(c for _, c in times),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "rss_before_mb": rss0,
            "profile": parts, "layers": layers, "loadavg": os.getloadavg()[0],
-           "system_seconds": kernel[0], "minor_faults": kernel[1]}
+           "system_seconds": kernel[0], "minor_faults": kernel[1], "sched": sched}
     if golden:
         fig["golden_same"] = golden_agreement(model, dev)
     if dev.type == "cuda":
@@ -199,6 +234,7 @@ def main() -> None:
     # (a benchmark killed by a signal would otherwise leave it spinning).
     spin = f"import os\nwhile os.getppid() == {os.getpid()}:\n    for _ in range(100000): pass"
     busy = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(a.busy)]
+    os.environ["GOMVS_BENCH_BUSY"] = ",".join(str(p.pid) for p in busy)  # the configs' runs read their CPU time
     t_busy = time.perf_counter()
     print(f"# device {device}  torch {torch.__version__}  cpu capability {cpu}  threads {torch.get_num_threads()}  "
           f"views {a.views}  weights {'golden random' if GOLDEN.exists() else 'random init'}  busy processes {a.busy}  "
@@ -254,6 +290,10 @@ def main() -> None:
         if "minor_faults" in f:  # included in the parts' CPU time above
             cells.append(f"of all that, in the kernel {f['system_seconds']:.2f} CPU s, "
                          f"{f['minor_faults'] / 1e3:.0f}k minor page faults")
+        if f.get("sched"):  # threads: running / runnable but waiting; the busy processes meanwhile
+            sc = f["sched"]
+            cells.append(f"threads on a CPU {sc['on_cpu_cores']:.2f} cores, waiting for one {sc['waiting_cores']:.2f}"
+                         + (f", busy processes {sc['busy_cores']:.2f}" if a.busy else ""))
         print(f"- {f['size']} {f['config']}: " + "; ".join(cells))
     print("\n## per-layer profile (the U-Nets' GoConv3D layers of one forward, by CPU time: wall s / CPU s of "
           "all threads, the CPU split gather / GEMM / epilogue, GEMM GFLOP/s per CPU second; a layer name with "
@@ -306,8 +346,11 @@ def _median(runs: list[dict], ref: Path, out: Path) -> dict:
 def _print_row(f: dict) -> None:
     extra = f"  gpu {f['peak_gpu_mb']:.0f} MB" if "peak_gpu_mb" in f else ""
     gold = f"  golden stage-3 same {100 * f['golden_same']:.3f} %" if f.get("golden_same") is not None else ""
+    sc = f.get("sched") or {}
+    cores = (f"  cores {sc['on_cpu_cores']:.2f} (waiting {sc['waiting_cores']:.2f}, busy {sc['busy_cores']:.2f})"
+             if sc else "")
     print(f"{f['size']:>9} {f['config']:>8}: {f['seconds']:7.2f} s (cpu {f['cpu_seconds']:.2f})  "
-          f"peak RSS {f['peak_rss_mb']:.0f} MB{extra}{gold}  loadavg {f['loadavg']:.2f}", flush=True)
+          f"peak RSS {f['peak_rss_mb']:.0f} MB{extra}{gold}  loadavg {f['loadavg']:.2f}{cores}", flush=True)
 
 
 if __name__ == "__main__":

@@ -18,4 +18,7 @@ def test_bench_gomvs_prints_its_table_and_removes_its_temporary_files(tmp_path):
     assert len(rows) == 1, p.stdout
     assert float(rows[0].split("|")[3]) > 0  # its wall seconds
     assert "per-part profile" in p.stdout and "- 64x64 fp32: feature" in p.stdout
+    if Path("/proc/self/task").exists():  # where the threads' time went (schedstat)
+        on = float(p.stdout.split("threads on a CPU ")[1].split()[0])
+        assert 0.2 < on <= os.cpu_count() + 0.05
     assert list(tmp_path.iterdir()) == []  # its depth maps went with it
