@@ -115,8 +115,10 @@ def worker_figures(manifest: dict, own_pid: int) -> tuple[float, float]:
 WORKERS = "1"  # --workers of the depth stage (main() sets it)
 
 
-def run_chain(scene: Path, ws: Path, method: str, options: dict | None = None, fuse: bool = True) -> dict:
-    """import -> depth (child process) -> fuse with defaults; returns timing and memory figures."""
+def run_chain(scene: Path, ws: Path, method: str, options: dict | None = None, fuse: bool = True,
+              imp: dict | None = None) -> dict:
+    """import (ImportConf fields ``imp``) -> depth (child process) -> fuse with defaults; returns
+    timing and memory figures."""
     from pipelines import log
     from pipelines.cameras import import_scene
     from pipelines.fusion import make_conf
@@ -125,7 +127,7 @@ def run_chain(scene: Path, ws: Path, method: str, options: dict | None = None, f
 
     log.setup(quiet=True)
     w = Workspace(ws)
-    import_scene.run(w, import_scene.ImportConf(scene=scene))
+    import_scene.run(w, import_scene.ImportConf(scene=scene, **(imp or {})))
     out = subprocess.run([sys.executable, __file__, "--child", str(ws), method, json.dumps(options or {}), WORKERS],
                          capture_output=True, text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
     if out.returncode != 0:
@@ -317,21 +319,30 @@ def _resample(g: np.ndarray, shape) -> np.ndarray:
 def real_rows(args, methods) -> list[dict]:
     rows = []
     sets = args.real.split(",")
+    for poses in args.poses.split(","):
+        rows += _real_rows(args, methods, sets, poses)
+    return rows
+
+
+def _real_rows(args, methods, sets, poses) -> list[dict]:
+    """The real sets with their given cameras (``poses`` "given") or with `--refine-poses` ("refined")."""
+    rows = []
+    imp, tag, label = ({}, "", "") if poses == "given" else ({"refine_poses": True}, "-refined", " (refined)")
     dtu = SHARED / "dtu-scan24-masks"
     if dtu.is_dir() and "dtu" in sets:
         for method in methods:
-            ws = Path(args.cache) / f"ws-dtu24masks-{method.replace('=', '')}"
-            fig = run_chain(dtu, ws, *method_spec(method))
+            ws = Path(args.cache) / f"ws-dtu24masks{tag}-{method.replace('=', '')}"
+            fig = run_chain(dtu, ws, *method_spec(method), imp=imp)
             r = mask_metrics(ws, dtu)
-            r.update(scene="dtu-scan24-masks", method=method, spv=fig["wall"] / max(fig["views"], 1),
+            r.update(scene=("dtu-scan24" + label) if label else "dtu-scan24-masks", method=method, spv=fig["wall"] / max(fig["views"], 1),
                      mb=fig["maxrss_mb"], load=fig["load"])
             rows.append(r)
             _print_row(r)
     holo = SHARED / "hololens-office-video"
     if holo.is_dir() and "hololens" in sets:
         for method in methods:
-            ws = Path(args.cache) / f"ws-hololens-{method.replace('=', '')}"
-            fig = run_chain(holo, ws, *method_spec(method), fuse=False)
+            ws = Path(args.cache) / f"ws-hololens{tag}-{method.replace('=', '')}"
+            fig = run_chain(holo, ws, *method_spec(method), fuse=False, imp=imp)
             views = sorted(int(p.name[:8]) for p in (holo / "cams").glob("*_cam.txt"))
 
             def gt(v, shape):
@@ -341,7 +352,7 @@ def real_rows(args, methods) -> list[dict]:
                 return _resample(g / 1000.0, shape)
 
             r = pixel_metrics(ws, gt, views, conf_thresh(ws))
-            r.update(scene="hololens-office-video", method=method, spv=fig["wall"] / max(fig["views"], 1),
+            r.update(scene=("hololens" + label) if label else "hololens-office-video", method=method, spv=fig["wall"] / max(fig["views"], 1),
                      mb=fig["maxrss_mb"], load=fig["load"])
             rows.append(r)
             _print_row(r)
@@ -389,6 +400,8 @@ def main():
     ap.add_argument("--no-real", action="store_true", help="skip the real sets")
     ap.add_argument("--no-synth", action="store_true", help="only the real sets")
     ap.add_argument("--real", default="dtu,hololens", help="which real sets: dtu, hololens or both")
+    ap.add_argument("--poses", default="given", help="real sets' cameras: given, refined (`gomvs import "
+                    "--refine-poses`) or given,refined (both, rows side by side)")
     ap.add_argument("--cache", default="/tmp/bench_mvs")
     ap.add_argument("--json", help="also write the rows here")
     ap.add_argument("--workers", default="1", help="depth-stage worker processes (2 = both cores of this box, "

@@ -29,8 +29,12 @@ from .common import force_option, open_workspace, verify_option, workspace_optio
 @click.option("--allow-missing", is_flag=True,
               help="Depth maps missing for some views: import the others (fusion then uses those) instead of failing.")
 @click.option("--no-depth", is_flag=True, help="Ignore depth maps found in SCENE; import the cameras only.")
+@click.option("--refine-poses", is_flag=True,
+              help="MVSNet layout: bundle-adjust the given poses against matches between the images (tracker poses "
+                   "of a video or AR device), keeping the given units and frame; the given cams go to sfm/given_cams/.")
+@click.option("--refine-intrinsics", is_flag=True, help="With --refine-poses: refine focal lengths and principal points too.")
 def command(scene: Path, workspace: Path, force: bool, max_size: int, num_src: int, recompute_pairs: bool,
-            threads: int, allow_missing: bool, no_depth: bool) -> None:
+            threads: int, allow_missing: bool, no_depth: bool, refine_poses: bool, refine_intrinsics: bool) -> None:
     """Import SCENE, a scene that already has cameras, into the workspace (same layout as `gomvs sfm`).
 
     \b
@@ -54,5 +58,5 @@ def command(scene: Path, workspace: Path, force: bool, max_size: int, num_src: i
         raise GomvsError(f"--num-src {num_src}: need at least 1 source view")
     conf = ImportConf(scene=scene, selection=replace(SelectionConf(), num_src=num_src), max_size=max_size,
                       recompute_pairs=recompute_pairs, num_threads=threads, depth=not no_depth,
-                      allow_missing=allow_missing)
+                      allow_missing=allow_missing, refine_poses=refine_poses, refine_intrinsics=refine_intrinsics)
     import_scene.run(open_workspace(workspace), conf, force=force)

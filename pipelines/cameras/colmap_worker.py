@@ -24,6 +24,7 @@ import numpy as np
 
 from ..errors import GomvsError
 from .mapping import decide_distortion, mapping_job  # noqa: F401  (jobs are looked up in this module)
+from .pose_refine import refine_job  # noqa: F401
 
 
 # ----------------------------------------------------------------------------------------- isolation

@@ -42,7 +42,7 @@ from ..io import (
     write_pair,
 )
 from ..workspace import StageResult, exclusive
-from . import import_depth
+from . import import_depth, pose_refine
 from .view_selection import (
     DEPTH_NUM,
     SelectionConf,
@@ -74,6 +74,11 @@ class ImportConf:
     """Take in depth maps found beside the cameras as the depth stage (key: the depth stage's)."""
     allow_missing: bool = False
     """Depth maps missing for some views: import (and later fuse) the others instead of failing."""
+    refine_poses: bool = False
+    """MVSNet layout: bundle-adjust the given poses against the images' own matches, in the given
+    units and frame (:mod:`.pose_refine`); for tracker poses (video, AR devices)."""
+    refine_intrinsics: bool = False
+    """With ``refine_poses``: free each view's focal lengths and principal point too."""
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -282,18 +287,30 @@ def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> tuple[Stag
         cams[i] = cam
     if scaled:
         log.warn(f"{scaled} cam file(s) had K at another resolution than their image; rescaled to the image")
-    if pairs is None:
+
+    def frusta_pairs():
         Ks = np.array([cams[i].K for i in ids])
         Es = np.array([cams[i].extrinsic for i in ids])
         wh = np.array([sizes[i] for i in ids])
         rng = np.array([cams[i].depth_range() for i in ids])
         pts, pidx, vidx = frustum_points(Ks, Es, wh, rng)
         centers = np.array([cams[i].center for i in ids])
-        pairs = select_pairs(pair_scores(centers, pts, pidx, vidx, conf.selection), ids, conf.selection.num_src)
+        return select_pairs(pair_scores(centers, pts, pidx, vidx, conf.selection), ids, conf.selection.num_src)
+
+    refined = None
+    if conf.refine_poses:  # the refined cams replace the given ones, which go to sfm/given_cams/
+        near = {v: [s for s, _ in ss] for v, ss in (pairs or frusta_pairs()).items()}
+        cams, refined = pose_refine.refine_cams(run, ids, cams, run.out("images", "x").parent, near,
+                                                conf.refine_intrinsics, conf.num_threads)
+        for i in ids:
+            write_cam(run.out("cams", f"{view_name(i)}_cam.txt"), cams[i])
+    if pairs is None:
+        pairs = frusta_pairs()
     write_pair(run.out("pair.txt"), pairs)
     run.out("sfm", "names.json").write_text(json.dumps({view_name(i): imgs_p[i].name for i in ids}, indent=1) + "\n")
     return run.commit({"views": len(ids), "rescaled_K": scaled, "pairs_from": "file" if layout["pair"] and not
-                       conf.recompute_pairs else "frusta", "depth_lines_from_maps": derived}), plan
+                       conf.recompute_pairs else "frusta", "depth_lines_from_maps": derived,
+                       **({"refine_poses": refined} if refined else {})}), plan
 
 
 # ----------------------------------------------------------------------------------------- COLMAP model
@@ -381,6 +398,9 @@ def _key_options(conf: ImportConf) -> dict:
     d = asdict(conf)
     for k in ("num_threads", "scene", "depth", "allow_missing"):
         d.pop(k)
+    for k in ("refine_poses", "refine_intrinsics"):  # off: the key of workspaces imported before the option
+        if not d[k]:
+            d.pop(k)
     return d
 
 
@@ -388,6 +408,8 @@ def _key_options(conf: ImportConf) -> dict:
 @exclusive
 def run(ws, conf: ImportConf, force: bool = False) -> StageResult:
     """Import ``conf.scene`` into workspace ``ws`` (as the sfm stage): ran (and the manifest) or cached."""
+    if conf.refine_intrinsics and not conf.refine_poses:
+        raise GomvsError("--refine-intrinsics goes with --refine-poses (it frees the cameras in the pose refinement)")
     if conf.scene is None:
         raise GomvsError("no scene folder given")
     scene = Path(conf.scene).expanduser()
@@ -399,6 +421,9 @@ def run(ws, conf: ImportConf, force: bool = False) -> StageResult:
     timer = log.Timer()
     layout = find_mvsnet(scene, ws.is_owned)
     model = None if layout else find_model(scene, ws.is_owned)
+    if conf.refine_poses and not layout and model is not None:
+        raise GomvsError(f"{model}: --refine-poses refines given cameras (an MVSNet-layout scene with cams/); a COLMAP "
+                         "model is already bundle-adjusted with its points: import it without --refine-poses")
     if layout:
         result, plan = import_mvsnet(ws, layout, conf, force)
     elif model is not None:

@@ -1,0 +1,184 @@
+"""`gomvs import --refine-poses` (pipelines/cameras/pose_refine.py): imported poses bundle-adjusted
+against the images' matches. A synthetic scene whose cams are perturbed by a known amount (0.5 deg,
+1 % of the viewing distance per view): the refined cams must project the true surface closer to where
+the true cams do, and the depth made through them must be closer to GT."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from gomvs_cli.main import cli
+from pipelines.cameras import pose_refine
+from pipelines.cameras.import_scene import ImportConf, _key_options
+from pipelines.depth import stage as depth_stage
+from pipelines.io import Camera, read_cam, read_pfm, write_cam
+from pipelines.workspace import Workspace
+
+N, SIZE = 10, (320, 240)
+
+
+def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
+    a = axis / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    t = np.radians(deg)
+    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    """(true scene, the same scene with every cam perturbed: 0.5 deg, centre 1 % of the depth)."""
+    from pipelines.synth import render_scene
+
+    root = tmp_path_factory.mktemp("refine")
+    true = render_scene(root / "true", kind="object", views=N, size=SIZE, seed=5, points=2000)
+    bad = root / "perturbed"
+    shutil.copytree(true, bad, ignore=shutil.ignore_patterns("gt"))
+    rng = np.random.default_rng(7)
+    for v in range(N):
+        c = read_cam(true / "cams" / f"{v:08d}_cam.txt")
+        R = _rot(rng.normal(size=3), 0.5) @ c.R
+        centre = c.center + rng.normal(size=3) / np.sqrt(3) * 0.01 * np.mean(c.depth_range())
+        E = np.eye(4)
+        E[:3, :3], E[:3, 3] = R, -R @ centre
+        write_cam(bad / "cams" / f"{v:08d}_cam.txt", Camera(E, c.K, c.depth_min, c.depth_interval, c.depth_num,
+                                                              c.depth_max))
+    return true, bad
+
+
+def _gomvs(*args):
+    return CliRunner().invoke(cli, ["-q", *map(str, args)])
+
+
+def _aligned(cams: list[Camera], gt: list[Camera]) -> list[Camera]:
+    """``cams`` moved by the similarity that best puts them on ``gt`` (the gauge fit of pose_refine)."""
+    s, R, t = pose_refine.gauge(np.array([c.R for c in cams]), np.array([c.center for c in cams]),
+                                np.array([c.R for c in gt]), np.array([c.center for c in gt]))
+    out = []
+    for c in cams:
+        E = np.eye(4)
+        E[:3, :3] = c.R @ R.T
+        E[:3, 3] = s * c.t - E[:3, :3] @ t
+        out.append(Camera(E, c.K, c.depth_min, c.depth_interval))
+    return out
+
+
+def _displacement(true: Path, cams: list[Camera], align: bool = False) -> float:
+    """Median pixel distance between where the true cams and ``cams`` project the true surface (GT
+    depth of every view, back-projected), over every view. Without ``align`` as a user gets them;
+    with it after the best similarity onto the truth (the error of the cams relative to each other,
+    which is what depth sees)."""
+    rng = np.random.default_rng(0)
+    gt = [read_cam(true / "cams" / f"{v:08d}_cam.txt") for v in range(N)]
+    cams = _aligned(cams, gt) if align else cams
+    X = []
+    for v, c in enumerate(gt):
+        d = read_pfm(true / "gt" / "depth" / f"{v:08d}.pfm")
+        ys, xs = np.nonzero(d > 0)
+        k = rng.choice(len(xs), 300)
+        p = np.stack([xs[k], ys[k], np.ones(300)]) * d[ys[k], xs[k]]
+        X.append((c.R.T @ (np.linalg.inv(c.K) @ p - c.t[:, None])).T)
+    X = np.concatenate(X).T
+    out = []
+    for a, b in zip(gt, cams):
+        pa, pb = a.K @ (a.R @ X + a.t[:, None]), b.K @ (b.R @ X + b.t[:, None])
+        ok = (pa[2] > 0) & (pb[2] > 0)
+        out.append(np.linalg.norm(pa[:2, ok] / pa[2, ok] - pb[:2, ok] / pb[2, ok], axis=0))
+    return float(np.median(np.concatenate(out)))
+
+
+def _depth_within(ws: Workspace, true: Path, views: list[int]) -> float:
+    """Share of GT pixels of ``views`` whose depth is within 1 %."""
+    hit = tot = 0
+    for v in views:
+        d, g = read_pfm(ws.path("depth", f"{v:08d}.pfm")), read_pfm(true / "gt" / "depth" / f"{v:08d}.pfm")
+        m = g > 0
+        hit += int((np.abs(d[m] - g[m]) < 0.01 * g[m]).sum())
+        tot += int(m.sum())
+    return hit / tot
+
+
+def test_refined_poses_are_closer_to_the_truth_and_give_better_depth(scenes, tmp_path):
+    true, bad = scenes
+    for name, extra in (("given", []), ("refined", ["--refine-poses"])):
+        r = _gomvs("import", bad, "-w", tmp_path / name, "--threads", 1, *extra)
+        assert r.exit_code == 0, r.output
+    given, refined = Workspace(tmp_path / "given"), Workspace(tmp_path / "refined")
+    given_cams, refined_cams = [given.camera(v) for v in range(N)], [refined.camera(v) for v in range(N)]
+    before, after = _displacement(true, given_cams), _displacement(true, refined_cams)
+    rel_before, rel_after = _displacement(true, given_cams, True), _displacement(true, refined_cams, True)
+    print(f"displacement {before:.2f} -> {after:.2f} px, relative {rel_before:.2f} -> {rel_after:.2f} px")
+    # What stays as given is mostly the gauge: the similarity to the perturbed centres and
+    # orientations carries their mean error (about 1/sqrt(views) of it).
+    # Measured 2.98 -> 1.42 px as given, 2.42 -> 0.32 px relative; depth within 1 % 0.26 -> 0.74.
+    assert before > 2.5 and after < before / 1.7, (before, after)
+    assert rel_after < rel_before / 4, (rel_before, rel_after)
+    m = refined.manifest("sfm")["refine_poses"]
+    assert m["applied"] and m["refined_views"] == N and not m["held_views"]
+    assert m["error_after_px"] < (1 - pose_refine.MIN_GAIN) * m["error_given_px"]
+    for v in range(N):  # the given cams are kept beside, byte for byte what was imported
+        kept = read_cam(refined.path("sfm", "given_cams", f"{v:08d}_cam.txt"))
+        np.testing.assert_allclose(kept.extrinsic, read_cam(bad / "cams" / f"{v:08d}_cam.txt").extrinsic, atol=1e-9)
+        assert m["views"][f"{v:08d}"]["centre_move"] > 0
+        np.testing.assert_allclose(refined.camera(v).K, given.camera(v).K)  # intrinsics held
+    # the depth through the refined cams: one pass, two views, small settings
+    conf = depth_stage.DepthConf(method="classic-sweep", device="cpu", num_views=4, views=[0, 3])
+    depth_stage.run(given, conf)
+    depth_stage.run(refined, conf)
+    w_given, w_refined = _depth_within(given, true, [0, 3]), _depth_within(refined, true, [0, 3])
+    print(f"depth within 1 %: {w_given:.3f} -> {w_refined:.3f}")
+    assert w_refined > w_given + 0.1, (w_given, w_refined)
+
+
+def test_right_poses_stay_exactly_as_given(scenes, tmp_path):
+    """Exact cams (as DTU's calibrated ones): the adjustment gains under MIN_GAIN, so the import
+    writes the given cams unchanged, and records the moves it declined."""
+    true, _ = scenes
+    r = _gomvs("import", true, "-w", tmp_path / "ws", "--refine-poses", "--threads", 1)
+    assert r.exit_code == 0, r.output
+    ws = Workspace(tmp_path / "ws")
+    m = ws.manifest("sfm")["refine_poses"]
+    assert m["applied"] is False and m["refined_views"] == 0
+    assert m["error_after_px"] > (1 - pose_refine.MIN_GAIN) * m["error_given_px"]
+    for v in range(N):
+        np.testing.assert_array_equal(ws.camera(v).extrinsic, read_cam(true / "cams" / f"{v:08d}_cam.txt").extrinsic)
+
+
+def test_too_few_matching_views_is_one_line_and_writes_nothing(scenes, tmp_path):
+    import cv2
+
+    _, bad = scenes
+    flat = tmp_path / "flat"
+    shutil.copytree(bad, flat)
+    for p in (flat / "images").iterdir():  # no texture: nothing to match
+        cv2.imwrite(str(p), np.full((SIZE[1], SIZE[0], 3), 128, np.uint8))
+    r = _gomvs("import", flat, "-w", tmp_path / "ws", "--refine-poses", "--threads", 1)
+    assert r.exit_code != 0
+    lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--refine-poses" in lines[0] and "views match" in lines[0], r.output
+    assert Workspace(tmp_path / "ws").key("sfm") is None
+
+
+def test_options_and_key(tmp_path):
+    assert "refine_poses" not in _key_options(ImportConf())  # the default keeps every workspace's key
+    assert _key_options(ImportConf(refine_poses=True))["refine_poses"] is True
+    r = _gomvs("import", tmp_path / "none", "-w", tmp_path / "ws", "--refine-intrinsics")
+    assert r.exit_code != 0 and "--refine-intrinsics goes with --refine-poses" in r.output, r.output
+
+
+def test_gauge_recovers_a_similarity_on_a_straight_path():
+    """The gauge from orientations + centres is exact on a straight camera path, where the centres
+    alone leave the rotation about the path free."""
+    rng = np.random.default_rng(3)
+    Rs = np.array([_rot(rng.normal(size=3), rng.uniform(0, 90)) for _ in range(6)])
+    cs = np.outer(np.linspace(0, 1, 6), [1.0, 0.2, 0.0])  # collinear centres
+    s, R, t = 1.7, _rot(np.array([0.3, 1.0, -0.2]), 25.0), np.array([0.5, -2.0, 3.0])
+    # world_given = s R world_new + t: a camera's world->camera rotation becomes R_c R^T
+    new_R = np.array([Rc @ R for Rc in Rs])
+    new_c = (cs - t) @ R / s
+    s2, R2, t2 = pose_refine.gauge(new_R, new_c, Rs, cs)
+    assert s2 == pytest.approx(s) and np.allclose(R2, R) and np.allclose(t2, t)
