@@ -327,7 +327,8 @@ def real_rows(args, methods) -> list[dict]:
 def _real_rows(args, methods, sets, poses) -> list[dict]:
     """The real sets with their given cameras (``poses`` "given") or with `--refine-poses` ("refined")."""
     rows = []
-    imp, tag, label = ({}, "", "") if poses == "given" else ({"refine_poses": True}, "-refined", " (refined)")
+    imp, tag, label = {"given": ({}, "", ""), "refined": ({"refine_poses": True}, "-refined", " (refined)"),
+                       "refined-k": ({"refine_poses": True, "refine_intrinsics": True}, "-refinedk", " (ref+K)")}[poses]
     dtu = SHARED / "dtu-scan24-masks"
     if dtu.is_dir() and "dtu" in sets:
         for method in methods:
@@ -400,8 +401,8 @@ def main():
     ap.add_argument("--no-real", action="store_true", help="skip the real sets")
     ap.add_argument("--no-synth", action="store_true", help="only the real sets")
     ap.add_argument("--real", default="dtu,hololens", help="which real sets: dtu, hololens or both")
-    ap.add_argument("--poses", default="given", help="real sets' cameras: given, refined (`gomvs import "
-                    "--refine-poses`) or given,refined (both, rows side by side)")
+    ap.add_argument("--poses", default="given", help="real sets' cameras, comma-separated (rows side by side): "
+                    "given, refined (`gomvs import --refine-poses`), refined-k (and --refine-intrinsics)")
     ap.add_argument("--cache", default="/tmp/bench_mvs")
     ap.add_argument("--json", help="also write the rows here")
     ap.add_argument("--workers", default="1", help="depth-stage worker processes (2 = both cores of this box, "

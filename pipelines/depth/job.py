@@ -176,7 +176,8 @@ class DepthJob:
 
 
     def _run_phase(self, ws: Workspace, out, predict, p: ViewPlan, device: torch.device) -> None:
-        s = prepare_sample(ws, p, self.conf, device)
+        # pass 3's neighbours vote with their depth maps: their images are not read
+        s = prepare_sample(ws, p, self.conf, device, source_images=self.phase != "pass3")
         if self.phase == "pass1":
             h, w = s["valid_hw"]
             d = np.nan_to_num(predict(s)["depth"].detach().float().cpu().numpy()[:h, :w], nan=0.0, posinf=0.0,

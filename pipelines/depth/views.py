@@ -160,8 +160,10 @@ def plan_views(ws: Workspace, conf: DepthConf) -> tuple[list[ViewPlan], list[int
     return plans, lonely
 
 
-def prepare_sample(ws: Workspace, plan: ViewPlan, conf: DepthConf, device: torch.device) -> dict:
-    """The backend's input for one reference view.
+def prepare_sample(ws: Workspace, plan: ViewPlan, conf: DepthConf, device: torch.device,
+                   source_images: bool = True) -> dict:
+    """The backend's input for one reference view (``source_images=False``: ``imgs`` holds the
+    reference only, [1,3,H,W], the sources' cameras still scaled from their recorded sizes; pass 3).
 
     Keys: ``imgs`` [V,3,H,W] float32 RGB/255 (reference first, padded to a multiple of 32);
     ``extrinsics`` [V,4,4]; ``intrinsics`` [V,3,3] at (H, W); ``depth_values`` [192] (official list);
@@ -174,12 +176,15 @@ def prepare_sample(ws: Workspace, plan: ViewPlan, conf: DepthConf, device: torch
     ph, pw = -(-h // BASE) * BASE, -(-w // BASE) * BASE
     imgs, exts, Ks = [], [], []
     for u in [plan.view, *plan.sources]:
-        img = read_image(ws.image_path(u))
-        iw, ih = img.shape[1], img.shape[0]
-        if (iw, ih) != (w, h):
-            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+        if u != plan.view and not source_images:
+            iw, ih = plan.sizes[u]  # image_size() of the same file when the plan was made
+        else:
+            img = read_image(ws.image_path(u))
+            iw, ih = img.shape[1], img.shape[0]
+            if (iw, ih) != (w, h):
+                img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+            imgs.append(_pad_to(img, ph, pw))
         cam = plan.cams[u].scaled(w / iw, h / ih)
-        imgs.append(_pad_to(img, ph, pw))
         exts.append(cam.extrinsic)
         Ks.append(cam.K)
     normal = native = None

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from pipelines.cameras import import_scene
+from pipelines.depth import job
 from pipelines.depth import stage as depth_stage
 from pipelines.depth.classic import native
 from pipelines.depth.classic import recount as R
@@ -165,3 +166,32 @@ def test_a_staged_map_that_did_not_arrive_stops_the_next_pass(scene, tmp_path, m
     for v in range(6):
         for a, b in zip(_maps(ws, v), _maps(clean, v)):
             assert np.array_equal(a, b)
+
+
+def test_pass3_reads_only_the_reference_image(scene, tmp_path, monkeypatch):
+    """Pass 3's neighbours vote with their depth maps: its sample holds the reference image only,
+    with every view's camera as the full sample has it, and the recount is the same either way."""
+    from pipelines.depth import views as V
+
+    ws = _ws(tmp_path, scene)
+    conf = _conf(**MAX)
+    plans, _ = V.plan_views(ws, conf)
+    plan = job.recount_plans(ws, plans[:1], plans, 4)[0]
+    read = []
+    real = V.read_image
+    monkeypatch.setattr(V, "read_image", lambda p: read.append(p) or real(p))
+    full = V.prepare_sample(ws, plan, conf, torch.device("cpu"))
+    n_full = len(read)
+    ref = V.prepare_sample(ws, plan, conf, torch.device("cpu"), source_images=False)
+    assert n_full == 1 + len(plan.sources) and len(read) - n_full == 1  # the reference only
+    assert ref["imgs"].shape[0] == 1 and torch.equal(ref["imgs"][0], full["imgs"][0])
+    assert torch.equal(ref["intrinsics"], full["intrinsics"]) and torch.equal(ref["extrinsics"], full["extrinsics"])
+    g = torch.Generator().manual_seed(0)
+    h, w = full["imgs"].shape[-2:]
+    depth = 2.0 + torch.rand(h, w, generator=g)
+    nbs = [depth * (1 + 0.01 * torch.rand(h, w, generator=g)) for _ in plan.sources]
+    c2 = torch.rand(h, w, generator=g) * 0.5
+    cc = ClassicConf(**{**TINY, **MAX})
+    a = R.recount_sample(full, depth, c2, nbs, cc)["confidence"]
+    b = R.recount_sample(ref, depth, c2, nbs, cc)["confidence"]
+    assert torch.equal(a, b) and (a > c2).any()

@@ -45,7 +45,7 @@ def recount(imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth: torch.T
             nb_depths: list[torch.Tensor | None], conf, valid_hw: tuple[int, int] | None = None) -> torch.Tensor:
     """The pass-3 confidence [h,w] in [0,1] of one reference view.
 
-    imgs [V,3,h,w] in [0,1] (only the reference, index 0, is read: its signal gate); K [V,3,3],
+    imgs [V,3,h,w] or [1,3,h,w] in [0,1] (only the reference, index 0, is read: its signal gate); K [V,3,3],
     E [V,4,4] (reference first, then the neighbours); depth [h,w] the reference's final depth (0 =
     none); confidence [h,w] its pass-2 confidence; nb_depths per neighbour its final depth [h,w] at
     the reference's sample size (0 = none) or None; conf: ClassicConf (recount_* fields, windows,
