@@ -73,9 +73,28 @@ def gauge(R_new: np.ndarray, c_new: np.ndarray, R_given: np.ndarray, c_given: np
     return s, R, c_given.mean(0) - s * R @ c_new.mean(0)
 
 
-def _given_error(rec, ids: list[int], Es: list[np.ndarray], params: dict) -> float:
+def view_errors(rec, ids: list[int]) -> np.ndarray:
+    """Mean reprojection error (px) of each image's observations in ``rec`` (PINHOLE cameras)."""
+    out = []
+    for i in ids:
+        im = rec.image(i)
+        fx, fy, cx, cy = list(rec.cameras[im.camera_id].params)[:4]
+        obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in im.points2D if p.has_point3D()]
+        if not obs:
+            out.append(np.nan)
+            continue
+        xy = np.array([o[0] for o in obs])
+        X = np.array([o[1] for o in obs])
+        E = im.cam_from_world().matrix()
+        c = X @ E[:, :3].T + E[:, 3]
+        uv = np.stack([fx * c[:, 0] / c[:, 2] + cx, fy * c[:, 1] / c[:, 2] + cy], 1)
+        out.append(float(np.linalg.norm(uv - xy, axis=1).mean()))
+    return np.array(out)
+
+
+def _given_error(rec, ids: list[int], Es: list[np.ndarray], params: dict) -> tuple[float, np.ndarray]:
     """Mean reprojection error of ``rec``'s tracks through the given poses and intrinsics, with only
-    the points adjusted: what the refined poses are compared against."""
+    the points adjusted: what the refined poses are compared against; and per view."""
     import pycolmap
 
     g = pycolmap.Reconstruction(rec)
@@ -92,7 +111,7 @@ def _given_error(rec, ids: list[int], Es: list[np.ndarray], params: dict) -> flo
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
     pycolmap.create_default_bundle_adjuster(ba, config, g).solve()
-    return _mean_error(g)
+    return _mean_error(g), view_errors(g, ids)
 
 
 def _mean_error(rec) -> float:
@@ -202,7 +221,9 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
             om.filter_observations_with_negative_depth()
             om.filter_all_points3D(mapper.filter_max_reproj_error, mapper.filter_min_tri_angle)
     err_after = _mean_error(rec)
-    err_given = _given_error(rec, ids, Es, {by_name[n].camera_id: _colmap_pinhole(Ks[i]) for i, n in enumerate(names)})
+    err_given, view_given = _given_error(rec, ids, Es, {by_name[n].camera_id: _colmap_pinhole(Ks[i])
+                                                         for i, n in enumerate(names)})
+    view_after = view_errors(rec, ids)
     kept = err_after < (1 - MIN_GAIN) * err_given
 
     # Gauge: the refined centres onto the given ones (the adjusted views only: held views are given).
@@ -220,7 +241,8 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
         if k not in free:
             Rc, tc = Es[k][:3, :3], Es[k][:3, 3]
         # the move the refinement makes (recorded also when it is not kept)
-        views.append({"observations": int(obs[k]), "refined": k in free,
+        views.append({"observations": int(obs[k]), "refined": k in free, "error_given_px": round(float(view_given[k]), 4),
+                      "error_after_px": round(float(view_after[k]), 4),
                       "centre_move": float(np.linalg.norm(-Rc.T @ tc - given_c[k])),
                       "rotation_move_deg": _rotation_deg(Rc, Es[k][:3, :3])})
         if not kept:

@@ -1,0 +1,165 @@
+"""`gomvs import --refine-poses` on synthetic scenes whose cams are perturbed by a known amount.
+
+Each scene (every kind, a few seeds) is rendered, its cams perturbed (each view rotated by --deg about
+a random axis and its centre moved by --rel x its median depth in a random direction), then imported
+as given and with --refine-poses. Printed per scene:
+
+  px given/refined     median pixel distance between where the true cams and the imported ones
+                       project the true surface (every view's GT depth, back-projected), as imported
+  rel given/refined    the same after the best similarity onto the true cams (the error of the cams
+                       relative to each other: what depth sees; the rest is the gauge, which the
+                       similarity to the perturbed centres leaves at about their mean error)
+  err px               reprojection error of the refinement's tracks, given -> refined poses
+  w1% given/refined    GT pixels within 1 % of the one-pass sweep's depth (classic-sweep) on 2 views
+  s                    seconds of the refinement (features, matching, adjustment)
+
+    python benchmarks/bench_pose_refine.py                      # object, street, room; seeds 8801-8802
+    python benchmarks/bench_pose_refine.py --kinds room --seeds 8805 --deg 1.0 --rel 0.02
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pipelines import log  # noqa: E402
+from pipelines.cameras import import_scene, pose_refine  # noqa: E402
+from pipelines.depth import stage as depth_stage  # noqa: E402
+from pipelines.io import Camera, read_cam, read_pfm, write_cam  # noqa: E402
+from pipelines.synth import render_scene  # noqa: E402
+from pipelines.workspace import Workspace  # noqa: E402
+
+
+def rotation(axis: np.ndarray, deg: float) -> np.ndarray:
+    a = axis / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    t = np.radians(deg)
+    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
+
+
+def perturb(true: Path, out: Path, n: int, deg: float, rel: float, seed: int) -> None:
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(true, out, ignore=shutil.ignore_patterns("gt"))
+    rng = np.random.default_rng(seed)
+    for v in range(n):
+        c = read_cam(true / "cams" / f"{v:08d}_cam.txt")
+        R = rotation(rng.normal(size=3), deg) @ c.R
+        centre = c.center + rng.normal(size=3) / np.sqrt(3) * rel * np.mean(c.depth_range())
+        E = np.eye(4)
+        E[:3, :3], E[:3, 3] = R, -R @ centre
+        write_cam(out / "cams" / f"{v:08d}_cam.txt", Camera(E, c.K, c.depth_min, c.depth_interval, c.depth_num,
+                                                              c.depth_max))
+
+
+def displacement(true: Path, cams: list[Camera], align: bool) -> float:
+    n = len(cams)
+    gt = [read_cam(true / "cams" / f"{v:08d}_cam.txt") for v in range(n)]
+    if align:
+        s, R, t = pose_refine.gauge(np.array([c.R for c in cams]), np.array([c.center for c in cams]),
+                                    np.array([c.R for c in gt]), np.array([c.center for c in gt]))
+        moved = []
+        for c in cams:
+            E = np.eye(4)
+            E[:3, :3] = c.R @ R.T
+            E[:3, 3] = s * c.t - E[:3, :3] @ t
+            moved.append(Camera(E, c.K, c.depth_min, c.depth_interval))
+        cams = moved
+    rng = np.random.default_rng(0)
+    X = []
+    for v, c in enumerate(gt):
+        d = read_pfm(true / "gt" / "depth" / f"{v:08d}.pfm")
+        ys, xs = np.nonzero(d > 0)
+        k = rng.choice(len(xs), 300)
+        p = np.stack([xs[k], ys[k], np.ones(300)]) * d[ys[k], xs[k]]
+        X.append((c.R.T @ (np.linalg.inv(c.K) @ p - c.t[:, None])).T)
+    X = np.concatenate(X).T
+    out = []
+    for a, b in zip(gt, cams):
+        pa, pb = a.K @ (a.R @ X + a.t[:, None]), b.K @ (b.R @ X + b.t[:, None])
+        ok = (pa[2] > 0) & (pb[2] > 0)
+        out.append(np.linalg.norm(pa[:2, ok] / pa[2, ok] - pb[:2, ok] / pb[2, ok], axis=0))
+    return float(np.median(np.concatenate(out)))
+
+
+def within(ws: Workspace, true: Path, views: list[int]) -> float:
+    hit = tot = 0
+    for v in views:
+        d, g = read_pfm(ws.path("depth", f"{v:08d}.pfm")), read_pfm(true / "gt" / "depth" / f"{v:08d}.pfm")
+        m = g > 0
+        hit += int((np.abs(d[m] - g[m]) < 0.01 * g[m]).sum())
+        tot += int(m.sum())
+    return hit / max(tot, 1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--kinds", default="object,street,room")
+    ap.add_argument("--seeds", default="8801,8802")
+    ap.add_argument("--views", type=int, default=10)
+    ap.add_argument("--size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
+    ap.add_argument("--deg", type=float, default=0.5, help="rotation of each perturbed cam (degrees)")
+    ap.add_argument("--rel", type=float, default=0.01, help="centre move of each perturbed cam, x its median depth")
+    ap.add_argument("--no-depth", action="store_true", help="skip the depth comparison")
+    ap.add_argument("--cache", default="/tmp/bench_pose_refine")
+    ap.add_argument("--json", help="also write the rows here")
+    args = ap.parse_args()
+    log.setup(quiet=True)
+    root = Path(args.cache)
+    rows = []
+    print(f"perturbation {args.deg} deg, {100 * args.rel:.1f} % of the depth; {args.views} views {args.size[0]}x"
+          f"{args.size[1]}")
+    print(f"{'scene':<22}{'px given':>9}{'refined':>8}{'rel given':>10}{'refined':>8}{'err px':>14}"
+          f"{'w1% given':>10}{'refined':>8}{'s':>6}")
+    for kind in args.kinds.split(","):
+        for seed in map(int, args.seeds.split(",")):
+            name = f"{kind}-s{seed}-{args.size[0]}x{args.size[1]}-v{args.views}"
+            true = root / name
+            if not (true / "gt" / "scene.json").exists():
+                render_scene(true, kind=kind, views=args.views, size=tuple(args.size), seed=seed, points=2000)
+            bad = root / f"{name}-perturbed-{args.deg}-{args.rel}"
+            perturb(true, bad, args.views, args.deg, args.rel, seed)
+            wss = {}
+            for mode in ("given", "refined"):
+                wsp = root / f"ws-{bad.name}-{mode}"
+                shutil.rmtree(wsp, ignore_errors=True)
+                wss[mode] = Workspace(wsp)
+                t0 = time.perf_counter()
+                import_scene.run(wss[mode], import_scene.ImportConf(scene=bad, refine_poses=mode == "refined"))
+                secs = time.perf_counter() - t0
+            rec = wss["refined"].manifest("sfm")["refine_poses"]
+            cams = {m: [w.camera(v) for v in range(args.views)] for m, w in wss.items()}
+            r = {"scene": name, "px_given": displacement(true, cams["given"], False),
+                 "px_refined": displacement(true, cams["refined"], False),
+                 "rel_given": displacement(true, cams["given"], True),
+                 "rel_refined": displacement(true, cams["refined"], True),
+                 "err_given": rec["error_given_px"], "err_refined": rec["error_after_px"], "applied": rec["applied"],
+                 "seconds": secs}
+            if not args.no_depth:
+                conf = depth_stage.DepthConf(method="classic-sweep", device="cpu", num_views=4, views=[0, 3])
+                for m, w in wss.items():
+                    depth_stage.run(w, conf)
+                    r[f"w1_{m}"] = within(w, true, [0, 3])
+            rows.append(r)
+            err = f"{r['err_given']:.2f}->{r['err_refined']:.2f}" + ("" if r["applied"] else "*")
+            print(f"{name:<22}{r['px_given']:>9.2f}{r['px_refined']:>8.2f}{r['rel_given']:>10.2f}{r['rel_refined']:>8.2f}"
+                  f"{err:>14}{r.get('w1_given', float('nan')):>10.3f}{r.get('w1_refined', float('nan')):>8.3f}"
+                  f"{r['seconds']:>6.1f}", flush=True)
+    med = {k: float(np.median([r[k] for r in rows])) for k in ("px_given", "px_refined", "rel_given", "rel_refined")}
+    print(f"medians: px {med['px_given']:.2f} -> {med['px_refined']:.2f} ({med['px_given'] / med['px_refined']:.1f}x), "
+          f"relative {med['rel_given']:.2f} -> {med['rel_refined']:.2f} ({med['rel_given'] / med['rel_refined']:.1f}x)"
+          "  (* = refinement not applied: under 20 % less error)")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
