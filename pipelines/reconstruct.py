@@ -14,6 +14,7 @@ from pathlib import Path
 from . import log
 from .cameras.sfm import SfmConf
 from .depth import DepthConf
+from .errors import GomvsError
 from .fusion import FuseConf
 from .mesh import MeshConf
 from .normals.stage import NormalsConf
@@ -28,6 +29,8 @@ class ReconstructConf:
     fuse: FuseConf = field(default_factory=FuseConf)
     mesh: MeshConf | None = None
     """None: the chain ends at the fused cloud; a MeshConf adds the mesh stage."""
+    refine_poses: bool = False
+    """A scene with cameras: bundle-adjust them on import (`gomvs import --refine-poses`)."""
 
 
 def has_cameras(folder: Path, owned=lambda p: False) -> bool:
@@ -52,8 +55,11 @@ def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False)
         # A scene that already has cameras (MVSNet layout or a COLMAP model) enters by import.
         log.logger.info(f"{images} already has cameras: importing them instead of running SfM")
         # Its own depth maps, if any, are not taken in: the chain computes depth itself.
-        cameras = lambda: import_scene.run(ws, import_scene.ImportConf(scene=images, depth=False),  # noqa: E731
-                                           force=force)
+        imp = import_scene.ImportConf(scene=images, depth=False, refine_poses=conf.refine_poses)
+        cameras = lambda: import_scene.run(ws, imp, force=force)  # noqa: E731
+    elif conf.refine_poses:
+        raise GomvsError(f"{images}: --refine-poses refines the cameras a scene comes with (cams/ or a COLMAP model), "
+                         "and this folder has none; SfM's own poses are bundle-adjusted already: drop --refine-poses")
     else:
         cameras = lambda: sfm.run(ws, replace(conf.sfm, images=images), force=force)  # noqa: E731
     steps = (

@@ -33,6 +33,8 @@ from .sfm import parse_intrinsics
               help="Known intrinsics in pixels at the photos' size (else EXIF or self-calibration).")
 @click.option("--refine-intrinsics", is_flag=True,
               help="With --intrinsics: a start, its focal length refined to the images (see `gomvs sfm --help`).")
+@click.option("--refine-poses", is_flag=True,
+              help="IMAGES with cameras (cams/): bundle-adjust them on import (see `gomvs import --help`).")
 @click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential", "retrieval"]), default="auto",
               show_default=True, help="SfM image pairs: exhaustive for small sets, retrieval for large ones.")
 @click.option("--max-size", default="1152x864", show_default=True,
@@ -51,7 +53,7 @@ from .sfm import parse_intrinsics
 @parallel_options
 @force_option
 @verify_option
-def command(images, workspace, weights, normal_weights, intrinsics, refine_intrinsics, matcher, max_size, num_views, precision, device,
+def command(images, workspace, weights, normal_weights, intrinsics, refine_intrinsics, refine_poses, matcher, max_size, num_views, precision, device,
             fuse_preset, with_mesh, simplify, method_options, workers, threads, ray_address, force) -> None:
     """Photos in IMAGES -> WS/fused.ply: sfm, normals, depth, fuse (and mesh with --mesh).
 
@@ -74,5 +76,6 @@ def command(images, workspace, weights, normal_weights, intrinsics, refine_intri
                               method_options=parse_method_options(method_options), parallel=par),
         fuse=fusion.make_conf(fuse_preset, device="cuda" if device.startswith("cuda") else "auto"),
         mesh=MeshConf(simplify=simplify) if with_mesh or simplify else None,
+        refine_poses=refine_poses,
     )
     reconstruct.run(open_workspace(workspace), images, conf, force=force)

@@ -182,3 +182,26 @@ def test_gauge_recovers_a_similarity_on_a_straight_path():
     new_c = (cs - t) @ R / s
     s2, R2, t2 = pose_refine.gauge(new_R, new_c, Rs, cs)
     assert s2 == pytest.approx(s) and np.allclose(R2, R) and np.allclose(t2, t)
+
+
+def test_reconstruct_refine_poses_needs_cameras(scenes, tmp_path, monkeypatch):
+    """`reconstruct --refine-poses` imports a scene's cameras with the refinement on; on photos
+    without cameras it is one line, before any stage runs."""
+    from pipelines.cameras import import_scene
+    from pipelines.errors import GomvsError
+
+    true, bad = scenes
+    seen = []
+
+    def stop(ws, conf, force=False):
+        seen.append(conf)
+        raise GomvsError("stopped after the import's options")
+
+    monkeypatch.setattr(import_scene, "run", stop)
+    r = _gomvs("reconstruct", bad, "-w", tmp_path / "ws0", "--refine-poses", "--workers", 1)
+    assert r.exit_code != 0 and len(seen) == 1 and seen[0].refine_poses and not seen[0].depth
+    r = _gomvs("reconstruct", true / "images", "-w", tmp_path / "ws", "--refine-poses", "--workers", 1)
+    assert r.exit_code != 0
+    lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--refine-poses" in lines[0] and "has none" in lines[0], r.output
+    assert Workspace(tmp_path / "ws").key("sfm") is None
