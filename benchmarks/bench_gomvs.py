@@ -220,6 +220,8 @@ def main() -> None:
     ap.add_argument("--out", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--golden", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    from pipelines.depth.gomvs_net import gcp_fast  # GOMVS_BAND_WORKERS, for the header line
+
     device = ("cuda" if torch.cuda.is_available() else "cpu") if a.device == "auto" else a.device
     if a.one:
         config, size = a.one.split("@")
@@ -237,6 +239,7 @@ def main() -> None:
     os.environ["GOMVS_BENCH_BUSY"] = ",".join(str(p.pid) for p in busy)  # the configs' runs read their CPU time
     t_busy = time.perf_counter()
     print(f"# device {device}  torch {torch.__version__}  cpu capability {cpu}  threads {torch.get_num_threads()}  "
+          f"band workers {gcp_fast.band_workers()}  "
           f"views {a.views}  weights {'golden random' if GOLDEN.exists() else 'random init'}  busy processes {a.busy}  "
           f"loadavg {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
     try:

@@ -222,6 +222,26 @@ def test_native_conv_refuses_a_buffer_of_the_wrong_shape():
         got = gcp_fast.gcp_conv_native(x, hyp, n, K, weight, out=buf)
     assert got.data_ptr() == buf.data_ptr() and torch.equal(got, want)
 
+
+@pytest.mark.skipif(native.lib() is None, reason="needs the C kernels")
+def test_band_workers_give_the_same_volume(monkeypatch):
+    """GOMVS_BAND_WORKERS (workers per layer, default torch's thread count) changes who computes
+    each band, never its values: 1, 2 and 3 workers give the layer output bit for bit, and 3 workers
+    are started; an unusable value falls back to the default."""
+    x, hyp, n, K = _inputs(b=2, c=4, d=6, h=17, w=13)
+    weight = _weight(8, 4)
+    outs = []
+    for v in ("1", "2", "3"):
+        monkeypatch.setenv("GOMVS_BAND_WORKERS", v)
+        assert gcp_fast.band_workers() == int(v)
+        with torch.inference_mode():  # 2-element band budget: one output row per band, 34 bands
+            outs.append(gcp_fast.gcp_conv_native(x, hyp, n, K, weight, max_elems=2))
+    assert gcp_fast._POOL is not None and gcp_fast._POOL._max_workers >= 3
+    assert all(torch.equal(o, outs[0]) for o in outs[1:])
+    for bad in ("0", "-2", "many"):
+        monkeypatch.setenv("GOMVS_BAND_WORKERS", bad)
+        assert gcp_fast.band_workers() == torch.get_num_threads()
+
 def test_model_without_native_kernels_takes_the_torch_path(monkeypatch):
     """No compiler (or GOMVS_NATIVE=0): the banded layers fall back to the torch path, same result."""
     torch.manual_seed(3)

@@ -21,6 +21,7 @@ Rounding differs from the conv3d path only by summation order (~1e-6 relative in
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -128,8 +129,26 @@ def _band(x: Tensor, pairs: Tensor, dpad: int, geo: tuple[Tensor, Tensor, Tensor
 _POOL: ThreadPoolExecutor | None = None
 
 
+def band_workers() -> int:
+    """Workers per GoConv3D layer: ``GOMVS_BAND_WORKERS`` when set (an integer >= 1), else torch's
+    thread count (the default).
+
+    Why a knob: with one other busy process on two cores, two workers often share one core while
+    the busy process has the other; a third worker keeps bands moving on both cores (the bands are
+    taken from a shared queue, so the split is dynamic). Under the other agents' load, with one busy
+    process beside it (640x512 bf16, 4 interleaved pairs, load 12-14), 3 workers raised our CPU time
+    over the busy process's from 1.28-1.81 to 2.04-2.47, cost 3-7 % more CPU time, and the wall time
+    was within the noise; the quiet-machine figure decides whether it becomes the default."""
+    v = os.environ.get("GOMVS_BAND_WORKERS", "")
+    try:
+        n = int(v)
+    except ValueError:
+        n = 0
+    return n if n >= 1 else torch.get_num_threads()
+
+
 def run_tasks(tasks: list, work) -> None:
-    """Run ``work(next_task)`` on one worker per torch thread, each pulling tasks until none are left.
+    """Run ``work(next_task)`` on :func:`band_workers` workers, each pulling tasks until none are left.
 
     Why not torch's own threading: a band is a gather, a GEMM and an epilogue, three parallel regions
     whose barriers stall whenever another process holds one of the cores. Here each worker runs whole
@@ -137,7 +156,7 @@ def run_tasks(tasks: list, work) -> None:
     just takes fewer bands: the threads stay busy on a shared machine.
     """
     global _POOL
-    n = min(torch.get_num_threads(), len(tasks))
+    n = min(band_workers(), len(tasks))
     lock = threading.Lock()
     it = iter(tasks)
 
