@@ -29,12 +29,15 @@ frames with sensor depth), runs ``gomvs sfm`` in a fresh process (synthetic: --m
   matrix: :func:`pipelines.cameras.mapping.unreliable_focal`).
 
 ``--code DIR`` (repeatable) runs the command with another checkout's code on the same frames, so
-before and after are one invocation. Scenes are rendered once (by this checkout) and kept in --keep.
+before and after are one invocation. ``--repeat N`` runs each case N times (fresh workspaces) and ends
+with one line per case and code: how many runs, how many distinct cameras (a digest of WS/cams, last
+column "cams"; SfM is repeatable when it is 1) and how many runs had a view's depth over 10 % off. Scenes are rendered once (by this checkout) and kept in --keep.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
@@ -88,6 +91,14 @@ def gt_depth_loader(scene: Path):
     return lambda stem: read_pfm(scene / "gt" / "depth" / f"{stem}.pfm")
 
 
+def cams_digest(ws: Path) -> str:
+    """8 hex digits of the workspace's camera files: equal runs, equal digests."""
+    h = hashlib.sha1()
+    for p in sorted((ws / "cams").iterdir()):
+        h.update(p.name.encode() + p.read_bytes())
+    return h.hexdigest()[:8]
+
+
 def run_sfm(code: Path, images: Path, ws: Path, extra: list[str], threads: int) -> float:
     env = {**os.environ, "PYTHONPATH": str(code)}
     cmd = [sys.executable, "-c", "from gomvs_cli.main import cli; cli()", "-q", "sfm", str(images), "-w", str(ws),
@@ -108,6 +119,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--keep", type=Path, help="keep scenes and workspaces here (scenes are reused)")
     ap.add_argument("--matcher", nargs="+", default=["sequential"], help="synthetic cases: matcher(s) to run")
+    ap.add_argument("--repeat", type=int, default=1, help="runs per case and code (repeatability: the cams column)")
     args = ap.parse_args()
     codes = [c.resolve() for c in (args.code or [Path(__file__).resolve().parents[1]])]
     log.setup(quiet=True)
@@ -117,9 +129,10 @@ def main() -> None:
     print(f"load average before: {open('/proc/loadavg').read().split()[:3]}, sfm --threads {args.threads}")
     head = ("case", "path", "matcher", "code", "reg", "f ratio", "depth med", "depth lo-hi", "depth (GT K)",
             "reproj px", "parallax deg", "start kept", "COLMAP start: f ratio, px", "sfm s",
-            "every start: f ratio/px")
+            "every start: f ratio/px", "cams")
     print(" | ".join(head))
     print(" | ".join("---" for _ in head))
+    tally: dict = {}
     for name in args.cases:
         if CASES[name] is None:
             if not HOLO.is_dir():
@@ -140,12 +153,13 @@ def main() -> None:
             runs = {m: ["--matcher", m, *(["--overlap", "5"] if m == "sequential" else [])] for m in args.matcher}
             path = f"{kind} {path} s{seed}"
         for matcher, extra in runs.items():
-            for code in codes:
-                ws = root / f"ws-{name}-{matcher}-{code.name}"
+            for code, rep in ((c, r) for c in codes for r in range(args.repeat)):
+                ws = root / f"ws-{name}-{matcher}-{code.name}" / (f"run{rep}" if args.repeat > 1 else "")
                 try:
                     seconds = run_sfm(code, scene / "images", ws, [*extra, "--force"], args.threads)
                 except RuntimeError as e:
                     print(" | ".join([name, path, matcher, code.name, f"sfm failed: {e}"]), flush=True)
+                    tally.setdefault((name, matcher, code.name), []).append(("failed", True))
                     continue
                 m = depth_scale(ws, scene, gt_depth_loader(scene))
                 v = m["views"][np.isfinite(m["views"])]
@@ -178,7 +192,12 @@ def main() -> None:
                                   f"{np.median(v):.3f}", f"{v.min():.3f}-{v.max():.3f}",
                                   f"{np.nanmedian(m['depth_gt_k']):.3f}", f"{m['error']:.3f}",
                                   f"{starts.get('parallax_deg', '-')}", f"{starts.get('chosen', '-')}", colmap,
-                                  f"{seconds:.0f}", every or "-"]), flush=True)
+                                  f"{seconds:.0f}", every or "-", cams_digest(ws)]), flush=True)
+                tally.setdefault((name, matcher, code.name), []).append(
+                    (cams_digest(ws), bool(np.any(np.abs(v - 1) > 0.1)) or mapping.get("registered", 0) < mapping.get("images", 0)))
+    for (name, matcher, code), got in tally.items():
+        print(f"{name} {matcher} {code}: {len(got)} runs, {len({g[0] for g in got})} distinct cameras, "
+              f"{sum(g[1] for g in got)} wrong (a view's depth over 10 % off, a frame left out, or failed)")
     print(f"load average after: {open('/proc/loadavg').read().split()[:3]}")
 
 

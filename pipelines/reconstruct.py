@@ -54,6 +54,12 @@ def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False)
     if has_cameras(images, ws.is_owned):
         # A scene that already has cameras (MVSNet layout or a COLMAP model) enters by import.
         log.logger.info(f"{images} already has cameras: importing them instead of running SfM")
+        unused = [flag for flag, given in (("--intrinsics", conf.sfm.intrinsics is not None),
+                                           ("--refine-intrinsics", conf.sfm.refine_intrinsics != "none"),
+                                           ("--matcher", conf.sfm.matcher != "auto")) if given]
+        if unused:  # SfM options: said, not silently dropped
+            log.warn(f"{images} already has cameras, which are imported as they are: {', '.join(unused)} "
+                     "not used (SfM options; run `gomvs sfm` on the photos alone to use them)")
         # Its own depth maps, if any, are not taken in: the chain computes depth itself.
         imp = import_scene.ImportConf(scene=images, depth=False, refine_poses=conf.refine_poses)
         cameras = lambda: import_scene.run(ws, imp, force=force)  # noqa: E731

@@ -67,10 +67,13 @@ def parse_intrinsics(spec: str | None) -> tuple[float, float, float, float] | No
 @click.option("--seed", type=int, default=_D.seed, show_default=True, help="Random seed (COLMAP RANSAC, mapping).")
 @click.option("--threads", type=int, default=_D.num_threads, show_default=True,
               help="COLMAP threads (-1: all cores); does not change the cache key.")
+@click.option("--repeatable/--no-repeatable", default=_D.repeatable, show_default=True,
+              help="The same cameras at any --threads: image ids in name order, RANSAC seeded per pair, mapping "
+              "on one thread up to 40 photos; --no-repeatable: COLMAP's thread-timing-dependent order.")
 def command(images: Path, workspace: Path, force: bool, matcher: str, overlap: int, exhaustive_max: int, mapper: str,
             camera_model: str, camera_mode: str, intrinsics: str | None, refine_intrinsics: bool,
             refine_principal_point: bool, max_features: int, peak_threshold: float, max_size: int,
-            num_src: int, depth_margin: float, seed: int, threads: int) -> None:
+            num_src: int, depth_margin: float, seed: int, threads: int, repeatable: bool) -> None:
     """Structure from motion on the photos in IMAGES (pycolmap, CPU).
 
     Writes WS/images (undistorted, renamed XXXXXXXX.jpg|png), WS/cams, WS/pair.txt and WS/sfm
@@ -89,5 +92,5 @@ def command(images: Path, workspace: Path, force: bool, matcher: str, overlap: i
     refine = "none" if not refine_intrinsics else "focal+principal-point" if refine_principal_point else "focal"
     conf = replace(_D, refine_intrinsics=refine, images=images, matcher=matcher, overlap=overlap, exhaustive_max=exhaustive_max, mapper=mapper, camera_model=camera_model,
                    camera_mode=camera_mode, intrinsics=parse_intrinsics(intrinsics), max_features=max_features, peak_threshold=peak_threshold,
-                   max_size=max_size, seed=seed, selection=sel, num_threads=threads)
+                   max_size=max_size, seed=seed, selection=sel, num_threads=threads, repeatable=repeatable)
     sfm.run(open_workspace(workspace), conf, force=force)

@@ -25,6 +25,7 @@ import numpy as np
 from ..errors import GomvsError
 from .mapping import decide_distortion, mapping_job  # noqa: F401  (jobs are looked up in this module)
 from .pose_refine import refine_job  # noqa: F401
+from .repeatable import ids_in_name_order, seeded_verification
 
 
 # ----------------------------------------------------------------------------------------- isolation
@@ -179,8 +180,9 @@ def _child(conn, job: str, log_path: str, verbose: bool, parent: int, kwargs: di
 # ----------------------------------------------------------------------------------------- jobs
 def features_job(database: str, image_dir: str, image_names: list[str], camera_model: str, camera_mode: str,
                  intrinsics: list[float] | None, max_features: int, peak_threshold: float, max_image_size: int,
-                 num_threads: int, seed: int) -> dict:
-    """SIFT extraction into ``database``; returns how many images got keypoints and EXIF priors."""
+                 num_threads: int, seed: int, repeatable: bool = False) -> dict:
+    """SIFT extraction into ``database``; returns how many images got keypoints and EXIF priors.
+    ``repeatable``: image ids in file-name order whatever thread finished first (:mod:`.repeatable`)."""
     import pycolmap
 
     pycolmap.set_random_seed(seed)
@@ -196,6 +198,8 @@ def features_job(database: str, image_dir: str, image_names: list[str], camera_m
     mode = {"single": pycolmap.CameraMode.SINGLE, "per-image": pycolmap.CameraMode.PER_IMAGE}[camera_mode]
     pycolmap.extract_features(database, image_dir, image_names=image_names, camera_mode=mode,
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
+    if repeatable:
+        ids_in_name_order(database)
     db = pycolmap.Database.open(database)
     try:
         images = db.read_all_images()
@@ -209,9 +213,11 @@ def features_job(database: str, image_dir: str, image_names: list[str], camera_m
 
 
 def matching_job(database: str, method: str, num_threads: int, seed: int, overlap: int = 10,
-                 retrieval_k: int = 20, pairs_path: str | None = None, clear: bool = False) -> dict:
+                 retrieval_k: int = 20, pairs_path: str | None = None, clear: bool = False,
+                 repeatable: bool = False) -> dict:
     """Match and verify. ``retrieval`` matches each image with its ``retrieval_k`` most similar
-    images (VLAD of its SIFT descriptors) plus its ``overlap`` neighbours in name order."""
+    images (VLAD of its SIFT descriptors) plus its ``overlap`` neighbours in name order.
+    ``repeatable``: each pair's RANSAC seeded, whatever thread verifies it (:mod:`.repeatable`)."""
     import pycolmap
 
     if clear:  # features reused from an earlier run, matches made with other options
@@ -223,18 +229,21 @@ def matching_job(database: str, method: str, num_threads: int, seed: int, overla
     m = pycolmap.FeatureMatchingOptions()
     m.num_threads = num_threads
     dev = pycolmap.Device.cpu
+    v = seeded_verification(seed) if repeatable else pycolmap.TwoViewGeometryOptions()
     if method == "exhaustive":
-        pycolmap.match_exhaustive(database, matching_options=m, device=dev)
+        pycolmap.match_exhaustive(database, matching_options=m, verification_options=v, device=dev)
     elif method == "sequential":
         p = pycolmap.SequentialPairingOptions()
         p.overlap = overlap
-        pycolmap.match_sequential(database, matching_options=m, pairing_options=p, device=dev)
+        pycolmap.match_sequential(database, matching_options=m, pairing_options=p, verification_options=v,
+                                  device=dev)
     elif method == "retrieval":
         pairs = retrieval_pairs(database, retrieval_k, overlap, seed)
         Path(pairs_path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
         p = pycolmap.ImportedPairingOptions()
         p.match_list_path = pairs_path
-        pycolmap.match_image_pairs(database, matching_options=m, pairing_options=p, device=dev)
+        pycolmap.match_image_pairs(database, matching_options=m, pairing_options=p, verification_options=v,
+                                   device=dev)
     else:
         raise GomvsError(f"unknown matcher '{method}'; use exhaustive, sequential or retrieval")
     db = pycolmap.Database.open(database)

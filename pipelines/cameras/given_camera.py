@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .refine import _filter, implausible, parallax, set_focal, with_camera
+from .refine import _filter, ba_options, implausible, parallax, set_focal, with_camera
 
 REFINE = ("none", "focal", "focal+principal-point")
 """What of a given camera bundle adjustment may move: nothing, fx and fy, or fx, fy and cx, cy."""
@@ -55,7 +55,7 @@ def adjusted(rec, params: dict, refine: str):
             c.model, c.params = pycolmap.CameraModelId.SIMPLE_PINHOLE, [np.sqrt(p[0] * p[1]), p[2], p[3]]
         else:
             c.params = p
-    ba = pycolmap.BundleAdjustmentOptions()
+    ba = ba_options()
     ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = True, refine != "focal", False
     pycolmap.bundle_adjustment(r, ba)
     _filter(r)

@@ -25,6 +25,7 @@ import numpy as np
 from ..errors import GomvsError
 from .given_camera import camera_record, given_camera_model
 from .refine import (
+    BA_THREADS,
     decide_distortion,
     escape_via_principal_point,
     free_sizes,
@@ -34,6 +35,7 @@ from .refine import (
     refined,
     set_focal,
 )
+from .repeatable import mapping_threads
 
 FOCAL_STARTS = (0.6, 0.87, 1.7)
 """Focal lengths (x the longest image side) mapping also starts from on a weak-parallax sequence,
@@ -50,7 +52,8 @@ START_IMAGES = 40
 
 
 def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_intrinsics: bool,
-                num_threads: int, seed: int, start_images: int = START_IMAGES, refine: str = "none") -> dict:
+                num_threads: int, seed: int, start_images: int = START_IMAGES, refine: str = "none",
+                repeatable: bool = False) -> dict:
     """Map, keep the model with the most registered images, write it to ``output`` (binary).
 
     If incremental mapping leaves images out, it is retried once with relaxed registration
@@ -67,13 +70,17 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     Refining both from the start lets a forward-moving video trade focal length against radial
     distortion (both only scale the radial image flow): a hand-held HoloLens video came out with
     k1 = 0.26 and f 33 % too long, and every undistorted depth map 0.8x the true depth.
+
+    ``repeatable``: mapping and its adjustments on one thread up to
+    :data:`.repeatable.SINGLE_THREAD_IMAGES` images, and a long video's focal starts (on every k-th
+    frame) too, so the model does not depend on thread timing (:mod:`.repeatable`).
     """
     import pycolmap
 
     def options(relaxed: bool, hold_distortion: bool = True, hold_focal: bool = False, low_angle: bool = False,
-                free_focal: bool = False):
+                free_focal: bool = False, names: list[str] | None = None):
         o = pycolmap.IncrementalPipelineOptions()
-        o.num_threads = num_threads
+        o.num_threads = 1 if repeatable and names is not None else num_threads
         o.random_seed = seed
         if (fixed_intrinsics and not free_focal) or hold_focal:
             o.ba_refine_focal_length = o.ba_refine_principal_point = o.ba_refine_extra_params = False
@@ -89,7 +96,7 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     def incremental(relaxed: bool, hold_distortion: bool = True, db: str = database, hold_focal: bool = False,
                     names: list[str] | None = None, low_angle: bool = False, free_focal: bool = False):
         pycolmap.set_random_seed(seed)
-        o = options(relaxed, hold_distortion, hold_focal, low_angle, free_focal)
+        o = options(relaxed, hold_distortion, hold_focal, low_angle, free_focal, names)
         if names is not None:  # a focal start on every k-th frame of a long video
             o.image_names = names
         recs = pycolmap.incremental_mapping(db, image_dir, str(out_try), options=o)
@@ -114,6 +121,8 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     epipolar = sum(len(g.inlier_matches) >= 15 and g.config in (kinds.CALIBRATED, kinds.UNCALIBRATED,
                                                                  kinds.CALIBRATED_RIG) for g in geoms)
     db.close()
+    num_threads = mapping_threads(num_threads, n_images, repeatable)  # the closures above read it
+    BA_THREADS[0] = num_threads
     out = Path(output)
     out_try = out.parent / (out.name + ".try")
     out_try.mkdir(parents=True, exist_ok=True)
@@ -162,6 +171,8 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
                     starts["chosen"] = f"{kept[1]} at 16 deg"
             if (found is not None and 2 * found.num_reg_images() > n_images) or not verified or low:
                 break
+            if found is not None and starts is None:  # wide parallax, plausible: the first pair's angle is
+                break  # not what left photos out (unrelated or unmatched ones); a second mapping cannot help
             # no start found a first pair, only degenerate models (:func:`implausible`), or none that
             # registers half the frames: again, with every first pair's angle allowed down to 2 deg
             first_round = None if starts is None else starts["tried"]
@@ -191,7 +202,7 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     return {"registered": best.num_reg_images(), "images": n_images, "points": best.num_points3D(),
             "reprojection_error": float(best.compute_mean_reprojection_error()), "relaxed_retry": relaxed,
             "models": models, "distortion": distortion, "focal_starts": starts, "low_first_angle": low,
-            "camera": camera}
+            "camera": camera, "threads": num_threads}
 
 
 UNRELIABLE_EPIPOLAR = 0.1

@@ -15,6 +15,20 @@ held-out slow street walk (travel 10 % of the distance) the only full model from
 f 0.18x the side (0.17x the truth) and every depth 0.12x, at a higher error than the right one."""
 
 
+BA_THREADS = [-1]
+"""COLMAP threads of the bundle adjustments here (one item, set by :func:`.mapping.mapping_job` in its
+child process: one thread where mapping must not depend on thread timing, :mod:`.repeatable`)."""
+
+
+def ba_options():
+    """COLMAP's bundle adjustment options, on BA_THREADS threads."""
+    import pycolmap
+
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.ceres.solver_options.num_threads = BA_THREADS[0]
+    return ba
+
+
 def parallax(rec) -> float:
     """Median over the model's points of the widest angle between two of the rays that see it
     (degrees): what the camera path lets triangulation work with."""
@@ -91,7 +105,7 @@ def refined(r):
     import pycolmap
 
     if r is not None:
-        ba = pycolmap.BundleAdjustmentOptions()
+        ba = ba_options()
         ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = True, False, False
         pycolmap.bundle_adjustment(r, ba)
     return r
@@ -105,7 +119,7 @@ def with_camera(rec, params: dict):
     r = pycolmap.Reconstruction(rec)
     for i, c in r.cameras.items():
         c.params = params[i]
-    ba = pycolmap.BundleAdjustmentOptions()
+    ba = ba_options()
     ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
     pycolmap.bundle_adjustment(r, ba)
     _filter(r)
@@ -141,7 +155,7 @@ def escape_via_principal_point(rec, min_gain: float = 0.1):
     held = float(rec.compute_mean_reprojection_error())
     r = pycolmap.Reconstruction(rec)
     where = {i: np.array(c.params)[c.principal_point_idxs()] for i, c in r.cameras.items()}
-    ba = pycolmap.BundleAdjustmentOptions()
+    ba = ba_options()
     ba.refine_focal_length, ba.refine_principal_point, ba.refine_extra_params = True, True, False
     pycolmap.bundle_adjustment(r, ba)
     for i, c in r.cameras.items():
@@ -170,7 +184,7 @@ def decide_distortion(rec, min_gain: float = 0.1):
         return rec, None
     held = float(rec.compute_mean_reprojection_error())
     free = pycolmap.Reconstruction(rec)
-    o = pycolmap.BundleAdjustmentOptions()
+    o = ba_options()
     o.refine_extra_params = True
     o.refine_focal_length = True
     o.refine_principal_point = False

@@ -78,6 +78,10 @@ class SfmConf:
     """Random seed for COLMAP (RANSAC, mapping) and retrieval."""
     selection: SelectionConf = field(default_factory=SelectionConf)
     """Source views and depth ranges."""
+    repeatable: bool = True
+    """The same photos give the same cameras at any ``num_threads`` (:mod:`.repeatable`: image ids in
+    name order, RANSAC seeded per pair, mapping on one thread up to 40 images); False: COLMAP's
+    thread-timing-dependent order (a weak-parallax video's model could change from run to run)."""
     num_threads: int = -1
     """COLMAP threads (-1: all cores)."""
 
@@ -139,13 +143,22 @@ def _h(*parts) -> str:
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
+REPEATABLE_RULE = {"features": "image ids in name order", "matches": "RANSAC seeded per pair",
+                   "mapping": "one thread up to 40 images"}
+"""What ``repeatable`` changes in each step, in that step's key (absent when False: the keys of the
+workspaces made before it)."""
+
+
 def step_keys(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict[str, str]:
+    def rule(step):
+        return [REPEATABLE_RULE[step]] if conf.repeatable else []
+
     feat = _h("features", inputs, conf.camera_model, camera_mode, conf.intrinsics, conf.max_features,
-              conf.peak_threshold, conf.max_image_size, conf.seed)
-    match = _h("matches", feat, matcher, conf.overlap, conf.retrieval_k)
+              conf.peak_threshold, conf.max_image_size, conf.seed, *rule("features"))
+    match = _h("matches", feat, matcher, conf.overlap, conf.retrieval_k, *rule("matches"))
     mapping = _h("mapping", match, conf.mapper, "distortion decided after mapping", FOCAL_STARTS_RULE,
                  *([KNOWN_CAMERA_RULE] if conf.intrinsics else []),
-                 *([conf.refine_intrinsics] if conf.refine_intrinsics != "none" else []))
+                 *([conf.refine_intrinsics] if conf.refine_intrinsics != "none" else []), *rule("mapping"))
     undist = _h("undistort", mapping, conf.max_size)
     return {"features": feat, "matches": match, "mapping": mapping, "undistort": undist}
 
@@ -171,7 +184,30 @@ def reuse_steps(ws: Workspace, sfm_dir: Path, keys: dict[str, str]) -> list[str]
             shutil.copytree(src, dst, copy_function=_link_or_copy)
         else:
             shutil.copy2(src, dst)  # a real copy: matching writes into the database
+    if "mapping" in done:  # its record, for the warnings (absent in workspaces mapped before it was kept)
+        if (old / MAPPING_RECORD).exists():
+            shutil.copy2(old / MAPPING_RECORD, sfm_dir / MAPPING_RECORD)
+        else:
+            _write_record(sfm_dir, _last_mapping(ws))
     return done
+
+
+MAPPING_RECORD = "mapping.json"
+"""The mapping step's record (starts tried, camera, warnings' grounds) beside its model in sfm/: a
+reused mapping step carries it into the new manifest, so its warnings are not lost on the second
+reuse, nor taken from a run with other options (an interrupted run's staging holds its own)."""
+
+
+def _write_record(sfm_dir: Path, record: dict) -> None:
+    if record:
+        (sfm_dir / MAPPING_RECORD).write_text(json.dumps(record, indent=1) + "\n")
+
+
+def _read_record(sfm_dir: Path) -> dict:
+    try:
+        return json.loads((sfm_dir / MAPPING_RECORD).read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
 
 
 def staged_steps(progress: Path, keys: dict[str, str]) -> list[str]:
@@ -211,6 +247,8 @@ def _options(conf: SfmConf, inputs: str, camera_mode: str, matcher: str) -> dict
     d.pop("images")
     if d["refine_intrinsics"] == "none":  # the default: workspaces mapped before the option keep their key
         d.pop("refine_intrinsics")
+    if not d["repeatable"]:  # the old behaviour keeps the old key
+        d.pop("repeatable")
     # "distortion": lens distortion is decided after mapping (mapping.decide_distortion), "focal
     # starts": weak-parallax models are mapped again from a self-calibrated focal length and others
     # (mapping.focal_starts);
@@ -306,7 +344,7 @@ def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: st
     progress = sfm_dir / "progress.json"
     reused = staged_steps(progress, keys)  # finished by an interrupted run with these options
     if not reused:
-        _clean(sfm_dir, ["database.db", "sparse_raw", "undistorted"])
+        _clean(sfm_dir, ["database.db", "sparse_raw", "undistorted", MAPPING_RECORD])
         reused = reuse_steps(ws, sfm_dir, keys)
     if reused:
         log.logger.info(f"sfm: reusing finished COLMAP steps: {', '.join(reused)}")
@@ -329,7 +367,8 @@ def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: st
                 "features_job", log_path, verbose, database=db, image_dir=str(images), image_names=names,
                 camera_model="PINHOLE" if conf.intrinsics else conf.camera_model, camera_mode=mode,
                 intrinsics=_colmap_intrinsics(conf.intrinsics), max_features=conf.max_features,
-                peak_threshold=conf.peak_threshold, max_image_size=conf.max_image_size, seed=conf.seed, **common)
+                peak_threshold=conf.peak_threshold, max_image_size=conf.max_image_size, seed=conf.seed, **common,
+                repeatable=conf.repeatable)
         empty = stats["features"]["images_without_keypoints"]
         if empty > len(names) - MIN_IMAGES:
             raise GomvsError(f"{images}: no features found in {empty} of {len(names)} images "
@@ -340,23 +379,26 @@ def _run_steps(ws, run_, images: Path, names: list[str], conf: SfmConf, mode: st
             stats["matches"] = run_isolated(
                 "matching_job", log_path, verbose, database=db, method=matcher, seed=conf.seed,
                 overlap=conf.overlap, retrieval_k=conf.retrieval_k, pairs_path=str(sfm_dir / "pairs.txt"),
-                clear="features" in reused, **common)
+                clear="features" in reused, repeatable=conf.repeatable, **common)
         if stats["matches"]["verified_pairs"] == 0:
             raise GomvsError(f"{images}: no two images share enough features (0 verified pairs); "
                              "SfM registers nothing; take overlapping photos of one scene")
         finished("matches")
     if "mapping" not in reused:
-        _clean(sfm_dir, ["sparse_raw", "sparse_raw.try"])
+        _clean(sfm_dir, ["sparse_raw", "sparse_raw.try", MAPPING_RECORD])
         with log.status(f"mapping ({conf.mapper})"):
             stats["mapping"] = run_isolated(
                 "mapping_job", log_path, verbose, database=db, image_dir=str(images),
                 output=str(sfm_dir / "sparse_raw"), mapper=conf.mapper, fixed_intrinsics=bool(conf.intrinsics),
-                seed=conf.seed, refine=conf.refine_intrinsics, **common)
+                seed=conf.seed, refine=conf.refine_intrinsics, repeatable=conf.repeatable, **common)
+        _write_record(sfm_dir, stats["mapping"])
         finished("mapping")
         m = stats["mapping"]
         if m["registered"] < m["images"]:
             log.warn(f"SfM registered {m['registered']} of {m['images']} images; the others are left out")
-    warnings = camera_warnings(stats["mapping"] if "mapping" in stats else _last_mapping(ws))
+    else:  # reused: its record goes on into this run's manifest
+        stats["mapping"] = {**_read_record(sfm_dir), "reused": True}
+    warnings = camera_warnings(stats["mapping"])
     for w in warnings:
         log.warn(w)
     if "undistort" not in reused:
@@ -402,7 +444,8 @@ def camera_warnings(mapping: dict) -> list[str]:
 
 
 def _last_mapping(ws: Workspace) -> dict:
-    """The mapping record of the run whose mapping step is reused (its manifest), or {}."""
+    """The mapping record in the committed manifest (a workspace mapped before MAPPING_RECORD was
+    kept), or {}."""
     try:
         return json.loads(ws.path("sfm", "manifest.json").read_text()).get("steps", {}).get("mapping") or {}
     except (OSError, json.JSONDecodeError):

@@ -194,3 +194,21 @@ def test_corrupt_colmap_model(scene, tmp_path, good_ws):
     before = ws_digest(good_ws)
     assert "COLMAP model" in one_error_line(gomvs("import", src, "-w", good_ws))
     assert ws_digest(good_ws) == before
+
+
+def test_reconstruct_says_which_sfm_options_an_import_leaves_unused(scene, tmp_path, monkeypatch):
+    """`gomvs reconstruct` on a folder that has cameras imports them: --intrinsics and
+    --refine-intrinsics (SfM options) then change nothing, and one warning line says so (before:
+    silently dropped). The chain is stopped at the import here; nothing else is run."""
+    from pipelines.cameras import import_scene
+    from pipelines.errors import GomvsError
+
+    def stop(ws, conf, force=False):
+        raise GomvsError("stopped at the import")
+
+    monkeypatch.setattr(import_scene, "run", stop)
+    r = gomvs("reconstruct", scene, "-w", tmp_path / "ws", "--intrinsics", "300,300,160,120", "--refine-intrinsics")
+    text = " ".join(r.output.split())
+    assert "stopped at the import" in text and "--intrinsics, --refine-intrinsics not used" in text, r.output
+    r = gomvs("reconstruct", scene, "-w", tmp_path / "ws")
+    assert "stopped at the import" in r.output and "not used" not in r.output, r.output

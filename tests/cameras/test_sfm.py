@@ -430,3 +430,85 @@ def test_new_mapping_rules_remap_old_workspaces(monkeypatch, tmp_path):
                      for r in ("none", "focal"))
     assert refined["matches"] == held["matches"] and refined["mapping"] != held["mapping"]
     assert "refine_intrinsics" not in sfm._options(known, "inputs", "single", "sequential")
+
+
+def test_database_written_in_another_order_is_renumbered_by_name(small, tmp_path):
+    """On several threads COLMAP writes each image to the database when its features are done, so the
+    image ids (which the mapper's choices follow) change from run to run. Here each photo is extracted
+    on its own (so each gets its own camera, frame and rig too), in reversed name order: renumbered
+    (:func:`ids_in_name_order`), that database equals the one extracted in name order, row for row."""
+    import sqlite3
+
+    from pipelines.cameras.colmap_worker import features_job
+    from pipelines.cameras.repeatable import ids_in_name_order
+
+    names = sorted(p.name for p in small["photos"].iterdir() if p.suffix == ".png")[:4]
+
+    def extract(order, renumber):
+        db = tmp_path / f"{len(list(tmp_path.iterdir()))}.db"
+        for name in order:
+            features_job(str(db), str(small["photos"]), [name], "SIMPLE_RADIAL", "single", None, 256, 0.004, 3200,
+                         1, 0)
+        assert ids_in_name_order(str(db)) == renumber
+        con = sqlite3.connect(db)
+        rows = {t: con.execute(f"SELECT * FROM {t} ORDER BY 1, 2").fetchall()
+                for t in ("images", "keypoints", "descriptors", "cameras", "frames", "frame_data", "rigs")}
+        con.close()
+        return rows
+
+    ordered = extract(names, False)
+    assert [r[1] for r in ordered["images"]] == names and len(ordered["cameras"]) == len(names)
+    assert extract(names[::-1], True) == ordered
+
+
+def test_same_cameras_at_one_and_two_threads(small, tmp_path):
+    """The small run (2 COLMAP threads) and a run on one thread give byte-identical cameras."""
+    assert small["result"].exit_code == 0
+    r = gomvs("sfm", small["photos"], "-w", tmp_path / "ws", "--threads", "1")
+    assert r.exit_code == 0, r.output
+    cams = {p.name: p.read_bytes() for p in (small["ws"] / "cams").iterdir()}
+    assert cams and {p.name: p.read_bytes() for p in (tmp_path / "ws" / "cams").iterdir()} == cams
+    assert Workspace(tmp_path / "ws").manifest("sfm")["steps"]["mapping"]["threads"] == 1
+
+
+def test_mapping_warnings_survive_every_reuse(small, tmp_path):
+    """A reused mapping step carries its record (sfm/mapping.json) into each new manifest: a warning
+    it had (here a low-parallax one, written into the record as a warned video's would be) is said
+    again, and kept in `warnings` and `steps.mapping.focal_starts`, after a second reuse too (before:
+    the second lost it, as each manifest held only the steps that ran)."""
+    assert small["result"].exit_code == 0
+    ws = tmp_path / "ws"
+    shutil.copytree(small["ws"], ws)
+    record = json.loads((ws / "sfm" / "mapping.json").read_text())
+    assert record["registered"] == 10 and record["focal_starts"] is None  # a photo set: no starts
+    why = "low parallax (1.0 deg median ray angle; 0 of 9 image pairs with a fundamental matrix)"
+    record["focal_starts"] = {"unreliable": why, "tried": []}
+    (ws / "sfm" / "mapping.json").write_text(json.dumps(record))
+    for size in (300, 280):
+        r = sfm(small["photos"], ws, "--max-size", str(size))
+        assert r.exit_code == 0 and why in " ".join(r.output.split()), r.output  # the console wraps lines
+        m = Workspace(ws).manifest("sfm")
+        assert m["reused_steps"] == ["features", "matches", "mapping"], m["reused_steps"]
+        assert m["steps"]["mapping"]["focal_starts"]["unreliable"] == why and m["steps"]["mapping"]["reused"]
+        assert any(why in w for w in m["warnings"]), m["warnings"]
+
+
+def test_photo_set_with_half_unmatched_maps_once(small, tmp_path):
+    """A wide-parallax photo set where only half the photos can register (here the pairs of the other
+    half deleted from the small run's database: unrelated photos) is mapped once: the 2-degree round
+    is for weak-parallax models only (before: a second full mapping plus the focal starts)."""
+    from pipelines.cameras.mapping import mapping_job
+
+    assert small["result"].exit_code == 0
+    db = tmp_path / "database.db"
+    shutil.copy2(small["ws"] / "sfm" / "database.db", db)
+    d = pycolmap.Database.open(str(db))
+    left_out = {im.image_id for im in d.read_all_images() if int(Path(im.name).stem) % 2}
+    for pair, _ in zip(*d.read_two_view_geometries()):
+        a, b = pycolmap.pair_id_to_image_pair(pair)
+        if a in left_out or b in left_out:
+            d.delete_two_view_geometry(a, b)
+    d.close()
+    info = mapping_job(str(db), str(small["photos"]), str(tmp_path / "sparse"), "incremental", False, 1, 0)
+    assert info["registered"] == 10 - len(left_out) == 5 and info["focal_starts"] is None, info
+    assert not info["low_first_angle"], info
