@@ -73,6 +73,12 @@ CASES = {  # name: (scene kind, camera path, seed)
     "slow-pan-s10": ("object", "forward:travel=0.12,pan=15", 10),
     "curved-room-s11": ("room", "forward:turn=30", 11),
     "straight-s12": ("object", "forward", 12),
+    # held out: fresh seeds for sf14's rules (repeatable SfM, the warning only where a rival focal length
+    # explains the images nearly as well)
+    "slow-s13": ("object", "forward:travel=0.08", 13),
+    "slow-street-s14": ("street", "forward:travel=0.1", 14),
+    "slow-pan-s15": ("object", "forward:travel=0.12,pan=15", 15),
+    "slow-room-s16": ("room", "forward:travel=0.1", 16),
     "fast": ("object", "forward:travel=0.5", 1),
     "curved": ("object", "forward:turn=45", 1),
     "pan": ("object", "forward:pan=25", 1),
@@ -186,6 +192,8 @@ def main() -> None:
                     every += f" (principal-point escape kept: {esc['error_held']:.3f} -> {esc['error_after']:.3f} px)"
                 if starts.get("unreliable"):  # SfM warned: the images do not fix the focal length
                     every += " (WARNED: focal unreliable)"
+                elif starts.get("focal_decided"):  # no pair has a fundamental matrix, but the starts' rivals lost
+                    every += f" (not warned: {starts['focal_decided']})"
                 if "all_images" in starts:  # the starts mapped every k-th frame; the winner then all of them
                     every += f" (starts on {starts['start_images']} frames)"
                 print(" | ".join([name, path, matcher, code.name, f"{len(m['views'])}", f"{m['f_ratio']:.3f}",

@@ -26,6 +26,7 @@ from ..errors import GomvsError
 from .given_camera import camera_record, given_camera_model
 from .refine import (
     BA_THREADS,
+    UNRELIABLE_EPIPOLAR,
     decide_distortion,
     escape_via_principal_point,
     free_sizes,
@@ -33,7 +34,9 @@ from .refine import (
     never_degenerate,
     parallax,
     refined,
+    rivals_rejected,
     set_focal,
+    unreliable_focal,
 )
 from .repeatable import mapping_threads
 
@@ -187,7 +190,9 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
             best, distortion = decide_distortion(best)
         never_degenerate(best, starts, free_sizes(database))
         if best is not None and starts is not None:
-            starts["unreliable"] = unreliable_focal(starts["parallax_deg"], epipolar, verified)
+            starts["focal_decided"] = rivals_rejected(best, starts, free_sizes(database))
+            starts["unreliable"] = None if starts["focal_decided"] else unreliable_focal(
+                starts["parallax_deg"], epipolar, verified)
     if best is None or best.num_reg_images() < 2:
         got = 0 if best is None else best.num_reg_images()
         if verified:  # the photos do overlap: the geometry, not the content, is the problem
@@ -203,27 +208,6 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
             "reprojection_error": float(best.compute_mean_reprojection_error()), "relaxed_retry": relaxed,
             "models": models, "distortion": distortion, "focal_starts": starts, "low_first_angle": low,
             "camera": camera, "threads": num_threads}
-
-
-UNRELIABLE_EPIPOLAR = 0.1
-"""Below this share of verified image pairs with a fundamental matrix (the rest explained by a
-homography), a weak-parallax model's focal length and depth scale are flagged as not fixed by the
-images (:func:`unreliable_focal`). Measured (`--threads 1`): the straight walk, 6 of 33 pairs, is
-self-calibrated from them (f 1.000x); on every slower walk (travel 8-12 % of the distance: slow,
-slow-s2, slow-street, slow-street-s4, slow-pan-s7) it is 0 of 33, and the focal starts found the
-right model on three, f 1.006x with depth 0.96x on one, and f 1.18x with depth 0.58x on the last."""
-
-
-def unreliable_focal(parallax_deg: float, epipolar: int, verified: int) -> str | None:
-    """Why a weak-parallax model's focal length (hence its depth scale) is not fixed by the images,
-    or None: too few image pairs have a fundamental matrix (UNRELIABLE_EPIPOLAR) for self-calibration,
-    so the focal length comes only from which start mapping settled in, and a wrong structure can
-    keep a wrong one at a low error (a held-out panning walk: f 1.18x, every depth 0.58x)."""
-    if verified == 0 or epipolar >= UNRELIABLE_EPIPOLAR * verified:
-        return None
-    return (f"low parallax ({parallax_deg:.1f} deg median ray angle; {epipolar} of {verified} image pairs with "
-            "a fundamental matrix, the rest explained by a homography): the focal length and depth scale are not "
-            "fixed by the images and may be wrong")
 
 
 def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed: int = 0,

@@ -44,12 +44,21 @@ def parallax(rec) -> float:
     return float(np.median(angles)) if angles else 0.0
 
 
+MIN_POINTS_PER_IMAGE = 3
+"""Fewest 3D points per registered image a model can stand on: a held-out slow street walk (travel
+10 %, seed 14) gave, from every start, models of 3-8 frames with 0-2 points (error ~0 px), one of
+which was kept and then failed at the depth ranges; right models here have 80-200 points per image."""
+
+
 def implausible(rec, sizes: dict) -> str | None:
-    """Why ``rec`` cannot be the cameras' model, or None: no 3D point left (a start that registered
-    images and lost every point in the final filter), or a focal length outside FOCAL_RANGE x the
-    longest side, for the cameras in ``sizes`` (camera id -> longest side: those without a prior)."""
+    """Why ``rec`` cannot be the cameras' model, or None: (almost) no 3D point left (a start that
+    registered images and lost nearly every point in the final filter: MIN_POINTS_PER_IMAGE), or a
+    focal length outside FOCAL_RANGE x the longest side, for the cameras in ``sizes`` (camera id ->
+    longest side: those without a prior)."""
     if rec.num_points3D() == 0:
         return "no 3D points"
+    if rec.num_points3D() < MIN_POINTS_PER_IMAGE * rec.num_reg_images():
+        return f"{rec.num_points3D()} 3D points for {rec.num_reg_images()} images"
     for i, c in rec.cameras.items():
         if i in sizes:
             f = float(c.params[c.focal_length_idxs()[0]]) / sizes[i]
@@ -194,3 +203,57 @@ def decide_distortion(rec, min_gain: float = 0.1):
     out = free if keep else rec
     return out, {"kept": bool(keep), "error_held": held, "error_free": err,
                  "params": [list(map(float, c.params)) for c in free.cameras.values()]}
+
+
+UNRELIABLE_EPIPOLAR = 0.1
+"""Below this share of verified image pairs with a fundamental matrix (the rest explained by a
+homography), a weak-parallax model's focal length and depth scale are flagged as not fixed by the
+images (:func:`unreliable_focal`). Measured (`--threads 1`): the straight walk, 6 of 33 pairs, is
+self-calibrated from them (f 1.000x); on every slower walk (travel 8-12 % of the distance: slow,
+slow-s2, slow-street, slow-street-s4, slow-pan-s7) it is 0 of 33, and the focal starts found the
+right model on three, f 1.006x with depth 0.96x on one, and f 1.18x with depth 0.58x on the last."""
+
+
+def unreliable_focal(parallax_deg: float, epipolar: int, verified: int) -> str | None:
+    """Why a weak-parallax model's focal length (hence its depth scale) is not fixed by the images,
+    or None: too few image pairs have a fundamental matrix (UNRELIABLE_EPIPOLAR) for self-calibration,
+    so the focal length comes only from which start mapping settled in, and a wrong structure can
+    keep a wrong one at a low error (a held-out panning walk: f 1.18x, every depth 0.58x)."""
+    if verified == 0 or epipolar >= UNRELIABLE_EPIPOLAR * verified:
+        return None
+    return (f"low parallax ({parallax_deg:.1f} deg median ray angle; {epipolar} of {verified} image pairs with "
+            "a fundamental matrix, the rest explained by a homography): the focal length and depth scale are not "
+            "fixed by the images and may be wrong")
+
+
+REJECTED = 1.5
+"""A start's model at another focal length (RIVAL_FOCAL) is rejected by the images when its mean
+reprojection error is this many times the kept model's: the same model's error varies by under 2 %
+between starts; measured (`--threads 1`) on walks whose pairs are all homographies: right models
+beat their rivals at other focal lengths by 1.9-2.9x (curved 1.27x f at 2.9x the error, slow-pan-s10
+1.03x at 1.9x, straight-s12 1.06x at 2.9x), the wrong slow-pan-s7 model only by 1.02x (f 0.55x its own)."""
+
+RIVAL_FOCAL = 0.02
+"""Focal lengths this far apart (2 %) are different answers; the same model reached from two starts
+lies within 0.5 %."""
+
+
+def rivals_rejected(best, starts: dict, sizes: dict) -> str | None:
+    """Why the images fix the focal length although no pair has a fundamental matrix, or None: every
+    plausible model the starts reached (as many frames as ``best``) at another focal length has
+    REJECTED times its error or more, and there is at least one. Then the low-parallax warning
+    (:func:`unreliable_focal`) is not given: the images chose between the focal lengths. None where
+    a model at another focal length explains them nearly as well (a held-out panning walk: f 1.18x
+    at 0.348 px, another start f 0.65x at 0.356), or where no other focal length was reached."""
+    if not sizes:
+        return None
+    f = float(np.median([float(c.params[c.focal_length_idxs()[0]]) / sizes[i]
+                         for i, c in best.cameras.items() if i in sizes]))
+    err, n = float(best.compute_mean_reprojection_error()), best.num_reg_images()
+    rivals = [t for t in starts["tried"] + starts.get("tried_at_16_deg", [])
+              if "implausible" not in t and t["registered"] == n and abs(t["focal"] / f - 1) >= RIVAL_FOCAL]
+    if not rivals or any(t["error"] < REJECTED * err for t in rivals):
+        return None
+    worst = min(rivals, key=lambda t: t["error"])
+    return (f"{len(rivals)} model(s) at other focal lengths rejected by the images (the closest: "
+            f"{worst['focal'] / f:.2f}x the focal length at {worst['error'] / err:.1f}x the error)")

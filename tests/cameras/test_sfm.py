@@ -415,11 +415,11 @@ def test_new_mapping_rules_remap_old_workspaces(monkeypatch, tmp_path):
     """The mapping rules (mapping.focal_starts and after) are in the mapping step's key, not only in
     the stage's options: before, a workspace mapped by older rules reran the stage but reused its
     old mapping step. Features and matches stay reusable."""
-    from pipelines.cameras import sfm
+    from pipelines.cameras import sfm, sfm_steps
 
     conf = sfm.SfmConf(images=tmp_path)
     old = sfm.step_keys(conf, "inputs", "single", "sequential")
-    monkeypatch.setattr(sfm, "FOCAL_STARTS_RULE", sfm.FOCAL_STARTS_RULE + ", a newer rule")
+    monkeypatch.setattr(sfm_steps, "FOCAL_STARTS_RULE", sfm.FOCAL_STARTS_RULE + ", a newer rule")
     new = sfm.step_keys(conf, "inputs", "single", "sequential")
     assert new["features"] == old["features"] and new["matches"] == old["matches"]
     assert new["mapping"] != old["mapping"] and new["undistort"] != old["undistort"]
@@ -461,31 +461,43 @@ def test_database_written_in_another_order_is_renumbered_by_name(small, tmp_path
     assert extract(names[::-1], True) == ordered
 
 
-def test_same_cameras_at_one_and_two_threads(small, tmp_path):
-    """The small run (2 COLMAP threads) and a run on one thread give byte-identical cameras."""
-    assert small["result"].exit_code == 0
-    r = gomvs("sfm", small["photos"], "-w", tmp_path / "ws", "--threads", "1")
+@pytest.fixture(scope="module")
+def six(small, tmp_path_factory):
+    """SfM of six of the small set's photos on 2 COLMAP threads, in a workspace no other test changes."""
+    root = tmp_path_factory.mktemp("six")
+    photos = root / "photos"
+    photos.mkdir()
+    for p in sorted(small["photos"].glob("*.png"))[:6]:
+        shutil.copy2(p, photos / p.name)
+    r = sfm(photos, root / "ws")
     assert r.exit_code == 0, r.output
-    cams = {p.name: p.read_bytes() for p in (small["ws"] / "cams").iterdir()}
-    assert cams and {p.name: p.read_bytes() for p in (tmp_path / "ws" / "cams").iterdir()} == cams
+    return {"photos": photos, "ws": root / "ws"}
+
+
+def test_same_cameras_at_one_and_two_threads(six, tmp_path):
+    """A run on 2 COLMAP threads and one on 1 give byte-identical cameras (before: image ids in the
+    order threads finished, RANSAC per thread, mapping in thread order)."""
+    r = gomvs("sfm", six["photos"], "-w", tmp_path / "ws", "--threads", "1")
+    assert r.exit_code == 0, r.output
+    cams = {p.name: p.read_bytes() for p in (six["ws"] / "cams").iterdir()}
+    assert len(cams) == 6 and {p.name: p.read_bytes() for p in (tmp_path / "ws" / "cams").iterdir()} == cams
     assert Workspace(tmp_path / "ws").manifest("sfm")["steps"]["mapping"]["threads"] == 1
 
 
-def test_mapping_warnings_survive_every_reuse(small, tmp_path):
+def test_mapping_warnings_survive_every_reuse(six, tmp_path):
     """A reused mapping step carries its record (sfm/mapping.json) into each new manifest: a warning
     it had (here a low-parallax one, written into the record as a warned video's would be) is said
     again, and kept in `warnings` and `steps.mapping.focal_starts`, after a second reuse too (before:
     the second lost it, as each manifest held only the steps that ran)."""
-    assert small["result"].exit_code == 0
     ws = tmp_path / "ws"
-    shutil.copytree(small["ws"], ws)
+    shutil.copytree(six["ws"], ws)
     record = json.loads((ws / "sfm" / "mapping.json").read_text())
-    assert record["registered"] == 10 and record["focal_starts"] is None  # a photo set: no starts
+    assert record["registered"] == 6 and record["focal_starts"] is None  # a photo set: no starts
     why = "low parallax (1.0 deg median ray angle; 0 of 9 image pairs with a fundamental matrix)"
     record["focal_starts"] = {"unreliable": why, "tried": []}
     (ws / "sfm" / "mapping.json").write_text(json.dumps(record))
     for size in (300, 280):
-        r = sfm(small["photos"], ws, "--max-size", str(size))
+        r = sfm(six["photos"], ws, "--max-size", str(size))
         assert r.exit_code == 0 and why in " ".join(r.output.split()), r.output  # the console wraps lines
         m = Workspace(ws).manifest("sfm")
         assert m["reused_steps"] == ["features", "matches", "mapping"], m["reused_steps"]
@@ -512,3 +524,23 @@ def test_photo_set_with_half_unmatched_maps_once(small, tmp_path):
     info = mapping_job(str(db), str(small["photos"]), str(tmp_path / "sparse"), "incremental", False, 1, 0)
     assert info["registered"] == 10 - len(left_out) == 5 and info["focal_starts"] is None, info
     assert not info["low_first_angle"], info
+
+
+def test_repeatable_is_in_the_step_keys_and_off_keeps_the_old_ones(tmp_path):
+    """``repeatable`` changes what features, matching and mapping write, so it is in their keys (an
+    old workspace is mapped again); --no-repeatable gives the keys of the code before it."""
+    from pipelines.cameras import sfm
+
+    on = sfm.SfmConf(images=tmp_path)
+    off = replace(on, repeatable=False)
+    k_on, k_off = (sfm.step_keys(c, "inputs", "single", "exhaustive") for c in (on, off))
+    assert all(k_on[s] != k_off[s] for s in ("features", "matches", "mapping", "undistort"))
+    assert "repeatable" not in sfm._options(off, "inputs", "single", "exhaustive")
+    assert sfm._options(on, "inputs", "single", "exhaustive")["repeatable"] is True
+    # the keys before the option: the same recipe without the rule strings
+    from pipelines.cameras.sfm_steps import _h as h
+
+    feat = h("features", "inputs", on.camera_model, "single", None, on.max_features, on.peak_threshold,
+             on.max_image_size, on.seed)
+    assert k_off["features"] == feat and k_off["matches"] == h("matches", feat, "exhaustive", on.overlap,
+                                                                on.retrieval_k)

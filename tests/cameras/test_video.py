@@ -134,10 +134,12 @@ def _slow_walk(tmp_path: Path, seed: int, kind: str = "object", travel: float = 
     assert abs(m["f_ratio"] - 1) < 0.03, m["f_ratio"]
     assert np.all(np.abs(m["views"] - 1) < 0.04), m["views"]
     manifest = json.loads((tmp_path / "ws" / "sfm" / "manifest.json").read_text())
-    # every pair of these walks is explained by a homography: the focal length is not fixed by the images,
-    # and the user is told so, even where the starts found the right one
-    assert "0 of" in manifest["steps"]["mapping"]["focal_starts"]["unreliable"], manifest["steps"]["mapping"]
-    assert len(manifest["warnings"]) == 1 and "--intrinsics" in manifest["warnings"][0], manifest["warnings"]
+    # every pair of these walks is explained by a homography: the focal length comes from the starts, and
+    # the user is told so unless the images rejected every other focal length a start reached
+    starts = manifest["steps"]["mapping"]["focal_starts"]
+    assert ("0 of" in (starts["unreliable"] or "")) != bool(starts["focal_decided"]), starts
+    assert len(manifest["warnings"]) == bool(starts["unreliable"]), manifest["warnings"]
+    assert all("--intrinsics" in w for w in manifest["warnings"]), manifest["warnings"]
     return manifest["steps"]["mapping"]
 
 
@@ -168,7 +170,7 @@ def test_slow_street_walk_drops_degenerate_models(tmp_path):
 
 
 def test_degenerate_models_are_named_and_never_kept():
-    """implausible: a focal length outside 0.25-8x the longest side, or no point; never_degenerate
+    """implausible: a focal length outside 0.25-8x the longest side, no point or under 3 an image; never_degenerate
     raises one line naming why, both for a degenerate model kept and for every start degenerate."""
     from pipelines.cameras.refine import implausible, never_degenerate
     from pipelines.errors import GomvsError
@@ -192,6 +194,10 @@ def test_degenerate_models_are_named_and_never_kept():
     for i in list(empty.point3D_ids()):
         empty.delete_point3D(i)
     assert implausible(empty, sides) == "no 3D points"
+    few = pycolmap.Reconstruction(rec)  # 6 images: 18 points needed (held-out street s14: 2 points, 8 frames)
+    for i in list(few.point3D_ids())[17:]:
+        few.delete_point3D(i)
+    assert implausible(few, sides) == "17 3D points for 6 images"
     starts = {"tried": [{"start": 0.6, "registered": 12, "implausible": "focal length 0.18x the image side"}],
               "tried_at_16_deg": [{"start": 1.7, "registered": 5, "implausible": "no 3D points"}]}
     with pytest.raises(GomvsError, match="focal length 0.18x.*--intrinsics"):
@@ -237,6 +243,41 @@ def test_unreliable_focal_length_is_named():
     assert len(both) == 2 and "drop --refine-intrinsics" in both[0] and "-15.0 %" in both[1], both
     assert camera_warnings({"camera": {**cam, "focal_ratio": 0.95}}) == []
     assert camera_warnings({"camera": {**cam, "refine": "none"}}) == []
+
+
+def test_low_parallax_warning_only_where_another_focal_length_explains_the_images():
+    """rivals_rejected: on a walk whose pairs are all homographies, the warning is left out only when
+    every model the starts reached at another focal length (2 % or more away, as many frames) has 1.5x
+    the kept model's error or more, and there is one. The figures are the bench's: curved (right:
+    a rival f 1.27x at 2.9x the error), slow-pan-s7 (wrong: a rival f 0.55x at 1.02x)."""
+    from pipelines.cameras.refine import rivals_rejected
+
+    class Model:  # what rivals_rejected reads of a pycolmap.Reconstruction
+        def __init__(self, f, error, frames=12):
+            self.cameras = {1: pycolmap.Camera(model="SIMPLE_RADIAL", width=400, height=300, params=[f, 200, 150, 0])}
+            self.error, self.frames = error, frames
+
+        def compute_mean_reprojection_error(self):
+            return self.error
+
+        def num_reg_images(self):
+            return self.frames
+
+    def tried(*rows):
+        return {"tried": [{"start": i, "focal": f, "registered": n, "error": e, **({"implausible": "x"} if bad else {})}
+                          for i, (f, e, n, bad) in enumerate(rows)]}
+
+    sizes = {1: 400}
+    curved = tried((1.268 * 0.8, 0.566, 12, False), (0.8, 0.194, 12, False), (1.005 * 0.8, 0.195, 12, False))
+    assert "1.27x the focal length at 2.9x the error" in rivals_rejected(Model(320, 0.194), curved, sizes)
+    pan = tried((1.177 * 0.8, 0.348, 12, False), (0.653 * 0.8, 0.356, 12, False), (1.176 * 0.8, 0.350, 12, False))
+    assert rivals_rejected(Model(1.177 * 320, 0.348), pan, sizes) is None
+    # no other focal length reached (same model, fewer frames, degenerate): nothing decided
+    alone = tried((0.8, 0.2, 12, False), (1.3 * 0.8, 0.6, 9, False), (0.2, 0.9, 12, True))
+    assert rivals_rejected(Model(320, 0.2), alone, sizes) is None
+    assert rivals_rejected(Model(320, 0.2), {**alone, "tried_at_16_deg": tried((1.3 * 0.8, 0.6, 12, False))["tried"]},
+                           sizes) is not None
+    assert rivals_rejected(Model(320, 0.194), curved, {}) is None  # a camera with a focal prior
 
 
 def test_long_video_starts_map_every_kth_frame_then_all(forward_walk, walk_without_camera, tmp_path):
