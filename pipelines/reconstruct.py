@@ -58,7 +58,7 @@ def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False)
                                            ("--refine-intrinsics", conf.sfm.refine_intrinsics != "none"),
                                            ("--matcher", conf.sfm.matcher != "auto")) if given]
         if unused:  # SfM options: said, not silently dropped
-            log.warn(f"{images} already has cameras, which are imported as they are: {', '.join(unused)} "
+            log.warn(f"{images} already has cameras, which are imported: {', '.join(unused)} "
                      "not used (SfM options; run `gomvs sfm` on the photos alone to use them)")
         # Its own depth maps, if any, are not taken in: the chain computes depth itself.
         imp = import_scene.ImportConf(scene=images, depth=False, refine_poses=conf.refine_poses)
