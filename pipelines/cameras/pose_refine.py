@@ -33,9 +33,11 @@ MIN_OBSERVATIONS = 40
 """A view needs this many triangulated observations to have its pose refined; fewer keeps it as given."""
 MIN_VIEWS = 3
 """Fewer views with enough observations than this is an error: nothing to refine against."""
-ROUNDS = 3
-"""Triangulate-then-adjust rounds. On perturbed synthetic scenes (0.5 deg, 1 % of the distance) the
-cams' error relative to each other fell 0.53 -> 0.13 px (object) and 1.10 -> 0.37 px (room) from 1 to 3."""
+MAX_ROUNDS = 10
+"""Triangulate-then-adjust rounds, until a round adds under 1 % more points and changes the mean
+error by under 1 %. On perturbed synthetic scenes (0.5 deg, 1 % of the distance) the cams' error
+relative to each other fell 0.53 -> 0.13 px (object) and 1.10 -> 0.37 px (room) from 1 to 3 rounds;
+on DTU with its cams perturbed by 0.3 deg (7.6 px) 5.4 px after 3 rounds, 1.1 px after 6."""
 MIN_GAIN = 0.2
 """The refined poses are kept only when they lower the mean reprojection error of the same tracks
 by this share (as the given poses explain them, points re-fitted): poses that were right already
@@ -196,7 +198,8 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
     # Rounds of triangulate -> adjust: matches that the given poses put over the triangulator's
     # 4 px are found again through the adjusted poses (a 0.5 deg error is ~3 px at 256x192: the
     # first round keeps about a third of the points a true pose gives).
-    for round_ in range(ROUNDS):
+    last = None
+    for round_ in range(MAX_ROUNDS):
         rec = pycolmap.triangulate_points(rec, database, image_dir, str(Path(database).parent / "tri"),
                                           options=opts, refine_intrinsics=False)
         obs = [sum(p.has_point3D() for p in rec.image(i).points2D) for i in ids]
@@ -220,6 +223,11 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
             om = pycolmap.ObservationManager(rec)
             om.filter_observations_with_negative_depth()
             om.filter_all_points3D(mapper.filter_max_reproj_error, mapper.filter_min_tri_angle)
+        now = (rec.num_points3D(), _mean_error(rec))
+        if last is not None and now[0] < 1.01 * last[0] and abs(now[1] - last[1]) < 0.01 * last[1]:
+            break
+        last = now
+    rounds = round_ + 1
     err_after = _mean_error(rec)
     err_given, view_given = _given_error(rec, ids, Es, {by_name[n].camera_id: _colmap_pinhole(Ks[i])
                                                          for i, n in enumerate(names)})
@@ -260,7 +268,7 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
     return {"extrinsics": [e.tolist() for e in out_E], "Ks": [k.tolist() for k in out_K], "views": views,
             "points": int(rec.num_points3D()), "points_triangulated": int(points_before),
             "error_before_px": round(err_before, 4), "error_after_px": round(err_after, 4),
-            "error_given_px": round(err_given, 4), "kept": bool(kept),
+            "error_given_px": round(err_given, 4), "kept": bool(kept), "rounds": rounds,
             "gauge_scale": float(s), "centre_spread": spread, "held_views": [k for k in range(len(names)) if k not in free]}
 
 
@@ -301,6 +309,7 @@ def refine_cams(run, ids: list[int], cams: dict, image_dir: Path, pairs: dict | 
     record = {"applied": r["kept"], "refined_views": (len(ids) - len(r["held_views"])) if r["kept"] else 0,
               "held_views": [ids[k] for k in r["held_views"]], "points": r["points"],
               "error_given_px": r["error_given_px"], "error_after_px": r["error_after_px"], "min_gain": MIN_GAIN,
+              "rounds": r["rounds"],
               "gauge_scale": r["gauge_scale"], "centre_move_median": float(np.median(moves)),
               "centre_move_max": float(moves.max()), "centre_move_over_spread": float(np.median(moves) / r["centre_spread"])
               if r["centre_spread"] > 0 else 0.0, "rotation_move_median_deg": float(np.median(turns)),
