@@ -222,6 +222,36 @@ def fused_gt_metrics(ws: Path, gt_of, views: list[int], **fuse_options) -> dict:
             "w5": float((e < 0.05).mean()) if len(e) else float("nan"), "compl": hit / max(total, 1)}
 
 
+def world_metrics(ws: Path, scene: Path, gt_of, views: list[int], thr: float = 0.4) -> dict:
+    """Confident depth lifted to 3D through the workspace's cams, against the GT maps lifted through
+    the scene's own (recorded) cams: distance to the nearest GT point / depth. Unlike the per-pixel
+    figures it does not assume the workspace's cams are the GT's (``--poses refined`` moves them),
+    only its frame: the refinement keeps the given one. Per frame range: all, 1-12, 13-19."""
+    from scipy.spatial import cKDTree
+
+    def lift(d, cam):
+        ys, xs = np.nonzero(d > 0)
+        z = d[ys, xs]
+        p = np.linalg.inv(cam.K) @ np.stack([xs, ys, np.ones_like(xs)]) * z
+        return (cam.R.T @ (p - cam.t[:, None])).T, z
+
+    rng = np.random.default_rng(0)
+    tree = cKDTree(np.concatenate([lift(gt_of(v, depth_maps(ws, v)[0].shape), io.read_cam(
+        scene / "cams" / f"{v:08d}_cam.txt"))[0][::3] for v in views]))
+    out = {}
+    for name, sub in (("all", views), ("1-12", range(1, 13)), ("13-19", range(13, 20))):
+        rel = []
+        for v in (u for u in views if u in sub):
+            d, c = depth_maps(ws, v)
+            X, z = lift(np.where(c > thr, d, 0), io.read_cam(ws / "cams" / f"{v:08d}_cam.txt"))
+            k = rng.choice(len(z), min(len(z), 4000), replace=False)
+            rel.append(tree.query(X[k])[0] / z[k])
+        rel = np.concatenate(rel) if rel else np.zeros(0)
+        out[name] = {"med": 100 * float(np.median(rel)) if len(rel) else float("nan"),
+                     "w1": float(np.mean(rel < 0.01)) if len(rel) else float("nan")}
+    return out
+
+
 def mask_metrics(ws: Path, data: Path) -> dict:
     """DTU masks: precision of the fused points against every view's mask (and against the masks of
     the views whose depth map holds the point, within 1 %), and mask coverage."""
@@ -364,6 +394,9 @@ def _real_rows(args, methods, sets, poses) -> list[dict]:
                 o = pixel_metrics(ws, gt, [v for v in views if v in sub], conf_thresh(ws), scaled)
                 print(f"  {name:<40} confident {o['cover']:.3f}, median error {o['conf_med']:.2f} %, "
                       f"within 5 % {o['conf5']:.3f}", flush=True)
+            r["world"] = world_metrics(ws, holo, gt, views, conf_thresh(ws))
+            print("  in 3D, against the GT lifted through the recorded poses: " + "; ".join(
+                f"{k} median {v['med']:.2f} %, within 1 % {v['w1']:.3f}" for k, v in r["world"].items()), flush=True)
             # the fused cloud too, with the default (parallax-aware) levels and the release's fixed ones
             for name, over in (("default", {}), ("release levels", {"dyn_depth_cap": 0.0})):
                 f = fused_gt_metrics(ws, gt, views, **over)

@@ -15,6 +15,11 @@ as given and with --refine-poses. Printed per scene:
 
     python benchmarks/bench_pose_refine.py                      # object, street, room; seeds 8801-8802
     python benchmarks/bench_pose_refine.py --kinds room --seeds 8805 --deg 1.0 --rel 0.02
+    python benchmarks/bench_pose_refine.py --dtu --deg 0.3 --rel 0.005   # real images, exact cams perturbed
+
+--dtu: ../shared/data/dtu-scan24-masks (20 real views, calibrated cams) with its cams perturbed the
+same way; without GT depth the displacement is measured on points sampled in the inner half of the
+object's bounding sphere (meta.json), and no depth is computed.
 """
 
 from __future__ import annotations
@@ -64,15 +69,7 @@ def displacement(true: Path, cams: list[Camera], align: bool) -> float:
     n = len(cams)
     gt = [read_cam(true / "cams" / f"{v:08d}_cam.txt") for v in range(n)]
     if align:
-        s, R, t = pose_refine.gauge(np.array([c.R for c in cams]), np.array([c.center for c in cams]),
-                                    np.array([c.R for c in gt]), np.array([c.center for c in gt]))
-        moved = []
-        for c in cams:
-            E = np.eye(4)
-            E[:3, :3] = c.R @ R.T
-            E[:3, 3] = s * c.t - E[:3, :3] @ t
-            moved.append(Camera(E, c.K, c.depth_min, c.depth_interval))
-        cams = moved
+        cams = aligned(cams, gt)
     rng = np.random.default_rng(0)
     X = []
     for v, c in enumerate(gt):
@@ -82,12 +79,72 @@ def displacement(true: Path, cams: list[Camera], align: bool) -> float:
         p = np.stack([xs[k], ys[k], np.ones(300)]) * d[ys[k], xs[k]]
         X.append((c.R.T @ (np.linalg.inv(c.K) @ p - c.t[:, None])).T)
     X = np.concatenate(X).T
+    return float(np.median(np.concatenate([project_gap(a, b, X) for a, b in zip(gt, cams)])))
+
+
+def dtu(args) -> None:
+    """The --dtu run (see the module doc)."""
+    scene = REPO.parent / "shared" / "data" / "dtu-scan24-masks"
+    if not scene.is_dir():
+        scene = Path("/work/shared/data/dtu-scan24-masks")
+    root = Path(args.cache)
+    bad = root / f"dtu-perturbed-{args.deg}-{args.rel}"
+    shutil.rmtree(bad, ignore_errors=True)
+    bad.mkdir(parents=True)
+    (bad / "images").symlink_to(scene / "images")  # read only: the import copies the images
+    (bad / "cams").mkdir()
+    ids = sorted(int(p.name[:8]) for p in (scene / "cams").glob("*_cam.txt"))
+    rng = np.random.default_rng(1)
+    true = [read_cam(scene / "cams" / f"{v:08d}_cam.txt") for v in ids]
+    for v, c in zip(ids, true):
+        R = rotation(rng.normal(size=3), args.deg) @ c.R
+        centre = c.center + rng.normal(size=3) / np.sqrt(3) * args.rel * np.mean(c.depth_range())
+        E = np.eye(4)
+        E[:3, :3], E[:3, 3] = R, -R @ centre
+        write_cam(bad / "cams" / f"{v:08d}_cam.txt", Camera(E, c.K, c.depth_min, c.depth_interval, c.depth_num,
+                                                              c.depth_max))
+    meta = json.loads((scene / "meta.json").read_text())
+    u = rng.normal(size=(3000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    X = (np.array(meta["center"]) + u * 0.5 * meta["radius"] * rng.uniform(0, 1, (3000, 1)) ** (1 / 3)).T
+
+    def disp(cams, align):
+        if align:
+            cams = aligned(cams, true)
+        return float(np.median(np.concatenate([project_gap(a, b, X) for a, b in zip(true, cams)])))
+
+    out = {}
+    for mode in ("given", "refined"):
+        wsp = root / f"ws-{bad.name}-{mode}"
+        shutil.rmtree(wsp, ignore_errors=True)
+        w = Workspace(wsp)
+        import_scene.run(w, import_scene.ImportConf(scene=bad, refine_poses=mode == "refined"))
+        cams = [w.camera(v) for v in ids]
+        out[mode] = disp(cams, False), disp(cams, True)
+    m = w.manifest("sfm")["refine_poses"]
+    print(f"DTU scan 24, cams perturbed {args.deg} deg / {100 * args.rel:.1f} % of the depth: px {out['given'][0]:.2f} "
+          f"-> {out['refined'][0]:.2f}, relative {out['given'][1]:.2f} -> {out['refined'][1]:.2f}; reprojection error "
+          f"{m['error_given_px']:.3f} -> {m['error_after_px']:.3f} px in {m['rounds']} rounds, applied {m['applied']}")
+
+
+def aligned(cams: list[Camera], gt: list[Camera]) -> list[Camera]:
+    """``cams`` moved by the similarity that best puts them on ``gt`` (pose_refine's gauge fit)."""
+    s, R, t = pose_refine.gauge(np.array([c.R for c in cams]), np.array([c.center for c in cams]),
+                                np.array([c.R for c in gt]), np.array([c.center for c in gt]))
     out = []
-    for a, b in zip(gt, cams):
-        pa, pb = a.K @ (a.R @ X + a.t[:, None]), b.K @ (b.R @ X + b.t[:, None])
-        ok = (pa[2] > 0) & (pb[2] > 0)
-        out.append(np.linalg.norm(pa[:2, ok] / pa[2, ok] - pb[:2, ok] / pb[2, ok], axis=0))
-    return float(np.median(np.concatenate(out)))
+    for c in cams:
+        E = np.eye(4)
+        E[:3, :3] = c.R @ R.T
+        E[:3, 3] = s * c.t - E[:3, :3] @ t
+        out.append(Camera(E, c.K, c.depth_min, c.depth_interval))
+    return out
+
+
+def project_gap(a: Camera, b: Camera, X: np.ndarray) -> np.ndarray:
+    """Pixel distances between where cams a and b project world points X [3, P] (both in front)."""
+    pa, pb = a.K @ (a.R @ X + a.t[:, None]), b.K @ (b.R @ X + b.t[:, None])
+    ok = (pa[2] > 0) & (pb[2] > 0)
+    return np.linalg.norm(pa[:2, ok] / pa[2, ok] - pb[:2, ok] / pb[2, ok], axis=0)
 
 
 def within(ws: Workspace, true: Path, views: list[int]) -> float:
@@ -109,10 +166,13 @@ def main() -> None:
     ap.add_argument("--deg", type=float, default=0.5, help="rotation of each perturbed cam (degrees)")
     ap.add_argument("--rel", type=float, default=0.01, help="centre move of each perturbed cam, x its median depth")
     ap.add_argument("--no-depth", action="store_true", help="skip the depth comparison")
+    ap.add_argument("--dtu", action="store_true", help="the real DTU views instead of synthetic scenes")
     ap.add_argument("--cache", default="/tmp/bench_pose_refine")
     ap.add_argument("--json", help="also write the rows here")
     args = ap.parse_args()
     log.setup(quiet=True)
+    if args.dtu:
+        return dtu(args)
     root = Path(args.cache)
     rows = []
     print(f"perturbation {args.deg} deg, {100 * args.rel:.1f} % of the depth; {args.views} views {args.size[0]}x"
