@@ -225,9 +225,9 @@ def test_native_conv_refuses_a_buffer_of_the_wrong_shape():
 
 @pytest.mark.skipif(native.lib() is None, reason="needs the C kernels")
 def test_band_workers_give_the_same_volume(monkeypatch):
-    """GOMVS_BAND_WORKERS (workers per layer, default torch's thread count) changes who computes
-    each band, never its values: 1, 2 and 3 workers give the layer output bit for bit, and 3 workers
-    are started; an unusable value falls back to the default."""
+    """GOMVS_BAND_WORKERS (workers per layer) changes who computes each band, never its values: 1, 2
+    and 3 workers give the layer output bit for bit, and 3 workers are started; an unusable value
+    falls back to the default: torch's thread count, one more when those threads are all the cores."""
     x, hyp, n, K = _inputs(b=2, c=4, d=6, h=17, w=13)
     weight = _weight(8, 4)
     outs = []
@@ -238,9 +238,13 @@ def test_band_workers_give_the_same_volume(monkeypatch):
             outs.append(gcp_fast.gcp_conv_native(x, hyp, n, K, weight, max_elems=2))
     assert gcp_fast._POOL is not None and gcp_fast._POOL._max_workers >= 3
     assert all(torch.equal(o, outs[0]) for o in outs[1:])
+    t = torch.get_num_threads()
     for bad in ("0", "-2", "many"):
         monkeypatch.setenv("GOMVS_BAND_WORKERS", bad)
-        assert gcp_fast.band_workers() == torch.get_num_threads()
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(t)), raising=False)
+        assert gcp_fast.band_workers() == (t + 1 if t >= 2 else t)  # every core: one more
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(t + 4)), raising=False)
+        assert gcp_fast.band_workers() == t  # cores to spare: none more
 
 def test_model_without_native_kernels_takes_the_torch_path(monkeypatch):
     """No compiler (or GOMVS_NATIVE=0): the banded layers fall back to the torch path, same result."""

@@ -130,21 +130,32 @@ _POOL: ThreadPoolExecutor | None = None
 
 
 def band_workers() -> int:
-    """Workers per GoConv3D layer: ``GOMVS_BAND_WORKERS`` when set (an integer >= 1), else torch's
-    thread count (the default).
+    """Workers per GoConv3D layer: ``GOMVS_BAND_WORKERS`` when set (an integer >= 1; the thread count
+    gives the behaviour before session 8), else torch's thread count, plus one when those threads
+    are every core this process may use.
 
-    Why a knob: with one other busy process on two cores, two workers often share one core while
-    the busy process has the other; a third worker keeps bands moving on both cores (the bands are
-    taken from a shared queue, so the split is dynamic). Under the other agents' load, with one busy
-    process beside it (640x512 bf16, 4 interleaved pairs, load 12-14), 3 workers raised our CPU time
-    over the busy process's from 1.28-1.81 to 2.04-2.47, cost 3-7 % more CPU time, and the wall time
-    was within the noise; the quiet-machine figure decides whether it becomes the default."""
+    Why one more: with one other busy process on two cores, our two workers and the busy process are
+    three tasks on two cores, and the scheduler leaves them two on one core and one on the other
+    (moving a task would not even out the counts); when our two share a core, we get one core of
+    the two. Three workers and the busy process are two per core, so we get 1.5. The bands come
+    from a shared queue, so a descheduled worker just takes fewer. Measured under the other agents'
+    load with one busy process beside it (interleaved fresh processes, 2 -> 3 workers): our CPU time
+    over the busy process's 1.28-1.86 -> 2.04-2.47; 1152x864 bf16 wall 74.2 / 48.8 -> 47.8 / 45.4 s;
+    640x512 bf16 wall median 13.7 -> 14.1 s (noise), CPU time +0-7 %. With fewer threads than cores
+    (a worker process of a parallel run, ``--threads``) it adds none."""
     v = os.environ.get("GOMVS_BAND_WORKERS", "")
     try:
         n = int(v)
     except ValueError:
         n = 0
-    return n if n >= 1 else torch.get_num_threads()
+    if n >= 1:
+        return n
+    t = torch.get_num_threads()
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity call (macOS)
+        cores = os.cpu_count() or t
+    return t + 1 if t >= 2 and t >= cores else t
 
 
 def run_tasks(tasks: list, work) -> None:
