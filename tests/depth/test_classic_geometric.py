@@ -189,3 +189,25 @@ def test_flat_windows_are_relative_to_the_image_noise():
     # halved, gets the same flat windows.
     unclipped = torch.tensor(img + rng.normal(0, sigma, img.shape), dtype=torch.float32)[None, None]
     assert (flat_windows(unclipped * 0.5, 5) == flat_windows(unclipped, 5)).float().mean() > 0.98
+
+
+def test_a_source_past_the_sweeps_scores_only_where_it_sees_the_candidate(scene):
+    """extra_vis "confirm" and extra_margin (ClassicConf.sources > sweep_sources): a fourth source whose
+    pass-1 depth is 20 % off everywhere (it saw another surface) and whose image is noise confirms no
+    candidate, so it scores none and its splat never beats the others: pass 2 gives exactly what it
+    gives without that source. With "all" its junk windows enter the candidates' best-k."""
+    d, K, E = scene["depth"], scene["K"], scene["E"]
+    gen = torch.Generator().manual_seed(0)
+    broken = d[0].clone()
+    patch = (slice(30, 80), slice(40, 110))
+    broken[patch] = broken[patch] * (1 + 0.3 * (torch.rand(broken[patch].shape, generator=gen) - 0.5))
+    imgs = scene["imgs"].clone()
+    imgs[4] = torch.rand(imgs[4].shape, generator=gen)
+    srcs = list(d[1:4]) + [d[4] * 1.2]
+    conf = ClassicConf(windows=(5, 5, 5), sweep_sources=3, extra_vis="confirm", extra_margin=100.0)
+    out = refine(imgs, K, E, broken, srcs, conf)
+    without = refine(imgs[:4], K[:4], E[:4], broken, srcs[:3], ClassicConf(windows=(5, 5, 5)))
+    assert torch.equal(out["depth"], without["depth"]) and torch.equal(out["confidence"], without["confidence"])
+    assert int((out["choice"] == 4).sum()) == 0
+    every = refine(imgs, K, E, broken, srcs, ClassicConf(windows=(5, 5, 5), sweep_sources=3))
+    assert not torch.equal(every["depth"], without["depth"])

@@ -140,3 +140,25 @@ def test_c_window_cost_matches_the_torch_path(slanted, monkeypatch):
         monkeypatch.undo()
         native.reset()
     assert float(((a - b).abs() / d.clamp(min=1e-6) < 1e-4).float().mean()) > 0.98
+
+
+def test_a_source_no_pixel_may_use_is_as_if_it_were_not_there(slanted):
+    """refine(use=...) (ClassicConf.extra_vis): a source masked out at every pixel takes no part in the
+    view weights nor the plain mean, so the result is that of the same views without it (up to the
+    summation order of the weighted means)."""
+    g, K, E, gt = slanted["gray"].clone(), slanted["K"], slanted["E"], slanted["depth"][0]
+    g[2] = torch.rand(g[2].shape, generator=torch.Generator().manual_seed(3))
+    start, nrm = _start(gt)
+    conf = ClassicConf(pm_iters=2, pm_perturb=2)
+    use = torch.ones(4, H, W, dtype=torch.bool)
+    use[1] = False  # source 1 is view 2, the noise
+    masked = PM.refine(g, K, E, start, nrm, conf, use=use)["depth"]
+    keep = [0, 1, 3, 4]
+    dropped = PM.refine(g[keep], K[keep], E[keep], start, nrm, conf)["depth"]
+    # measured: 99.2 % of the pixels within 1e-5 of depth, the same 72.2 % within 1 % of GT on both;
+    # with the noise source unmasked only 34 % are that close
+    close = lambda a, b: float(((a - b).abs() <= 1e-5 * gt).float().mean())  # noqa: E731
+    assert close(masked, dropped) > 0.98
+    within = lambda d: float((_rel(d, gt) < 0.01).float().mean())  # noqa: E731
+    assert abs(within(masked) - within(dropped)) < 0.005
+    assert close(PM.refine(g, K, E, start, nrm, conf)["depth"], dropped) < 0.8

@@ -94,6 +94,17 @@ def test_the_sweep_takes_the_best_sources_and_pass_2_all(scene, tmp_path, monkey
     hit_wide, hit_narrow, n = (sum(gain[i::3]) for i in range(3))
     # measured 0.266 against 0.121 of 9543 such pixels
     assert n > 2000 and hit_wide / n > hit_narrow / n + 0.08, (hit_wide / n, hit_narrow / n, n)
+    # extra_vis "confirm" (a later source scores a candidate or a PatchMatch plane only where its own
+    # pass-1 depth confirms it, ClassicConf.extra_reach) keeps most of that gain: these are the pixels
+    # where it does see the surface
+    confirm = _run(scene, tmp_path / "confirm", sources=5, sweep_sources=2, extra_vis="confirm")
+    hit = 0
+    for v in range(8):
+        plan = depth_stage.plan_views(wide, depth_stage.DepthConf(num_views=6))[0][v]
+        gt = io.read_pfm(scene / "gt" / "depth" / f"{v:08d}.pfm")
+        hole = (_seen_by(scene, v, plan.sources[:2]) == 0) & (_seen_by(scene, v, plan.sources[2:]) > 0)
+        hit += ((np.abs(io.read_pfm(confirm.path("depth", f"{v:08d}.pfm")) - gt) < 0.01 * gt) & hole).sum()
+    assert hit / n > hit_narrow / n + 0.09, (hit / n, hit_narrow / n)  # measured 0.254 against 0.121
     assert depth_stage.views_per_sample(depth_stage.DepthConf(method_options={"sources": 5}), "classic") == 6
     assert depth_stage.views_per_sample(depth_stage.DepthConf(num_views=3), "classic") == 3
     assert depth_stage.views_per_sample(depth_stage.DepthConf(), "gomvs") == 5  # the network's official 5

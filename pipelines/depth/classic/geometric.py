@@ -250,9 +250,13 @@ def flat_windows(gray: torch.Tensor, window: int, valid_hw: tuple[int, int] | No
 
 
 def photometric(gray: torch.Tensor, K: torch.Tensor, E: torch.Tensor, hyp: torch.Tensor, window: int,
-                var_floor: float, topk: int) -> torch.Tensor:
-    """ZNCC of candidate depths hyp [N,h,w] (fronto-parallel windows, best-k sources): [N,h,w]."""
+                var_floor: float, topk: int, hidden: torch.Tensor | None = None) -> torch.Tensor:
+    """ZNCC of candidate depths hyp [N,h,w] (fronto-parallel windows, best-k sources): [N,h,w].
+    hidden [S,N,h,w] bool or None: sources that take no part in a candidate's best-k, as if it fell
+    outside them."""
     warped, valid = C.warp_sources(gray[1:], K[0], E[0], K[1:], E[1:], hyp.clamp(min=1e-6))
+    if hidden is not None:
+        valid &= ~hidden
     sim = C.zncc_volume(gray[:1], warped, valid, window, var_floor)
     return torch.where(hyp > 0, C.best_k_mean(sim, topk), hyp.new_tensor(-1.0))
 
@@ -296,9 +300,21 @@ def refine(imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth1: torch.T
     owner = [0] + [j for j, d in enumerate(src_depths, 1) if d is not None]  # who proposed each candidate
     cand = torch.stack([depth1] + [splat(src_depths[j - 1], K[j], E[j], K[0], E[0], h, w) for j in owner[1:]])
     win = conf.windows[-1]
-    photo = photometric(gray, K, E, cand, win, conf.var_floor, conf.topk)
-    geo = consistency(cand, K, E, src_depths, conf.geo_px, conf.geo_rel).sum(0)
+    agree = consistency(cand, K, E, src_depths, conf.geo_px, conf.geo_rel)
+    hidden = None
+    if conf.extra_vis == "confirm" and 0 < conf.sweep_sources < len(src_depths):
+        # A source past the sweep's scores a candidate only where its own pass-1 depth confirms it:
+        # with more sources, the best-k of more windows that show some other surface (or where that
+        # view's sweep failed) too often beats the true depth on weak texture (ClassicConf.extra_vis).
+        hidden = ~agree
+        hidden[: conf.sweep_sources] = False
+    photo = photometric(gray, K, E, cand, win, conf.var_floor, conf.topk, hidden)
+    geo = agree.sum(0)
     score = photo + conf.geo_weight * geo.clamp(max=conf.geo_views).float()
+    if conf.extra_margin > 0 and conf.sweep_sources > 0:
+        # a source past the sweep's proposes only where it beats the others by a margin (ClassicConf)
+        extra = torch.tensor([j > conf.sweep_sources for j in owner], device=score.device).view(-1, 1, 1)
+        score = score - conf.extra_margin * extra
     score = torch.where(cand > 0, score, score.new_tensor(-1e9))
     best = score.argmax(0, keepdim=True)
     depth = cand.gather(0, best)[0]

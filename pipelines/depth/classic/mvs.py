@@ -259,6 +259,23 @@ def complete_planar(sample: dict, out: dict, src_depths: list, conf: ClassicConf
     return out
 
 
+def extra_sources_seeing(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor, src_depths: list,
+                         conf: ClassicConf, f: int) -> torch.Tensor | None:
+    """[S,h,w] bool, the sources that may score each pixel in PatchMatch (None = all: extra_vis "all",
+    or no source past the sweep's): the sweep's best `sweep_sources` everywhere, a later one where its
+    own pass-1 depth confirms the depth within geo_px pixels (geometric.agreement: it sees that
+    surface) at a pixel within `extra_reach` PatchMatch pixels (PatchMatch at 1/f), so that planes
+    propagated into a hole the sweep left can still be scored by the view that sees it."""
+    if conf.extra_vis == "all" or conf.sweep_sources <= 0 or len(src_depths) <= conf.sweep_sources:
+        return None
+    _, pixel = geometric.agreement(depth, K, E, src_depths, conf.geo_px, conf.geo_rel)
+    r = conf.extra_reach * f
+    if r > 0:
+        pixel = F.max_pool2d(pixel[None].float(), 2 * r + 1, stride=1, padding=r)[0] > 0
+    pixel[: conf.sweep_sources] = True
+    return pixel
+
+
 @torch.inference_mode()
 def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicConf) -> dict:
     """PatchMatch refinement (patchmatch.py) of pass 2's depth, normals from its closed form; the
@@ -271,8 +288,9 @@ def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: lis
     f = conf.pm_factor
     while f == 0 or (conf.pm_factor == 0 and (vh // f) * (vw // f) > conf.pm_pixels):
         f = max(1, 2 * f)
+    use = extra_sources_seeing(depth, K, E, src_depths, conf, f)
     if f == 1:
-        pm = patchmatch.refine(gray, K, E, depth, normals(depth, K[0]), conf, src_depths, todo)
+        pm = patchmatch.refine(gray, K, E, depth, normals(depth, K[0]), conf, src_depths, todo, use=use)
         d = torch.where(todo, pm["depth"], depth)
     else:
         # PatchMatch at 1/f (low-res pixel i = full-res pixel f*i, as C.downsample), its planes
@@ -281,7 +299,7 @@ def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: lis
         Kf = scale_K(K, f)
         pm = patchmatch.refine(C.downsample(gray, f), Kf, E, depth[sub], normals(depth[sub], Kf[0]),
                                conf, None if src_depths is None else [None if s is None else s[sub] for s in src_depths],
-                               todo[sub])
+                               todo[sub], use=None if use is None else use[(slice(None),) + sub])
         up = patchmatch.upsample_planes(pm["depth"], pm["normal"], K[0], f, (H, W))
         up = torch.where(todo & (up > 0), up, depth)
         if conf.pm_check:

@@ -48,6 +48,20 @@ class ClassicConf:
     sweeping all of them on room hard 8521 lost more where the extra views do not see the surface
     than it gained where they do (F@2 0.710 -> 0.703, pixels within 1 % 0.757 -> 0.750, against
     0.716 / 0.764 when only pass 2 gets them)."""
+    extra_margin: float = 0.0
+    """Pass 2: the candidate a source past the best `sweep_sources` proposes (its splatted pass-1 depth)
+    wins only where its score (ZNCC + geo_weight per agreeing source) beats the others' by this
+    much. 0 = all candidates alike (the method before)."""
+    extra_vis: str = "all"
+    """Pass 2, sources past the best `sweep_sources`: "all" = they score every candidate and every
+    PatchMatch plane like the sweep's (the method before); "confirm" = only where their own pass-1
+    depth confirms it (the candidate within geo_px and geo_rel, PatchMatch's start depth within
+    geo_px at a pixel within extra_reach): a view that sees another surface there, or whose sweep
+    failed there, stays out. Measured at sources=8 (the figures are under extra_margin)."""
+    extra_reach: int = 3
+    """extra_vis "confirm": PatchMatch lets a later source score a pixel where it confirms the start
+    depth within this many PatchMatch pixels (planes propagate into a hole the sweep left; at the
+    hole's pixels themselves the start depth is wrong and confirmed by nobody). 0 = at the pixel only."""
     var_floor: float = 1e-4
     """Variance floor of ZNCC (intensities in [0,1]); patches flatter than ~sqrt of it score ~0."""
     edge_gamma: float = 0.08
@@ -224,6 +238,8 @@ class ClassicConf:
         if self.recount not in ("off", "max", "replace") or self.recount_views < 1 or self.recount_need < 1:
             raise GomvsError("classic depth: recount must be off, max or replace, recount_views and recount_need "
                              "at least 1")
+        if self.extra_vis not in ("all", "confirm") or self.extra_reach < 0:
+            raise GomvsError("classic depth: extra_vis must be all or confirm, extra_reach at least 0")
         if self.sources < 1 or self.sweep_sources < 0:
             raise GomvsError("classic depth: sources must be at least 1 and sweep_sources at least 0")
 

@@ -182,19 +182,23 @@ def geo_error(col: _Colour, d: torch.Tensor, K: torch.Tensor, E: torch.Tensor, s
 
 
 def view_weights(costs: torch.Tensor, good: float, bad: float, beta: float, n_good: int = 2,
-                 n_bad: int = 3) -> torch.Tensor:
+                 n_bad: int = 3, use: torch.Tensor | None = None) -> torch.Tensor:
     """ACMH's multi-hypothesis view selection. costs [C,S,N] per-source costs of C candidate planes
     (the propagated ones) -> weights [S,N]: a source is used where more than n_good candidates match
     it better than `good` and fewer than n_bad worse than `bad`; its weight is the mean likelihood of
-    its good matches. Where no source qualifies every source gets weight 1 (plain mean)."""
+    its good matches. Where no source qualifies every source gets weight 1 (plain mean). use [S,N]
+    float (0 or 1) or None: sources that may take part at each pixel (the others get weight 0, and
+    the plain mean runs over these)."""
     is_good = costs < good
     ng = is_good.sum(0)
     nb = (costs > bad).sum(0)
     lik = torch.exp(-costs ** 2 / (2 * beta ** 2)) * is_good
     wt = lik.sum(0) / ng.clamp(min=1)
     wt = torch.where((ng > min(n_good, costs.shape[0] - 1)) & (nb < n_bad), wt, torch.zeros_like(wt))
+    if use is not None:
+        wt = wt * use
     none = wt.sum(0, keepdim=True) <= 0
-    return torch.where(none, torch.ones_like(wt), wt)
+    return torch.where(none, torch.ones_like(wt) if use is None else use, wt)
 
 
 def _perturb_normal(n: torch.Tensor, ray: torch.Tensor, angle: float, gen: torch.Generator) -> torch.Tensor:
@@ -238,13 +242,15 @@ def upsample_planes(depth: torch.Tensor, normal: torch.Tensor, K: torch.Tensor, 
 
 @torch.inference_mode()
 def refine(gray: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor,
-           conf, src_depths: list | None = None, valid: torch.Tensor | None = None, seed: int = 0) -> dict:
+           conf, src_depths: list | None = None, valid: torch.Tensor | None = None, seed: int = 0,
+           use: torch.Tensor | None = None) -> dict:
     """PatchMatch refinement of one view.
 
     gray [V,1,h,w] luma (reference first), K [V,3,3], E [V,4,4], depth [h,w] start (0 = none: left
     as is), normal [3,h,w] start normals (camera frame, facing the camera), conf: ClassicConf (pm_*
     fields), src_depths per source [h,w] or None (for the geometric term), valid [h,w] bool pixels
-    to refine (default: depth > 0). Returns depth [h,w], normal [3,h,w], cost [h,w] (weighted
+    to refine (default: depth > 0), use [S,h,w] bool or None (all): the sources that may score each
+    pixel (ClassicConf.extra_vis). Returns depth [h,w], normal [3,h,w], cost [h,w] (weighted
     photometric cost of the final plane, in [0, 2]).
     """
     V, _, h, w = gray.shape
@@ -274,15 +280,16 @@ def refine(gray: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth: torch.Te
     def weighted(c, wt):
         return (c * wt).sum(0) / wt.sum(0)
 
-    for col in cols:  # initial costs, plain mean over the sources
+    use_of = [None if use is None else use.reshape(S, -1)[:, col.idx].to(depth.dtype) for col in cols]
+    for col, u in zip(cols, use_of):  # initial costs, plain mean over the (usable) sources
         per_src[:, col.idx] = per_view(col, D[col.idx], Nn[:, col.idx])
-        cost_map[col.idx] = per_src[:, col.idx].mean(0)
+        cost_map[col.idx] = per_src[:, col.idx].mean(0) if u is None else weighted(per_src[:, col.idx], u)
     dmin = float(D[flat_valid].min()) if bool(flat_valid.any()) else 1.0
     dists = torch.arange(1, conf.pm_reach + 1, 2, device=depth.device)
     for it in range(conf.pm_iters):
         dr = conf.pm_depth_range * 0.5 ** it
         ang = math.radians(conf.pm_normal_range) * 0.5 ** it
-        for col in cols:
+        for col, u in zip(cols, use_of):
             N = col.idx.numel()
             if N == 0:
                 continue
@@ -302,7 +309,7 @@ def refine(gray: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth: torch.Te
                 cand_n.append(torch.where(ok[None], Nn[:, best], n0))
                 cand_c.append(per_view(col, cand_d[-1], cand_n[-1]))
             allc = torch.stack(cand_c)  # [C,S,N]
-            wt = view_weights(allc, conf.pm_good, conf.pm_bad, conf.pm_beta)
+            wt = view_weights(allc, conf.pm_good, conf.pm_bad, conf.pm_beta, use=u)
             sc = (allc * wt).sum(1) / wt.sum(0)  # [C,N]
             k = sc.argmin(0)
             bd = torch.stack(cand_d).gather(0, k[None])[0]
