@@ -135,10 +135,13 @@ def _read_fields(resolved: dict, n_sources: int) -> dict:
     out = dict(resolved)
     out["sources"] = n_sources  # sources only sizes the sample, and num_views (in the key) is that size
     if out["passes"] == 1:  # the one-pass sweep: no subset to sweep, no third pass
-        unread = [k for k in out if k == "sweep_sources" or k.startswith("recount")]
+        unread = [k for k in out if k == "sweep_sources" or k.startswith(("recount", "extra_"))]
     else:  # the sweep takes the first sweep_sources (0 or more than there are: all of them)
         out["sweep_sources"] = min(out["sweep_sources"] or n_sources, n_sources)
         unread = [k for k in out if k.startswith("recount_")] if out["recount"] == "off" else []
+        # extra_*: how pass 2 treats the sources past the sweep's (none: unread)
+        unread += ([k for k in out if k.startswith("extra_")] if out["sweep_sources"] >= n_sources else
+                   ["extra_reach"] if out["extra_vis"] == "all" or not out["refine"] else [])
     for k in unread:
         out[k] = default[k]
     return out

@@ -320,6 +320,10 @@ def test_options_the_method_does_not_read_share_one_depth_key():
     # no third pass: its options are not read; the one-pass sweep reads neither them nor sweep_sources
     assert key(recount="off") == key(recount="off", recount_views=4, recount_need=2)
     assert key("classic-sweep") == key("classic-sweep", recount_need=2, sweep_sources=2, recount="off")
+    # how pass 2 treats the sources past the sweep's: unread without such sources (extra_reach: or
+    # without "confirm" or PatchMatch)
+    assert key(extra_vis="confirm", extra_margin=0.3) == key() != key(sources=8, extra_vis="confirm")
+    assert key(sources=8, extra_reach=5) == key(sources=8) != key(sources=8, extra_vis="confirm", extra_reach=5)
     # typing a default is the default
     assert key(pm_reach=classic_default("pm_reach")) == key()
     # ...and what is read still re-keys
