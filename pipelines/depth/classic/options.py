@@ -51,7 +51,16 @@ class ClassicConf:
     extra_margin: float = 0.0
     """Pass 2: the candidate a source past the best `sweep_sources` proposes (its splatted pass-1 depth)
     wins only where its score (ZNCC + geo_weight per agreeing source) beats the others' by this
-    much. 0 = all candidates alike (the method before)."""
+    much. 0 = all candidates alike (the method before). With sources=8 and extra_vis "confirm",
+    0.3 against sources=4 (development seeds, 640x480, 16 views, pass 3 on; F@1/2/5, GT pixels
+    within 1 %): room hard 8521 0.571/0.722/0.846, 0.757 -> 0.586/0.731/0.852, 0.771 (sources=8
+    alone 0.594/0.733/0.849, 0.772; measured with extra_reach 0); street hard 8511
+    0.440/0.600/0.741, 0.704 -> 0.470/0.616/0.748, 0.747 (alone 0.474/0.618/0.747, 0.749); object
+    hard 8501 0.636/0.737/0.841, 0.692 -> 0.647/0.743/0.843, 0.717 (alone 0.638/0.732/0.828,
+    0.712). The `walls` room (test_classic_planar's, 320x240, 8 views), within 1 % / median:
+    sources=4 0.485 / 1.22 %, sources=8 0.455 / 2.17 %, + confirm 0.464 / 1.83 %, + margin 0.15
+    0.470 / 1.62 %, + margin 0.3 0.478 / 1.37 %. Pass 2 + 3 cost ~2 CPU-s more per view than with
+    4 sources (load 12). Not the default yet: the real sets and the held-out scenes are unmeasured."""
     extra_vis: str = "all"
     """Pass 2, sources past the best `sweep_sources`: "all" = they score every candidate and every
     PatchMatch plane like the sweep's (the method before); "confirm" = only where their own pass-1
