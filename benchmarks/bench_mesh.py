@@ -114,6 +114,7 @@ def _score_workspace(ws: Path, scene: Path, variants: list[dict]) -> dict:
     from pipelines.io import read_ply
     from pipelines.mesh import metrics
     from pipelines.mesh.poisson import surface
+    from pipelines.mesh.stage import depth_views
     from pipelines.workspace import Workspace
 
     res = mesh_stage.run(Workspace(ws), mesh_stage.MeshConf(), force=True)
@@ -128,7 +129,9 @@ def _score_workspace(ws: Path, scene: Path, variants: list[dict]) -> dict:
                depth=res.manifest["stats"]["depth"], ws=str(ws), variants=[])
     for v in variants:
         t = time.perf_counter()
-        m = surface(cloud["xyz"], cloud["normals"], cloud.get("rgb"), mesh_stage.MeshConf(**v))
+        conf = mesh_stage.MeshConf(**v)
+        m = surface(cloud["xyz"], cloud["normals"], cloud.get("rgb"), conf,
+                    views=depth_views(Workspace(ws), conf))
         out["variants"].append(dict(options=v, seconds=time.perf_counter() - t, depth=m["stats"]["depth"],
                                     mesh=metrics.mesh_scores(m["vertices"], m["triangles"], gt["xyz"], gt["faces"],
                                                              gp, TOL, cloud=pts)))

@@ -26,10 +26,17 @@ from .common import force_option, open_workspace, workspace_option
 @click.option("--trim-split/--no-trim-split", default=None,
               help="Split Poisson's long edges before the distance trim, so the coarse surface through sparse "
                    "points is kept within the trim radius (default on; --no-trim-split: trim Poisson's vertices).")
+@click.option("--vis-free", type=int, default=None, metavar="N",
+              help="Also drop surface that at least N views saw through (in front of their confident depth "
+                   "by more than --vis-rel, and more such views than views that saw surface there; 0 = off).")
+@click.option("--vis-rel", type=float, default=None,
+              help="Relative depth tolerance of --vis-free (default 0.005 = 0.5 % of depth).")
+@click.option("--vis-conf", type=float, default=None,
+              help="Depth pixels with confidence below this say nothing to --vis-free (default 0.4).")
 @click.option("--simplify", type=int, default=None, metavar="N", help="Decimate to at most N triangles.")
 @force_option
 def command(workspace, depth, max_depth, density_drop, trim_cells, trim_spacings, trim_normals, trim_split,
-            simplify, force) -> None:
+            vis_free, vis_rel, vis_conf, simplify, force) -> None:
     """Screened Poisson surface of WS/fused.ply, trimmed to where views looked -> WS/mesh.ply.
 
     Uses the fused point normals. The octree depth follows the scene's scale; surface the points
@@ -39,7 +46,8 @@ def command(workspace, depth, max_depth, density_drop, trim_cells, trim_spacings
     from pipelines import mesh
 
     given = dict(density_drop=density_drop, trim_cells=trim_cells, trim_spacings=trim_spacings,
-                 trim_normals=trim_normals, trim_split=trim_split)
+                 trim_normals=trim_normals, trim_split=trim_split, vis_free=vis_free, vis_rel=vis_rel,
+                 vis_conf=vis_conf)
     conf = mesh.MeshConf(depth=depth, max_depth=max_depth, simplify=simplify,
                          **{k: v for k, v in given.items() if v is not None})
     mesh.run(open_workspace(workspace), conf, force=force)

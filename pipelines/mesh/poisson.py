@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import log
+from .visibility import Views
 
 
 @dataclass
@@ -73,6 +74,14 @@ class SurfaceParams:
     them: a speck is the surface around a lone fused point, mostly right (object:51 320x240: the
     seen GT that only the cloud covered lies 14 mm from such points, whose own error is 5.6 mm;
     dropping specks under 10 triangles cost 2.5 points of completeness for 0.07 % of far area)."""
+    vis_free: int = 0
+    """Drop a vertex when at least this many views saw through it (it lies in front of their
+    confident depth by more than ``vis_rel``: space those views saw empty) and more of them did so
+    than saw a surface there; 0 = off. Needs the views (the stage passes the workspace's)."""
+    vis_rel: float = 0.005
+    """Relative depth tolerance of the view tests (the depth maps' median error is ~0.5 % of depth)."""
+    vis_conf: float = 0.4
+    """Depth pixels with confidence below this say nothing in the view tests (fusion's default)."""
     simplify: int | None = None
     """Triangle budget (quadric decimation); None = keep Poisson's resolution."""
 
@@ -134,11 +143,13 @@ def voxel_average(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, 
 
 
 def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: SurfaceParams,
-            threads: int | None = None) -> dict:
+            threads: int | None = None, views: Views | None = None) -> dict:
     """Screened Poisson surface of an oriented cloud, trimmed to where the points are.
 
     xyz [N,3] float, normals [N,3] (unit, any orientation consistent with the outside), rgb [N,3]
-    uint8 or None; threads for the solve (None = every core; not part of the result's definition).
+    uint8 or None; threads for the solve (None = every core; not part of the result's definition);
+    views: a callable giving a fresh pass over the depth views (visibility.DepthView), needed when
+    ``vis_free`` is on.
     Returns dict(vertices [V,3] f32, triangles [T,3] i32, colors [V,3] u8 or None,
     vertex_normals [V,3] f32, stats) where stats holds the scale, depth and what each trim removed.
     """
@@ -193,8 +204,11 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     v_split = len(verts) - v_poisson
     far = _far_from_points(verts, tx, cell, p, tree)
     sparse = dens < np.median(dens[:v_poisson]) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)
+    drop, seen_through = far | sparse, 0
+    if p.vis_free > 0:
+        drop, seen_through = _seen_through(verts, drop, views, p)
     mesh = _o3d_mesh(verts, tris, vcol)
-    mesh.remove_vertices_by_mask(far | sparse)
+    mesh.remove_vertices_by_mask(drop)
     askew = 0
     if p.trim_normals > 0 and len(mesh.triangles):
         # on the trimmed surface: its vertex normals no longer lean towards cut-away sheets
@@ -230,9 +244,24 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
         spacing=spacing, extent=extent, depth=depth, depth_from_scale=wanted, cell=cell,
         poisson_vertices=v_poisson, poisson_triangles=t_poisson, split_vertices=v_split,
         trimmed_far=int(far.sum()), trimmed_sparse=int((sparse & ~far).sum()), trimmed_askew=askew,
+        trimmed_seen_through=seen_through,
         triangles_after_trim=t_trimmed,
         vertices=len(out["vertices"]), triangles=len(out["triangles"]), seconds=seconds)
     return out
+
+
+def _seen_through(verts: np.ndarray, drop: np.ndarray, views: Views | None, p: SurfaceParams):
+    """The trims' verdict [V] bool (True = drop) with the free-space test added: (drop, how many
+    vertices it added). A vertex goes when at least ``vis_free`` views saw through it and more
+    views saw through it than saw surface there (one wrong depth map must not carve a surface the
+    others see)."""
+    from .visibility import evidence
+
+    if views is None:
+        raise ValueError("vis_free needs the depth views (surface(..., views=...))")
+    support, through = evidence(verts, views(), p.vis_rel)
+    gone = ~drop & (through >= p.vis_free) & (through > support)
+    return drop | gone, int(gone.sum())
 
 
 def _split_long_edges(verts: np.ndarray, tris: np.ndarray, colors: np.ndarray | None, dens: np.ndarray,

@@ -59,6 +59,15 @@ def _preview_camera(ws: Workspace, stats_views: list[int] | None):
     return cam, hw
 
 
+def depth_views(ws: Workspace, conf: MeshConf):
+    """The workspace's depth views for the view tests (a fresh pass per call), or None when they are off."""
+    from .visibility import workspace_views
+
+    if conf.vis_free <= 0:
+        return None
+    return lambda: workspace_views(ws, conf.vis_conf)
+
+
 @exclusive
 def run(ws: Workspace, conf: MeshConf | None = None, force: bool = False) -> StageResult:
     """The mesh stage: WS/fused.ply -> WS/mesh.ply and WS/mesh/preview.png; ran or cached."""
@@ -75,6 +84,10 @@ def run(ws: Workspace, conf: MeshConf | None = None, force: bool = False) -> Sta
         raise GomvsError(f"--trim-cells {conf.trim_cells}: give a positive radius in cells (default 1.5)")
     if not 0 <= conf.trim_normals <= 1:  # a mean |cos|: above 1 would drop every triangle
         raise GomvsError(f"--trim-normals {conf.trim_normals}: give a mean |cos| between 0 (off) and 1")
+    if conf.vis_free < 0 or not 0 < conf.vis_rel < 1 or not 0 <= conf.vis_conf <= 1:
+        raise GomvsError(f"--vis-free {conf.vis_free} --vis-rel {conf.vis_rel} --vis-conf {conf.vis_conf}: give a view "
+                         "count >= 0 (0 = off), a relative depth tolerance between 0 and 1 (0.005 = 0.5 % of depth) "
+                         "and a confidence between 0 and 1")
     fuse_key = ws.require_key("fuse", f"there is no fused cloud to mesh; run `gomvs fuse -w {ws.root}` first")
     if not ws.fused_path.exists():
         raise GomvsError(f"{ws.fused_path}: missing although fusion ran; run `gomvs fuse -w {ws.root} --force`")
@@ -90,7 +103,7 @@ def run(ws: Workspace, conf: MeshConf | None = None, force: bool = False) -> Sta
         raise GomvsError(f"{ws.fused_path}: only {len(cloud['xyz'])} points, too few for a surface; "
                          "fuse more views or loosen the fusion thresholds")
     with log.status(f"meshing {len(cloud['xyz']):,} points (screened Poisson)"):
-        m = surface(cloud["xyz"], cloud["normals"], cloud.get("rgb"), conf)
+        m = surface(cloud["xyz"], cloud["normals"], cloud.get("rgb"), conf, views=depth_views(ws, conf))
     del cloud
     if len(m["triangles"]) == 0:
         raise GomvsError(f"{ws.fused_path}: the trimmed surface is empty; raise --trim-cells (now {conf.trim_cells}) "

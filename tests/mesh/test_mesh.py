@@ -181,6 +181,19 @@ def test_mesh_cache_and_option_change(mesh_chain, tmp_path):
     man3 = json.loads((ws / "mesh" / "manifest.json").read_text())
     assert r.exit_code == 0 and man3["options"]["trim_split"] is False and man3["key"] not in (key, man2["key"]), r.output
     assert man3["stats"]["split_vertices"] == 0
+    # the free-space test reads the workspace's depth maps; off (0) is the rule before it
+    assert man3["options"]["vis_free"] == 0 and man3["stats"]["trimmed_seen_through"] == 0
+    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000", "--no-trim-split", "--vis-free", "1",
+                                 "--vis-rel", "0.002"])
+    man4 = json.loads((ws / "mesh" / "manifest.json").read_text())
+    assert r.exit_code == 0 and man4["options"]["vis_free"] == 1 and man4["key"] != man3["key"], r.output
+    assert man4["options"]["vis_rel"] == 0.002 and man4["stats"]["trimmed_seen_through"] > 0
+
+
+@pytest.mark.parametrize("option", [["--vis-free", "-1"], ["--vis-rel", "0"], ["--vis-conf", "1.5"]])
+def test_view_test_options_out_of_range_are_one_line(tmp_path, option):
+    line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(tmp_path / "ws"), *option]))
+    assert f"{option[0]} {float(option[1]) if option[0] != '--vis-free' else int(option[1])}" in line
 
 
 def _one_error_line(r) -> str:
