@@ -19,7 +19,7 @@ RSS of that process (load average printed beside it: the machine is shared).
     python benchmarks/bench_mesh.py --workspaces ws=scene ...   # remesh existing chains of synth scenes
     python benchmarks/bench_mesh.py --workspaces ws=scene --variants '{"trim_cells": 2.25}' '{"max_depth": 12}'
         # + other mesh options on the same clouds (one line each, the stage's mesh.ply is not touched)
-    python benchmarks/bench_mesh.py --points 5000000 --repeat 3 --modes default single-d10
+    python benchmarks/bench_mesh.py --points 5000000 --repeat 3 --modes default density-trim
     python benchmarks/bench_mesh.py --report WS --repeat 5   # report.html from scratch vs reused pictures
     python benchmarks/bench_mesh.py --screenshot /tmp/report.png --scenes object:5   # + report.html in Chromium
 """
@@ -167,6 +167,8 @@ MODES = {
     "default": (dict(), None),
     # as landed before: no cell budget (depth 10 at 5 M points), Poisson on one thread in-process
     "single-d10": (dict(max_cells=10 ** 12), 1),
+    # the default before the density trim was turned off (2 octree levels below the median)
+    "density-trim": (dict(density_drop=2.0), None),
 }
 
 

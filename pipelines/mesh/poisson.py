@@ -9,10 +9,10 @@
    resolve below its cell (it wants ~1.5 samples per finest node), and averaging also lowers the
    noise, so a 5 M-point cloud shrinks to what the octree can use.
 3. Screened Poisson (Kazhdan & Hoppe 2013, via Open3D), point normals as fused.
-4. Trim. Poisson closes every surface, so it invents sheets where no view looked. Vertices whose
-   Poisson density (the octree depth of the samples that support them) is ``density_drop`` levels
-   below the median go (a relative test: a fixed quantile would always cut that share, even off a
-   fully seen surface), and so does every vertex farther than ``trim_cells`` cells from the nearest
+4. Trim. Poisson closes every surface, so it invents sheets where no view looked. With
+   ``density_drop``, vertices whose Poisson density (the octree depth of the samples that support
+   them) is that many levels below the median go (a relative test: a fixed quantile would always
+   cut that share, even off a fully seen surface; off by default), and so does every vertex farther than ``trim_cells`` cells from the nearest
    input point (what Poisson got: the points or their per-cell averages), after Poisson's edges
    longer than that radius are split (its octree is coarse where points are sparse, and a vertex
    test on triangles several cells wide would drop the surface through those points); with ``trim_spacings``
@@ -48,9 +48,12 @@ class SurfaceParams:
     fills more at the depth its scale asks for is meshed one level coarser, and so on."""
     cell_spacings: float = 1.0
     """Finest Poisson cell at most this many sample spacings (automatic depth): ~1 sample per cell."""
-    density_drop: float = 2.0
+    density_drop: float = 0.0
     """Drop vertices whose Poisson density is this many octree levels below the median (support
-    ~4x sparser than typical); 0 = no density trim."""
+    ~4x sparser than typical at 2, the value before); 0 = no density trim (the default): with the
+    edge split the distance trim already keeps surface only within 1.5 cells of a point, and the
+    density trim cut the surface through sparse right points (object:61 640x480: of the seen GT
+    only the cloud covered, the untrimmed Poisson covered 72 %, the density trim alone kept 9 %)."""
     trim_cells: float = 1.5
     """Drop vertices farther than this many cells from the nearest input point."""
     trim_split: bool = True
