@@ -262,8 +262,10 @@ def _seen_through(verts: np.ndarray, drop: np.ndarray, views: Views | None, p: S
 
     if views is None:
         raise ValueError("vis_free needs the depth views (surface(..., views=...))")
-    support, through = evidence(verts, views(), p.vis_rel)
-    gone = ~drop & (through >= p.vis_free) & (through > support)
+    left = np.flatnonzero(~drop)  # only what the other trims keep: the rest goes anyway
+    support, through = evidence(verts[left], views(), p.vis_rel)
+    gone = np.zeros_like(drop)
+    gone[left[(through >= p.vis_free) & (through > support)]] = True
     return drop | gone, int(gone.sum())
 
 
