@@ -53,8 +53,8 @@ class ClassicConf:
     wins only where its score (ZNCC + geo_weight per agreeing source) beats the others' by this
     much. 0 = all candidates alike (the method before). With sources=8 and extra_vis "confirm",
     0.3 against sources=4 (development seeds, 640x480, 16 views, pass 3 on; F@1/2/5, GT pixels
-    within 1 %): room hard 8521 0.571/0.722/0.846, 0.757 -> 0.586/0.731/0.852, 0.771 (sources=8
-    alone 0.594/0.733/0.849, 0.772; measured with extra_reach 0); street hard 8511
+    within 1 %): room hard 8521 0.571/0.722/0.846, 0.757 -> 0.593/0.736/0.855, 0.778 (sources=8
+    alone 0.594/0.733/0.849, 0.772; margin 0.15 0.594/0.736/0.853, 0.778); street hard 8511
     0.440/0.600/0.741, 0.704 -> 0.470/0.616/0.748, 0.747 (alone 0.474/0.618/0.747, 0.749); object
     hard 8501 0.636/0.737/0.841, 0.692 -> 0.647/0.743/0.843, 0.717 (alone 0.638/0.732/0.828,
     0.712). The `walls` room (test_classic_planar's, 320x240, 8 views), within 1 % / median:
