@@ -60,7 +60,9 @@ class ClassicConf:
     0.712). The `walls` room (test_classic_planar's, 320x240, 8 views), within 1 % / median:
     sources=4 0.485 / 1.22 %, sources=8 0.455 / 2.17 %, + confirm 0.464 / 1.83 %, + margin 0.15
     0.470 / 1.62 %, + margin 0.3 0.478 / 1.37 %. Pass 2 + 3 cost ~2 CPU-s more per view than with
-    4 sources (load 12). Not the default yet: the real sets and the held-out scenes are unmeasured."""
+    4 sources (load 12). Not the default: DTU scan 24 800x600 mask precision / coverage 0.966 / 0.961
+    -> 0.965 / 0.965 at 694 -> 1373 MB; HoloLens confident 0.593 -> 0.753 but median 3.02 -> 3.39 %,
+    within 5 % 0.651 -> 0.628; held-out scenes unmeasured."""
     extra_vis: str = "all"
     """Pass 2, sources past the best `sweep_sources`: "all" = they score every candidate and every
     PatchMatch plane like the sweep's (the method before); "confirm" = only where their own pass-1
