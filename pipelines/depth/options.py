@@ -126,9 +126,12 @@ def options_of(conf: DepthConf, method: str) -> dict:
 
 
 def _read_fields(resolved: dict, n_sources: int) -> dict:
-    """The resolved ClassicConf with each field the method does not read under these options set to
-    its default, and each field it reads as its effective value, so that two runs that compute the
-    same maps share one key and the defaults' key stays as it was (review 7, item 7)."""
+    """The resolved ClassicConf with the fields below set to what they mean for the maps: `sources`
+    and `sweep_sources` to their effective counts, the third pass's fields (without a third pass),
+    `sweep_sources` (one pass) and `extra_*` (no sources past the sweep's) to their defaults, so that
+    two runs that compute the same maps share one key (review 7, item 7), and the defaults' key stays
+    as it was. Other unread fields stay in as given (e.g. `fusion_threshold`, which goes to the
+    manifest that fusion reads)."""
     from .classic.options import ClassicConf
 
     default = asdict(ClassicConf())
@@ -144,7 +147,17 @@ def _read_fields(resolved: dict, n_sources: int) -> dict:
                    ["extra_reach"] if out["extra_vis"] == "all" or not out["refine"] else [])
     for k in unread:
         out[k] = default[k]
+    # A field added after the key's first format, at the value that computes what keys without it
+    # computed, is left out, so adding it does not re-key every cached workspace (review 8, item 1).
+    for k, same_as_before in ADDED_FIELDS.items():
+        if out.get(k) == same_as_before:
+            out.pop(k)
     return out
+
+
+# ClassicConf fields newer than the depth key they would otherwise change, each with its old behaviour
+# (not its default: a later default that computes something else must re-key).
+ADDED_FIELDS = {"extra_vis": "all", "extra_reach": 3, "extra_margin": 0.0}
 
 
 def validate(conf: DepthConf) -> None:

@@ -333,6 +333,18 @@ def test_options_the_method_does_not_read_share_one_depth_key():
     assert key("classic-sweep", num_views=9) != key("classic-sweep")
 
 
+def test_the_default_training_free_key_is_pinned():
+    """Every cached workspace of the default method is keyed by this: a new ClassicConf field (or a
+    key change) that leaves the maps as they were must leave it as it is too. Change the pin only with
+    a default that really computes something else (then every classic workspace recomputes)."""
+    from pipelines.workspace import stage_key
+
+    conf = depth_stage.DepthConf()
+    conf = replace(conf, num_views=depth_stage.views_per_sample(conf, "classic"))
+    key = stage_key("depth", depth_stage.options_of(conf, "classic"), {"sfm": "S", "normals": "N"})
+    assert key.startswith("12d3e89bea72"), key  # the key of 4e9ddd0 (session 7's final main)
+
+
 def classic_default(name: str):
     from pipelines.depth.classic.options import ClassicConf
 
