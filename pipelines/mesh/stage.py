@@ -19,10 +19,13 @@ from .poisson import SurfaceParams, surface
 
 @dataclass
 class MeshConf(SurfaceParams):
-    """Options of `gomvs mesh`: the method's parameters, all of them in the cache key."""
+    """Options of `gomvs mesh`: the method's parameters, in the cache key as they act."""
 
     def options(self) -> dict:
-        return asdict(self)
+        opts = asdict(self)
+        if self.vis_free == 0:  # the free-space test is off: its tolerances are not read (review 8, item 3)
+            opts["vis_rel"], opts["vis_conf"] = SurfaceParams.vis_rel, SurfaceParams.vis_conf
+        return opts
 
 
 def write_mesh(path, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None,
@@ -106,8 +109,13 @@ def run(ws: Workspace, conf: MeshConf | None = None, force: bool = False) -> Sta
         m = surface(cloud["xyz"], cloud["normals"], cloud.get("rgb"), conf, views=depth_views(ws, conf))
     del cloud
     if len(m["triangles"]) == 0:
-        raise GomvsError(f"{ws.fused_path}: the trimmed surface is empty; raise --trim-cells (now {conf.trim_cells}) "
-                         f"or --density-drop (now {conf.density_drop})")
+        # Name only the trims that are on, each in the direction that keeps more surface.
+        loosen = [f"raise --trim-cells (now {conf.trim_cells})"]
+        if conf.density_drop > 0:
+            loosen.append(f"raise --density-drop (now {conf.density_drop}) or set it to 0 (off)")
+        if conf.vis_free > 0:
+            loosen.append(f"raise --vis-free (now {conf.vis_free}) or set it to 0 (off)")
+        raise GomvsError(f"{ws.fused_path}: the trimmed surface is empty; {', or '.join(loosen)}")
     write_mesh(stage.out("mesh.ply"), m["vertices"], m["triangles"], m["colors"], m["vertex_normals"])
     cam, hw = _preview_camera(ws, (ws.manifest("fuse") or {}).get("options", {}).get("views"))
     mesh_png(stage.out("mesh", "preview.png"), m["vertices"], m["triangles"], m["colors"], cam.K, cam.extrinsic, hw)

@@ -183,6 +183,10 @@ def test_mesh_cache_and_option_change(mesh_chain, tmp_path):
     assert man3["stats"]["split_vertices"] == 0
     # the free-space test reads the workspace's depth maps; off (0) is the rule before it
     assert man3["options"]["vis_free"] == 0 and man3["stats"]["trimmed_seen_through"] == 0
+    # ...and with it off, its tolerances are not read: changing one is a cache hit, not a new solve
+    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000", "--no-trim-split", "--vis-rel", "0.02"])
+    assert r.exit_code == 0 and "cached" in r.output, r.output
+    assert json.loads((ws / "mesh" / "manifest.json").read_text())["key"] == man3["key"]
     r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000", "--no-trim-split", "--vis-free", "1",
                                  "--vis-rel", "0.002"])
     man4 = json.loads((ws / "mesh" / "manifest.json").read_text())
@@ -218,6 +222,24 @@ def test_trim_radius_not_positive_is_one_line(tmp_path, radius):
     """A radius of 0 trims every vertex; before that the edge split would cut the mesh ~40x finer."""
     line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(tmp_path / "ws"), "--trim-cells", radius]))
     assert f"--trim-cells {float(radius)}" in line and "positive" in line
+
+
+@pytest.mark.parametrize("options, names, not_named", [
+    ([], ["--trim-cells"], ["--density-drop", "--vis-free"]),  # the defaults: only the distance trim is on
+    (["--density-drop", "2", "--vis-free", "2"], ["--trim-cells", "--density-drop (now 2.0)", "--vis-free (now 2)"], [])])
+def test_empty_surface_names_only_the_trims_that_are_on(mesh_chain, tmp_path, monkeypatch, options, names, not_named):
+    """Advice to raise a trim that is off (density_drop 0) would turn it on and cut more."""
+    import pipelines.mesh.stage as mesh_stage
+
+    ws = tmp_path / "ws"
+    shutil.copytree(mesh_chain[1], ws, ignore=shutil.ignore_patterns("mesh", "mesh.ply"))
+    empty = {"vertices": np.zeros((0, 3)), "triangles": np.zeros((0, 3), int), "colors": None, "vertex_normals": None,
+             "stats": {}}
+    monkeypatch.setattr(mesh_stage, "surface", lambda *a, **k: empty)
+    line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(ws), *options]))
+    assert "trimmed surface is empty" in line
+    assert all(n in line for n in names) and not any(n in line for n in not_named), line
+    assert not (ws / "mesh.ply").exists()
 
 
 def test_cloud_without_normals_says_what_to_run(mesh_chain, tmp_path):
