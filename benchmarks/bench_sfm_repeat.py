@@ -18,6 +18,7 @@ import argparse
 import hashlib
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -64,6 +65,14 @@ def main() -> None:
     args = ap.parse_args()
     codes = [c.resolve() for c in (args.code or [ROOT])]
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench_sfm_repeat-"))
+    try:
+        _bench(args, codes, root)
+    finally:
+        if not args.keep:  # full sfm workspaces, one per run: nothing of them is wanted after the table
+            shutil.rmtree(root, ignore_errors=True)
+
+
+def _bench(args, codes: list[Path], root: Path) -> None:
     print(f"load average before: {open('/proc/loadavg').read().split()[:3]}, sfm --threads {args.threads}")
     print("set | code | run | wall s | cpu s | cams")
     print("--- | --- | --- | --- | --- | ---")

@@ -526,9 +526,10 @@ def test_photo_set_with_half_unmatched_maps_once(small, tmp_path):
     assert not info["low_first_angle"], info
 
 
-def test_repeatable_is_in_the_step_keys_and_off_keeps_the_old_ones(tmp_path):
+def test_repeatable_is_in_the_step_keys_and_off_keeps_the_old_feature_and_match_keys(tmp_path):
     """``repeatable`` changes what features, matching and mapping write, so it is in their keys (an
-    old workspace is mapped again); --no-repeatable gives the keys of the code before it."""
+    old workspace is mapped again); --no-repeatable gives the feature and match keys of the code
+    before it (not the mapping's: the focal-start rule in that key changed in the same session)."""
     from pipelines.cameras import sfm
 
     on = sfm.SfmConf(images=tmp_path)
