@@ -64,8 +64,8 @@ def run(ws: Workspace, images: Path, conf: ReconstructConf, force: bool = False)
         imp = import_scene.ImportConf(scene=images, depth=False, refine_poses=conf.refine_poses)
         cameras = lambda: import_scene.run(ws, imp, force=force)  # noqa: E731
     elif conf.refine_poses:
-        raise GomvsError(f"{images}: --refine-poses refines the cameras a scene comes with (cams/ or a COLMAP model), "
-                         "and this folder has none; SfM's own poses are bundle-adjusted already: drop --refine-poses")
+        raise GomvsError(f"{images}: --refine-poses refines the cameras a scene comes with (cams/), and this folder "
+                         "has none; SfM's own poses are bundle-adjusted already: drop --refine-poses")
     else:
         cameras = lambda: sfm.run(ws, replace(conf.sfm, images=images), force=force)  # noqa: E731
     steps = (

@@ -304,6 +304,11 @@ def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> tuple[Stag
                                                 conf.refine_intrinsics, conf.num_threads)
         for i in ids:
             write_cam(run.out("cams", f"{view_name(i)}_cam.txt"), cams[i])
+        if refined and refined.get("applied") and plan is not None and plan[0]:
+            # Review 8: maps made through the given poses, fused through moved ones, disagree by the move.
+            log.warn(f"{len(plan[0])} imported depth map(s) were made through the given poses, which --refine-poses "
+                     "moved (see the manifest's refine_poses); fuse them as they are, run `gomvs depth` for maps "
+                     "through the refined poses, or import without --refine-poses")
     if pairs is None:
         pairs = frusta_pairs()
     write_pair(run.out("pair.txt"), pairs)

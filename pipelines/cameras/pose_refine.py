@@ -9,13 +9,16 @@ The steps (COLMAP via pycolmap, run in a child process by :func:`.colmap_worker.
 1. SIFT features of every view, with its given K (PINHOLE, COLMAP's +0.5 pixel-centre convention);
 2. matches between the views, exhaustive up to ``EXHAUSTIVE_MAX`` views, else each view with the
    views the given cameras say overlap it (the import's own pair score), geometrically verified;
-3. points triangulated through the GIVEN cameras (COLMAP's point triangulator);
-4. bundle adjustment of the poses and points, intrinsics held unless asked; observations over
-   4 px / under 1.5 deg dropped (the mapper's filter), then adjusted again;
-5. the gauge: a similarity (Umeyama) that maps the refined camera centres onto the given ones, so
-   the scene stays in the given units and frame; views with too few observations keep their given
-   pose (held constant in the adjustment).
-The returned record holds each view's move (centre in scene units, rotation in degrees).
+3. points triangulated through the current cameras (COLMAP's point triangulator), then a bundle
+   adjustment of the poses and points, intrinsics held unless asked, observations over 4 px / under
+   1.5 deg dropped (the mapper's filter); this triangulate-adjust round repeats until it converges
+   (at most 10 rounds);
+4. the gauge: a similarity onto the given cameras' orientations and centres, so the scene stays in
+   the given units and frame (centres alone turned every HoloLens camera by 2.4 deg); views with too
+   few observations keep their given pose (held constant in the adjustment);
+5. the refined poses are kept only when they lower the reprojection error of the same tracks by
+   20 %; otherwise the given cameras stay as they are, byte for byte.
+The returned record holds each view's move (centre in scene units, rotation in degrees) and error.
 """
 
 from __future__ import annotations
