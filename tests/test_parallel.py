@@ -237,10 +237,16 @@ def test_killed_worker_is_replaced_and_the_result_is_the_same(scene, tmp_path, r
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def _staged_pass2(ws: Path) -> list[Path]:
+    return sorted(ws.glob(".staging/depth-*/pass2/*_conf.pfm"))
+
+
 def test_killed_driver_keeps_finished_views_and_the_rerun_computes_the_rest(scene, tmp_path, repo_dir):
+    """Killed in pass 2 (PatchMatch, the long pass: pass 3 at this size writes all 8 maps within ~20 ms,
+    too fast to kill between), the rerun keeps the staged pass-2 maps and computes only the rest."""
     ws = fresh(scene, tmp_path)
     proc = _cli(ws.root, repo_dir, "--workers", "2")
-    _wait_for(lambda: len(_staged(ws.root)) >= 2, "two views")
+    _wait_for(lambda: len(_staged_pass2(ws.root)) >= 2, "two pass-2 views")
     workers = _workers(proc.pid)
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=60)
@@ -248,14 +254,15 @@ def test_killed_driver_keeps_finished_views_and_the_rerun_computes_the_rest(scen
     _wait_for(lambda: not any(Path(f"/proc/{w}").exists() and "Z" not in _state(w) for w in workers),
               "the orphaned workers to exit", timeout=30)
     assert ws.key("depth") is None and not ws.path("depth").exists()  # not committed: not done
-    kept = {p.name: p.stat().st_mtime_ns for p in _staged(ws.root)}
-    assert 2 <= len(kept) < VIEWS
+    kept = {p.name: p.stat().st_mtime_ns for p in _staged_pass2(ws.root)}
+    assert 2 <= len(kept) < VIEWS and not _staged(ws.root)
     proc = _cli(ws.root, repo_dir, "--workers", "2")
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     m = ws.manifest("depth")
-    assert m["resumed_views"] == len(kept) and sum(w["items"] for w in m["workers"].values()) == VIEWS - len(kept)
-    assert {n: (ws.root / "depth" / n).stat().st_mtime_ns for n in kept} == kept  # kept, not recomputed
+    # pass 1 was done for every view, pass 2 only for those not kept, pass 3 for all
+    assert sum(w["items"] for w in m["workers_pass2"].values()) == VIEWS - len(kept), m["workers_pass2"]
+    assert "workers_pass1" not in m  # no pass-1 work: every view's pass-1 map was resumed from staging
     assert_same(scene, ws)
 
 
