@@ -37,18 +37,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pipelines import log  # noqa: E402
-from pipelines.cameras import import_scene, pose_refine  # noqa: E402
+from pipelines.cameras import import_scene  # noqa: E402
+from pipelines.cameras.pose_eval import aligned, depth_within, displacement, perturbed, project_gap  # noqa: E402
 from pipelines.depth import stage as depth_stage  # noqa: E402
-from pipelines.io import Camera, read_cam, read_pfm, write_cam  # noqa: E402
+from pipelines.io import read_cam, write_cam  # noqa: E402
 from pipelines.synth import render_scene  # noqa: E402
 from pipelines.workspace import Workspace  # noqa: E402
-
-
-def rotation(axis: np.ndarray, deg: float) -> np.ndarray:
-    a = axis / np.linalg.norm(axis)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    t = np.radians(deg)
-    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
 
 
 def perturb(true: Path, out: Path, n: int, deg: float, rel: float, seed: int) -> None:
@@ -57,29 +51,7 @@ def perturb(true: Path, out: Path, n: int, deg: float, rel: float, seed: int) ->
     rng = np.random.default_rng(seed)
     for v in range(n):
         c = read_cam(true / "cams" / f"{v:08d}_cam.txt")
-        R = rotation(rng.normal(size=3), deg) @ c.R
-        centre = c.center + rng.normal(size=3) / np.sqrt(3) * rel * np.mean(c.depth_range())
-        E = np.eye(4)
-        E[:3, :3], E[:3, 3] = R, -R @ centre
-        write_cam(out / "cams" / f"{v:08d}_cam.txt", Camera(E, c.K, c.depth_min, c.depth_interval, c.depth_num,
-                                                              c.depth_max))
-
-
-def displacement(true: Path, cams: list[Camera], align: bool) -> float:
-    n = len(cams)
-    gt = [read_cam(true / "cams" / f"{v:08d}_cam.txt") for v in range(n)]
-    if align:
-        cams = aligned(cams, gt)
-    rng = np.random.default_rng(0)
-    X = []
-    for v, c in enumerate(gt):
-        d = read_pfm(true / "gt" / "depth" / f"{v:08d}.pfm")
-        ys, xs = np.nonzero(d > 0)
-        k = rng.choice(len(xs), 300)
-        p = np.stack([xs[k], ys[k], np.ones(300)]) * d[ys[k], xs[k]]
-        X.append((c.R.T @ (np.linalg.inv(c.K) @ p - c.t[:, None])).T)
-    X = np.concatenate(X).T
-    return float(np.median(np.concatenate([project_gap(a, b, X) for a, b in zip(gt, cams)])))
+        write_cam(out / "cams" / f"{v:08d}_cam.txt", perturbed(c, rng, deg, rel))
 
 
 def dtu(args) -> None:
@@ -97,12 +69,7 @@ def dtu(args) -> None:
     rng = np.random.default_rng(1)
     true = [read_cam(scene / "cams" / f"{v:08d}_cam.txt") for v in ids]
     for v, c in zip(ids, true):
-        R = rotation(rng.normal(size=3), args.deg) @ c.R
-        centre = c.center + rng.normal(size=3) / np.sqrt(3) * args.rel * np.mean(c.depth_range())
-        E = np.eye(4)
-        E[:3, :3], E[:3, 3] = R, -R @ centre
-        write_cam(bad / "cams" / f"{v:08d}_cam.txt", Camera(E, c.K, c.depth_min, c.depth_interval, c.depth_num,
-                                                              c.depth_max))
+        write_cam(bad / "cams" / f"{v:08d}_cam.txt", perturbed(c, rng, args.deg, args.rel))
     meta = json.loads((scene / "meta.json").read_text())
     u = rng.normal(size=(3000, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
@@ -125,36 +92,6 @@ def dtu(args) -> None:
     print(f"DTU scan 24, cams perturbed {args.deg} deg / {100 * args.rel:.1f} % of the depth: px {out['given'][0]:.2f} "
           f"-> {out['refined'][0]:.2f}, relative {out['given'][1]:.2f} -> {out['refined'][1]:.2f}; reprojection error "
           f"{m['error_given_px']:.3f} -> {m['error_after_px']:.3f} px in {m['rounds']} rounds, applied {m['applied']}")
-
-
-def aligned(cams: list[Camera], gt: list[Camera]) -> list[Camera]:
-    """``cams`` moved by the similarity that best puts them on ``gt`` (pose_refine's gauge fit)."""
-    s, R, t = pose_refine.gauge(np.array([c.R for c in cams]), np.array([c.center for c in cams]),
-                                np.array([c.R for c in gt]), np.array([c.center for c in gt]))
-    out = []
-    for c in cams:
-        E = np.eye(4)
-        E[:3, :3] = c.R @ R.T
-        E[:3, 3] = s * c.t - E[:3, :3] @ t
-        out.append(Camera(E, c.K, c.depth_min, c.depth_interval))
-    return out
-
-
-def project_gap(a: Camera, b: Camera, X: np.ndarray) -> np.ndarray:
-    """Pixel distances between where cams a and b project world points X [3, P] (both in front)."""
-    pa, pb = a.K @ (a.R @ X + a.t[:, None]), b.K @ (b.R @ X + b.t[:, None])
-    ok = (pa[2] > 0) & (pb[2] > 0)
-    return np.linalg.norm(pa[:2, ok] / pa[2, ok] - pb[:2, ok] / pb[2, ok], axis=0)
-
-
-def within(ws: Workspace, true: Path, views: list[int]) -> float:
-    hit = tot = 0
-    for v in views:
-        d, g = read_pfm(ws.path("depth", f"{v:08d}.pfm")), read_pfm(true / "gt" / "depth" / f"{v:08d}.pfm")
-        m = g > 0
-        hit += int((np.abs(d[m] - g[m]) < 0.01 * g[m]).sum())
-        tot += int(m.sum())
-    return hit / max(tot, 1)
 
 
 def main() -> None:
@@ -207,7 +144,7 @@ def main() -> None:
                 conf = depth_stage.DepthConf(method="classic-sweep", device="cpu", num_views=4, views=[0, 3])
                 for m, w in wss.items():
                     depth_stage.run(w, conf)
-                    r[f"w1_{m}"] = within(w, true, [0, 3])
+                    r[f"w1_{m}"] = depth_within(w, true, [0, 3])
             rows.append(r)
             err = f"{r['err_given']:.2f}->{r['err_refined']:.2f}" + ("" if r["applied"] else "*")
             print(f"{name:<22}{r['px_given']:>9.2f}{r['px_refined']:>8.2f}{r['rel_given']:>10.2f}{r['rel_refined']:>8.2f}"

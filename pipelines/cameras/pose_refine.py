@@ -78,6 +78,14 @@ def gauge(R_new: np.ndarray, c_new: np.ndarray, R_given: np.ndarray, c_given: np
     return s, R, c_given.mean(0) - s * R @ c_new.mean(0)
 
 
+def moved_pose(E: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R_c', t_c') of the world->camera pose E [4,4] after world' = s R world + t: a camera
+    x = R_c world + t_c becomes x' = s R_c world + s t_c, i.e. R_c' = R_c R^T and t_c' = s t_c - R_c' t
+    (depth scales by s)."""
+    Rc = E[:3, :3] @ R.T
+    return Rc, s * E[:3, 3] - Rc @ t
+
+
 def view_errors(rec, ids: list[int]) -> np.ndarray:
     """Mean reprojection error (px) of each image's observations in ``rec`` (PINHOLE cameras)."""
     out = []
@@ -243,12 +251,9 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
     new_c = np.array([-E[:3, :3].T @ E[:3, 3] for E in new_E])
     s, R, t = gauge(np.array([new_E[k][:3, :3] for k in free]), new_c[free],
                     np.array([Es[k][:3, :3] for k in free]), given_c[free])
-    # world' = s R world + t; a camera x = R_c world + t_c becomes x' = s R_c world + s t_c, i.e.
-    # R_c' = R_c R^T and t_c' = s t_c - R_c' t (depth scales by s).
     out_E, out_K, views = [], [], []
     for k, (i, E) in enumerate(zip(ids, new_E)):
-        Rc = E[:3, :3] @ R.T
-        tc = s * E[:3, 3] - Rc @ t
+        Rc, tc = moved_pose(E, s, R, t)
         if k not in free:
             Rc, tc = Es[k][:3, :3], Es[k][:3, 3]
         # the move the refinement makes (recorded also when it is not kept)

@@ -6,7 +6,6 @@ the true cams do, and the depth made through them must be closer to GT."""
 from __future__ import annotations
 
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,18 +14,12 @@ from click.testing import CliRunner
 from gomvs_cli.main import cli
 from pipelines.cameras import pose_refine
 from pipelines.cameras.import_scene import ImportConf, _key_options
+from pipelines.cameras.pose_eval import depth_within, displacement, perturbed, rotation
 from pipelines.depth import stage as depth_stage
-from pipelines.io import Camera, read_cam, read_pfm, write_cam
+from pipelines.io import read_cam, write_cam
 from pipelines.workspace import Workspace
 
 N, SIZE = 10, (320, 240)
-
-
-def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
-    a = axis / np.linalg.norm(axis)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    t = np.radians(deg)
-    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
 
 
 @pytest.fixture(scope="module")
@@ -41,65 +34,12 @@ def scenes(tmp_path_factory):
     rng = np.random.default_rng(7)
     for v in range(N):
         c = read_cam(true / "cams" / f"{v:08d}_cam.txt")
-        R = _rot(rng.normal(size=3), 0.5) @ c.R
-        centre = c.center + rng.normal(size=3) / np.sqrt(3) * 0.01 * np.mean(c.depth_range())
-        E = np.eye(4)
-        E[:3, :3], E[:3, 3] = R, -R @ centre
-        write_cam(bad / "cams" / f"{v:08d}_cam.txt", Camera(E, c.K, c.depth_min, c.depth_interval, c.depth_num,
-                                                              c.depth_max))
+        write_cam(bad / "cams" / f"{v:08d}_cam.txt", perturbed(c, rng, 0.5, 0.01))
     return true, bad
 
 
 def _gomvs(*args):
     return CliRunner().invoke(cli, ["-q", *map(str, args)])
-
-
-def _aligned(cams: list[Camera], gt: list[Camera]) -> list[Camera]:
-    """``cams`` moved by the similarity that best puts them on ``gt`` (the gauge fit of pose_refine)."""
-    s, R, t = pose_refine.gauge(np.array([c.R for c in cams]), np.array([c.center for c in cams]),
-                                np.array([c.R for c in gt]), np.array([c.center for c in gt]))
-    out = []
-    for c in cams:
-        E = np.eye(4)
-        E[:3, :3] = c.R @ R.T
-        E[:3, 3] = s * c.t - E[:3, :3] @ t
-        out.append(Camera(E, c.K, c.depth_min, c.depth_interval))
-    return out
-
-
-def _displacement(true: Path, cams: list[Camera], align: bool = False) -> float:
-    """Median pixel distance between where the true cams and ``cams`` project the true surface (GT
-    depth of every view, back-projected), over every view. Without ``align`` as a user gets them;
-    with it after the best similarity onto the truth (the error of the cams relative to each other,
-    which is what depth sees)."""
-    rng = np.random.default_rng(0)
-    gt = [read_cam(true / "cams" / f"{v:08d}_cam.txt") for v in range(N)]
-    cams = _aligned(cams, gt) if align else cams
-    X = []
-    for v, c in enumerate(gt):
-        d = read_pfm(true / "gt" / "depth" / f"{v:08d}.pfm")
-        ys, xs = np.nonzero(d > 0)
-        k = rng.choice(len(xs), 300)
-        p = np.stack([xs[k], ys[k], np.ones(300)]) * d[ys[k], xs[k]]
-        X.append((c.R.T @ (np.linalg.inv(c.K) @ p - c.t[:, None])).T)
-    X = np.concatenate(X).T
-    out = []
-    for a, b in zip(gt, cams):
-        pa, pb = a.K @ (a.R @ X + a.t[:, None]), b.K @ (b.R @ X + b.t[:, None])
-        ok = (pa[2] > 0) & (pb[2] > 0)
-        out.append(np.linalg.norm(pa[:2, ok] / pa[2, ok] - pb[:2, ok] / pb[2, ok], axis=0))
-    return float(np.median(np.concatenate(out)))
-
-
-def _depth_within(ws: Workspace, true: Path, views: list[int]) -> float:
-    """Share of GT pixels of ``views`` whose depth is within 1 %."""
-    hit = tot = 0
-    for v in views:
-        d, g = read_pfm(ws.path("depth", f"{v:08d}.pfm")), read_pfm(true / "gt" / "depth" / f"{v:08d}.pfm")
-        m = g > 0
-        hit += int((np.abs(d[m] - g[m]) < 0.01 * g[m]).sum())
-        tot += int(m.sum())
-    return hit / tot
 
 
 def test_refined_poses_are_closer_to_the_truth_and_give_better_depth(scenes, tmp_path):
@@ -109,8 +49,8 @@ def test_refined_poses_are_closer_to_the_truth_and_give_better_depth(scenes, tmp
         assert r.exit_code == 0, r.output
     given, refined = Workspace(tmp_path / "given"), Workspace(tmp_path / "refined")
     given_cams, refined_cams = [given.camera(v) for v in range(N)], [refined.camera(v) for v in range(N)]
-    before, after = _displacement(true, given_cams), _displacement(true, refined_cams)
-    rel_before, rel_after = _displacement(true, given_cams, True), _displacement(true, refined_cams, True)
+    before, after = displacement(true, given_cams), displacement(true, refined_cams)
+    rel_before, rel_after = displacement(true, given_cams, True), displacement(true, refined_cams, True)
     print(f"displacement {before:.2f} -> {after:.2f} px, relative {rel_before:.2f} -> {rel_after:.2f} px")
     # What stays as given is mostly the gauge: the similarity to the perturbed centres and
     # orientations carries their mean error (about 1/sqrt(views) of it).
@@ -129,7 +69,7 @@ def test_refined_poses_are_closer_to_the_truth_and_give_better_depth(scenes, tmp
     conf = depth_stage.DepthConf(method="classic-sweep", device="cpu", num_views=4, views=[0, 3])
     depth_stage.run(given, conf)
     depth_stage.run(refined, conf)
-    w_given, w_refined = _depth_within(given, true, [0, 3]), _depth_within(refined, true, [0, 3])
+    w_given, w_refined = depth_within(given, true, [0, 3]), depth_within(refined, true, [0, 3])
     print(f"depth within 1 %: {w_given:.3f} -> {w_refined:.3f}")
     assert w_refined > w_given + 0.1, (w_given, w_refined)
 
@@ -174,9 +114,9 @@ def test_gauge_recovers_a_similarity_on_a_straight_path():
     """The gauge from orientations + centres is exact on a straight camera path, where the centres
     alone leave the rotation about the path free."""
     rng = np.random.default_rng(3)
-    Rs = np.array([_rot(rng.normal(size=3), rng.uniform(0, 90)) for _ in range(6)])
+    Rs = np.array([rotation(rng.normal(size=3), rng.uniform(0, 90)) for _ in range(6)])
     cs = np.outer(np.linspace(0, 1, 6), [1.0, 0.2, 0.0])  # collinear centres
-    s, R, t = 1.7, _rot(np.array([0.3, 1.0, -0.2]), 25.0), np.array([0.5, -2.0, 3.0])
+    s, R, t = 1.7, rotation(np.array([0.3, 1.0, -0.2]), 25.0), np.array([0.5, -2.0, 3.0])
     # world_given = s R world_new + t: a camera's world->camera rotation becomes R_c R^T
     new_R = np.array([Rc @ R for Rc in Rs])
     new_c = (cs - t) @ R / s
