@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from pipelines.synth.geometry import KINDS
+from pipelines.synth.look import LOOKS
 
 
 @click.command("synth")
@@ -27,8 +28,12 @@ from pipelines.synth.geometry import KINDS
 @click.option("--path", "path", default="orbit", show_default=True, metavar="orbit|forward[:KEY=V,...]",
               help="Camera path: orbit (around / along the scene) or forward (a hand-held video walking towards it); "
                    "forward:travel=0.5,turn=30,pan=20,dist=2 sets its speed, curve, gaze sweep and distance.")
+@click.option("--look", "look", default="plain", show_default=True, metavar="|".join(LOOKS),
+              help="How it looks: albedo, pattern, exposure between views (dark, lowcontrast, stripes, walls, "
+                   "exposure, hard), and a real camera with glossy materials (photo, hard-photo: highlights, "
+                   "lens blur, vignetting, sensor noise, JPEG).")
 def command(out: Path, kind: str, views: int, size: tuple[int, int], seed: int, textureless: bool,
-            points: int, noise: float, path: str) -> None:
+            points: int, noise: float, path: str, look: str) -> None:
     """Render a synthetic scene into OUT: images/, cams/, pair.txt and exact GT in gt/.
 
     \b
@@ -44,5 +49,7 @@ def command(out: Path, kind: str, views: int, size: tuple[int, int], seed: int, 
         raise GomvsError(f"--points {points}: must be at least 1")
     if noise < 0:
         raise GomvsError(f"--noise {noise}: must be >= 0")
+    if look not in LOOKS:
+        raise GomvsError(f"--look {look}: unknown look; choose one of {', '.join(LOOKS)}")
     render_scene(out, kind=kind, views=views, size=size, seed=seed, textureless=textureless,
-                 points=points, noise_sigma=noise, path=path)
+                 points=points, noise_sigma=noise, path=path, look=look)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..io import Camera
-from .look import restyle
+from .look import camera_encoded, camera_linear, restyle
 
 _MASK32 = np.uint32(0xFFFFFFFF)
 
@@ -136,10 +136,13 @@ def _rays(scene, cam: Camera, w: int, h: int):
 
 
 def render_view(scene, cam: Camera, size: tuple[int, int], shadows: bool = True, noise_sigma: float = 0.0,
-                rng: np.random.Generator | None = None, gain: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                rng: np.random.Generator | None = None, gain: np.ndarray | None = None,
+                camera_rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
     """One view: image [H,W,3] uint8, depth [H,W] f32 (0 = miss), normal [3,H,W] f32 (camera frame,
     facing the camera; 0 = miss), part [H,W] int32 (-1 = miss), plane [H,W] int32 (-1 = not flat).
-    ``gain`` [3]: this view's exposure x white balance on linear RGB (synth.look), None = 1."""
+    ``gain`` [3]: this view's exposure x white balance on linear RGB (synth.look), None = 1.
+    ``camera_rng``: the view's own stream for the look's sensor noise (the ``noise_sigma`` draws from
+    ``rng`` stay as they were). GT depth and normals are the exact surface's whatever the look."""
     import open3d as o3d
 
     w, h = size
@@ -185,6 +188,15 @@ def render_view(scene, cam: Camera, size: tuple[int, int], shadows: bool = True,
 
     img = np.empty((h * w, 3), np.float32)
     img[idx] = col * shade[:, None] * scene.light_color.astype(np.float32)
+    look = getattr(scene, "look", None)
+    if look is not None and look.specular > 0 and len(idx):
+        # Blinn-Phong: the half vector between light and eye moves with the camera, so the highlight
+        # is not where the other views see it (ndotl is 0 in shadow: no highlight there)
+        v = -d_hit / np.linalg.norm(d_hit, axis=1, keepdims=True)
+        half = v + scene.light_dir[None]
+        half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-12)
+        spec = look.specular * np.clip(np.einsum("ij,ij->i", n_world, half), 0, None) ** look.shininess
+        img[idx] += ((spec * (ndotl > 0))[:, None] * scene.light_color).astype(np.float32)
     # background: a smooth sky gradient by ray direction (at infinity, so consistent across views)
     miss = np.flatnonzero(~np.isfinite(t))
     if len(miss):
@@ -193,10 +205,16 @@ def render_view(scene, cam: Camera, size: tuple[int, int], shadows: bool = True,
         img[miss] = scene.sky[0] * (1 - up) + scene.sky[1] * up
     if gain is not None:
         img *= gain
+    camera = look is not None and (look.blur > 0 or look.vignette > 0 or look.sensor_noise > 0)
+    if camera:
+        img = camera_linear(look, img.reshape(h, w, 3), np.asarray(cam.K, np.float64),
+                            camera_rng or np.random.default_rng(0)).reshape(-1, 3)
     out = _SRGB_LUT[(np.clip(img, 0, 1) * (len(_SRGB_LUT) - 1)).astype(np.int32)]
     if noise_sigma > 0:
         out = out + (rng or np.random.default_rng()).normal(0, noise_sigma, out.shape)
     image = np.clip(np.round(out), 0, 255).astype(np.uint8).reshape(h, w, 3)
+    if look is not None and look.jpeg:
+        image = camera_encoded(look, image)
     return {"image": image, "depth": depth.reshape(h, w), "normal": normal.reshape(3, h, w),
             "part": part.reshape(h, w), "plane": plane.reshape(h, w)}
 
@@ -215,7 +233,10 @@ def render_views(scene, cams: list[Camera], size: tuple[int, int], shadows: bool
     """
     w, h = int(size[0]), int(size[1])
     rng = np.random.default_rng(seed)
-    outs = [render_view(scene, c, (w, h), shadows, noise_sigma, rng) for c in cams]
+    look = getattr(scene, "look", None)
+    outs = [render_view(scene, c, (w, h), shadows, noise_sigma, rng,
+                        None if look is None else look.view_gain(seed, i), np.random.default_rng([int(seed), 59, i]))
+            for i, c in enumerate(cams)]
     part = np.stack([o["part"] for o in outs])
     return {
         "images": np.stack([o["image"] for o in outs]),

@@ -260,7 +260,8 @@ def _write(root: Path, scene: Scene, cams: list[io.Camera], size, seed, n_points
     depth = np.zeros((V, h, w), np.float32)
     planar_flags, textureless_flags = scene.planar_parts(), scene.textureless_parts()
     for i in log.track(range(V), "rendering views"):
-        o = render_view(scene, cams[i], (w, h), shadows, noise_sigma, rng, scene.look.view_gain(seed, i))
+        o = render_view(scene, cams[i], (w, h), shadows, noise_sigma, rng, scene.look.view_gain(seed, i),
+                        np.random.default_rng([int(seed), 59, i]))  # the look's sensor noise: own stream
         name = io.view_name(i)
         depth[i] = o["depth"]
         cams[i] = depth_line(cams[i], o["depth"])
