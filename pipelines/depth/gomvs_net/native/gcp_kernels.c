@@ -16,7 +16,7 @@
  * step, which amplifies any rounding, and the lerp is torch.lerp's two-sided formula.
  */
 #include <math.h>
-#if defined(__AVX512F__)
+#if defined(__AVX2__)
 #include <immintrin.h>
 #endif
 #include <stdint.h>
@@ -113,6 +113,19 @@ static inline void small_matvec(const float *row, int k, const float *w, const f
             for (int i = 0; i < k; i++)
                 acc = _mm512_add_ps(acc, _mm512_mul_ps(_mm512_set1_ps(row[i]), _mm512_loadu_ps(w + (long)i * n16 + o0)));
             _mm512_mask_storeu_ps(y + o0, (__mmask16)((1u << m) - 1u), acc);
+#elif defined(__AVX2__)
+            /* The same in two 8-wide registers (AVX2 CPUs; gcc left the form below scalar there too). */
+            __m256 acc0 = _mm256_setzero_ps(), acc1 = _mm256_setzero_ps();
+            for (int i = 0; i < k; i++) {
+                const __m256 v = _mm256_set1_ps(row[i]);
+                const float *wr = w + (long)i * n16 + o0;
+                acc0 = _mm256_add_ps(acc0, _mm256_mul_ps(v, _mm256_loadu_ps(wr)));
+                acc1 = _mm256_add_ps(acc1, _mm256_mul_ps(v, _mm256_loadu_ps(wr + 8)));
+            }
+            float acc[16];
+            _mm256_storeu_ps(acc, acc0);
+            _mm256_storeu_ps(acc + 8, acc1);
+            for (int l = 0; l < m; l++) y[o0 + l] = acc[l];
 #else
             float acc[16] = {0};
             for (int i = 0; i < k; i++) {
@@ -138,7 +151,7 @@ static inline void small_matvec(const float *row, int k, const float *w, const f
     }
 }
 
-#if defined(__AVX512F__)
+#if defined(__AVX2__)
 /* dst[i * 8 + l] = src[l * stride + i], i, l < 8: an 8x8 transpose in registers (moves only). */
 static inline void transpose8x8(const float *src, long stride, float *dst) {
     __m256 r[8], t[8], u[8];
@@ -167,7 +180,7 @@ static inline void transpose8x8(const float *src, long stride, float *dst) {
 static void small_matvec_rows(const float *rows_k, int rows, int k, const float *w, const float *wt, int n,
                               float *y) {
     int r = 0;
-#if defined(__AVX512F__)
+#if defined(__AVX2__)
     if (n < 8 && k <= 8192 / 8) {
         float t[8192];  /* [k, 8]: element i of the 8 rows side by side */
         for (; r + 8 <= rows; r += 8) {
@@ -357,6 +370,31 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
                     }
                     continue;
                 }
+#elif defined(__AVX2__)
+                if (c % 8 == 0 && !x_bf16) {
+                    /* The masked form above on AVX2: a tap outside the column reads the zero row and
+                     * the base row is chosen by pointer (selects, no branch on the data); the same
+                     * operations per element, so the same bits. */
+                    const float *xs = (const float *)x + qbase * c;
+                    for (int k = 0; k < d; k++) {
+                        const int f = tap[k];
+                        const float t = frac[k];
+                        const float *ra = (unsigned)f < (unsigned)d ? xs + (long)f * c : zero;
+                        const float *rb = (unsigned)(f + 1) < (unsigned)d ? xs + (long)(f + 1) * c : zero;
+                        const int lo = t < 0.5f;
+                        const float *rs = lo ? ra : rb;
+                        const __m256 coef = _mm256_set1_ps(lo ? t : -(1.0f - t));
+                        const long o = (p * d + k) * row_len + (long)j * c;
+                        float *dst = wd ? local + (long)k * row_len + (long)j * c : (g_bf16 ? out : (float *)g + o);
+                        for (int i = 0; i < c; i += 8) {
+                            const __m256 va = _mm256_loadu_ps(ra + i), vb = _mm256_loadu_ps(rb + i);
+                            _mm256_storeu_ps(dst + i, _mm256_add_ps(_mm256_loadu_ps(rs + i),
+                                                                    _mm256_mul_ps(coef, _mm256_sub_ps(vb, va))));
+                        }
+                        if (g_bf16 && !wd) f32_to_bf16_row((uint16_t *)g + o, out, c);
+                    }
+                    continue;
+                }
 #endif
                 for (int k = 0; k < d; k++) {
                     const int f = tap[k];
@@ -443,7 +481,7 @@ void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int 
  * product below is the one the float32 copy of the features gave. */
 #define FEAT(P, I) (bf ? bf16_to_f32(((const uint16_t *)(P))[I]) : ((const float *)(P))[I])
 #define FEAT_AT(BASE, OFF) ((const char *)(BASE) + (long)(OFF) * (bf ? 2 : 4))
-#if defined(__AVX512F__)
+#if defined(__AVX2__)
 static inline __m256 feat8(const void *p, int i, const int bf) {
     if (bf)  /* 8 bf16 -> float32: the bits shifted into the upper half (exact) */
         return _mm256_castsi256_ps(_mm256_slli_epi32(
@@ -501,6 +539,54 @@ static inline __attribute__((always_inline)) void warp_row_block(
         _mm512_storeu_ps(wt[2], _mm512_maskz_mov_ps(oky1 & okx0, _mm512_mul_ps(fn, fe)));
         _mm512_storeu_ps(wt[3], _mm512_maskz_mov_ps(oky1 & okx1, _mm512_mul_ps(fn, fw)));
     }
+#elif defined(__AVX2__)
+    for (int p0 = 0; p0 < n; p0 += 8) {  /* the same, 8 pixels per vector, masks as all-ones lanes */
+        const __m256i lm = _mm256_cmpgt_epi32(_mm256_set1_epi32(n - p0), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+        const __m256 one = _mm256_set1_ps(1.0f), vsx = _mm256_set1_ps(sx), vsy = _mm256_set1_ps(sy);
+        const __m256 d = _mm256_maskload_ps(dep + p0, lm);
+        const __m256 pz = _mm256_add_ps(_mm256_mul_ps(_mm256_maskload_ps(rz + p0, lm), d), _mm256_set1_ps(trans[2]));
+        const __m256 behind = _mm256_cmp_ps(pz, _mm256_set1_ps(1e-6f), _CMP_LT_OQ);
+        const __m256 pzs = _mm256_blendv_ps(pz, one, behind);
+        const __m256 px = _mm256_add_ps(_mm256_mul_ps(_mm256_maskload_ps(rx + p0, lm), d), _mm256_set1_ps(trans[0]));
+        const __m256 py = _mm256_add_ps(_mm256_mul_ps(_mm256_maskload_ps(ry + p0, lm), d), _mm256_set1_ps(trans[1]));
+        __m256 gx = _mm256_sub_ps(_mm256_div_ps(_mm256_div_ps(px, pzs), vsx), one);
+        __m256 gy = _mm256_sub_ps(_mm256_div_ps(_mm256_div_ps(py, pzs), vsy), one);
+        gx = _mm256_blendv_ps(gx, _mm256_set1_ps(-99.0f), behind);
+        gy = _mm256_blendv_ps(gy, _mm256_set1_ps(-99.0f), behind);
+        const __m256 ix = _mm256_mul_ps(_mm256_add_ps(gx, one), vsx), iy = _mm256_mul_ps(_mm256_add_ps(gy, one), vsy);
+        const __m256 xw = _mm256_floor_ps(ix), yn = _mm256_floor_ps(iy);
+        const __m256 fw = _mm256_sub_ps(ix, xw), fe = _mm256_sub_ps(one, fw);
+        const __m256 fn = _mm256_sub_ps(iy, yn), fs = _mm256_sub_ps(one, fn);
+        const __m256 inside = _mm256_and_ps(
+            _mm256_and_ps(_mm256_cmp_ps(xw, _mm256_set1_ps(-2.0f), _CMP_GT_OQ),
+                          _mm256_cmp_ps(xw, _mm256_set1_ps((float)w), _CMP_LT_OQ)),
+            _mm256_and_ps(_mm256_cmp_ps(yn, _mm256_set1_ps(-2.0f), _CMP_GT_OQ),
+                          _mm256_cmp_ps(yn, _mm256_set1_ps((float)h), _CMP_LT_OQ)));
+        const __m256i xi = _mm256_cvttps_epi32(_mm256_and_ps(inside, xw));
+        const __m256i yi = _mm256_cvttps_epi32(_mm256_and_ps(inside, yn));
+        const __m256i vw = _mm256_set1_epi32(w), vh = _mm256_set1_epi32(h), m1 = _mm256_set1_epi32(-1);
+        const __m256i xi1 = _mm256_add_epi32(xi, _mm256_set1_epi32(1)), yi1 = _mm256_add_epi32(yi, _mm256_set1_epi32(1));
+        /* v >= 0 and v < n as v > -1 and n > v */
+        const __m256i okx0 = _mm256_and_si256(_mm256_cmpgt_epi32(xi, m1), _mm256_cmpgt_epi32(vw, xi));
+        const __m256i okx1 = _mm256_and_si256(_mm256_cmpgt_epi32(xi1, m1), _mm256_cmpgt_epi32(vw, xi1));
+        const __m256i ins = _mm256_castps_si256(inside);
+        const __m256i oky0 = _mm256_and_si256(ins, _mm256_and_si256(_mm256_cmpgt_epi32(yi, m1), _mm256_cmpgt_epi32(vh, yi)));
+        const __m256i oky1 = _mm256_and_si256(ins, _mm256_and_si256(_mm256_cmpgt_epi32(yi1, m1), _mm256_cmpgt_epi32(vh, yi1)));
+        const __m256i vc = _mm256_set1_epi32(c);
+        const __m256i o = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(yi, vw), xi), vc);
+        const __m256i wc = _mm256_set1_epi32(w * c);
+        const __m256i k00 = _mm256_and_si256(oky0, okx0), k01 = _mm256_and_si256(oky0, okx1);
+        const __m256i k10 = _mm256_and_si256(oky1, okx0), k11 = _mm256_and_si256(oky1, okx1);
+        _mm256_storeu_si256((__m256i *)(off[0] + p0), _mm256_blendv_epi8(m1, o, k00));
+        _mm256_storeu_si256((__m256i *)(off[1] + p0), _mm256_blendv_epi8(m1, _mm256_add_epi32(o, vc), k01));
+        _mm256_storeu_si256((__m256i *)(off[2] + p0), _mm256_blendv_epi8(m1, _mm256_add_epi32(o, wc), k10));
+        _mm256_storeu_si256((__m256i *)(off[3] + p0),
+                            _mm256_blendv_epi8(m1, _mm256_add_epi32(_mm256_add_epi32(o, wc), vc), k11));
+        _mm256_storeu_ps(wt[0] + p0, _mm256_and_ps(_mm256_castsi256_ps(k00), _mm256_mul_ps(fs, fe)));
+        _mm256_storeu_ps(wt[1] + p0, _mm256_and_ps(_mm256_castsi256_ps(k01), _mm256_mul_ps(fs, fw)));
+        _mm256_storeu_ps(wt[2] + p0, _mm256_and_ps(_mm256_castsi256_ps(k10), _mm256_mul_ps(fn, fe)));
+        _mm256_storeu_ps(wt[3] + p0, _mm256_and_ps(_mm256_castsi256_ps(k11), _mm256_mul_ps(fn, fw)));
+    }
 #else
     for (int p = 0; p < n; p++) {
         const float d = dep[p];
@@ -531,7 +617,7 @@ static inline __attribute__((always_inline)) void warp_row_block(
     }
 #endif
     const void *rv = FEAT_AT(ref, (y * w + x0) * (long)c);
-#if defined(__AVX512F__)
+#if defined(__AVX2__)
     if (c % 8 == 0) {
         /* The same operations in registers: the products 8 channels per vector (gcc had left the
          * c = 8 case scalar), then the channel sum of 8 pixels at a time through 8x8 transposes of
@@ -718,6 +804,34 @@ void pixelwise_weight(const float *sim, int d, long hw, int c1, int c2, const fl
         }
         float bu[16];
         _mm512_storeu_ps(bu, best);
+        for (int p = 0; p < n; p++) out[q0 + p] = sigmoid_of(bu[p]);
+#elif defined(__AVX2__)
+        float bu[16];  /* the form above, 8 pixels per vector */
+        for (int p0 = 0; p0 < n; p0 += 8) {
+            const __m256i lm = _mm256_cmpgt_epi32(_mm256_set1_epi32(n - p0), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+            const __m256 zero = _mm256_setzero_ps();
+            __m256 best = _mm256_set1_ps(-INFINITY);
+            for (int k = 0; k < d; k++) {
+                const __m256 x = _mm256_maskload_ps(sim + k * hw + q0 + p0, lm);
+                __m256 t1[64], z = zero;
+                for (int o = 0; o < c1; o++) {
+                    const __m256 v = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(x, _mm256_set1_ps(w0[o])),
+                                                                 _mm256_set1_ps(a0[o])), _mm256_set1_ps(b0[o]));
+                    t1[o] = _mm256_max_ps(v, zero);  /* NaN and -0 give +0 (the second operand), as the ternary */
+                }
+                for (int o = 0; o < c2; o++) {
+                    __m256 acc = zero;
+                    for (int i = 0; i < c1; i++) acc = _mm256_add_ps(acc, _mm256_mul_ps(t1[i], _mm256_set1_ps(w1[o * c1 + i])));
+                    const __m256 v = _mm256_max_ps(_mm256_add_ps(_mm256_mul_ps(acc, _mm256_set1_ps(a1[o])),
+                                                                 _mm256_set1_ps(b1[o])), zero);
+                    z = _mm256_add_ps(z, _mm256_mul_ps(v, _mm256_set1_ps(w2[o])));
+                }
+                const __m256 u = _mm256_add_ps(z, _mm256_set1_ps(bias2));
+                const __m256 take = _mm256_or_ps(_mm256_cmp_ps(u, best, _CMP_GT_OQ), _mm256_cmp_ps(u, u, _CMP_UNORD_Q));
+                best = _mm256_blendv_ps(best, u, take);
+            }
+            _mm256_storeu_ps(bu + p0, best);
+        }
         for (int p = 0; p < n; p++) out[q0 + p] = sigmoid_of(bu[p]);
 #else
         for (int p = 0; p < n; p++) {
