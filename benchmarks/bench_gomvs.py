@@ -10,7 +10,9 @@ configs of one size are interleaved round by round and the median time is report
 - ``official``: the release's formulation: one materialised 5-D grid_sample per GoConv3D
   (the 9x tensor for the whole volume), un-chunked warping, fp32, contiguous layout, torch ops.
 - ``fp32``: our default fp32 path (C gather/epilogue + GEMM in cache-sized bands, fused warping).
-- ``bf16``: bf16 FPN, view weights and U-Net GEMMs (AMX), float32 volumes, geometry and logits.
+- ``bf16``: what ``--precision bf16`` runs: on a CPU with bf16 hardware (AMX / AVX512-BF16) bf16 FPN,
+  view weights and U-Net GEMMs, float32 volumes, geometry and logits; elsewhere float32, i.e. the
+  fp32 config (backend.effective_precision; ``GOMVS_CPU_BF16=1`` forces bf16, the header says which).
 - ``fp16``: CUDA only.
 Each config also prints its per-part profile (pipelines/depth/gomvs_net/profile.py: wall and CPU
 seconds and achieved GFLOP/s or GB/s of the feature net, warping, GCP gathers, GCA GEMMs (the
@@ -95,9 +97,12 @@ def synthetic_scene(w: int, h: int, views: int = 5, seed: int = 0):
 
 def build(config: str, device: torch.device):
     from pipelines.depth.gomvs_net import GoMVS, load_gomvs
+    from pipelines.depth.gomvs_net.backend import effective_precision
 
     model = load_gomvs(GOLDEN) if GOLDEN.exists() else GoMVS().eval()
-    dtype = {"official": torch.float32, "fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[config]
+    # What --precision gives on this device: bf16 runs float32 on a CPU without bf16 hardware.
+    run_as = config if config == "official" else effective_precision(config, device)
+    dtype = {"official": torch.float32, "fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[run_as]
     if config == "official":
         model.configure(impl="reference", max_elems=None, channels_last=False, dtype=dtype)
     else:
@@ -221,6 +226,7 @@ def main() -> None:
     ap.add_argument("--golden", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     from pipelines.depth.gomvs_net import gcp_fast  # GOMVS_BAND_WORKERS, for the header line
+    from pipelines.depth.gomvs_net.backend import effective_precision
 
     device = ("cuda" if torch.cuda.is_available() else "cpu") if a.device == "auto" else a.device
     if a.one:
@@ -240,6 +246,7 @@ def main() -> None:
     t_busy = time.perf_counter()
     print(f"# device {device}  torch {torch.__version__}  cpu capability {cpu}  threads {torch.get_num_threads()}  "
           f"band workers {gcp_fast.band_workers()}  "
+          f"bf16 runs {effective_precision('bf16', torch.device(device))} (GOMVS_CPU_BF16=1: bf16)  "
           f"views {a.views}  weights {'golden random' if GOLDEN.exists() else 'random init'}  busy processes {a.busy}  "
           f"loadavg {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
     try:

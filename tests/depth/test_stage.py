@@ -153,6 +153,25 @@ def test_normal_map_at_another_resolution_reaches_the_network_as_stored(shared_d
     assert s2["normal_native"] is None and tuple(s2["normal"].shape) == (3, 96, 96)
 
 
+
+@pytest.mark.parametrize("native", ["0", "1"])
+def test_bf16_on_a_cpu_without_bf16_hardware_runs_float32(shared_dir, native, monkeypatch, caplog):
+    """--precision bf16 on a CPU where oneDNN has no bf16 (GOMVS_CPU_BF16 stands in for the CPU):
+    the network runs float32 and the log says so; with bf16 hardware it runs bf16."""
+    from pipelines.depth.gomvs_net import backend as gomvs_backend
+
+    monkeypatch.setenv("GOMVS_CPU_BF16", native)
+    g, _, _ = golden(shared_dir)
+    conf = depth_stage.DepthConf(weights=str(g / "gomvs_random.ckpt"), precision="bf16", device="cpu")
+    with caplog.at_level("INFO", logger="gomvs"):
+        be = gomvs_backend.GomvsBackend(conf, torch.device("cpu"))
+    want = torch.bfloat16 if native == "1" else torch.float32
+    assert be.model.cost_regularization[0].conv9.conv3d.weight.dtype == want
+    assert be.model.feature.out1.weight.dtype == want
+    assert ("no bf16 instructions" in caplog.text) == (native == "0")
+    assert gomvs_backend.effective_precision("bf16", torch.device("cuda")) == "bf16"  # GPUs decide for themselves
+
+
 def _small_ws(tmp_path, inp, **kw):
     """The golden scene; the tests below shrink it with max_size so the runs stay cheap."""
     return build_workspace(tmp_path / "ws", inp, **kw)

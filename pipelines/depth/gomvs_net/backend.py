@@ -5,6 +5,8 @@ The sample / result contract is the depth stage's (pipelines/depth/stage.py, doc
 
 from __future__ import annotations
 
+import os
+
 import cv2
 import numpy as np
 import torch
@@ -16,6 +18,31 @@ from .checkpoint import load_gomvs
 from .model import stage_projections
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def cpu_bf16_native() -> bool:
+    """Whether this CPU multiplies bf16 matrices in hardware, as oneDNN reports it (AVX-512 with its
+    bf16 forms, AMX). ``GOMVS_CPU_BF16=1`` / ``0`` overrides the answer."""
+    env = os.environ.get("GOMVS_CPU_BF16", "")
+    if env in ("0", "1"):
+        return env == "1"
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def effective_precision(precision: str, device: torch.device) -> str:
+    """The precision the network runs at: bf16 on a CPU without bf16 hardware runs float32.
+
+    Why: there torch's bf16 GEMMs and oneDNN's bf16 convolutions fall back to scalar code. On an
+    AVX2 CPU (AMD EPYC, 2 cores) single-thread bf16 torch.mm ran 1.4-2.7 GFLOP/s against 35-78 in
+    float32, and a 640x512 bf16 forward took over 83 CPU s (killed at 4 min) where fp32 took 9.4 and
+    the official formulation 70.8; float32 is the faster and the exact answer. ``GOMVS_CPU_BF16=1``
+    keeps bf16 (the behaviour before)."""
+    if precision == "bf16" and device.type == "cpu" and not cpu_bf16_native():
+        return "fp32"
+    return precision
 
 
 def _normals_fn():
@@ -41,7 +68,11 @@ class GomvsBackend:
         if not conf.weights:
             raise GomvsError("the gomvs method needs a checkpoint: give --weights CKPT (or use --method classic)")
         self.device = device
-        dtype = DTYPES[conf.precision]
+        self.precision = effective_precision(conf.precision, device)
+        if self.precision != conf.precision:
+            log.logger.info("gomvs: this CPU has no bf16 instructions (AVX512-BF16 / AMX), so --precision %s "
+                            "runs float32, which is faster here (GOMVS_CPU_BF16=1 keeps bf16)", conf.precision)
+        dtype = DTYPES[self.precision]
         self.model = load_gomvs(conf.weights, ndepths=conf.ndepths, depth_interval_ratios=conf.interval_ratios,
                                 inverse_depth=conf.inverse_depth)
         # channels_last_3d is what makes oneDNN's bf16 (AMX) 3-D convs fast; on CUDA cuDNN prefers it too
