@@ -207,7 +207,10 @@ def test_a_source_past_the_sweeps_scores_only_where_it_sees_the_candidate(scene)
     conf = ClassicConf(windows=(5, 5, 5), sweep_sources=3, extra_vis="confirm", extra_margin=100.0)
     out = refine(imgs, K, E, broken, srcs, conf)
     without = refine(imgs[:4], K[:4], E[:4], broken, srcs[:3], ClassicConf(windows=(5, 5, 5)))
-    assert torch.equal(out["depth"], without["depth"]) and torch.equal(out["confidence"], without["confidence"])
+    # the same to rounding: with one more source the per-pixel sums may group their terms in another order
+    # (an AVX2 machine: 11 of 19,200 pixels 1 ulp apart); the confidence, a vote count, is exact
+    assert torch.allclose(out["depth"], without["depth"], rtol=1e-6, atol=0)
+    assert torch.equal(out["confidence"], without["confidence"])
     assert int((out["choice"] == 4).sum()) == 0
     every = refine(imgs, K, E, broken, srcs, ClassicConf(windows=(5, 5, 5), sweep_sources=3))
-    assert not torch.equal(every["depth"], without["depth"])
+    assert not torch.allclose(every["depth"], without["depth"], rtol=1e-3, atol=0)  # beyond rounding
