@@ -186,13 +186,13 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
             starts["tried_at_16_deg"] = first_round
         if best is not None and starts is not None:  # weak parallax: the mapper may sit in a wrong structure
             best, starts["principal_point_escape"] = escape_via_principal_point(best)
-        if best is not None:
-            best, distortion = decide_distortion(best)
-        never_degenerate(best, starts, free_sizes(database))
-        if best is not None and starts is not None:
+            # before the distortion step: the starts' errors, which it compares, are with distortion held
             starts["focal_decided"] = rivals_rejected(best, starts, free_sizes(database))
             starts["unreliable"] = None if starts["focal_decided"] else unreliable_focal(
                 starts["parallax_deg"], epipolar, verified)
+        if best is not None:
+            best, distortion = decide_distortion(best)
+        never_degenerate(best, starts, free_sizes(database))
     if best is None or best.num_reg_images() < 2:
         got = 0 if best is None else best.num_reg_images()
         if verified:  # the photos do overlap: the geometry, not the content, is the problem

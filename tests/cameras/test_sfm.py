@@ -481,7 +481,8 @@ def test_same_cameras_at_one_and_two_threads(six, tmp_path):
     assert r.exit_code == 0, r.output
     cams = {p.name: p.read_bytes() for p in (six["ws"] / "cams").iterdir()}
     assert len(cams) == 6 and {p.name: p.read_bytes() for p in (tmp_path / "ws" / "cams").iterdir()} == cams
-    assert Workspace(tmp_path / "ws").manifest("sfm")["steps"]["mapping"]["threads"] == 1
+    # the two-thread run mapped on one (repeatable: up to SINGLE_THREAD_IMAGES images), as the other did
+    assert THREADS == "2" and Workspace(six["ws"]).manifest("sfm")["steps"]["mapping"]["threads"] == 1
 
 
 def test_mapping_warnings_survive_every_reuse(six, tmp_path):
