@@ -19,6 +19,9 @@ The steps (COLMAP via pycolmap, run in a child process by :func:`.colmap_worker.
 5. the refined poses are kept only when they lower the reprojection error of the same tracks by
    20 %; otherwise the given cameras stay as they are, byte for byte.
 The returned record holds each view's move (centre in scene units, rotation in degrees) and error.
+The result does not depend on ``--threads`` (as `gomvs sfm`'s, :mod:`.repeatable`): image ids in name
+order after extraction, each pair's RANSAC seeded, triangulation and adjustment on one thread up to
+:data:`.repeatable.SINGLE_THREAD_IMAGES` views.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import GomvsError
+from .repeatable import ids_in_name_order, mapping_threads, seeded_verification
 
 EXHAUSTIVE_MAX = 40
 """Up to this many views every pair is matched; above, each view with its ``PAIRS_PER_VIEW`` best."""
@@ -167,15 +171,19 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
     mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
     pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=mode,
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
+    ids_in_name_order(database)  # not in the order the extraction threads finished
     m = pycolmap.FeatureMatchingOptions()
     m.num_threads = num_threads
+    v = seeded_verification(seed)  # RANSAC per pair, not per thread
     if pairs is None:
-        pycolmap.match_exhaustive(database, matching_options=m, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(database, matching_options=m, verification_options=v, device=pycolmap.Device.cpu)
     else:
         Path(pairs_path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
         p = pycolmap.ImportedPairingOptions()
         p.match_list_path = pairs_path
-        pycolmap.match_image_pairs(database, matching_options=m, pairing_options=p, device=pycolmap.Device.cpu)
+        pycolmap.match_image_pairs(database, matching_options=m, pairing_options=p, verification_options=v,
+                                   device=pycolmap.Device.cpu)
+    num_threads = mapping_threads(num_threads, len(names), True)  # triangulation and adjustment
 
     # The given cameras, under the database's own camera and image ids (the triangulator reads its
     # matches by image id).
@@ -205,6 +213,7 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = ba.refine_principal_point = bool(refine_intrinsics)
     ba.refine_extra_params = False
+    ba.ceres.solver_options.num_threads = num_threads
     mapper = opts.mapper
     # Rounds of triangulate -> adjust: matches that the given poses put over the triangulator's
     # 4 px are found again through the adjusted poses (a 0.5 deg error is ~3 px at 256x192: the

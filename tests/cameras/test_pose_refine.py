@@ -74,6 +74,19 @@ def test_refined_poses_are_closer_to_the_truth_and_give_better_depth(scenes, tmp
     assert w_refined > w_given + 0.1, (w_given, w_refined)
 
 
+def test_refined_poses_are_the_same_at_one_and_two_threads(scenes, tmp_path):
+    """The refinement on 2 COLMAP threads writes byte-identical cams to the one on 1 (before: image ids
+    in the order the extraction threads finished, RANSAC per thread, adjustment on every thread)."""
+    _, bad = scenes
+    cams = []
+    for threads in (1, 2):
+        r = _gomvs("import", bad, "-w", tmp_path / f"t{threads}", "--refine-poses", "--threads", threads)
+        assert r.exit_code == 0, r.output
+        cams.append({p.name: p.read_bytes() for p in (tmp_path / f"t{threads}" / "cams").iterdir()})
+    assert len(cams[0]) == N and cams[0] == cams[1]
+    assert Workspace(tmp_path / "t2").manifest("sfm")["refine_poses"]["applied"]
+
+
 def test_right_poses_stay_exactly_as_given(scenes, tmp_path):
     """Exact cams (as DTU's calibrated ones): the adjustment gains under MIN_GAIN, so the import
     writes the given cams unchanged, and records the moves it declined."""
