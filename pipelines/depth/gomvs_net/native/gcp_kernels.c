@@ -180,6 +180,35 @@ static inline void transpose8x8(const float *src, long stride, float *dst) {
 static void small_matvec_rows(const float *rows_k, int rows, int k, const float *w, const float *wt, int n,
                               float *y) {
     int r = 0;
+#if defined(__AVX2__) && !defined(__AVX512F__)
+    if (n >= 8 && n <= 32) {
+        /* small_matvec's n >= 8 form two rows at a time in ceil(n / 8) registers each (the 16-wide
+         * blocks computed 32 columns for the first layer's 24): more independent sums in flight,
+         * each lane adding in the same order, so the same bits. */
+        const int n16 = (n + 15) & ~15, nv = (n + 7) / 8;
+        for (; r + 2 <= rows; r += 2) {
+            const float *x0 = rows_k + (long)r * k, *x1 = x0 + k;
+            __m256 a0[4], a1[4];
+            for (int v = 0; v < 4; v++) a0[v] = a1[v] = _mm256_setzero_ps();
+            for (int i = 0; i < k; i++) {
+                const __m256 b0 = _mm256_set1_ps(x0[i]), b1 = _mm256_set1_ps(x1[i]);
+                const float *wr = w + (long)i * n16;
+                for (int v = 0; v < nv; v++) {
+                    const __m256 wv = _mm256_loadu_ps(wr + 8 * v);
+                    a0[v] = _mm256_add_ps(a0[v], _mm256_mul_ps(b0, wv));
+                    a1[v] = _mm256_add_ps(a1[v], _mm256_mul_ps(b1, wv));
+                }
+            }
+            float t0[32], t1[32];
+            for (int v = 0; v < nv; v++) {
+                _mm256_storeu_ps(t0 + 8 * v, a0[v]);
+                _mm256_storeu_ps(t1 + 8 * v, a1[v]);
+            }
+            memcpy(y + (long)r * n, t0, sizeof(float) * n);
+            memcpy(y + (long)(r + 1) * n, t1, sizeof(float) * n);
+        }
+    }
+#endif
 #if defined(__AVX2__)
     if (n < 8 && k <= 8192 / 8) {
         float t[8192];  /* [k, 8]: element i of the 8 rows side by side */
