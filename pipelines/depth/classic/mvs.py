@@ -276,6 +276,17 @@ def extra_sources_seeing(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor, 
     return pixel
 
 
+def _full_res(t: torch.Tensor, f: int, size: tuple[int, int]) -> torch.Tensor:
+    """A PatchMatch map [h,w] at 1/f to [H,W], each pixel taking its nearest low-res pixel's value
+    (the pixel whose plane patchmatch.upsample_planes gives it)."""
+    if f == 1:
+        return t
+    H, W = size
+    cy = torch.div(torch.arange(H, device=t.device) + f // 2, f, rounding_mode="floor").clamp(max=t.shape[0] - 1)
+    cx = torch.div(torch.arange(W, device=t.device) + f // 2, f, rounding_mode="floor").clamp(max=t.shape[1] - 1)
+    return t[cy[:, None], cx[None, :]]
+
+
 @torch.inference_mode()
 def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicConf) -> dict:
     """PatchMatch refinement (patchmatch.py) of pass 2's depth, normals from its closed form; the
@@ -306,6 +317,9 @@ def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: lis
             ph = geometric.photometric(gray, K, E, torch.stack([depth, up]), conf.windows[-1], conf.var_floor, conf.topk)
             up = torch.where(ph[1] >= ph[0] - conf.pm_margin, up, depth)
         d = up
+    if conf.pm_max_cost < 2.0:  # pixels PatchMatch refined whose plane no window supports: no depth
+        sub = (slice(None, None, f), slice(None, None, f))
+        d = torch.where(_full_res((pm["cost"] > conf.pm_max_cost) & todo[sub], f, (H, W)), torch.zeros_like(d), d)
     out["depth"] = d
     # Votes as geometric.refine counts them, again without the view whose candidate pass 2 chose
     # (planar pixels: no proposer).

@@ -168,7 +168,14 @@ class ClassicConf:
     """Pass 2 ends with ACMM-style PatchMatch refinement (patchmatch.py): slanted windows, checkerboard
     propagation, view selection, perturbation. False = the method before it (ablation)."""
     pm_iters: int = 1
-    """PatchMatch iterations (each updates both checkerboard colours once)."""
+    """PatchMatch iterations (each updates both checkerboard colours once). 2 undoes more of the sweep's
+    fronto-parallel error on grazing surfaces where PatchMatch runs at full resolution: development
+    room hard 10200 at 320x240 (16 views), GT pixels 70-80 degrees from the ray median error 5.8 ->
+    3.3 %, fused P@2 0.940 -> 0.951 (F 0.247/0.383/0.520 -> 0.245/0.376/0.506); street hard 10210 F
+    0.209/0.393/0.601 -> 0.227/0.422/0.625, P@2 0.730 -> 0.763; +0.6 CPU-s per view. Not the default:
+    at 640x480 (PatchMatch at 1/2) held-out street hard 10280 F 0.504/0.632/0.737 -> 0.510/0.638/0.739,
+    P@2 0.938 -> 0.942, GT pixels within 1 % 0.770 -> 0.763; room hard 10290 F 0.547/0.735/0.867 ->
+    0.542/0.720/0.843, P@2 0.949 -> 0.955, within 1 % 0.608 -> 0.583; +0.7-1.0 CPU-s per view."""
     pm_factor: int = 0
     """PatchMatch resolution 1/pm_factor (a power of two; 1 = full). 0 = the finest whose image has at
     most pm_pixels pixels (its cost grows with the pixels: ~2.3 us per pixel and candidate on one
@@ -191,7 +198,10 @@ class ClassicConf:
     pm_margin: float = 0.0
     """See pm_check."""
     pm_window: int = 5
-    """Slanted window: pm_window x pm_window samples ..."""
+    """Slanted window: pm_window x pm_window samples (7 with pm_iters 2: development room / street hard
+    at 320x240 F@1 0.247 -> 0.275 / 0.209 -> 0.241, P@2 0.940 -> 0.958 / 0.730 -> 0.760, 2.1x the
+    CPU; at 640x480, where the window's 13 PatchMatch pixels span 26 image pixels, held-out street hard
+    10250 lost: F 0.316/0.485/0.667 -> 0.305/0.461/0.643, P@2 0.721 -> 0.685) ..."""
     pm_stride: int = 2
     """... pm_stride pixels apart (ACMM samples every other pixel of its window)."""
     pm_sigma_color: float = 0.05
@@ -213,6 +223,15 @@ class ClassicConf:
     """... and the normal tilted by up to this many degrees (halved every iteration)."""
     pm_random_range: float = 0.05
     """The random candidate: depth within +-this fraction, normal within 60 degrees."""
+    pm_max_cost: float = 2.0
+    """PatchMatch: a pixel whose final plane's cost (1 - view-weighted ZNCC of its slanted window, in
+    [0, 2]) is above this gets no depth (0), so it neither fuses nor votes in pass 3. Such a pixel has
+    no photometric support of its own: its depth came from the sweep's coarse stages, the planes or a
+    source's splat, and the views that "confirm" it share that prior (the fused cloud's wrong patches
+    that every view agrees on). 2.0 = off (the method before). Not the default: on development room
+    hard 10200 (320x240, 16 views) 0.9 raised P@2 0.940 -> 0.952 but lost F 0.247/0.383/0.520 ->
+    0.239/0.359/0.472 and GT pixels within 1 % 0.353 -> 0.290 (a third of the pixels it drops were right:
+    their windows are weak, not wrong). For a precision-first cloud (a mesh that must not hallucinate)."""
     pm_geo: float = 0.0
     """Geometric term (ACMM): + this x the forward-backward reprojection error (pixels, capped) against
     the sources' pass-1 depths; 0 = photometric only."""

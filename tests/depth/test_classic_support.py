@@ -1,0 +1,58 @@
+"""Pass 2's photometric-support gate (ClassicConf.pm_max_cost): a pixel whose final PatchMatch plane
+no slanted window supports gets no depth, so it neither fuses nor votes. On analytic planes with
+exact GT (tests/planes.py), started from the exact depth: the untextured disc loses its depth, the
+textured plane around it keeps it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from planes import look_at, render_planes  # tests/planes.py
+
+from pipelines.depth.classic import ClassicConf, mvs
+
+W, H = 160, 120
+
+
+@pytest.fixture(scope="module")
+def disc_scene():
+    """A fronto-parallel plane at 4 units with an untextured disc (radius 0.6) in its middle, 5 views."""
+    f = 0.9 * W
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    xs = np.linspace(-0.5, 0.5, 5)
+    order = [2, 0, 1, 3, 4]
+    Es = [look_at([xs[i], 0.05 * (i % 2), 0.0], [0.0, 0.0, 4.0]) for i in order]
+    n = np.array([0.0, 0.0, -1.0])
+    imgs, depth, flat = render_planes([(n, n @ np.array([0.0, 0.0, 4.0]))], K, Es, (W, H), seed=3,
+                                      textureless_disc=(np.array([0.0, 0.0, 4.0]), 0.6))
+    sample = {"imgs": torch.tensor(imgs), "extrinsics": torch.tensor(np.stack(Es), dtype=torch.float32),
+              "intrinsics": torch.tensor(np.repeat(K[None], 5, 0), dtype=torch.float32),
+              "depth_range": (2.0, 8.0)}
+    return sample, torch.tensor(depth), flat[0]
+
+
+def _run(disc_scene, **opts):
+    sample, depth, _ = disc_scene
+    conf = ClassicConf(planar=False, **opts)
+    return mvs.refine(sample, depth[0], [depth[j] for j in range(1, 5)], conf)["depth"].numpy()
+
+
+@pytest.mark.parametrize("pm_factor", [1, 2])
+def test_unsupported_pixels_lose_their_depth_and_textured_ones_keep_it(disc_scene, pm_factor):
+    _, depth, flat = disc_scene
+    gt = depth[0].numpy()
+    from scipy.ndimage import binary_dilation, binary_erosion
+
+    inner = binary_erosion(flat, iterations=5 * pm_factor + 2)  # where no window of PatchMatch reaches texture
+    texture = ~binary_dilation(flat, iterations=6) & (gt > 0)
+    texture[:8], texture[-8:], texture[:, :8], texture[:, -8:] = False, False, False, False
+    off = _run(disc_scene, pm_factor=pm_factor)
+    on = _run(disc_scene, pm_factor=pm_factor, pm_max_cost=0.9)
+    assert (off[inner] > 0).mean() > 0.95  # without the gate the disc keeps the depth it was given
+    assert (on[inner] == 0).mean() > 0.9
+    kept = on[texture]
+    assert (kept > 0).mean() > 0.97
+    assert (np.abs(kept[kept > 0] - gt[texture][kept > 0]) < 0.01 * gt[texture][kept > 0]).mean() > 0.97
+    assert np.array_equal(on[texture & (on > 0)], off[texture & (on > 0)])  # the gate only removes
+
