@@ -85,6 +85,10 @@ class RotatingStandIn:
     whole-image prediction (tiling.py makes it first, in its own call): noise only."""
 
     def __init__(self, max_deg: float = 20.0, noise: float = 0.03, seed: int = 0):
+        # rotations from numpy's generator, noise from torch's: torch's randn of a large tensor takes a
+        # CPU-dependent number of draws (vectorised on AVX-512, not on AVX2), which would give another
+        # machine other rotations from the same seed
+        self.rng = np.random.default_rng(seed)
         self.g = torch.Generator().manual_seed(seed)
         self.max_deg, self.noise, self.calls, self.shapes = max_deg, noise, 0, []
 
@@ -93,9 +97,10 @@ class RotatingStandIn:
         n = tiles * 2 - 1
         out = []
         for t in n:
-            R = torch.eye(3) if self.calls == 0 else rotation(
-                torch.randn(3, generator=self.g), self.max_deg * torch.rand(1, generator=self.g).item())
-            out.append((R @ t.reshape(3, -1)).reshape(t.shape) + self.noise * torch.randn(t.shape, generator=self.g))
+            axis, u = torch.from_numpy(self.rng.standard_normal(3).astype(np.float32)), float(self.rng.uniform())
+            R = torch.eye(3) if self.calls == 0 else rotation(axis, self.max_deg * u)
+            noise = self.noise * torch.randn(t.shape, generator=self.g) if self.noise else 0.0
+            out.append((R @ t.reshape(3, -1)).reshape(t.shape) + noise)
         self.calls += 1
         return torch.stack(out)
 
