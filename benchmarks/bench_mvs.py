@@ -52,6 +52,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -331,10 +332,11 @@ def issue_scale(root: Path) -> float:
 
 
 def method_spec(spec: str) -> tuple[str, dict]:
-    """'classic' or 'classic:planar=0,geo_views=1' -> (method, method options); values parse as JSON."""
+    """'classic' or 'classic:planar=0,windows=[5,5,7]' -> (method, method options); values parse as JSON
+    (a comma inside brackets belongs to a list)."""
     name, _, rest = spec.partition(":")
     opts = {}
-    for kv in filter(None, rest.split(",")):
+    for kv in filter(None, re.split(r",(?![^\[]*\])", rest)):
         k, _, v = kv.partition("=")
         opts[k] = json.loads(v)
     return name, opts
