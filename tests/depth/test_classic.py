@@ -110,6 +110,28 @@ def test_textureless_region_gets_low_confidence():
     assert (conf[textured] > c.fusion_thresh).mean() > above + 0.3
 
 
+def test_noise_floor_matches_weak_texture_of_a_clean_image():
+    """ClassicConf.var_floor_sigma: a plane whose texture std is ~0.004 (under sqrt(var_floor) = 0.01),
+    8-bit quantised, no other noise. The fixed floor scores it ~0 at every depth; the floor at the
+    image's own noise (quantisation) matches it. With noise of 0.02 added the floor stays var_floor."""
+    from pipelines.depth.classic.mvs import noise_floored
+
+    scene = slanted_plane_scene(size=(160, 120), views=5, slant_deg=30.0, seed=0)
+    imgs = scene["imgs"]
+    weak = (np.round((0.5 + (imgs - imgs.mean()) * 0.05) * 255) / 255).astype(np.float32)
+    sample = {**scene, "imgs": weak}
+    gt = scene["gt"]
+    m = gt > 0
+    within = {}
+    for k in (0.0, 1.0):
+        d = predict(sample, ClassicConf(var_floor_sigma=k))["depth"].numpy()
+        within[k] = float((rel_error(d, gt)[m] < 0.01).mean())
+    assert within[1.0] > 0.85 and within[0.0] < 0.5, within
+    assert noise_floored(sample, ClassicConf(var_floor_sigma=1.0)).var_floor < 2e-6  # (1 x 0.0011)^2
+    noisy = np.clip(weak + np.random.default_rng(0).normal(0, 0.02, weak.shape), 0, 1).astype(np.float32)
+    assert noise_floored({**scene, "imgs": noisy}, ClassicConf(var_floor_sigma=1.0)).var_floor == 1e-4
+
+
 def test_gcp_neighbours_equal_network_operator():
     gcp = pytest.importorskip("pipelines.depth.gomvs_net.gcp")
     torch.manual_seed(0)

@@ -361,7 +361,9 @@ def test_the_default_training_free_key_is_pinned():
     conf = depth_stage.DepthConf()
     conf = replace(conf, num_views=depth_stage.views_per_sample(conf, "classic"))
     key = stage_key("depth", depth_stage.options_of(conf, "classic"), {"sfm": "S", "normals": "N"})
-    assert key.startswith("12d3e89bea72"), key  # the key of 4e9ddd0 (session 7's final main)
+    # session 9: var_floor_sigma 1 (the noise-relative ZNCC floor) computes other maps; 0 gives 12d3e89bea72,
+    # the key of 4e9ddd0 (session 7's final main)
+    assert key.startswith("00d59af2970f"), key
 
 
 def classic_default(name: str):

@@ -16,6 +16,7 @@ ZNCC ~ 0 (variance floor) and a flat stage-1 curve, so they land far below `fusi
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import torch
 import torch.nn.functional as F
@@ -352,10 +353,21 @@ def _distinct_sources(sample: dict, src_depths: list, keep: int) -> tuple[dict, 
     return out, [src_depths[j - 1] for j in views[1:]]
 
 
+def noise_floored(sample: dict, conf: ClassicConf) -> ClassicConf:
+    """conf with var_floor lowered to (var_floor_sigma x the reference image's noise)^2 where that is
+    lower (ClassicConf.var_floor_sigma); conf itself when var_floor_sigma is 0. Pass 1 and pass 2
+    read the same reference image, so they use the same floor."""
+    if conf.var_floor_sigma <= 0:
+        return conf
+    gray = C.to_gray(torch.as_tensor(sample["imgs"][:1]).float())
+    sigma = geometric.noise_sigma(gray, sample.get("valid_hw"))
+    return replace(conf, var_floor=min(conf.var_floor, (conf.var_floor_sigma * sigma) ** 2))
+
+
 def refine(sample: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicConf | None = None) -> dict:
     """Pass 2 of one prepared sample (geometric.refine): depth1 [H,W] the reference's pass-1 depth,
     src_depths per source [H,W] pass-1 depth at the sample's size (0 = none) or None."""
-    conf = conf or ClassicConf()
+    conf = noise_floored(sample, conf or ClassicConf())
     sample, src_depths = _distinct_sources(sample, src_depths, conf.sweep_sources or len(src_depths))
     with _threads(conf.threads):
         out = geometric.refine(torch.as_tensor(sample["imgs"]), torch.as_tensor(sample["intrinsics"]).float(),
@@ -378,7 +390,7 @@ def predict(sample: dict, conf: ClassicConf | None = None) -> dict:
     With two passes the sweep uses the reference and its first `sweep_sources` sources (the best;
     0 = all), pass 2 all of them; the one-pass method sweeps every source.
     """
-    conf = conf or ClassicConf()
+    conf = noise_floored(sample, conf or ClassicConf())
     # Only a two-pass method sweeps a subset: the one-pass sweep (classic-sweep) is the whole method.
     n = 1 + conf.sweep_sources if conf.sweep_sources > 0 and conf.passes > 1 else None
     with _threads(conf.threads):

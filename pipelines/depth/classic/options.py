@@ -75,6 +75,19 @@ class ClassicConf:
     hole's pixels themselves the start depth is wrong and confirmed by nobody). 0 = at the pixel only."""
     var_floor: float = 1e-4
     """Variance floor of ZNCC (intensities in [0,1]); patches flatter than ~sqrt of it score ~0."""
+    var_floor_sigma: float = 1.0
+    """> 0: the floor is min(var_floor, (this x sigma)^2), sigma the reference image's own noise
+    (geometric.noise_sigma, at least 8-bit quantisation's 0.0011), so a clean image matches texture
+    far under 0.01 of std that a noisy one could not (near-uniform walls and ground) and a noisy one
+    keeps var_floor. 0 = var_floor alone (the method before). Against 0, at 640x480, 16 views, look
+    hard, F@1/2/5, P@2, GT pixels within 1 %, median error: held-out object 10150 0.919/0.958/0.983,
+    0.983, 0.942, 0.058 % -> 0.927/0.963/0.985, 0.986, 0.944, 0.045 %; street 10160
+    0.424/0.557/0.692, 0.871, 0.697, 0.319 % -> 0.503/0.633/0.751, 0.909, 0.781, 0.178 %; room 10170
+    0.581/0.742/0.862, 0.974, 0.691, 0.270 % -> 0.731/0.855/0.933, 0.981, 0.832, 0.134 %
+    (development street 10100 / room 10110 with a fixed var_floor 1e-5 and 1e-6: F@2 0.662 ->
+    0.707 / 0.727, 0.501 -> 0.620 / 0.747). DTU scan 24 800x600 mask precision / coverage (sigma
+    0.006-0.010: floor 4e-5-1e-4) 0.966 / 0.961 -> 0.966 / 0.964; HoloLens (sigma ~0.002) confident
+    0.593 -> 0.633, median 3.02 -> 2.92 %, within 5 % 0.651 -> 0.661."""
     edge_gamma: float = 0.08
     """Edge-aware aggregation weight exp(-|dI| / gamma) (intensity units)."""
     tau: float = 0.05
