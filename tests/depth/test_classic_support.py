@@ -34,7 +34,9 @@ def disc_scene():
 
 def _run(disc_scene, **opts):
     sample, depth, _ = disc_scene
-    conf = ClassicConf(planar=False, **opts)
+    # the float render's disc is flat to rounding, not to 8-bit noise: the image-noise floor
+    # (var_floor_sigma) would match its last bits, so the gate is tested under the fixed floor
+    conf = ClassicConf(planar=False, var_floor_sigma=0.0, **opts)
     return mvs.refine(sample, depth[0], [depth[j] for j in range(1, 5)], conf)["depth"].numpy()
 
 
