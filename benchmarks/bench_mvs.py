@@ -371,7 +371,7 @@ def _real_rows(args, methods, sets, poses) -> list[dict]:
                      mb=fig["maxrss_mb"], load=fig["load"])
             rows.append(r)
             _print_row(r)
-    holo = SHARED / "hololens-office-video"
+    holo = Path(args.holo_dir) if args.holo_dir else SHARED / "hololens-office-video"
     if holo.is_dir() and "hololens" in sets:
         for method in methods:
             ws = Path(args.cache) / f"ws-hololens{tag}-{method.replace('=', '')}"
@@ -438,6 +438,7 @@ def main():
     ap.add_argument("--real", default="dtu,hololens", help="which real sets: dtu, hololens or both")
     ap.add_argument("--poses", default="given", help="real sets' cameras, comma-separated (rows side by side): "
                     "given, refined (`gomvs import --refine-poses`), refined-k (and --refine-intrinsics)")
+    ap.add_argument("--holo-dir", help="another scene in the HoloLens set's layout (e.g. benchmarks/rs_correct.py's copy)")
     ap.add_argument("--cache", default="/tmp/bench_mvs")
     ap.add_argument("--json", help="also write the rows here")
     ap.add_argument("--workers", default="1", help="depth-stage worker processes (2 = both cores of this box, "
