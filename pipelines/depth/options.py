@@ -112,6 +112,13 @@ def options_of(conf: DepthConf, method: str) -> dict:
     opts["method"] = method
     opts["weights_sha256"] = file_digest(conf.weights) if method == "gomvs" else None
     opts["weights"] = str(Path(conf.weights).name) if conf.weights else None
+    if method == "gomvs" and conf.precision == "bf16" and not conf.device.startswith("cuda"):
+        from .gomvs_net.cpu_features import cpu_bf16_native  # torch-free
+
+        if not cpu_bf16_native():
+            # bf16 asked for on a CPU that runs it as float32 (backend.effective_precision): other maps
+            # than bf16 gives where it is native, so another key (only here: other keys stay as they were)
+            opts["cpu_bf16"] = False
     if method in ("classic", "classic-sweep"):
         # The resolved options, defaults included: a new default in a later release must re-key the
         # maps an older one cached (method_options holds only what the user typed).

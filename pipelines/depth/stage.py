@@ -148,7 +148,12 @@ def run(ws: Workspace, conf: DepthConf, force: bool = False) -> StageResult:
             f"{ws.path('normals')}; using normals from the coarser stage's depth"
             + ("" if deferred else " (run `gomvs normals` for monocular normals)"))
     if todo:
-        label = f"depth ({method}, {device.type}, {conf.precision}, {plan.describe()})"
+        ran_as = conf.precision
+        if method == "gomvs":
+            from .gomvs_net.backend import effective_precision  # what runs: bf16 is float32 on some CPUs
+
+            ran_as = effective_precision(conf.precision, device)
+        label = f"depth ({method}, {device.type}, {ran_as}, {plan.describe()})"
         gpu = wants_gpu(conf, plan, device)
         predict = job.backend(device if plan.backend != "ray" else torch.device("cpu"))
         if getattr(predict, "refine", None):

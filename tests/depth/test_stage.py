@@ -172,6 +172,24 @@ def test_bf16_on_a_cpu_without_bf16_hardware_runs_float32(shared_dir, native, mo
     assert gomvs_backend.effective_precision("bf16", torch.device("cuda")) == "bf16"  # GPUs decide for themselves
 
 
+def test_bf16_that_runs_as_float32_has_its_own_key(monkeypatch, tmp_path):
+    """Maps that `--precision bf16` makes as float32 (no bf16 hardware) are not the maps bf16 makes where
+    it is native: the two must not share a cache key; fp32 and a GPU's bf16 keep theirs."""
+    from pipelines.depth.options import options_of
+
+    ckpt = tmp_path / "w.ckpt"
+    ckpt.write_bytes(b"weights")
+    keys = {}
+    for native in ("0", "1"):
+        monkeypatch.setenv("GOMVS_CPU_BF16", native)
+        for prec, dev in (("bf16", "cpu"), ("fp32", "cpu"), ("bf16", "cuda")):
+            keys[native, prec, dev] = options_of(depth_stage.DepthConf(weights=str(ckpt), precision=prec, device=dev),
+                                                 "gomvs")
+    assert keys["0", "bf16", "cpu"] != keys["1", "bf16", "cpu"] and keys["0", "bf16", "cpu"]["cpu_bf16"] is False
+    assert "cpu_bf16" not in keys["1", "bf16", "cpu"]  # where bf16 is native the key is as it always was
+    assert keys["0", "fp32", "cpu"] == keys["1", "fp32", "cpu"] and keys["0", "bf16", "cuda"] == keys["1", "bf16", "cuda"]
+
+
 def _small_ws(tmp_path, inp, **kw):
     """The golden scene; the tests below shrink it with max_size so the runs stay cheap."""
     return build_workspace(tmp_path / "ws", inp, **kw)

@@ -5,8 +5,6 @@ The sample / result contract is the depth stage's (pipelines/depth/stage.py, doc
 
 from __future__ import annotations
 
-import os
-
 import cv2
 import numpy as np
 import torch
@@ -15,21 +13,10 @@ from ... import log
 from ...errors import GomvsError
 from . import gcp
 from .checkpoint import load_gomvs
+from .cpu_features import cpu_bf16_native
 from .model import stage_projections
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
-
-
-def cpu_bf16_native() -> bool:
-    """Whether this CPU multiplies bf16 matrices in hardware, as oneDNN reports it (AVX-512 with its
-    bf16 forms, AMX). ``GOMVS_CPU_BF16=1`` / ``0`` overrides the answer."""
-    env = os.environ.get("GOMVS_CPU_BF16", "")
-    if env in ("0", "1"):
-        return env == "1"
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
 
 
 def effective_precision(precision: str, device: torch.device) -> str:
