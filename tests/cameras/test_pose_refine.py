@@ -74,6 +74,7 @@ def test_refined_poses_are_closer_to_the_truth_and_give_better_depth(scenes, tmp
     assert w_refined > w_given + 0.1, (w_given, w_refined)
 
 
+@pytest.mark.slow  # two imports with refinement: ~45 s under load
 def test_refined_poses_are_the_same_at_one_and_two_threads(scenes, tmp_path):
     """The refinement on 2 COLMAP threads writes byte-identical cams to the one on 1 (before: image ids
     in the order the extraction threads finished, RANSAC per thread, adjustment on every thread)."""

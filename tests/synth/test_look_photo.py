@@ -15,7 +15,7 @@ from pipelines.synth.render import render_view
 SIZE = (160, 120)
 
 
-def _views(look: Look, seed: int = 10900, n: int = 2):
+def _views(look: Look, seed: int = 10800, n: int = 2):
     scene = make_scene("object", seed=seed)
     scene.look = look
     cams = sample_cameras(scene, n, SIZE, seed=seed)

@@ -79,7 +79,10 @@ class ClassicConf:
     """> 0: the floor is min(var_floor, (this x sigma)^2), sigma the reference image's own noise
     (geometric.noise_sigma, at least 8-bit quantisation's 0.0011), so a clean image matches texture
     far under 0.01 of std that a noisy one could not (near-uniform walls and ground) and a noisy one
-    keeps var_floor. 0 = var_floor alone (the method before). Against 0, at 640x480, 16 views, look
+    keeps var_floor. Caveat: JPEG smooths the noise that noise_sigma measures (the `hard-photo` look:
+    0.0029 read where the sensor's is 0.018-0.025), so on JPEG photos the floor falls far below their
+    real noise; the held-out hard-photo scenes did not get worse (street F@2 0.184 -> 0.196), but that
+    is the measured evidence, not this mechanism. 0 = var_floor alone (the method before). Against 0, at 640x480, 16 views, look
     hard, F@1/2/5, P@2, GT pixels within 1 %, median error: held-out object 10150 0.919/0.958/0.983,
     0.983, 0.942, 0.058 % -> 0.927/0.963/0.985, 0.986, 0.944, 0.045 %; street 10160
     0.424/0.557/0.692, 0.871, 0.697, 0.319 % -> 0.503/0.633/0.751, 0.909, 0.781, 0.178 %; room 10170
