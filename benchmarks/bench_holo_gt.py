@@ -24,17 +24,15 @@ rows the tau that fits it best; shift: the best 2-D shift of each GT map (pixels
 from __future__ import annotations
 
 import argparse
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
+from bench_pose_photo import load_scene  # benchmarks/, beside this file
 
-from pipelines import io, log
-from pipelines.cameras import import_scene
+from pipelines import log
 from pipelines.depth.classic import cost as C
-from pipelines.workspace import Workspace
 
 SCALES = torch.linspace(0.90, 1.10, 21)  # 1 % steps
 
@@ -150,14 +148,8 @@ def main() -> None:
     args = ap.parse_args()
     log.setup(quiet=True)
     torch.set_num_threads(1)
-    with tempfile.TemporaryDirectory() as tmp:
-        ws = Workspace(Path(tmp) / "ws")
-        import_scene.run(ws, import_scene.ImportConf(scene=args.scene))
-        n = len(list((args.scene / "cams").glob("*_cam.txt")))
-        cams = [ws.camera(v) for v in range(n)]
-        imgs = [io.read_image(ws.image_path(v)) for v in range(n)]
-    gt = [torch.from_numpy(cv2.imread(str(args.scene / "gt_depth" / f"{v:08d}.png"),
-                                      cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000) for v in range(n)]
+    cams, imgs, _, gt = load_scene(args.scene)
+    n, gt = len(cams), [torch.from_numpy(g) for g in gt]
     gray = C.to_gray(torch.stack([torch.from_numpy(im).permute(2, 0, 1).float() / 255 for im in imgs]))
     K = torch.from_numpy(np.asarray(cams[0].K, np.float32))  # one camera (the set's K is shared)
     E = [c.extrinsic for c in cams]

@@ -48,21 +48,29 @@ def gt_agreement(gt: list[np.ndarray], cams: list, i: int, j: int) -> float:
     return float(np.median(r[r < 0.2]))  # occlusions (> 20 %) left out
 
 
+def load_scene(scene: Path) -> tuple[list, list[np.ndarray], dict, list[np.ndarray]]:
+    """The HoloLens layout as `gomvs import` reads it (a temporary workspace; SCENE is only read): cams,
+    images [H,W,3] uint8, pair.txt's sources, and the sensor's GT depth [H,W] float32 in metres."""
+    with tempfile.TemporaryDirectory() as tmp:
+        ws = Workspace(Path(tmp) / "ws")
+        import_scene.run(ws, import_scene.ImportConf(scene=scene))
+        n = len(list((scene / "cams").glob("*_cam.txt")))
+        cams = [ws.camera(v) for v in range(n)]
+        imgs = [io.read_image(ws.image_path(v)) for v in range(n)]
+        pairs = ws.pairs()
+    gt = [cv2.imread(str(scene / "gt_depth" / f"{v:08d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+          for v in range(n)]
+    return cams, imgs, pairs, gt
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scene", type=Path)
     args = ap.parse_args()
     log.setup(quiet=True)
     torch.set_num_threads(1)
-    with tempfile.TemporaryDirectory() as tmp:
-        ws = Workspace(Path(tmp) / "ws")
-        import_scene.run(ws, import_scene.ImportConf(scene=args.scene))
-        n = len(list((args.scene / "cams").glob("*_cam.txt")))
-        cams = [ws.camera(v) for v in range(n)]
-        imgs = [io.read_image(ws.image_path(v)) for v in range(n)]
-        pairs = ws.pairs()
-    gt = [cv2.imread(str(args.scene / "gt_depth" / f"{v:08d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
-          for v in range(n)]
+    cams, imgs, pairs, gt = load_scene(args.scene)
+    n = len(cams)
     scales = torch.linspace(0.90, 1.10, 21)
     print(f"{'frame':>5} {'gt<->gt':>8} {'scale':>6} {'zncc@1':>7} {'zncc@s':>7}")
     for r in range(n):
