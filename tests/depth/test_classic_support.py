@@ -58,3 +58,21 @@ def test_unsupported_pixels_lose_their_depth_and_textured_ones_keep_it(disc_scen
     assert (np.abs(kept[kept > 0] - gt[texture][kept > 0]) < 0.01 * gt[texture][kept > 0]).mean() > 0.97
     assert np.array_equal(on[texture & (on > 0)], off[texture & (on > 0)])  # the gate only removes
 
+
+def test_the_gate_leaves_pixels_whose_carried_plane_pm_check_rejected(disc_scene):
+    """At pm_factor 2 with pm_check, a pixel whose carried plane the full-res check rejected keeps
+    pass 2's depth: the low-res cost scored the rejected plane, not that depth."""
+    unchecked = _run(disc_scene, pm_factor=2)
+    checked = _run(disc_scene, pm_factor=2, pm_check=True)
+    rejected = checked != unchecked  # carried without the check, pass 2's depth with it
+    gated = _run(disc_scene, pm_factor=2, pm_check=True, pm_max_cost=0.9)
+    assert rejected.sum() > 200 and np.array_equal(gated[rejected], checked[rejected])
+    assert ((gated == 0) <= (_run(disc_scene, pm_factor=2, pm_max_cost=0.9) == 0)).all()
+    assert (gated[disc_scene[2]] == 0).mean() > 0.1  # still gates the disc where the plane was taken
+
+
+def test_a_negative_max_cost_is_one_line():
+    from pipelines.errors import GomvsError
+
+    with pytest.raises(GomvsError, match="pm_max_cost must be at least 0"):
+        ClassicConf(pm_max_cost=-0.1)

@@ -277,17 +277,6 @@ def extra_sources_seeing(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor, 
     return pixel
 
 
-def _full_res(t: torch.Tensor, f: int, size: tuple[int, int]) -> torch.Tensor:
-    """A PatchMatch map [h,w] at 1/f to [H,W], each pixel taking its nearest low-res pixel's value
-    (the pixel whose plane patchmatch.upsample_planes gives it)."""
-    if f == 1:
-        return t
-    H, W = size
-    cy = torch.div(torch.arange(H, device=t.device) + f // 2, f, rounding_mode="floor").clamp(max=t.shape[0] - 1)
-    cx = torch.div(torch.arange(W, device=t.device) + f // 2, f, rounding_mode="floor").clamp(max=t.shape[1] - 1)
-    return t[cy[:, None], cx[None, :]]
-
-
 @torch.inference_mode()
 def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: list, conf: ClassicConf) -> dict:
     """PatchMatch refinement (patchmatch.py) of pass 2's depth, normals from its closed form; the
@@ -304,6 +293,7 @@ def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: lis
     if f == 1:
         pm = patchmatch.refine(gray, K, E, depth, normals(depth, K[0]), conf, src_depths, todo, use=use)
         d = torch.where(todo, pm["depth"], depth)
+        taken = todo
     else:
         # PatchMatch at 1/f (low-res pixel i = full-res pixel f*i, as C.downsample), its planes
         # carried to every full-res pixel's ray, kept where a full-res window agrees no worse
@@ -313,14 +303,19 @@ def refine_planes(sample: dict, out: dict, depth1: torch.Tensor, src_depths: lis
                                conf, None if src_depths is None else [None if s is None else s[sub] for s in src_depths],
                                todo[sub], use=None if use is None else use[(slice(None),) + sub])
         up = patchmatch.upsample_planes(pm["depth"], pm["normal"], K[0], f, (H, W))
-        up = torch.where(todo & (up > 0), up, depth)
+        taken = todo & (up > 0)
+        up = torch.where(taken, up, depth)
         if conf.pm_check:
-            ph = geometric.photometric(gray, K, E, torch.stack([depth, up]), conf.windows[-1], conf.var_floor, conf.topk)
-            up = torch.where(ph[1] >= ph[0] - conf.pm_margin, up, depth)
-        d = up
-    if conf.pm_max_cost < 2.0:  # pixels PatchMatch refined whose plane no window supports: no depth
+            ph = geometric.photometric(gray, K, E, torch.stack([depth, up]), conf.windows[-1], conf.var_floor,
+                                       conf.topk)
+            taken &= ph[1] >= ph[0] - conf.pm_margin
+        d = torch.where(taken, up, depth)
+    if conf.pm_max_cost < 2.0:
+        # pixels that took a PatchMatch plane no window supports: no depth (one pm_check kept at the
+        # sweep's depth is not judged by the low-res cost, which scored the rejected plane)
         sub = (slice(None, None, f), slice(None, None, f))
-        d = torch.where(_full_res((pm["cost"] > conf.pm_max_cost) & todo[sub], f, (H, W)), torch.zeros_like(d), d)
+        bad = patchmatch.nearest_full_res((pm["cost"] > conf.pm_max_cost) & todo[sub], f, (H, W))
+        d = torch.where(bad & taken, torch.zeros_like(d), d)
     out["depth"] = d
     # Votes as geometric.refine counts them, again without the view whose candidate pass 2 chose
     # (planar pixels: no proposer).

@@ -244,10 +244,12 @@ class ClassicConf:
     [0, 2]) is above this gets no depth (0), so it neither fuses nor votes in pass 3. Such a pixel has
     no photometric support of its own: its depth came from the sweep's coarse stages, the planes or a
     source's splat, and the views that "confirm" it share that prior (the fused cloud's wrong patches
-    that every view agrees on). 2.0 = off (the method before). Not the default: on development room
-    hard 10200 (320x240, 16 views) 0.9 raised P@2 0.940 -> 0.952 but lost F 0.247/0.383/0.520 ->
-    0.239/0.359/0.472 and GT pixels within 1 % 0.353 -> 0.290 (a third of the pixels it drops were right:
-    their windows are weak, not wrong). For a precision-first cloud (a mesh that must not hallucinate)."""
+    that every view agrees on). At pm_factor > 1 it judges only pixels that took a carried plane (not
+    those pm_check kept at pass 2's depth). 2.0 = off (the method before). Not the default: on
+    development room hard 10200 (320x240, 16 views) 0.9 raised P@2 0.940 -> 0.952 but lost F
+    0.247/0.383/0.520 -> 0.239/0.359/0.472 and GT pixels within 1 % 0.353 -> 0.290 (a third of the
+    pixels it drops were right: their windows are weak, not wrong). For a precision-first cloud (a mesh
+    that must not hallucinate)."""
     pm_geo: float = 0.0
     """Geometric term (ACMM): + this x the forward-backward reprojection error (pixels, capped) against
     the sources' pass-1 depths; 0 = photometric only."""
@@ -288,6 +290,8 @@ class ClassicConf:
             raise GomvsError("classic depth: extra_vis must be all or confirm, extra_reach at least 0")
         if self.sources < 1 or self.sweep_sources < 0:
             raise GomvsError("classic depth: sources must be at least 1 and sweep_sources at least 0")
+        if not 0.0 <= self.pm_max_cost:  # also NaN; a negative value would drop every refined pixel
+            raise GomvsError("classic depth: pm_max_cost must be at least 0 (2 = off)")
 
     @classmethod
     def checked(cls, options: dict | None) -> "ClassicConf":

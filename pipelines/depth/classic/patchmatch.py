@@ -220,6 +220,25 @@ def _plane_at(d_q, n_q, ray_q, ray_p):
     return torch.where(out > 0, out, torch.zeros_like(out))
 
 
+def _nearest_low_res(size: tuple[int, int], low: tuple[int, int], f: int,
+                     device) -> tuple[torch.Tensor, torch.Tensor]:
+    """For a full-res [H,W] grid over one at 1/f [h,w] (low-res pixel i = full-res pixel f*i): the
+    row [H] and column [W] index of each full-res pixel's nearest low-res pixel."""
+    (H, W), (h, w) = size, low
+    cy = torch.div(torch.arange(H, device=device) + f // 2, f, rounding_mode="floor").clamp(max=h - 1)
+    cx = torch.div(torch.arange(W, device=device) + f // 2, f, rounding_mode="floor").clamp(max=w - 1)
+    return cy, cx
+
+
+def nearest_full_res(t: torch.Tensor, f: int, size: tuple[int, int]) -> torch.Tensor:
+    """A map [h,w] at 1/f to [H,W], each pixel taking its nearest low-res pixel's value (the pixel
+    whose plane upsample_planes gives it)."""
+    if f == 1:
+        return t
+    cy, cx = _nearest_low_res(size, t.shape, f, t.device)
+    return t[cy[:, None], cx[None, :]]
+
+
 def upsample_planes(depth: torch.Tensor, normal: torch.Tensor, K: torch.Tensor, f: int,
                     size: tuple[int, int]) -> torch.Tensor:
     """Planes found at 1/f (depth [h,w], normal [3,h,w]; low-res pixel i = full-res pixel f*i) to a
@@ -229,14 +248,14 @@ def upsample_planes(depth: torch.Tensor, normal: torch.Tensor, K: torch.Tensor, 
     h, w = depth.shape
     ys = torch.arange(H, device=depth.device)
     xs = torch.arange(W, device=depth.device)
-    cy = torch.div(ys + f // 2, f, rounding_mode="floor").clamp(max=h - 1)
-    cx = torch.div(xs + f // 2, f, rounding_mode="floor").clamp(max=w - 1)
+    cy, cx = _nearest_low_res(size, (h, w), f, depth.device)
     q = (cy[:, None] * w + cx[None, :]).reshape(-1)
     Ki = torch.linalg.inv(K)
     pix = lambda x, y: Ki @ torch.stack([x, y, torch.ones_like(x)])  # noqa: E731
     gy, gx = torch.meshgrid(ys.to(depth.dtype), xs.to(depth.dtype), indexing="ij")
     rp = pix(gx.reshape(-1), gy.reshape(-1))
-    rq = pix((cx[None, :].expand(H, W) * f).reshape(-1).to(depth.dtype), (cy[:, None].expand(H, W) * f).reshape(-1).to(depth.dtype))
+    rq = pix((cx[None, :].expand(H, W) * f).reshape(-1).to(depth.dtype),
+             (cy[:, None].expand(H, W) * f).reshape(-1).to(depth.dtype))
     return _plane_at(depth.reshape(-1)[q], normal.reshape(3, -1)[:, q], rq, rp).view(H, W)
 
 
