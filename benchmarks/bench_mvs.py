@@ -52,7 +52,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import subprocess
 import sys
 import time
@@ -333,12 +332,23 @@ def issue_scale(root: Path) -> float:
 
 def method_spec(spec: str) -> tuple[str, dict]:
     """'classic' or 'classic:planar=0,windows=[5,5,7]' -> (method, method options); values parse as JSON
-    (a comma inside brackets belongs to a list)."""
+    (a comma inside brackets belongs to a list, also nested: 'factors=[[1,2],[3,4]]')."""
     name, _, rest = spec.partition(":")
+    parts, depth, start = [], 0, 0
+    for i, c in enumerate(rest + ","):  # split at the commas outside every bracket
+        depth += (c == "[") - (c == "]")
+        if c == "," and depth == 0:
+            parts.append(rest[start:i])
+            start = i + 1
+    if depth != 0:
+        raise SystemExit(f"--methods {spec!r}: unbalanced brackets")
     opts = {}
-    for kv in filter(None, re.split(r",(?![^\[]*\])", rest)):
+    for kv in filter(None, parts):
         k, _, v = kv.partition("=")
-        opts[k] = json.loads(v)
+        try:
+            opts[k] = json.loads(v)
+        except json.JSONDecodeError:
+            raise SystemExit(f"--methods {spec!r}: {k}={v} is not NAME=JSON") from None
     return name, opts
 
 
