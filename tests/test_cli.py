@@ -77,6 +77,14 @@ def test_reversed_view_range_is_named(tmp_path):
     assert not (tmp_path / "ws").exists()
 
 
+def test_an_unknown_synth_look_is_one_line(tmp_path):
+    r = CliRunner().invoke(cli, ["synth", str(tmp_path / "scene"), "--look", "nope", "--views", "3"])
+    assert r.exit_code != 0
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "look 'nope' is unknown" in lines[0] and "hard-photo" in lines[0], r.output
+    assert not (tmp_path / "scene").exists() and list(tmp_path.iterdir()) == []
+
+
 def test_fp16_on_cpu_is_refused_before_any_work(done_ws):
     _, ws = done_ws
     before = _manifests(ws)

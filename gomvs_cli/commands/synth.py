@@ -49,7 +49,5 @@ def command(out: Path, kind: str, views: int, size: tuple[int, int], seed: int, 
         raise GomvsError(f"--points {points}: must be at least 1")
     if noise < 0:
         raise GomvsError(f"--noise {noise}: must be >= 0")
-    if look not in LOOKS:
-        raise GomvsError(f"--look {look}: unknown look; choose one of {', '.join(LOOKS)}")
     render_scene(out, kind=kind, views=views, size=size, seed=seed, textureless=textureless,
                  points=points, noise_sigma=noise, path=path, look=look)
