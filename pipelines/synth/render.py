@@ -225,7 +225,10 @@ _SRGB_LUT = (np.linspace(0, 1, 4096) ** (1 / 2.2) * 255).astype(np.float32)
 
 def render_views(scene, cams: list[Camera], size: tuple[int, int], shadows: bool = True,
                  noise_sigma: float = 0.0, seed: int = 0) -> dict[str, np.ndarray]:
-    """Render views in memory (for training data on the fly).
+    """Render views in memory (for training data on the fly), with the scene's look (``scene.look``),
+    its per-view exposure (``Look.view_gain``) included: before 61ae6ca only render_scene applied the
+    exposure, so in memory a scene with the exposure or hard look now gets other pixels than it did
+    (no caller passes a looked scene today).
 
     Returns images [V,H,W,3] uint8, depth [V,H,W] float32 (z-depth, 0 = miss), normals [V,3,H,W]
     float32 (camera frame, facing the camera, 0 = miss), part [V,H,W] int32 (part id, -1 = miss),
@@ -235,7 +238,8 @@ def render_views(scene, cams: list[Camera], size: tuple[int, int], shadows: bool
     rng = np.random.default_rng(seed)
     look = getattr(scene, "look", None)
     outs = [render_view(scene, c, (w, h), shadows, noise_sigma, rng,
-                        None if look is None else look.view_gain(seed, i), np.random.default_rng([int(seed), 59, i]))
+                        None if look is None else look.view_gain(seed, i),
+                        np.random.default_rng([int(seed), 59, i]))
             for i, c in enumerate(cams)]
     part = np.stack([o["part"] for o in outs])
     return {
