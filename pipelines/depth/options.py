@@ -101,6 +101,16 @@ def file_digest(path: str | None) -> str | None:
     return h.hexdigest()[:16]
 
 
+def _on_cuda(device: str) -> bool:
+    """Whether the depth stage runs on CUDA, as stage.resolve_device resolves ``device``. Only "auto"
+    needs torch (bf16 with weights asked for: the network loads torch anyway when it computes)."""
+    if device == "auto":
+        import torch
+
+        return torch.cuda.is_available()
+    return device.startswith("cuda")
+
+
 def options_of(conf: DepthConf, method: str) -> dict:
     """The options that define the results (device, batch size and memory budget do not)."""
     opts = asdict(conf)
@@ -112,7 +122,7 @@ def options_of(conf: DepthConf, method: str) -> dict:
     opts["method"] = method
     opts["weights_sha256"] = file_digest(conf.weights) if method == "gomvs" else None
     opts["weights"] = str(Path(conf.weights).name) if conf.weights else None
-    if method == "gomvs" and conf.precision == "bf16" and not conf.device.startswith("cuda"):
+    if method == "gomvs" and conf.precision == "bf16" and not _on_cuda(conf.device):
         from .gomvs_net.cpu_features import cpu_bf16_native  # torch-free
 
         if not cpu_bf16_native():

@@ -190,6 +190,26 @@ def test_bf16_that_runs_as_float32_has_its_own_key(monkeypatch, tmp_path):
     assert keys["0", "fp32", "cpu"] == keys["1", "fp32", "cpu"] and keys["0", "bf16", "cuda"] == keys["1", "bf16", "cuda"]
 
 
+@pytest.mark.parametrize("cuda", [False, True])
+def test_bf16_key_on_auto_follows_the_device_it_resolves_to(monkeypatch, tmp_path, cuda):
+    """--device auto keys as the device it resolves to (stage.resolve_device): on a CUDA machine whose
+    CPU has no bf16, the GPU's bf16 maps keep the GPU's key (before: keyed as the CPU's float32)."""
+    import torch
+
+    from pipelines.depth.options import options_of
+
+    ckpt = tmp_path / "w.ckpt"
+    ckpt.write_bytes(b"weights")
+    monkeypatch.setenv("GOMVS_CPU_BF16", "0")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+
+    def key(dev):
+        return options_of(depth_stage.DepthConf(weights=str(ckpt), precision="bf16", device=dev), "gomvs")
+
+    assert key("auto") == key("cuda" if cuda else "cpu")
+    assert ("cpu_bf16" in key("auto")) is not cuda
+
+
 def _small_ws(tmp_path, inp, **kw):
     """The golden scene; the tests below shrink it with max_size so the runs stay cheap."""
     return build_workspace(tmp_path / "ws", inp, **kw)
