@@ -362,15 +362,20 @@ def real_rows(args, methods) -> list[dict]:
     rows = []
     sets = args.real.split(",")
     for poses in args.poses.split(","):
-        rows += _real_rows(args, methods, sets, poses)
+        for readout in args.rolling_shutter.split(","):
+            rows += _real_rows(args, methods, sets, poses, readout)
     return rows
 
 
-def _real_rows(args, methods, sets, poses) -> list[dict]:
-    """The real sets with their given cameras (``poses`` "given") or with `--refine-poses` ("refined")."""
+def _real_rows(args, methods, sets, poses, readout: str = "0") -> list[dict]:
+    """The real sets with their given cameras (``poses`` "given") or with `--refine-poses` ("refined");
+    a ``readout`` other than 0 imports them with `--rolling-shutter READOUT`."""
     rows = []
     imp, tag, label = {"given": ({}, "", ""), "refined": ({"refine_poses": True}, "-refined", " (refined)"),
                        "refined-k": ({"refine_poses": True, "refine_intrinsics": True}, "-refinedk", " (ref+K)")}[poses]
+    if readout not in ("0", "0.0"):
+        imp = {**imp, "rolling_shutter": readout if readout == "auto" else float(readout)}
+        tag, label = tag + f"-rs{readout}", label + f" rs {readout}"
     dtu = SHARED / "dtu-scan24-masks"
     if dtu.is_dir() and "dtu" in sets:
         for method in methods:
@@ -448,6 +453,8 @@ def main():
     ap.add_argument("--real", default="dtu,hololens", help="which real sets: dtu, hololens or both")
     ap.add_argument("--poses", default="given", help="real sets' cameras, comma-separated (rows side by side): "
                     "given, refined (`gomvs import --refine-poses`), refined-k (and --refine-intrinsics)")
+    ap.add_argument("--rolling-shutter", default="0", help="real sets imported with `--rolling-shutter R`, "
+                    "comma-separated readouts (rows side by side): 0 (as recorded), 0.06, 0.1, auto")
     ap.add_argument("--holo-dir", help="another scene in the HoloLens set's layout (e.g. benchmarks/rs_correct.py's copy)")
     ap.add_argument("--cache", default="/tmp/bench_mvs")
     ap.add_argument("--json", help="also write the rows here")

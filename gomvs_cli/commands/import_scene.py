@@ -33,8 +33,14 @@ from .common import force_option, open_workspace, verify_option, workspace_optio
               help="MVSNet layout: bundle-adjust the given poses against matches between the images (tracker poses "
                    "of a video or AR device), keeping the given units and frame; the given cams go to sfm/given_cams/.")
 @click.option("--refine-intrinsics", is_flag=True, help="With --refine-poses: refine focal lengths and principal points too.")
+@click.option("--rolling-shutter", "readout", default="0", metavar="READOUT|auto",
+              help="MVSNet layout, video frames in view-id order: the sensor's top-to-bottom readout in frame steps "
+                   "(0 = global shutter; auto: estimated from the frames' matches and poses). The workspace gets the "
+                   "frames unsheared to their given poses (the turn read from the neighbouring frames); SCENE is only "
+                   "read.")
 def command(scene: Path, workspace: Path, force: bool, max_size: int, num_src: int, recompute_pairs: bool,
-            threads: int, allow_missing: bool, no_depth: bool, refine_poses: bool, refine_intrinsics: bool) -> None:
+            threads: int, allow_missing: bool, no_depth: bool, refine_poses: bool, refine_intrinsics: bool,
+            readout: float) -> None:
     """Import SCENE, a scene that already has cameras, into the workspace (same layout as `gomvs sfm`).
 
     \b
@@ -54,9 +60,16 @@ def command(scene: Path, workspace: Path, force: bool, max_size: int, num_src: i
     """
     from pipelines.cameras import import_scene
 
+    if readout != "auto":
+        try:
+            readout = float(readout)
+        except ValueError:
+            raise GomvsError(f"--rolling-shutter '{readout}': expected a readout in frame steps (e.g. 0.1) or 'auto'"
+                             ) from None
     if num_src < 1:
         raise GomvsError(f"--num-src {num_src}: need at least 1 source view")
     conf = ImportConf(scene=scene, selection=replace(SelectionConf(), num_src=num_src), max_size=max_size,
                       recompute_pairs=recompute_pairs, num_threads=threads, depth=not no_depth,
-                      allow_missing=allow_missing, refine_poses=refine_poses, refine_intrinsics=refine_intrinsics)
+                      allow_missing=allow_missing, refine_poses=refine_poses, refine_intrinsics=refine_intrinsics,
+                      rolling_shutter=readout)
     import_scene.run(open_workspace(workspace), conf, force=force)

@@ -39,10 +39,11 @@ from ..io import (
     read_pair,
     view_name,
     write_cam,
+    write_image,
     write_pair,
 )
 from ..workspace import StageResult, exclusive
-from . import import_depth, pose_refine
+from . import import_depth, pose_refine, rolling_shutter
 from .view_selection import (
     DEPTH_NUM,
     SelectionConf,
@@ -79,6 +80,10 @@ class ImportConf:
     units and frame (:mod:`.pose_refine`); for tracker poses (video, AR devices)."""
     refine_intrinsics: bool = False
     """With ``refine_poses``: free each view's focal lengths and principal point too."""
+    rolling_shutter: float | str = 0.0
+    """MVSNet layout, video frames in view-id order: the sensor's top-to-bottom readout in frame steps;
+    > 0 writes the frames unsheared to their given (middle-row) poses (:mod:`.rolling_shutter`);
+    "auto" estimates it from the frames' matches and poses first (the estimate goes to the manifest)."""
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -271,16 +276,37 @@ def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> tuple[Stag
     options = {"source": "import", "layout": "mvsnet", **_key_options(conf),
                "inputs": fingerprint(files, layout["cams"].parent)}
     inputs = [layout["images"], layout["cams"], *([layout["pair"]] if layout["pair"] else [])]
+    readout = conf.rolling_shutter
+    turn = rolling_shutter.angular_velocities([cams[i].extrinsic for i in ids], str(layout["cams"])) \
+        if readout else None  # checked before anything is written
     run = ws.begin("sfm", options, {}, force, layout=ws.plan_layout(inputs), protect=inputs)
     if run is None:
         return ws.hit("sfm"), plan
-    sizes, scaled = {}, 0
-    for i in log.track(ids, "importing views"):
-        dst = copy_image(imgs_p[i], run.out("images", view_name(i)))
-        w, h = sizes[i] = image_size(dst)
+    estimate = None
+    if readout == "auto":
+        def frame(n):  # gray frame and K at its size
+            img = read_image(imgs_p[ids[n]])
+            return img.mean(axis=2).astype(np.uint8), cams[ids[n]].scaled(_k_scale(cams[ids[n]].K, *img.shape[1::-1])).K
+
+        with log.status("estimating the rolling-shutter readout"):
+            estimate = rolling_shutter.estimate_readout(frame, [cams[i].extrinsic for i in ids], str(layout["cams"]))
+        readout = estimate["readout"]
+    sizes, scaled, shift = {}, 0, 0.0
+    for n, i in enumerate(log.track(ids, "importing views")):
+        if readout:  # a new, lossless frame in the workspace; the given one is only read
+            img = read_image(imgs_p[i])
+            h, w = img.shape[:2]
+        else:
+            dst = copy_image(imgs_p[i], run.out("images", view_name(i)))
+            w, h = image_size(dst)
+        sizes[i] = w, h
         s = _k_scale(cams[i].K, w, h)
         cam = cams[i].scaled(s) if s != 1.0 else cams[i]
         scaled += s != 1.0
+        if readout:
+            write_image(run.out("images", view_name(i) + ".png"),
+                        rolling_shutter.unshear(img, cam.K, turn[n], readout))
+            shift = max(shift, rolling_shutter.largest_shift(cam.K, turn[n], readout))
         # The cam's numbers as written (write_cam round-trips float64): the depth stage builds the
         # hypothesis list from line 11 as the release's loader does, so rewriting it would move it.
         write_cam(run.out("cams", f"{view_name(i)}_cam.txt"), cam)
@@ -315,7 +341,10 @@ def import_mvsnet(ws, layout: dict, conf: ImportConf, force: bool) -> tuple[Stag
     run.out("sfm", "names.json").write_text(json.dumps({view_name(i): imgs_p[i].name for i in ids}, indent=1) + "\n")
     return run.commit({"views": len(ids), "rescaled_K": scaled, "pairs_from": "file" if layout["pair"] and not
                        conf.recompute_pairs else "frusta", "depth_lines_from_maps": derived,
-                       **({"refine_poses": refined} if refined else {})}), plan
+                       **({"refine_poses": refined} if refined else {}),
+                       **({"rolling_shutter": {"readout": readout, "largest_shift_px": round(shift, 2),
+                                               **({"estimated": estimate} if estimate else {})}}
+                          if conf.rolling_shutter else {})}), plan
 
 
 # ----------------------------------------------------------------------------------------- COLMAP model
@@ -403,7 +432,7 @@ def _key_options(conf: ImportConf) -> dict:
     d = asdict(conf)
     for k in ("num_threads", "scene", "depth", "allow_missing"):
         d.pop(k)
-    for k in ("refine_poses", "refine_intrinsics"):  # off: the key of workspaces imported before the option
+    for k in ("refine_poses", "refine_intrinsics", "rolling_shutter"):  # off: the key from before the option
         if not d[k]:
             d.pop(k)
     return d
@@ -417,6 +446,7 @@ def run(ws, conf: ImportConf, force: bool = False) -> StageResult:
         raise GomvsError("--refine-intrinsics goes with --refine-poses (it frees the cameras in the pose refinement)")
     if conf.scene is None:
         raise GomvsError("no scene folder given")
+    rolling_shutter.check_readout(conf.rolling_shutter)
     scene = Path(conf.scene).expanduser()
     verbose = log.verbose()
     if not scene.exists():
@@ -426,6 +456,9 @@ def run(ws, conf: ImportConf, force: bool = False) -> StageResult:
     timer = log.Timer()
     layout = find_mvsnet(scene, ws.is_owned)
     model = None if layout else find_model(scene, ws.is_owned)
+    if conf.rolling_shutter and not layout and model is not None:
+        raise GomvsError(f"{model}: --rolling-shutter unshears video frames with given poses (an MVSNet-layout scene "
+                         "with cams/, view ids in frame order); a COLMAP model's images have no frame order")
     if conf.refine_poses and not layout and model is not None:
         raise GomvsError(f"{model}: --refine-poses refines given cameras (an MVSNet-layout scene with cams/); a COLMAP "
                          "model is already bundle-adjusted with its points: import it without --refine-poses")
@@ -442,6 +475,12 @@ def run(ws, conf: ImportConf, force: bool = False) -> StageResult:
         raise GomvsError(f"{scene}: neither an MVSNet-layout scene (images/ + cams/ + pair.txt) nor a COLMAP model "
                          "(cameras, images, points3D .txt/.bin); see `gomvs import --help`")
     what = "cache hit, nothing to do" if not result.ran else f"{result.manifest['views']} views"
+    if result.ran and (rs := result.manifest.get("rolling_shutter")):
+        how = "estimated from the frames; " if "estimated" in rs else ""
+        what += (f", unsheared to their given poses for a rolling-shutter readout of {rs['readout']:g} frame steps "
+                 f"({how}rows moved by up to {rs['largest_shift_px']:.1f} px)" if rs["readout"] else
+                 f", copied as they are (the rolling-shutter readout{' estimated from the frames' if how else ''} "
+                 "is 0: a global shutter)")
     if plan is not None:
         found, missing = plan
         depth = import_depth.run(ws, found, missing, force)

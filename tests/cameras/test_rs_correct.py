@@ -1,18 +1,12 @@
-"""benchmarks/rs_correct.py: a rolling-shutter frame of a turning camera is put back where the recorded
-(middle-row) pose sees it."""
+"""pipelines.cameras.rolling_shutter (behind benchmarks/rs_correct.py and `gomvs import --rolling-shutter`):
+a rolling-shutter frame of a turning camera is put back where the recorded (middle-row) pose sees it."""
 
 from __future__ import annotations
-
-import importlib.util
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-_SPEC = importlib.util.spec_from_file_location(
-    "rs_correct", Path(__file__).resolve().parents[2] / "benchmarks" / "rs_correct.py")
-rs = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(rs)
+from pipelines.cameras import rolling_shutter as rs
 
 
 def _rolled(K, w, readout, h, wd, x0):
@@ -38,7 +32,7 @@ def test_a_panning_frame_is_unsheared_to_its_recorded_pose():
     cols = lambda im: np.array([np.average(np.arange(540), weights=im[y].astype(float) + 1e-9)  # noqa: E731
                                 for y in range(20, 340)])
     before = np.abs(cols(raw) - 270).max()
-    fixed = np.abs(cols(rs.correct(raw, K, w, 0.1)) - 270).max()
+    fixed = np.abs(cols(rs.unshear(raw, K, w, 0.1)) - 270).max()
     assert before > 2.5  # the readout shears the line by 3 px at the ends ...
     assert fixed < 1.0  # ... and the corrected frame has it back on x = 270 within a pixel
-    assert np.array_equal(rs.correct(raw, K, w, 0.0), raw)  # no readout: the frame as it was
+    assert np.array_equal(rs.unshear(raw, K, w, 0.0), raw)  # no readout: the frame as it was
