@@ -226,16 +226,20 @@ def test_native_conv_refuses_a_buffer_of_the_wrong_shape():
 @pytest.mark.skipif(native.lib() is None, reason="needs the C kernels")
 def test_band_workers_give_the_same_volume(monkeypatch):
     """GOMVS_BAND_WORKERS (workers per layer) changes who computes each band, never its values: 1, 2
-    and 3 workers give the layer output bit for bit, and 3 workers are started; an unusable value
-    falls back to the default: torch's thread count, one more when those threads are all the cores."""
+    and 3 workers, in the C layer driver and in the Python band loop (GOMVS_BAND_DRIVER=python, which
+    starts its 3 workers), give the layer output bit for bit; an unusable value falls back to the
+    default: torch's thread count, one more when those threads are all the cores."""
     x, hyp, n, K = _inputs(b=2, c=4, d=6, h=17, w=13)
     weight = _weight(8, 4)
     outs = []
-    for v in ("1", "2", "3"):
-        monkeypatch.setenv("GOMVS_BAND_WORKERS", v)
-        assert gcp_fast.band_workers() == int(v)
-        with torch.inference_mode():  # 2-element band budget: one output row per band, 34 bands
-            outs.append(gcp_fast.gcp_conv_native(x, hyp, n, K, weight, max_elems=2))
+    for driver in ("c", "python"):
+        monkeypatch.setenv("GOMVS_BAND_DRIVER", driver)
+        assert gcp_fast.band_driver() == driver
+        for v in ("1", "2", "3"):
+            monkeypatch.setenv("GOMVS_BAND_WORKERS", v)
+            assert gcp_fast.band_workers() == int(v)
+            with torch.inference_mode():  # 2-element band budget: one output row per band, 34 bands
+                outs.append(gcp_fast.gcp_conv_native(x, hyp, n, K, weight, max_elems=2))
     assert gcp_fast._POOL is not None and gcp_fast._POOL._max_workers >= 3
     assert all(torch.equal(o, outs[0]) for o in outs[1:])
     t = torch.get_num_threads()
@@ -245,6 +249,41 @@ def test_band_workers_give_the_same_volume(monkeypatch):
         assert gcp_fast.band_workers() == (t + 1 if t >= 2 else t)  # every core: one more
         monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(t + 4)), raising=False)
         assert gcp_fast.band_workers() == t  # cores to spare: none more
+
+
+@pytest.mark.skipif(native.lib() is None or native.sgemm() is None, reason="needs the C kernels and torch's sgemm")
+def test_c_layer_driver_gives_the_python_loops_bits(monkeypatch):
+    """A whole U-Net in eval mode (GEMM and direct layers, strides, BN + ReLU, up-convs with their
+    pixel shuffle and skips written in place, several bands per layer): the C layer driver
+    (gcp_layer: torch's sgemm called per band from C) gives the Python band loop's logits bit for
+    bit; with profiling on, each layer's CPU split adds up and its GEMM FLOPs are credited."""
+    from pipelines.depth.gomvs_net import profile
+    from pipelines.depth.gomvs_net.layers import GCACostRegNet
+
+    torch.manual_seed(0)
+    net = GCACostRegNet().eval()
+    for m in net.modules():  # BN statistics away from the identity, so the epilogue's affine map matters
+        if isinstance(m, torch.nn.BatchNorm3d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+    for m in net.modules():
+        if isinstance(m, GoConv3D):
+            m.opts = GcpOptions(max_elems=3000)
+    x, hyp, n, K = _inputs(b=2, c=1, d=6, h=16, w=24)
+    got = {}
+    for driver in ("python", "c"):
+        monkeypatch.setenv("GOMVS_BAND_DRIVER", driver)
+        with torch.inference_mode():
+            profile.start()
+            got[driver] = net(x, hyp, n, K)
+            profile.stop()
+        layers = profile.layers()
+        for name, v in layers.items():
+            split = v["gather_cpu"] + v["gemm_cpu"] + v["epilogue_cpu"]
+            assert split == pytest.approx(v["cpu_seconds"], rel=1e-6, abs=1e-9)
+            assert (v["flops"] == 0) == name.startswith(("conv0", "prob"))
+    assert got["c"].abs().max() > 0 and torch.equal(got["c"], got["python"])
+
 
 def test_model_without_native_kernels_takes_the_torch_path(monkeypatch):
     """No compiler (or GOMVS_NATIVE=0): the banded layers fall back to the torch path, same result."""

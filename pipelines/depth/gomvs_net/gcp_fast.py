@@ -21,6 +21,7 @@ Rounding differs from the conv3d path only by summation order (~1e-6 relative in
 
 from __future__ import annotations
 
+import ctypes
 import os
 import threading
 import time
@@ -191,6 +192,38 @@ def run_tasks(tasks: list, work) -> None:
         f.result()
 
 
+def band_driver() -> str:
+    """Who runs a float32 layer's bands: ``"c"`` (gcp_kernels.c gcp_layer: the whole layer in one C
+    call, bands from a shared counter; the default) or ``"python"`` (``GOMVS_BAND_DRIVER=python``:
+    :func:`run_tasks`' workers, one torch.mm per band from Python, the behaviour before session 10).
+    Same bits either way."""
+    return "python" if os.environ.get("GOMVS_BAND_DRIVER", "c").lower() == "python" else "c"
+
+
+def _run_layer_c(lib, xm: Tensor, xbf: int, h: int, w: int, d: int, c: int, hyp: Tensor, normal: Tensor, kf,
+                 wo: int, stride: int, inverse: bool, tasks: list, band: int, wm: Tensor, gemm: int | None,
+                 wd: Tensor | None, wdt: Tensor | None, sc: Tensor | None, sh: Tensor | None, relu: bool,
+                 shuffle: bool, res: Tensor | None, out: Tensor, prof: bool) -> list:
+    """All bands of one layer in one gcp_layer call on :func:`band_workers` OpenMP threads (no Python
+    between bands, so no GIL to take turns on). Returns the profile's [(gather, GEMM, epilogue)]
+    CPU seconds, one entry per thread (empty when not profiling)."""
+    b = xm.shape[0]
+    n = max(1, min(band_workers(), len(tasks)))
+    ptrs = lambda ts: (ctypes.c_void_p * len(ts))(*[t.data_ptr() for t in ts])  # noqa: E731
+    xs = ptrs([xm[i] for i in range(b)])
+    geo = ptrs([t for i in range(b) for t in (hyp[i], normal[i])])
+    kv = torch.tensor([[k[0][0], k[1][1], k[0][2], k[1][2]] for k in kf], dtype=torch.float32)
+    tk = torch.tensor(tasks, dtype=torch.int32)
+    outs = ptrs([out[i] for i in range(b)])
+    rs = None if res is None else ptrs([res[i] for i in range(b)])
+    spent = torch.zeros(n, 3, dtype=torch.float64) if prof else None
+    nd = wm.shape[1]
+    lib.gcp_layer(xs, int(xbf), h, w, d, c, geo, kv.data_ptr(), wo, stride, int(inverse), tk.data_ptr(), len(tasks),
+                  band, wm.data_ptr(), nd, gemm, _ptr(wd), _ptr(wdt), _ptr(sc), _ptr(sh), int(relu), int(shuffle), rs,
+                  outs, n, _ptr(spent))
+    return [] if spent is None else [tuple(r) for r in spent.tolist()]
+
+
 def _ptr(t: Tensor | None) -> int | None:
     return None if t is None else t.data_ptr()
 
@@ -274,6 +307,7 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
 
     prof = profile.enabled()
     spent = []  # per band: worker seconds in gather, GEMM, epilogue (profiling only)
+    gemm = native.sgemm() if dt == torch.float32 and band_driver() == "c" else None
 
     def work(next_task) -> None:
         g = None if direct else torch.empty(band * wo * d, K2 * c, dtype=dt)
@@ -300,7 +334,11 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
                 spent.append((t1 - t0, t2 - t1, t3 - t2))  # list.append is atomic across threads
 
     t, tc = time.perf_counter(), time.process_time()
-    run_tasks(tasks, work)
+    if gemm is not None or (direct and band_driver() == "c"):
+        spent = _run_layer_c(lib, xm, xbf, h, w, d, c, hyp, normal, kf, wo, stride, inverse, tasks, band, wm,
+                             gemm, wd, wdt, sc, sh, relu, shuffle, res, out, prof)
+    else:
+        run_tasks(tasks, work)
     if prof:  # the band phase's wall and CPU time, split in proportion to the workers' CPU time in each step
         wall, cpu = time.perf_counter() - t, time.process_time() - tc
         parts = [sum(x[k] for x in spent) for k in range(3)]

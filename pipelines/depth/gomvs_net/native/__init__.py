@@ -41,6 +41,8 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.warp_cost.restype = None
     lib.pixelwise_weight.argtypes = [p, i, ctypes.c_long, i, i, p, p, p, p, p, p, p, f, p, i]
     lib.pixelwise_weight.restype = None
+    lib.gcp_layer.argtypes = [p, i, i, i, i, i, p, p, i, i, i, p, i, i, p, i, p, p, p, p, p, i, i, p, p, i, p]
+    lib.gcp_layer.restype = None
     return lib
 
 
@@ -50,6 +52,28 @@ _kernels = CKernels(SOURCE, FLAGS, _declare, "native kernels", "the torch path")
 def lib() -> ctypes.CDLL | None:
     """The loaded kernel library, or None where it cannot be built (then the torch path runs)."""
     return _kernels.lib()
+
+
+_sgemm: list = []
+
+
+def sgemm() -> int | None:
+    """Address of the BLAS ``sgemm_`` that torch's float32 torch.mm calls (MKL in torch's x86 builds),
+    for gcp_layer's GEMMs; None where torch has no MKL or does not export it (then the layer's bands
+    run from Python with torch.mm). Called one thread per band, as torch.mm is, it gives torch.mm's
+    bits (tests/depth/test_gcp_fast.py checks the whole layer against the Python loop)."""
+    if not _sgemm:
+        addr = None
+        try:
+            import torch
+
+            if torch.backends.mkl.is_available():
+                so = Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"
+                addr = ctypes.cast(ctypes.CDLL(str(so)).sgemm_, ctypes.c_void_p).value
+        except (OSError, AttributeError):  # another platform's library name, or no such symbol
+            addr = None
+        _sgemm.append(addr)
+    return _sgemm[0]
 
 
 def reset() -> None:

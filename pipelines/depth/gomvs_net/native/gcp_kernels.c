@@ -22,6 +22,8 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
+#include <omp.h>
 
 static inline float bf16_to_f32(uint16_t v) {
     uint32_t u = (uint32_t)v << 16;
@@ -484,6 +486,77 @@ void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int 
     for (long p = 0; p < npix; p++)
         epilogue_pixel((const char *)y + p * d * 3L * co * esz, y_bf16, r0 + (int)(p / wo), (int)(p % wo), wo, d, co,
                        scale, shift, relu, shuffle, res, out, out_bf16);
+}
+
+/* One whole float32 GoConv3D layer in one call: bands (batch element, rows r0..r1) taken one at a
+ * time from a shared counter (schedule(dynamic, 1)) by nthreads threads, each running gather ->
+ * GEMM -> epilogue on its own band buffers, as gcp_fast.gcp_conv_native's Python band loop does.
+ *
+ * Why in C: in that loop every band went back to Python between its three calls, so the workers
+ * took turns on the GIL; when another process took a core, the worker preempted while holding it
+ * stopped the others (under one busy process the thin layers got ~1.0 core of 1.5). Here nothing
+ * waits for anything but the band counter and the layer's end.
+ *
+ * The GEMM is the BLAS's sgemm (sgemm_fn: torch's own, MKL; called as torch.mm calls it, one thread
+ * per band, so the same bits): y[m, nd] = g[m, 9C] @ wm[9C, nd] (column-major: y^T = wm^T g^T).
+ * Per batch element i: xs[i] (pixel-major [h, w, D, C]), geo[i] = (hyp, normal) pointers, kv[4i..]
+ * = fx, fy, cx, cy, res[i] / outs[i] as gcp_epilogue's (res NULL: none). tasks [ntasks, 3] = (i, r0,
+ * r1), at most band rows each. wd != NULL: direct mode (gcp_gather multiplies and runs the epilogue
+ * itself; wm, sgemm unused). spent (or NULL): per thread [nthreads, 3] CPU seconds added in gather,
+ * GEMM and epilogue (the profile). */
+typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, const int *, const float *,
+                         const float *, const int *, const float *, const int *, const float *, float *,
+                         const int *);
+
+static inline double thread_seconds(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t);
+    return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
+}
+
+void gcp_layer(const void *const *xs, int x_bf16, int h, int w, int d, int c, const float *const *geo,
+               const float *kv, int wo, int stride, int inverse, const int *tasks, int ntasks, int band,
+               const float *wm, int nd, void *sgemm, const float *wd, const float *wdt, const float *scale,
+               const float *shift, int relu, int shuffle, const void *const *res, void *const *outs,
+               int nthreads, double *spent) {
+    const sgemm_fn gemm = (sgemm_fn)sgemm;
+    const int k9 = 9 * c, co = nd / 3;
+#pragma omp parallel num_threads(nthreads > 1 ? nthreads : 1)
+    {
+        const long rows = (long)band * wo * d;
+        float *g = wd ? NULL : malloc(sizeof(float) * (size_t)(rows * k9));
+        float *y = wd ? NULL : malloc(sizeof(float) * (size_t)(rows * nd));
+        double *sp = spent ? spent + 3L * omp_get_thread_num() : NULL;
+#pragma omp for schedule(dynamic, 1)
+        for (int t = 0; t < ntasks; t++) {
+            const int i = tasks[3 * t], r0 = tasks[3 * t + 1], r1 = tasks[3 * t + 2];
+            const float *k4 = kv + 4L * i;
+            const double t0 = sp ? thread_seconds() : 0.0;
+            if (wd) {
+                gcp_gather(xs[i], x_bf16, h, w, d, c, geo[2 * i], geo[2 * i + 1], k4[0], k4[1], k4[2], k4[3], wo,
+                           stride, inverse, r0, r1, NULL, 0, 1, wd, wdt, nd, scale, shift, relu, shuffle,
+                           res ? res[i] : NULL, outs[i]);
+                if (sp) sp[0] += thread_seconds() - t0;
+                continue;
+            }
+            gcp_gather(xs[i], x_bf16, h, w, d, c, geo[2 * i], geo[2 * i + 1], k4[0], k4[1], k4[2], k4[3], wo,
+                       stride, inverse, r0, r1, g, 0, 1, NULL, NULL, 0, NULL, NULL, 0, 0, NULL, NULL);
+            const double t1 = sp ? thread_seconds() : 0.0;
+            const int m = (r1 - r0) * wo * d;
+            const float one = 1.0f, zero = 0.0f;
+            gemm("N", "N", &nd, &m, &k9, &one, wm, &nd, g, &k9, &zero, y, &nd);
+            const double t2 = sp ? thread_seconds() : 0.0;
+            gcp_epilogue(y, 0, wo, d, co, r0, r1, scale, shift, relu, shuffle, res ? res[i] : NULL, outs[i], 0, 1);
+            if (sp) {
+                const double t3 = thread_seconds();
+                sp[0] += t1 - t0;
+                sp[1] += t2 - t1;
+                sp[2] += t3 - t2;
+            }
+        }
+        free(g);
+        free(y);
+    }
 }
 
 /* Homography warping fused with the matching cost (model._homo_warp_similarity, _matching_cost), float32.
