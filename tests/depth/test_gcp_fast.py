@@ -255,8 +255,9 @@ def test_band_workers_give_the_same_volume(monkeypatch):
 def test_c_layer_driver_gives_the_python_loops_bits(monkeypatch):
     """A whole U-Net in eval mode (GEMM and direct layers, strides, BN + ReLU, up-convs with their
     pixel shuffle and skips written in place, several bands per layer): the C layer driver
-    (gcp_layer: torch's sgemm called per band from C) gives the Python band loop's logits bit for
-    bit; with profiling on, each layer's CPU split adds up and its GEMM FLOPs are credited."""
+    (gcp_layer: torch's sgemm called per task from C) gives the Python band loop's logits bit for
+    bit, also with tasks of a few pixels that start and end inside output rows; with profiling on,
+    each layer's CPU split adds up and its GEMM FLOPs are credited."""
     from pipelines.depth.gomvs_net import profile
     from pipelines.depth.gomvs_net.layers import GCACostRegNet
 
@@ -271,8 +272,10 @@ def test_c_layer_driver_gives_the_python_loops_bits(monkeypatch):
             m.opts = GcpOptions(max_elems=3000)
     x, hyp, n, K = _inputs(b=2, c=1, d=6, h=16, w=24)
     got = {}
-    for driver in ("python", "c"):
-        monkeypatch.setenv("GOMVS_BAND_DRIVER", driver)
+    for driver, elems in (("python", None), ("c", None), ("c-short", 2500)):
+        monkeypatch.setenv("GOMVS_BAND_DRIVER", driver.split("-")[0])
+        if elems:  # 2500 // (9C) // D: 5 pixels per task of conv1 (8 channels, rows of 12), 1-2 elsewhere
+            monkeypatch.setattr(gcp_fast, "TASK_ELEMS", elems)
         with torch.inference_mode():
             profile.start()
             got[driver] = net(x, hyp, n, K)
@@ -283,6 +286,7 @@ def test_c_layer_driver_gives_the_python_loops_bits(monkeypatch):
             assert split == pytest.approx(v["cpu_seconds"], rel=1e-6, abs=1e-9)
             assert (v["flops"] == 0) == name.startswith(("conv0", "prob"))
     assert got["c"].abs().max() > 0 and torch.equal(got["c"], got["python"])
+    assert torch.equal(got["c-short"], got["python"])
 
 
 def test_model_without_native_kernels_takes_the_torch_path(monkeypatch):

@@ -200,14 +200,32 @@ def band_driver() -> str:
     return "python" if os.environ.get("GOMVS_BAND_DRIVER", "c").lower() == "python" else "c"
 
 
+# Gathered elements per task of a GEMM layer in the C driver: [pixels * D, 9C] within 128K floats
+# (512 KB, this CPU's L2), so the gather's rows are still in L2 when the GEMM reads them and the GEMM
+# runs at the row count where MKL is fastest. Single-thread torch.mm (AMD EPYC, AVX2), GFLOP/s per CPU
+# second at K = 144, N = 96 by row count M: 512: 63, 1024: 59, 2048: 55, 4096: 46, 9216: 38; the
+# row bands before gave M = 1820-14563. One budget for every K: at K = 576 (conv6, conv7) 227 rows
+# beat 4096 in the whole forward (the U-Nets' GEMM CPU s 1.18 / 1.11 vs 1.30 / 1.29).
+TASK_ELEMS = 1 << 17
+
+
+def gemm_pixels(k: int, d: int) -> int:
+    """Output pixels per task of a GEMM layer with K = 9C and D hypotheses (at least one)."""
+    return max(1, TASK_ELEMS // k // d)
+
+
 def _run_layer_c(lib, xm: Tensor, xbf: int, h: int, w: int, d: int, c: int, hyp: Tensor, normal: Tensor, kf,
-                 wo: int, stride: int, inverse: bool, tasks: list, band: int, wm: Tensor, gemm: int | None,
+                 wo: int, stride: int, inverse: bool, band: int, wm: Tensor, gemm: int | None,
                  wd: Tensor | None, wdt: Tensor | None, sc: Tensor | None, sh: Tensor | None, relu: bool,
                  shuffle: bool, res: Tensor | None, out: Tensor, prof: bool) -> list:
-    """All bands of one layer in one gcp_layer call on :func:`band_workers` OpenMP threads (no Python
-    between bands, so no GIL to take turns on). Returns the profile's [(gather, GEMM, epilogue)]
-    CPU seconds, one entry per thread (empty when not profiling)."""
+    """One layer in one gcp_layer call on :func:`band_workers` OpenMP threads (no Python between
+    tasks, so no GIL to take turns on). Its tasks are runs of output pixels: :func:`gemm_pixels`
+    each for a GEMM layer, ``band`` rows' worth for a direct one. Returns the profile's [(gather,
+    GEMM, epilogue)] CPU seconds, one entry per thread (empty when not profiling)."""
     b = xm.shape[0]
+    ho = _out_size(h, stride)
+    pix = band * wo if gemm is None else gemm_pixels(9 * c, d)
+    tasks = [(i, p0, min(ho * wo, p0 + pix)) for i in range(b) for p0 in range(0, ho * wo, pix)]
     n = max(1, min(band_workers(), len(tasks)))
     ptrs = lambda ts: (ctypes.c_void_p * len(ts))(*[t.data_ptr() for t in ts])  # noqa: E731
     xs = ptrs([xm[i] for i in range(b)])
@@ -219,7 +237,7 @@ def _run_layer_c(lib, xm: Tensor, xbf: int, h: int, w: int, d: int, c: int, hyp:
     spent = torch.zeros(n, 3, dtype=torch.float64) if prof else None
     nd = wm.shape[1]
     lib.gcp_layer(xs, int(xbf), h, w, d, c, geo, kv.data_ptr(), wo, stride, int(inverse), tk.data_ptr(), len(tasks),
-                  band, wm.data_ptr(), nd, gemm, _ptr(wd), _ptr(wdt), _ptr(sc), _ptr(sh), int(relu), int(shuffle), rs,
+                  pix, wm.data_ptr(), nd, gemm, _ptr(wd), _ptr(wdt), _ptr(sc), _ptr(sh), int(relu), int(shuffle), rs,
                   outs, n, _ptr(spent))
     return [] if spent is None else [tuple(r) for r in spent.tolist()]
 
@@ -335,7 +353,7 @@ def gcp_conv_native(x: Tensor, hyp: Tensor, normal: Tensor, K: Tensor, weight: T
 
     t, tc = time.perf_counter(), time.process_time()
     if gemm is not None or (direct and band_driver() == "c"):
-        spent = _run_layer_c(lib, xm, xbf, h, w, d, c, hyp, normal, kf, wo, stride, inverse, tasks, band, wm,
+        spent = _run_layer_c(lib, xm, xbf, h, w, d, c, hyp, normal, kf, wo, stride, inverse, band, wm,
                              gemm, wd, wdt, sc, sh, relu, shuffle, res, out, prof)
     else:
         run_tasks(tasks, work)

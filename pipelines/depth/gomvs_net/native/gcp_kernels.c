@@ -326,11 +326,13 @@ static inline void epilogue_pixel(const void *ypix, int y_bf16, int r, int col, 
  * Fused epilogue (direct mode and eout != NULL): each pixel's D rows of y stay in a local buffer too
  * and go straight through epilogue_pixel (scale .. res as gcp_epilogue's, float32 eout), so y is
  * never written; g is unused. */
-void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const float *hyp, const float *normal,
-                float fx, float fy, float cx, float cy, int wo, int stride, int inverse, int r0, int r1,
-                void *g, int g_bf16, int nthreads, const float *wd, const float *wdt, int nd,
-                const float *scale, const float *shift, int relu, int shuffle, const void *res, void *eout) {
-    const long npix = (long)(r1 - r0) * wo;
+/* gcp_gather over output pixels p0..p1 (row-major in [ho, wo]; g's rows start at pixel p0). */
+static void gather_pixels(const void *x, int x_bf16, int h, int w, int d, int c, const float *hyp,
+                          const float *normal, float fx, float fy, float cx, float cy, int wo, int stride,
+                          int inverse, long p0, long p1, void *g, int g_bf16, int nthreads, const float *wd,
+                          const float *wdt, int nd, const float *scale, const float *shift, int relu, int shuffle,
+                          const void *res, void *eout) {
+    const long npix = p1 - p0;
     const long row_len = 9L * c, hw = (long)h * w;
 #pragma omp parallel if (nthreads > 1) num_threads(nthreads > 1 ? nthreads : 1)
     {
@@ -345,7 +347,7 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
         float *ybuf = wd && eout ? malloc(sizeof(float) * (size_t)d * nd) : NULL;
 #pragma omp for schedule(dynamic, 16)
         for (long p = 0; p < npix; p++) {
-            const int r = r0 + (int)(p / wo), col = (int)(p % wo);
+            const int r = (int)((p0 + p) / wo), col = (int)((p0 + p) % wo);
             const int cy0 = r * stride, cx0 = col * stride;  /* the window centre, always inside */
             for (int k = 0; k < d; k++) hc[k] = hyp[k * hw + (long)cy0 * w + cx0];
             for (int j = 0; j < 9; j++) {
@@ -477,6 +479,14 @@ void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const flo
     }
 }
 
+void gcp_gather(const void *x, int x_bf16, int h, int w, int d, int c, const float *hyp, const float *normal,
+                float fx, float fy, float cx, float cy, int wo, int stride, int inverse, int r0, int r1,
+                void *g, int g_bf16, int nthreads, const float *wd, const float *wdt, int nd,
+                const float *scale, const float *shift, int relu, int shuffle, const void *res, void *eout) {
+    gather_pixels(x, x_bf16, h, w, d, c, hyp, normal, fx, fy, cx, cy, wo, stride, inverse, (long)r0 * wo,
+                  (long)r1 * wo, g, g_bf16, nthreads, wd, wdt, nd, scale, shift, relu, shuffle, res, eout);
+}
+
 void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int r1,
                   const float *scale, const float *shift, int relu, int shuffle,
                   const void *res, void *out, int out_bf16, int nthreads) {
@@ -488,22 +498,22 @@ void gcp_epilogue(const void *y, int y_bf16, int wo, int d, int co, int r0, int 
                        scale, shift, relu, shuffle, res, out, out_bf16);
 }
 
-/* One whole float32 GoConv3D layer in one call: bands (batch element, rows r0..r1) taken one at a
- * time from a shared counter (schedule(dynamic, 1)) by nthreads threads, each running gather ->
- * GEMM -> epilogue on its own band buffers, as gcp_fast.gcp_conv_native's Python band loop does.
+/* One whole float32 GoConv3D layer in one call: tasks (batch element, output pixels p0..p1, row-major
+ * in [ho, wo]) taken one at a time from a shared counter (schedule(dynamic, 1)) by nthreads threads,
+ * each running gather -> GEMM -> epilogue on its own buffers (gcp_fast._run_layer_c sizes the tasks).
  *
- * Why in C: in that loop every band went back to Python between its three calls, so the workers
- * took turns on the GIL; when another process took a core, the worker preempted while holding it
- * stopped the others (under one busy process the thin layers got ~1.0 core of 1.5). Here nothing
- * waits for anything but the band counter and the layer's end.
+ * Why in C: in gcp_fast's Python band loop every band went back to Python between its three calls,
+ * so the workers took turns on the GIL, and a band was whole output rows, so a GEMM's rows were
+ * fixed by the layer's width. Here nothing waits for anything but the task counter and the layer's
+ * end, and a task's GEMM has the row count at which the BLAS runs fastest for its shape.
  *
  * The GEMM is the BLAS's sgemm (sgemm_fn: torch's own, MKL; called as torch.mm calls it, one thread
- * per band, so the same bits): y[m, nd] = g[m, 9C] @ wm[9C, nd] (column-major: y^T = wm^T g^T).
- * Per batch element i: xs[i] (pixel-major [h, w, D, C]), geo[i] = (hyp, normal) pointers, kv[4i..]
- * = fx, fy, cx, cy, res[i] / outs[i] as gcp_epilogue's (res NULL: none). tasks [ntasks, 3] = (i, r0,
- * r1), at most band rows each. wd != NULL: direct mode (gcp_gather multiplies and runs the epilogue
- * itself; wm, sgemm unused). spent (or NULL): per thread [nthreads, 3] CPU seconds added in gather,
- * GEMM and epilogue (the profile). */
+ * per task; MKL gives each row the same bits whatever the row count): y[m, nd] = g[m, 9C] @ wm[9C, nd]
+ * (column-major: y^T = wm^T g^T). Per batch element i: xs[i] (pixel-major [h, w, D, C]), geo[2i..]
+ * = (hyp, normal), kv[4i..] = fx, fy, cx, cy, res[i] / outs[i] as gcp_epilogue's (res NULL: none).
+ * tasks [ntasks, 3] = (i, p0, p1), at most maxpix pixels each. wd != NULL: direct mode (the gather
+ * multiplies and runs the epilogue itself; wm, sgemm unused). spent (or NULL): per thread
+ * [nthreads, 3] CPU seconds added in gather, GEMM and epilogue (the profile). */
 typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, const int *, const float *,
                          const float *, const int *, const float *, const int *, const float *, float *,
                          const int *);
@@ -515,7 +525,7 @@ static inline double thread_seconds(void) {
 }
 
 void gcp_layer(const void *const *xs, int x_bf16, int h, int w, int d, int c, const float *const *geo,
-               const float *kv, int wo, int stride, int inverse, const int *tasks, int ntasks, int band,
+               const float *kv, int wo, int stride, int inverse, const int *tasks, int ntasks, int maxpix,
                const float *wm, int nd, void *sgemm, const float *wd, const float *wdt, const float *scale,
                const float *shift, int relu, int shuffle, const void *const *res, void *const *outs,
                int nthreads, double *spent) {
@@ -523,30 +533,34 @@ void gcp_layer(const void *const *xs, int x_bf16, int h, int w, int d, int c, co
     const int k9 = 9 * c, co = nd / 3;
 #pragma omp parallel num_threads(nthreads > 1 ? nthreads : 1)
     {
-        const long rows = (long)band * wo * d;
+        const long rows = (long)maxpix * d;
         float *g = wd ? NULL : malloc(sizeof(float) * (size_t)(rows * k9));
         float *y = wd ? NULL : malloc(sizeof(float) * (size_t)(rows * nd));
         double *sp = spent ? spent + 3L * omp_get_thread_num() : NULL;
 #pragma omp for schedule(dynamic, 1)
         for (int t = 0; t < ntasks; t++) {
-            const int i = tasks[3 * t], r0 = tasks[3 * t + 1], r1 = tasks[3 * t + 2];
+            const int i = tasks[3 * t];
+            const long p0 = tasks[3 * t + 1], p1 = tasks[3 * t + 2];
             const float *k4 = kv + 4L * i;
+            const void *ri = res ? res[i] : NULL;
             const double t0 = sp ? thread_seconds() : 0.0;
             if (wd) {
-                gcp_gather(xs[i], x_bf16, h, w, d, c, geo[2 * i], geo[2 * i + 1], k4[0], k4[1], k4[2], k4[3], wo,
-                           stride, inverse, r0, r1, NULL, 0, 1, wd, wdt, nd, scale, shift, relu, shuffle,
-                           res ? res[i] : NULL, outs[i]);
+                gather_pixels(xs[i], x_bf16, h, w, d, c, geo[2 * i], geo[2 * i + 1], k4[0], k4[1], k4[2], k4[3],
+                              wo, stride, inverse, p0, p1, NULL, 0, 1, wd, wdt, nd, scale, shift, relu, shuffle,
+                              ri, outs[i]);
                 if (sp) sp[0] += thread_seconds() - t0;
                 continue;
             }
-            gcp_gather(xs[i], x_bf16, h, w, d, c, geo[2 * i], geo[2 * i + 1], k4[0], k4[1], k4[2], k4[3], wo,
-                       stride, inverse, r0, r1, g, 0, 1, NULL, NULL, 0, NULL, NULL, 0, 0, NULL, NULL);
+            gather_pixels(xs[i], x_bf16, h, w, d, c, geo[2 * i], geo[2 * i + 1], k4[0], k4[1], k4[2], k4[3], wo,
+                          stride, inverse, p0, p1, g, 0, 1, NULL, NULL, 0, NULL, NULL, 0, 0, NULL, NULL);
             const double t1 = sp ? thread_seconds() : 0.0;
-            const int m = (r1 - r0) * wo * d;
+            const int m = (int)(p1 - p0) * d;
             const float one = 1.0f, zero = 0.0f;
             gemm("N", "N", &nd, &m, &k9, &one, wm, &nd, g, &k9, &zero, y, &nd);
             const double t2 = sp ? thread_seconds() : 0.0;
-            gcp_epilogue(y, 0, wo, d, co, r0, r1, scale, shift, relu, shuffle, res ? res[i] : NULL, outs[i], 0, 1);
+            for (long p = p0; p < p1; p++)
+                epilogue_pixel(y + (p - p0) * d * 3L * co, 0, (int)(p / wo), (int)(p % wo), wo, d, co, scale, shift,
+                               relu, shuffle, ri, outs[i], 0);
             if (sp) {
                 const double t3 = thread_seconds();
                 sp[0] += t1 - t0;
