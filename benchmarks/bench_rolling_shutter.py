@@ -79,7 +79,7 @@ def main() -> None:
         import_scene.run(Workspace(ws), import_scene.ImportConf(scene=scene, rolling_shutter="auto"), force=True)
         est = json.loads((ws / "sfm" / "manifest.json").read_text())["rolling_shutter"]
         K = io.read_cam(next((gs / "cams").glob("*_cam.txt"))).K
-        row = {"seed": seed, "readout": readout, "auto": est["readout"], "epipolar_px": est["estimated"]["epipolar_px"],
+        row = {"seed": seed, "readout": readout, "estimate": est["readout"], "epipolar_px": est["estimated"]["epipolar_px"],
                "shift_px": float(np.median([rs.largest_shift(K, w, readout) for w in turn]))}
         print(f"seed {seed}: readout {readout:.3f}, auto {est['readout']:.3f} (epipolar error {row['epipolar_px'][0]:.3f} "
               f"-> {row['epipolar_px'][1]:.3f} px), rows moved {row['shift_px']:.1f} px (median frame)", flush=True)
@@ -98,7 +98,7 @@ def main() -> None:
                 print(f"  {name:<15} confident {m['cover']:.3f}, median {m['conf_med']:.2f} %, within 5 % "
                       f"{m['conf5']:.3f}, all GT px within 1 % {m['px1']:.3f}", flush=True)
         rows.append(row)
-    err = np.array([r["auto"] - r["readout"] for r in rows])
+    err = np.array([r["estimate"] - r["readout"] for r in rows])
     print(f"\nauto - true readout over {len(rows)} seeds: median {np.median(err):+.3f}, "
           f"largest |error| {np.abs(err).max():.3f}")
     if args.depth:
