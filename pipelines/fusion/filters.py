@@ -158,16 +158,17 @@ def level_index(ep2: torch.Tensor, ed2: torch.Tensor, pix_base: float, depth_bas
     return r2.sqrt_().clamp_(max=max_level).long()  # truncation = floor for r >= 0
 
 
-def dynamic_keep(hist: torch.Tensor, thres_view: int, one_source: torch.Tensor | None = None
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
+def dynamic_keep(hist: torch.Tensor, thres_view: int, one_source: torch.Tensor | None = None,
+                 one_level: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     """Dynamic consistency decision from hist [L+1, N] (row k = pairs with floor(r) = k).
 
     count_i (sources consistent at level i) = rows 0..i-1 summed. Kept where the count at the
     loosest level L >= thres_view, or count_i >= i at any level i = 2..L (reference 3.5; count_i can
     never reach i above the number of sources, so looping to L matches the release's 2..n_src).
-    ``one_source`` (bool [N]) adds level 1 with count_1 >= 1 (one source within pix_base and
-    depth_base) where it is True: the release needs two sources, so surface that only two views see
-    could never be kept (FuseConf.dyn_two_view; the stage passes "no source sees through the point").
+    ``one_source`` (bool [N]) adds count_l >= 1 at level l = ``one_level`` (one source within l pix_base
+    and l depth_base) where it is True: the release needs two sources, so surface that only two views
+    see could never be kept (FuseConf.dyn_two_view, dyn_two_view_level; the stage passes "no source
+    sees through the point").
     Returns (keep [N] bool, count at the loosest level [N] float).
     """
     L = hist.shape[0] - 1
@@ -178,7 +179,7 @@ def dynamic_keep(hist: torch.Tensor, thres_view: int, one_source: torch.Tensor |
         keep |= count >= i
     keep |= count >= thres_view
     if one_source is not None:
-        keep |= (hist[0] >= 1) & one_source
+        keep |= (hist[:one_level].sum(0) >= 1) & one_source
     return keep, count
 
 

@@ -69,6 +69,18 @@ class FuseConf:
     dyn_depth_base), i.e. surface seen by only two views, which the release's rule (>= 2 sources
     from level 2 on) always drops. None = on for the training-free methods' depth (TRAINING_FREE,
     from the depth manifest), off for GoMVS and imported maps, which then fuse as the release does."""
+    dyn_two_view_level: int = 1
+    """dyn_two_view: one source confirms a point at this level, i.e. within level x dyn_pix_base pixels
+    and level x the level's depth base (1: a quarter pixel, the rule so far). The training-free depth is
+    seldom that close to the one other view on surface few views see (grazing ground, far facades);
+    the release's rule asks two sources for 0.5 px, three for 0.75. 4 (one pixel, the depth stage's
+    geo_px) on development streets 11300 / 11301 (640x480, 16 views, look hard): F@1/2/5
+    0.535/0.669/0.793 -> 0.558/0.702/0.818 and 0.575/0.703/0.814 -> 0.598/0.730/0.835, P@2 0.902 ->
+    0.893 and 0.961 -> 0.955; held-out street / room / object hard 11360 / 11370 / 11350 F@1 +0.019 /
+    +0.031 / +0.018 for P@2 -0.005 / -0.009 / -0.004. Not the default: HoloLens fused within 5 % 0.869 ->
+    0.810 (median 1.23 -> 1.43 %), DTU mask precision 0.966 -> 0.963, hard-photo object P@2 0.904 ->
+    0.864 (docs/history/depth.md, session 10); at depth edges a bilinear source depth lets a few outliers
+    through (0.15 % of those of tests/fusion's two-view scene, none at 1)."""
     dyn_see_through: float = 0.02
     """dyn_two_view: a point one source confirms is still dropped when another source's depth at it lies
     more than this (relative) beyond it, i.e. that source sees through it (speckle on dark backgrounds)."""
@@ -103,6 +115,7 @@ class FuseConf:
     def options(self) -> dict:
         """Effective options for the manifest / cache key (runtime-only fields left out)."""
         skip = {f for f, v in self.__dataclass_fields__.items() if v.metadata.get("runtime")}
+        skip |= {k for k, old in ADDED_FIELDS.items() if getattr(self, k) == old}
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
@@ -114,6 +127,9 @@ class FuseConf:
 TRAINING_FREE = ("classic", "classic-sweep")
 FOR_TRAINING_FREE = dict(dyn_two_view=True, dyn_depth_cap=0.002)
 FOR_RELEASE = dict(dyn_two_view=False, dyn_depth_cap=0.0)
+# Fields added after the fuse key's first format, each with the value that fuses as keys without it did:
+# left out of the key at that value, so adding the field does not re-key every cached cloud.
+ADDED_FIELDS = {"dyn_two_view_level": 1}
 
 
 def resolve_auto(conf: FuseConf, depth_method: str | None) -> FuseConf:

@@ -149,7 +149,8 @@ def _fuse_reference(ref: View, idx: torch.Tensor, others: list[View], conf: Fuse
         if two_view:
             past |= rp.seen_past
     if dynamic:
-        keep, count = ff.dynamic_keep(hist, conf.min_views, ~past if two_view else None)
+        keep, count = ff.dynamic_keep(hist, conf.min_views, ~past if two_view else None,
+                                      conf.dyn_two_view_level)
     else:
         count = hist[0]
         keep = count >= conf.min_views

@@ -125,6 +125,31 @@ def test_two_view_rule_adds_level_one_with_one_source():
     level1 = ((e_p < 0.25) & (e_d < 1 / 1300)).any(0)
     np.testing.assert_array_equal(keep.numpy(), (release | level1).numpy())
     assert (keep & ~release).sum() > 50  # the data has pixels only the new level keeps
+    # one_level l (FuseConf.dyn_two_view_level): one source within l / 4 px and l / 1300
+    keep4, _ = ff.dynamic_keep(hist, 5, one_source=torch.ones(N, dtype=torch.bool), one_level=4)
+    level4 = ((e_p < 1.0) & (e_d < 4 / 1300)).any(0)
+    np.testing.assert_array_equal(keep4.numpy(), (release | level4).numpy())
+    assert (keep4 & ~keep).sum() > 50
+
+
+def test_two_view_level_keeps_a_noisy_surface_two_views_see():
+    """Each view with one source, depth noise 0.2 % (a few tenths of a pixel): one source within a
+    quarter pixel keeps under half of the inliers, within one pixel (dyn_two_view_level 4) most of
+    them, at the same accuracy and with almost none of the outliers (10-40 % off)."""
+    sc = bench.make_scene(6, SIZE, n_src=1, seed=4, noise=2e-3, outliers=0.05)
+    sigma = 2e-3 * float(np.median(np.concatenate([g[g > 0] for g in sc["gt"]])))
+    inliers = sum(int(((g > 0) & ~o).sum()) for g, o in zip(sc["gt"], sc["outliers"]))
+    kept = {}
+    for level in (1, 4):
+        conf = fusion.make_conf("default", conf_thresh=0.0, **FOR_TRAINING_FREE, dyn_two_view_level=level)
+        out = fusion.fuse_arrays(sc["depths"], sc["confs"], sc["cams"], sc["images"], sc["pairs"], conf)
+        kept[level] = len(out["xyz"]) / inliers
+        assert _outliers_kept(sc, out) < 0.005
+        assert bench.surface_distance(out["xyz"].astype(np.float64)).mean() < 0.5 * sigma
+    assert kept[1] < 0.5 < 0.65 < kept[4], kept  # measured 0.43 -> 0.70
+    # the field at its old value stays out of the fuse key (cached clouds keep their keys)
+    assert "dyn_two_view_level" not in fusion.FuseConf().options()
+    assert fusion.FuseConf(dyn_two_view_level=4).options()["dyn_two_view_level"] == 4
 
 
 def test_surface_seen_by_two_views_is_fused_without_its_outliers(tmp_path):
