@@ -14,7 +14,8 @@ points of the cloud fused in memory with the default rules, split by:
 
 and prints for each bin its share, the share of it farther than 2 cm (in the issue's 5-10 m units, so
 x extent/10 on a street or room) and that bin's share of all far points. Pixels: median relative error
-and share beyond 2 % of depth as well.
+and share beyond 2 % of depth as well. Then ALL GT pixels (any confidence, no depth = a miss, as
+bench_mvs.py's px<1%) by slant: the share within 1 % and 0.5 % and the median error per bin.
 
   python benchmarks/bench_depth_errors.py --workspace WS --scene SCENE
 WS is a workspace the scene was imported into (`gomvs import SCENE -w WS`, `gomvs depth`), e.g. one of
@@ -92,7 +93,7 @@ def table(name: str, x: np.ndarray, bins, far: np.ndarray, extra=None) -> None:
                 f"of all far {np.sum(far & s) / max(far.sum(), 1):.3f}")
         if extra is not None:
             e = extra[s]
-            line += f"  med|err| {100 * np.median(e):.2f} %  >2 % {np.mean(e > 0.02):.3f}"
+            line += f"  med|err| {100 * np.median(e):.2f} %  <1 % {np.mean(e < 0.01):.3f}  >2 % {np.mean(e > 0.02):.3f}"
         print(line)
 
 
@@ -118,6 +119,7 @@ def main():
     thr = conf_thresh(ws)
 
     px = {k: [] for k in ("slant", "texture", "seen", "err", "dist")}
+    every = {k: [] for k in ("slant", "err")}  # all GT pixels (a missing depth: an infinite error)
     causes, seen = {}, {}
     for v in views:
         g = gts[v]
@@ -126,6 +128,8 @@ def main():
             raise SystemExit(f"{ws}: depth maps are {d.shape}, the scene's GT {g.shape}; use a workspace of this scene")
         causes[v], seen[v] = view_causes(scene, v, cams[v], g.shape), seen_by(cams, gts, v)
         k = (g > 0) & (d > 0) & (c > thr)
+        every["slant"].append(causes[v]["slant"][g > 0])
+        every["err"].append(np.where(d > 0, np.abs(d - g) / np.maximum(g, 1e-12), np.inf)[g > 0])
         px["slant"].append(causes[v]["slant"][k])
         px["texture"].append(causes[v]["texture"][k])
         px["seen"].append(seen[v][k])
@@ -140,6 +144,14 @@ def main():
     table("slant", P["slant"], SLANT, far, P["err"])
     table("texture", P["texture"], TEXTURE, far, P["err"])
     table("seen by", P["seen"], SEEN, far, P["err"])
+    A = {k: np.concatenate(a) for k, a in every.items()}
+    print(f"\nall {len(A['err'])} GT pixels (any confidence; no depth = a miss): within 1 % "
+          f"{np.mean(A['err'] < 0.01):.3f}, median {100 * np.median(A['err']):.3f} %")
+    for lo, hi in zip(SLANT[:-1], SLANT[1:]):
+        s = (A["slant"] >= lo) & (A["slant"] < hi)
+        if s.any():
+            print(f"  slant    [{lo:g}, {hi:g})  share {s.mean():.3f}  within 1 % {np.mean(A['err'][s] < 0.01):.3f}  "
+                  f"within 0.5 % {np.mean(A['err'][s] < 0.005):.3f}  median {100 * np.median(A['err'][s]):.3f} %")
 
     w = Workspace(ws)
     sink = MemorySink()
