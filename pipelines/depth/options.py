@@ -175,7 +175,7 @@ def _read_fields(resolved: dict, n_sources: int) -> dict:
 # ClassicConf fields newer than the depth key they would otherwise change, each with its old behaviour
 # (not its default: a later default that computes something else must re-key).
 ADDED_FIELDS = {"extra_vis": "all", "extra_reach": 3, "extra_margin": 0.0, "pm_max_cost": 2.0,
-                "var_floor_sigma": 0.0}
+                "var_floor_sigma": 0.0, "pm_view_gap": 0.0}
 
 
 def validate(conf: DepthConf) -> None:

@@ -233,6 +233,16 @@ class ClassicConf:
     """... and badly above this one."""
     pm_beta: float = 0.3
     """View selection likelihood exp(-c^2 / 2 beta^2)."""
+    pm_view_gap: float = 0.0
+    """> 0: after the view selection, a source whose best candidate plane costs more than this above the
+    best source's best gets weight 0 at that pixel (patchmatch._within_gap): on grazing surfaces
+    many pixels are seen whole by one source only, and a mean with the sources that do not see
+    them has its minimum off the surface. 0 = off (the method before). Measured with GT: room
+    hard 11200 at 640x480, the cost's minimum along the ray with the TRUE plane (PatchMatch at 1/2)
+    is within 1 % for 0.595 (55-70 deg) / 0.496 (70-80 deg) of the pixels as the mean of the best two
+    sources, 0.684 / 0.581 with this rule at 0.1; masking the window samples that leave a source's
+    frame (0.483 at 70-80) or that its GT depth hides (0.421) does not help, nor does pre-blurring
+    the sources (320x240: 0.346 -> 0.311 at 70-80 deg with sigma 0.7)."""
     pm_depth_range: float = 0.02
     """Refinement: depth perturbed by up to +-this fraction (halved every iteration) ..."""
     pm_normal_range: float = 15.0

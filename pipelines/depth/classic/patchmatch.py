@@ -182,13 +182,13 @@ def geo_error(col: _Colour, d: torch.Tensor, K: torch.Tensor, E: torch.Tensor, s
 
 
 def view_weights(costs: torch.Tensor, good: float, bad: float, beta: float, n_good: int = 2,
-                 n_bad: int = 3, use: torch.Tensor | None = None) -> torch.Tensor:
+                 n_bad: int = 3, use: torch.Tensor | None = None, gap: float = 0.0) -> torch.Tensor:
     """ACMH's multi-hypothesis view selection. costs [C,S,N] per-source costs of C candidate planes
     (the propagated ones) -> weights [S,N]: a source is used where more than n_good candidates match
     it better than `good` and fewer than n_bad worse than `bad`; its weight is the mean likelihood of
     its good matches. Where no source qualifies every source gets weight 1 (plain mean). use [S,N]
     float (0 or 1) or None: sources that may take part at each pixel (the others get weight 0, and
-    the plain mean runs over these)."""
+    the plain mean runs over these). gap > 0: see _within_gap."""
     is_good = costs < good
     ng = is_good.sum(0)
     nb = (costs > bad).sum(0)
@@ -198,7 +198,24 @@ def view_weights(costs: torch.Tensor, good: float, bad: float, beta: float, n_go
     if use is not None:
         wt = wt * use
     none = wt.sum(0, keepdim=True) <= 0
-    return torch.where(none, torch.ones_like(wt) if use is None else use, wt)
+    wt = torch.where(none, torch.ones_like(wt) if use is None else use, wt)
+    return wt if gap <= 0 else _within_gap(costs, wt, gap, use)
+
+
+def _within_gap(costs: torch.Tensor, wt: torch.Tensor, gap: float, use: torch.Tensor | None) -> torch.Tensor:
+    """wt [S,N] with the sources whose best candidate (costs [C,S,N]) is more than `gap` worse than the
+    best (usable) source's best set to 0 (ClassicConf.pm_view_gap). On a grazing surface many pixels
+    are seen whole by one source only (in the others the window leaves the frame or a nearer surface
+    hides part of it): that source's cost alone has its minimum at the surface, a mean with the
+    others' has not, and ACMH keeps them where no source passes its counts (the plain mean) or where
+    the bad ones still match something well. Where none of the kept sources has a weight, the kept
+    ones get 1 (the best source always counts)."""
+    best = costs.min(0).values  # [S,N]
+    if use is not None:
+        best = torch.where(use > 0, best, torch.full_like(best, 9.0))
+    keep = (best <= best.min(0, keepdim=True).values + gap).to(wt.dtype)
+    kept = wt * keep
+    return torch.where(kept.sum(0, keepdim=True) > 0, kept, keep)
 
 
 def _perturb_normal(n: torch.Tensor, ray: torch.Tensor, angle: float, gen: torch.Generator) -> torch.Tensor:
@@ -328,7 +345,7 @@ def refine(gray: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depth: torch.Te
                 cand_n.append(torch.where(ok[None], Nn[:, best], n0))
                 cand_c.append(per_view(col, cand_d[-1], cand_n[-1]))
             allc = torch.stack(cand_c)  # [C,S,N]
-            wt = view_weights(allc, conf.pm_good, conf.pm_bad, conf.pm_beta, use=u)
+            wt = view_weights(allc, conf.pm_good, conf.pm_bad, conf.pm_beta, use=u, gap=conf.pm_view_gap)
             sc = (allc * wt).sum(1) / wt.sum(0)  # [C,N]
             k = sc.argmin(0)
             bd = torch.stack(cand_d).gather(0, k[None])[0]
