@@ -30,7 +30,7 @@ from pipelines.cameras.view_selection import (
 from pipelines.io import read_cam, read_pfm
 from pipelines.workspace import Workspace
 
-THREADS = "2"
+THREADS = "2"  # more than 1: test_same_cameras_at_one_and_two_threads compares these runs with one thread
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -481,8 +481,9 @@ def test_same_cameras_at_one_and_two_threads(six, tmp_path):
     assert r.exit_code == 0, r.output
     cams = {p.name: p.read_bytes() for p in (six["ws"] / "cams").iterdir()}
     assert len(cams) == 6 and {p.name: p.read_bytes() for p in (tmp_path / "ws" / "cams").iterdir()} == cams
-    # the two-thread run mapped on one (repeatable: up to SINGLE_THREAD_IMAGES images), as the other did
-    assert THREADS == "2" and Workspace(six["ws"]).manifest("sfm")["steps"]["mapping"]["threads"] == 1
+    # the two-thread run (THREADS) mapped on one (repeatable: up to SINGLE_THREAD_IMAGES images), as the
+    # other did
+    assert Workspace(six["ws"]).manifest("sfm")["steps"]["mapping"]["threads"] == 1
 
 
 def test_mapping_warnings_survive_every_reuse(six, tmp_path):
