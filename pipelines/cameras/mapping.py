@@ -17,6 +17,7 @@ enough: on one COLMAP thread (deterministic) every start of it ended in the wron
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -49,6 +50,14 @@ LOW_INIT_ANGLE = 2.0
 COLMAP's 16 (which it halves a few times itself): a slow walk (travel 8 % of the distance) whose
 pairs all failed there mapped at 2 (f 1.008x, 0.16 px). Above the 1.5 deg below which the mapper
 drops points."""
+
+FIRST_ANGLE_ENV = "GOMVS_TEST_FIRST_ANGLE"
+"""Test hook, not an option: this environment variable (degrees) replaces COLMAP's 16 deg as the first
+round's first-pair angle (the 2-deg round and the weak-parallax threshold keep theirs). Whether the
+first round finds a pair on a slow walk depends on the CPU's last bits (sf15, session 9), so a test
+sets it out of reach (COLMAP halves it twice) to make the 2-deg round run on every machine. Read in
+the mapping child, which inherits the parent's environment; the record then holds
+``first_angle_hook``."""
 
 START_IMAGES = 40
 """Most images a focal start maps; a longer video's starts map every k-th frame (:func:`strided`)."""
@@ -102,6 +111,8 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
         o = options(relaxed, hold_distortion, hold_focal, low_angle, free_focal, names)
         if names is not None:  # a focal start on every k-th frame of a long video
             o.image_names = names
+        if hook is not None and not low_angle:  # here, not in options(): its angle is also the threshold
+            o.mapper.init_min_tri_angle = hook
         recs = pycolmap.incremental_mapping(db, image_dir, str(out_try), options=o)
         return max(recs.values(), key=lambda r: r.num_reg_images(), default=None), len(recs)
 
@@ -116,6 +127,7 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
         recs = pycolmap.global_mapping(database, image_dir, str(out_try), options=o)
         return max(recs.values(), key=lambda r: r.num_reg_images(), default=None), len(recs)
 
+    hook = float(os.environ[FIRST_ANGLE_ENV]) if os.environ.get(FIRST_ANGLE_ENV) else None
     db = pycolmap.Database.open(database)
     n_images = db.num_images()
     _, geoms = db.read_two_view_geometries()
@@ -207,7 +219,7 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     return {"registered": best.num_reg_images(), "images": n_images, "points": best.num_points3D(),
             "reprojection_error": float(best.compute_mean_reprojection_error()), "relaxed_retry": relaxed,
             "models": models, "distortion": distortion, "focal_starts": starts, "low_first_angle": low,
-            "camera": camera, "threads": num_threads}
+            "camera": camera, "threads": num_threads, **({} if hook is None else {"first_angle_hook": hook})}
 
 
 def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed: int = 0,

@@ -152,19 +152,22 @@ def test_slow_walk_leaves_the_wrong_model_through_the_principal_point(tmp_path):
     assert escape["kept"] and escape["error_after"] < 0.9 * escape["error_held"], escape
 
 
-def test_slow_walk_without_a_first_pair_maps_at_a_low_first_angle(tmp_path):
+def test_slow_walk_without_a_first_pair_maps_at_a_low_first_angle(tmp_path, monkeypatch):
     """Seed 2. Before: no focal start found a first pair at COLMAP's 16 deg (nor does the true camera
     given): "SfM registered 0 of 12 images". Mapping again with the first pair's angle allowed down
-    to 2 deg must register all 12 with the right focal length and depth. Which round finds the pair is
-    the input's, not the method's: COLMAP halves the angle to 4 deg itself, and this walk's best pair
-    sits at that edge. On session 8's machine no start found it (mapped at 2 deg: f 1.008x); on
-    session 9's (the same code and packages, another CPU) the 1.7 start does, at 4 deg (f 0.973x, 0.162 px).
-    Either way the record must say which: the 2-deg round ran exactly when the first had no model
-    registering over half the frames."""
-    mapping = _slow_walk(tmp_path, 2)
-    first = mapping["focal_starts"].get("tried_at_16_deg")
-    assert mapping["low_first_angle"] is (first is not None), mapping
-    assert first is None or all(t["registered"] <= 6 or "implausible" in t for t in first), first
+    to 2 deg must register all 12 with the right focal length and depth. Whether the first round finds
+    this walk's best pair is the CPU's (COLMAP halves 16 deg to 4 itself and the pair sits at that edge:
+    session 8's machine, no; session 9's, yes, the 1.7 start at 4 deg), so the test hook
+    (mapping.FIRST_ANGLE_ENV) puts the first round's angle out of reach (100 deg, halved to 25) and the
+    2-deg round runs on every machine."""
+    from pipelines.cameras.mapping import FIRST_ANGLE_ENV
+
+    monkeypatch.setenv(FIRST_ANGLE_ENV, "100")
+    mapping = _slow_walk(tmp_path, 2)  # asserts 12 frames, f within 3 %, every depth within 4 %
+    assert mapping["first_angle_hook"] == 100.0 and mapping["low_first_angle"] is True, mapping
+    assert mapping["registered"] == 12 and mapping["relaxed_retry"], mapping
+    # no start found a first pair at the hook's angle
+    assert mapping["focal_starts"]["tried_at_16_deg"] == [], mapping
 
 
 @pytest.mark.slow
