@@ -34,7 +34,8 @@ def run_isolated(job: str, log_path: Path, verbose: bool = False, **kwargs) -> d
     ctx = mp.get_context("spawn")
     recv, send = ctx.Pipe(duplex=False)
     step = job.replace("_job", "")
-    proc = ctx.Process(target=_child, args=(send, job, str(log_path), verbose, os.getpid(), kwargs), daemon=True)
+    proc = ctx.Process(target=_child, args=(send, job, str(log_path), verbose, os.getpid(), kwargs),
+                       daemon=True)
     _start_ignoring_sigint(proc)
     send.close()
     try:
@@ -93,8 +94,9 @@ def _check_disk(log_path: Path, step: str, payload: str = "") -> None:
         return
     if read_only or free < MIN_FREE or any(s in payload.lower() for s in _DISK_FULL):
         what = "read-only" if read_only else f"full ({free >> 10} KiB free)"
-        raise GomvsError(f"{folder}: the disk is {what}, so COLMAP stopped during {step}; the workspace's earlier "
-                         "results are kept: free disk space (or choose another -w) and rerun the same command")
+        raise GomvsError(f"{folder}: the disk is {what}, so COLMAP stopped during {step}; the workspace's "
+                         "earlier results are kept: free disk space (or choose another -w) and rerun the "
+                         "same command")
 
 
 def _collect_log(log_path: Path) -> None:
@@ -119,7 +121,8 @@ def _die_with_parent(parent: int) -> None:
         import ctypes
 
         libc = ctypes.CDLL(None, use_errno=True)
-        if sys.platform.startswith("linux") and libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:  # PR_SET_PDEATHSIG
+        # PR_SET_PDEATHSIG
+        if sys.platform.startswith("linux") and libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:
             if os.getppid() != parent:
                 os._exit(1)
             return
@@ -179,8 +182,8 @@ def _child(conn, job: str, log_path: str, verbose: bool, parent: int, kwargs: di
 
 # ----------------------------------------------------------------------------------------- jobs
 def features_job(database: str, image_dir: str, image_names: list[str], camera_model: str, camera_mode: str,
-                 intrinsics: list[float] | None, max_features: int, peak_threshold: float, max_image_size: int,
-                 num_threads: int, seed: int, repeatable: bool = False) -> dict:
+                 intrinsics: list[float] | None, max_features: int, peak_threshold: float,
+                 max_image_size: int, num_threads: int, seed: int, repeatable: bool = False) -> dict:
     """SIFT extraction into ``database``; returns how many images got keypoints and EXIF priors.
     ``repeatable``: image ids in file-name order whatever thread finished first (:mod:`.repeatable`)."""
     import pycolmap

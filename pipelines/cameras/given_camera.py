@@ -72,7 +72,8 @@ def adjusted(rec, params: dict, refine: str):
     return with_camera(r, final)
 
 
-def given_camera_model(rec, database: str, folder: Path, min_angle: float, remap, starts, refine: str = "none"):
+def given_camera_model(rec, database: str, folder: Path, min_angle: float, remap, starts,
+                       refine: str = "none"):
     """The model for a given camera, from ``rec`` (mapped with it held).
 
     A weak-parallax model (median ray angle under ``min_angle``) mapped with the camera held may sit
@@ -100,8 +101,10 @@ def given_camera_model(rec, database: str, folder: Path, min_angle: float, remap
 
     def summary(r, start):
         c = next(iter(r.cameras.values()))
-        return {"start": start, "focal": round(float(c.params[c.focal_length_idxs()[0]]) / sides[c.camera_id], 4),
-                "registered": r.num_reg_images(), "error": round(float(r.compute_mean_reprojection_error()), 4)}
+        return {"start": start,
+                "focal": round(float(c.params[c.focal_length_idxs()[0]]) / sides[c.camera_id], 4),
+                "registered": r.num_reg_images(),
+                "error": round(float(r.compute_mean_reprojection_error()), 4)}
 
     best = rec if refine == "none" else adjusted(rec, given, refine)
     if angle >= min_angle:
@@ -129,12 +132,14 @@ def given_camera_model(rec, database: str, folder: Path, min_angle: float, remap
         free = summary(r, start)["focal"]
         r = adjusted(r, given, refine)
         why = implausible(r, bounds)
-        if why is not None and refine == "none":  # no 3D point left: COLMAP's error 0 would win the comparison
+        # no 3D point left: COLMAP's error 0 would win the comparison
+        if why is not None and refine == "none":
             continue
         tried.append({**summary(r, start), "focal_free": free})
         if why is not None:
             tried[-1]["implausible"] = why
-        elif chosen is None or (tried[-1]["registered"], -tried[-1]["error"]) > (chosen["registered"], -chosen["error"]):
+        elif chosen is None or ((tried[-1]["registered"], -tried[-1]["error"])
+                                > (chosen["registered"], -chosen["error"])):
             best, chosen = r, tried[-1]
     return best, {"parallax_deg": round(angle, 2), "chosen": None if chosen is None else chosen["start"],
                   "tried": tried, "known_camera": True, "stopped_early": stopped}

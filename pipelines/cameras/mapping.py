@@ -73,8 +73,8 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     with little parallax is mapped again from other focal lengths (:func:`focal_starts`); with the
     camera given, from other focal lengths only to find other structures for it, where the given
     camera is then held or, with ``refine`` ("focal", "focal+principal-point"), refined from
-    (:func:`.given_camera.given_camera_model`). A degenerate model (:func:`.refine.implausible`) is never kept:
-    one error line instead.
+    (:func:`.given_camera.given_camera_model`). A degenerate model (:func:`.refine.implausible`) is never
+    kept: one error line instead.
 
     Lens distortion is decided after mapping, not during it (:func:`decide_distortion`): with the
     distortion held at zero the mapper refines the focal length only; a final bundle adjustment
@@ -89,8 +89,8 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     """
     import pycolmap
 
-    def options(relaxed: bool, hold_distortion: bool = True, hold_focal: bool = False, low_angle: bool = False,
-                free_focal: bool = False, names: list[str] | None = None):
+    def options(relaxed: bool, hold_distortion: bool = True, hold_focal: bool = False,
+                low_angle: bool = False, free_focal: bool = False, names: list[str] | None = None):
         o = pycolmap.IncrementalPipelineOptions()
         o.num_threads = 1 if repeatable and names is not None else num_threads
         o.random_seed = seed
@@ -160,7 +160,8 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
         starts_from = FOCAL_STARTS if mapper == "incremental" else ()
         best, starts = given_camera_model(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
                                           lambda copy, rel=relaxed, low=low: incremental(
-                                              rel, db=copy, low_angle=low, free_focal=True)[0], starts_from, refine)
+                                              rel, db=copy, low_angle=low, free_focal=True)[0], starts_from,
+                                          refine)
         never_degenerate(best, starts, free_sizes(database) if refine != "none" else {},
                          advice="hold the given camera (drop --refine-intrinsics)" if refine != "none" else
                          "check the given camera, or use frames taken further apart")
@@ -177,8 +178,9 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
         first_round = kept = None
         for low in (False, True):
             found, starts = focal_starts(best, database, out_try, options(relaxed).mapper.init_min_tri_angle,
-                                         lambda copy, hold=False, names=None, low=low, rel=relaxed: incremental(
-                                             rel, db=copy, hold_focal=hold, names=names, low_angle=low)[0],
+                                         lambda copy, hold=False, names=None, low=low, rel=relaxed:
+                                             incremental(rel, db=copy, hold_focal=hold, names=names,
+                                                         low_angle=low)[0],
                                          seed, start_images, epipolar >= UNRELIABLE_EPIPOLAR * verified)
             if kept is not None and (found is None or kept[0].num_reg_images() >= found.num_reg_images()):
                 found = kept[0]  # the first round's (16 deg) model registered as many or more: it wins a tie
@@ -208,9 +210,10 @@ def mapping_job(database: str, image_dir: str, output: str, mapper: str, fixed_i
     if best is None or best.num_reg_images() < 2:
         got = 0 if best is None else best.num_reg_images()
         if verified:  # the photos do overlap: the geometry, not the content, is the problem
-            raise GomvsError(f"SfM registered {got} of {n_images} images although {verified} image pair(s) match: "
-                             "COLMAP found no pair of photos with enough baseline to start from (viewpoints too "
-                             "close together, or too few photos); add photos taken from further apart")
+            raise GomvsError(f"SfM registered {got} of {n_images} images although {verified} image "
+                             "pair(s) match: COLMAP found no pair of photos with enough baseline to start "
+                             "from (viewpoints too close together, or too few photos); add photos taken from "
+                             "further apart")
         raise GomvsError(f"SfM registered {got} of {n_images} images: no image pair shares enough features "
                          "(different scenes, no overlap or no texture); take overlapping photos of one scene")
     out.mkdir(parents=True, exist_ok=True)
@@ -264,8 +267,8 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
 
     tried, best, best_try = [], None, None
 
-    calibrated, _, reference = self_calibrated(database, folder, sizes, lambda copy, hold: remap(copy, hold, subset),
-                                               seed)
+    calibrated, _, reference = self_calibrated(database, folder, sizes,
+                                               lambda copy, hold: remap(copy, hold, subset), seed)
 
     def consider(r, start):
         nonlocal best, best_try
@@ -304,7 +307,8 @@ def focal_starts(rec, database: str, folder: Path, min_angle: float, remap, seed
                 why = implausible(full, sizes) or (disagrees(full, reference) if epipolar else None)
                 if why is not None:
                     record["all_images"]["implausible"] = why
-                elif best is None or ours > (best.num_reg_images(), -float(best.compute_mean_reprojection_error())):
+                elif best is None or ours > (best.num_reg_images(),
+                                             -float(best.compute_mean_reprojection_error())):
                     best, record["chosen"] = full, won_try["start"]
     return best, record
 
@@ -388,7 +392,8 @@ def _agree(tried: list[dict], n_images: int, focal_tol: float = 0.01, error_tol:
     disagreed on every walk where a free start was wrong (straight 1.29x/1.00x, pan 1.00x/1.20x, the
     HoloLens video 0.95x/0.99x)."""
     got = {t["start"]: t for t in tried}
-    if "colmap" not in got or "calibrated" not in got or any("implausible" in got[k] for k in ("colmap", "calibrated")):
+    if ("colmap" not in got or "calibrated" not in got
+            or any("implausible" in got[k] for k in ("colmap", "calibrated"))):
         return False
     a, b = got["colmap"], got["calibrated"]
     return (a["registered"] == b["registered"] == n_images and abs(a["focal"] / b["focal"] - 1) < focal_tol

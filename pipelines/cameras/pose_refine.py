@@ -176,7 +176,8 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
     m.num_threads = num_threads
     v = seeded_verification(seed)  # RANSAC per pair, not per thread
     if pairs is None:
-        pycolmap.match_exhaustive(database, matching_options=m, verification_options=v, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(database, matching_options=m, verification_options=v,
+                                  device=pycolmap.Device.cpu)
     else:
         Path(pairs_path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
         p = pycolmap.ImportedPairingOptions()
@@ -225,9 +226,10 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
         obs = [sum(p.has_point3D() for p in rec.image(i).points2D) for i in ids]
         free = [k for k, o in enumerate(obs) if o >= MIN_OBSERVATIONS]
         if len(free) < MIN_VIEWS:
-            raise GomvsError(f"--refine-poses: only {len(free)} of {len(names)} views match the others well enough "
-                             f"(>= {MIN_OBSERVATIONS} triangulated points each, need {MIN_VIEWS} views); the images "
-                             "share too little texture for refinement: import without --refine-poses")
+            raise GomvsError(f"--refine-poses: only {len(free)} of {len(names)} views match the others "
+                             f"well enough (>= {MIN_OBSERVATIONS} triangulated points each, need {MIN_VIEWS} "
+                             "views); the images share too little texture for refinement: import without "
+                             "--refine-poses")
         if round_ == 0:
             points_before = rec.num_points3D()
             err_before = _mean_error(rec)
@@ -266,7 +268,8 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
         if k not in free:
             Rc, tc = Es[k][:3, :3], Es[k][:3, 3]
         # the move the refinement makes (recorded also when it is not kept)
-        views.append({"observations": int(obs[k]), "refined": k in free, "error_given_px": round(float(view_given[k]), 4),
+        views.append({"observations": int(obs[k]), "refined": k in free,
+                      "error_given_px": round(float(view_given[k]), 4),
                       "error_after_px": round(float(view_after[k]), 4),
                       "centre_move": float(np.linalg.norm(-Rc.T @ tc - given_c[k])),
                       "rotation_move_deg": _rotation_deg(Rc, Es[k][:3, :3])})
@@ -286,7 +289,8 @@ def refine_job(database: str, image_dir: str, names: list[str], Ks: list, extrin
             "points": int(rec.num_points3D()), "points_triangulated": int(points_before),
             "error_before_px": round(err_before, 4), "error_after_px": round(err_after, 4),
             "error_given_px": round(err_given, 4), "kept": bool(kept), "rounds": rounds,
-            "gauge_scale": float(s), "centre_spread": spread, "held_views": [k for k in range(len(names)) if k not in free]}
+            "gauge_scale": float(s), "centre_spread": spread,
+            "held_views": [k for k in range(len(names)) if k not in free]}
 
 
 def refine_cams(run, ids: list[int], cams: dict, image_dir: Path, pairs: dict | None, refine_intrinsics: bool,
@@ -302,7 +306,8 @@ def refine_cams(run, ids: list[int], cams: dict, image_dir: Path, pairs: dict | 
 
     names = {i: next(p.name for p in sorted(image_dir.glob(f"{view_name(i)}.*"))) for i in ids}
     index = {v: k for k, v in enumerate(ids)}
-    listed = None if pairs is None else {index[v]: [index[s] for s in ss if s in index] for v, ss in pairs.items()}
+    listed = None if pairs is None else {index[v]: [index[s] for s in ss if s in index] for v,
+                                         ss in pairs.items()}
     work = run.out("sfm", "refine_poses", "x").parent
     with log.status(f"refining {len(ids)} imported poses (features, matches, bundle adjustment)"):
         r = run_isolated("refine_job", run.out("sfm", "refine_poses.log"), log.verbose(),
@@ -325,22 +330,24 @@ def refine_cams(run, ids: list[int], cams: dict, image_dir: Path, pairs: dict | 
     turns = np.array([v["rotation_move_deg"] for v in r["views"]])
     record = {"applied": r["kept"], "refined_views": (len(ids) - len(r["held_views"])) if r["kept"] else 0,
               "held_views": [ids[k] for k in r["held_views"]], "points": r["points"],
-              "error_given_px": r["error_given_px"], "error_after_px": r["error_after_px"], "min_gain": MIN_GAIN,
-              "rounds": r["rounds"],
+              "error_given_px": r["error_given_px"], "error_after_px": r["error_after_px"],
+              "min_gain": MIN_GAIN, "rounds": r["rounds"],
               "gauge_scale": r["gauge_scale"], "centre_move_median": float(np.median(moves)),
-              "centre_move_max": float(moves.max()), "centre_move_over_spread": float(np.median(moves) / r["centre_spread"])
+              "centre_move_max": float(moves.max()),
+              "centre_move_over_spread": float(np.median(moves) / r["centre_spread"])
               if r["centre_spread"] > 0 else 0.0, "rotation_move_median_deg": float(np.median(turns)),
               "rotation_move_max_deg": float(turns.max()), "given_cams": "sfm/given_cams",
               "views": {view_name(i): r["views"][k] for k, i in enumerate(ids)}}
     if not r["kept"]:
         log.warn(f"--refine-poses: the given poses already explain the matches (reprojection error "
-                 f"{r['error_given_px']:.3f} px, refined {r['error_after_px']:.3f} px: under {MIN_GAIN:.0%} lower); "
-                 "kept as given")
+                 f"{r['error_given_px']:.3f} px, refined {r['error_after_px']:.3f} px: under {MIN_GAIN:.0%} "
+                 "lower); kept as given")
         return dict(cams), record
-    log.logger.info(f"--refine-poses: {record['refined_views']} of {len(ids)} poses refined, reprojection error "
-                    f"{r['error_given_px']:.2f} -> {r['error_after_px']:.2f} px, camera centres moved by "
-                    f"{record['centre_move_median']:.3g} (median, scene units), {record['rotation_move_median_deg']:.2f} deg")
+    log.logger.info(f"--refine-poses: {record['refined_views']} of {len(ids)} poses refined, "
+                    f"reprojection error {r['error_given_px']:.2f} -> {r['error_after_px']:.2f} px, camera "
+                    f"centres moved by {record['centre_move_median']:.3g} (median, scene units), "
+                    f"{record['rotation_move_median_deg']:.2f} deg")
     if r["held_views"]:
-        log.warn(f"--refine-poses: {len(r['held_views'])} view(s) matched too few points and keep their given pose "
-                 f"(e.g. view {ids[r['held_views'][0]]})")
+        log.warn(f"--refine-poses: {len(r['held_views'])} view(s) matched too few points and keep their "
+                 f"given pose (e.g. view {ids[r['held_views'][0]]})")
     return out, record

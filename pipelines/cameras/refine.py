@@ -63,7 +63,8 @@ def implausible(rec, sizes: dict) -> str | None:
         if i in sizes:
             f = float(c.params[c.focal_length_idxs()[0]]) / sizes[i]
             if not FOCAL_RANGE[0] <= f <= FOCAL_RANGE[1]:
-                return f"focal length {f:.2f}x the image side (field of view {np.degrees(2 * np.arctan(0.5 / f)):.0f} deg)"
+                return (f"focal length {f:.2f}x the image side "
+                        f"(field of view {np.degrees(2 * np.arctan(0.5 / f)):.0f} deg)")
     return None
 
 
@@ -73,7 +74,8 @@ def free_sizes(database: str) -> dict:
 
     db = pycolmap.Database.open(database)
     try:
-        return {c.camera_id: max(c.width, c.height) for c in db.read_all_cameras() if not c.has_prior_focal_length}
+        return {c.camera_id: max(c.width, c.height) for c in db.read_all_cameras()
+                if not c.has_prior_focal_length}
     finally:
         db.close()
 
@@ -94,7 +96,8 @@ def set_focal(database: str, focal: dict) -> None:
         db.close()
 
 
-def never_degenerate(best, starts: dict | None, sizes: dict, advice: str = "give the camera with --intrinsics "
+def never_degenerate(best, starts: dict | None, sizes: dict,
+                     advice: str = "give the camera with --intrinsics "
                      "fx,fy,cx,cy, or use frames taken further apart") -> None:
     """One error line rather than a degenerate model kept, or 'no first pair' said where mapping did
     make models but every one was degenerate; ``advice`` ends it."""
@@ -177,8 +180,8 @@ def escape_via_principal_point(rec, min_gain: float = 0.1):
     pycolmap.bundle_adjustment(r, ba)
     err = float(r.compute_mean_reprojection_error())
     keep = r.num_reg_images() == rec.num_reg_images() and err < (1 - min_gain) * held
-    return (r if keep else rec), {"kept": bool(keep), "error_held": round(held, 4), "error_after": round(err, 4),
-                                  "points_after": r.num_points3D()}
+    return (r if keep else rec), {"kept": bool(keep), "error_held": round(held, 4),
+                                  "error_after": round(err, 4), "points_after": r.num_points3D()}
 
 
 def decide_distortion(rec, min_gain: float = 0.1):
@@ -221,9 +224,9 @@ def unreliable_focal(parallax_deg: float, epipolar: int, verified: int) -> str |
     keep a wrong one at a low error (a held-out panning walk: f 1.18x, every depth 0.58x)."""
     if verified == 0 or epipolar >= UNRELIABLE_EPIPOLAR * verified:
         return None
-    return (f"low parallax ({parallax_deg:.1f} deg median ray angle; {epipolar} of {verified} image pairs with "
-            "a fundamental matrix, the rest explained by a homography): the focal length and depth scale are not "
-            "fixed by the images and may be wrong")
+    return (f"low parallax ({parallax_deg:.1f} deg median ray angle; {epipolar} of {verified} image "
+            "pairs with a fundamental matrix, the rest explained by a homography): the focal length and "
+            "depth scale are not fixed by the images and may be wrong")
 
 
 REJECTED = 1.5

@@ -56,13 +56,15 @@ def ids_in_name_order(database: str) -> bool:
             raise ValueError(f"{database}: already matched; image ids can only be renumbered before matching")
         rows = con.execute("SELECT image_id, name, camera_id FROM images ORDER BY name").fetchall()
         img = {old: new for new, (old, _, _) in enumerate(rows, 1)}
-        cam = _first_seen([c for _, _, c in rows], [r[0] for r in con.execute("SELECT camera_id FROM cameras")])
+        cam = _first_seen([c for _, _, c in rows],
+                          [r[0] for r in con.execute("SELECT camera_id FROM cameras")])
         data = con.execute("SELECT frame_id, data_id, sensor_id, sensor_type FROM frame_data").fetchall()
         first = {}
         for f, d, _, t in data:
             if t == camera and d in img:
                 first[f] = min(first.get(f, len(img) + 1), img[d])
-        frame = _first_seen(sorted(first, key=first.get), [r[0] for r in con.execute("SELECT frame_id FROM frames")])
+        frame = _first_seen(sorted(first, key=first.get),
+                            [r[0] for r in con.execute("SELECT frame_id FROM frames")])
         frames = con.execute("SELECT frame_id, rig_id FROM frames").fetchall()
         rig_of = dict(frames)
         rig = _first_seen([rig_of[f] for f in sorted(rig_of, key=frame.get)],
@@ -76,15 +78,17 @@ def ids_in_name_order(database: str) -> bool:
 
         with con:
             _rewrite(con, "cameras", "camera_id", lambda r: {**r, "camera_id": cam[r["camera_id"]]})
-            _rewrite(con, "rigs", "rig_id", lambda r: {**r, "rig_id": rig[r["rig_id"]],
-                                                       "ref_sensor_id": sensor(r["ref_sensor_id"], r["ref_sensor_type"])})
-            _rewrite(con, "rig_sensors", "rig_id", lambda r: {**r, "rig_id": rig[r["rig_id"]],
-                                                              "sensor_id": sensor(r["sensor_id"], r["sensor_type"])})
+            _rewrite(con, "rigs", "rig_id", lambda r: {
+                **r, "rig_id": rig[r["rig_id"]],
+                "ref_sensor_id": sensor(r["ref_sensor_id"], r["ref_sensor_type"])})
+            _rewrite(con, "rig_sensors", "rig_id", lambda r: {
+                **r, "rig_id": rig[r["rig_id"]], "sensor_id": sensor(r["sensor_id"], r["sensor_type"])})
             _rewrite(con, "frames", "frame_id", lambda r: {**r, "frame_id": frame[r["frame_id"]],
                                                            "rig_id": rig[r["rig_id"]]})
             _rewrite(con, "frame_data", "frame_id", lambda r: {
                 **r, "frame_id": frame[r["frame_id"]],
-                "data_id": img.get(r["data_id"], r["data_id"]) if r["sensor_type"] == camera else r["data_id"],
+                "data_id": (img.get(r["data_id"], r["data_id"]) if r["sensor_type"] == camera
+                            else r["data_id"]),
                 "sensor_id": sensor(r["sensor_id"], r["sensor_type"])})
             _rewrite(con, "images", "image_id", lambda r: {**r, "image_id": img[r["image_id"]],
                                                            "camera_id": cam[r["camera_id"]]})
@@ -100,7 +104,8 @@ def ids_in_name_order(database: str) -> bool:
 
 
 def _first_seen(order: list, all_ids: list) -> dict:
-    """old id -> new id (1..n): in ``order`` of first appearance, then the ids nothing refers to, ascending."""
+    """old id -> new id (1..n): in ``order`` of first appearance, then the ids nothing refers to,
+    ascending."""
     out: dict = {}
     for i in [*order, *sorted(all_ids)]:
         out.setdefault(i, len(out) + 1)

@@ -19,9 +19,10 @@ from ..workspace import Workspace
 if TYPE_CHECKING:
     from .sfm import SfmConf
 
-FOCAL_STARTS_RULE = ("below 16 deg parallax, self-calibrated, early stop, 40-image starts, principal-point escape, "
-                     "2-deg first pair, degenerate models dropped, known-camera structures, focal lengths the pairs "
-                     "contradict dropped, 2-deg round under half the frames, under 3 points an image dropped")
+FOCAL_STARTS_RULE = ("below 16 deg parallax, self-calibrated, early stop, 40-image starts, principal-point "
+                     "escape, 2-deg first pair, degenerate models dropped, known-camera structures, focal "
+                     "lengths the pairs contradict dropped, 2-deg round under half the frames, under 3 "
+                     "points an image dropped")
 """What mapping.focal_starts and the steps after it do, in the stage's options AND the mapping step's
 key: a workspace mapped by older rules must be mapped again, not have its mapping step reused."""
 KNOWN_CAMERA_RULE = "a held structure whose freed focal length agrees is kept"

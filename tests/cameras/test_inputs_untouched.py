@@ -103,7 +103,8 @@ def test_input_inside_another_output_is_refused_before_any_work(tmp_path):
 
 @pytest.mark.parametrize("rel, expect", [
     ("images", "mvs"), ("images/sub", "mvs"), ("cams", "mvs"), (".", None), ("photos", None),
-    ("mvs/images", "refused"), ("sfm/undistorted", "refused"), ("normals", "refused"), (".staging", "refused"),
+    ("mvs/images", "refused"), ("sfm/undistorted", "refused"), ("normals", "refused"),
+                                         (".staging", "refused"),
 ])
 def test_plan_layout(tmp_path, rel, expect):
     ws = Workspace(tmp_path / "ws")

@@ -62,7 +62,8 @@ def test_refined_poses_are_closer_to_the_truth_and_give_better_depth(scenes, tmp
     assert m["error_after_px"] < (1 - pose_refine.MIN_GAIN) * m["error_given_px"]
     for v in range(N):  # the given cams are kept beside, byte for byte what was imported
         kept = read_cam(refined.path("sfm", "given_cams", f"{v:08d}_cam.txt"))
-        np.testing.assert_allclose(kept.extrinsic, read_cam(bad / "cams" / f"{v:08d}_cam.txt").extrinsic, atol=1e-9)
+        np.testing.assert_allclose(kept.extrinsic, read_cam(bad / "cams" / f"{v:08d}_cam.txt").extrinsic,
+                                   atol=1e-9)
         assert m["views"][f"{v:08d}"]["centre_move"] > 0
         np.testing.assert_allclose(refined.camera(v).K, given.camera(v).K)  # intrinsics held
     # the depth through the refined cams: one pass, two views, small settings
@@ -99,7 +100,8 @@ def test_right_poses_stay_exactly_as_given(scenes, tmp_path):
     assert m["applied"] is False and m["refined_views"] == 0
     assert m["error_after_px"] > (1 - pose_refine.MIN_GAIN) * m["error_given_px"]
     for v in range(N):
-        np.testing.assert_array_equal(ws.camera(v).extrinsic, read_cam(true / "cams" / f"{v:08d}_cam.txt").extrinsic)
+        np.testing.assert_array_equal(ws.camera(v).extrinsic,
+                                      read_cam(true / "cams" / f"{v:08d}_cam.txt").extrinsic)
 
 
 def test_too_few_matching_views_is_one_line_and_writes_nothing(scenes, tmp_path):

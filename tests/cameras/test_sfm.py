@@ -131,7 +131,8 @@ def test_pair_scores_in_chunks_equal_one_pass_and_a_brute_force_sum():
         for i, a in enumerate(seen):
             for b in seen[i + 1:]:
                 ra, rb = centers[a] - points[p], centers[b] - points[p]
-                theta = np.degrees(np.arccos(np.clip(ra @ rb / np.linalg.norm(ra) / np.linalg.norm(rb), -1, 1)))
+                theta = np.degrees(np.arccos(np.clip(ra @ rb / np.linalg.norm(ra) / np.linalg.norm(rb), -1,
+                                                     1)))
                 sigma = 1.0 if theta <= 5.0 else 10.0
                 brute[a, b] += np.exp(-((theta - 5.0) ** 2) / (2 * sigma**2))
     assert np.allclose(whole, brute + brute.T, rtol=1e-12, atol=1e-12)
@@ -180,7 +181,8 @@ def test_small_scene_registers_all_and_skips_truncated(small):
         cam = w.camera(v)
         assert w.image_path(v).name == f"{v:08d}.png"
         assert abs(cam.K[0, 2] - (img.shape[1] - 1) / 2) < 2 and abs(cam.K[1, 2] - (img.shape[0] - 1) / 2) < 2
-        assert cam.depth_num == 192 and cam.depth_interval == pytest.approx((cam.depth_max - cam.depth_min) / 192)
+        assert cam.depth_num == 192
+        assert cam.depth_interval == pytest.approx((cam.depth_max - cam.depth_min) / 192)
         assert 1 <= len(w.pairs()[v]) <= 9
 
 
@@ -331,10 +333,12 @@ def _jpeg_with_exif_focal(path: Path, img: np.ndarray, f35: int) -> None:
 def test_exif_focal_length_becomes_the_prior(tmp_path):
     from pipelines.cameras.colmap_worker import run_isolated
 
-    img = cv2.GaussianBlur(np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8), (3, 3), 0)
+    img = cv2.GaussianBlur(np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8), (3, 3),
+                           0)
     _jpeg_with_exif_focal(tmp_path / "exif.jpg", img, 50)
     cv2.imwrite(str(tmp_path / "plain.jpg"), img)
-    common = dict(image_dir=str(tmp_path), camera_model="SIMPLE_RADIAL", camera_mode="single", intrinsics=None,
+    common = dict(image_dir=str(tmp_path), camera_model="SIMPLE_RADIAL", camera_mode="single",
+                  intrinsics=None,
                   max_features=500, peak_threshold=0.002, max_image_size=3200, num_threads=1, seed=0)
     out = run_isolated("features_job", tmp_path / "log.txt", database=str(tmp_path / "a.db"),
                        image_names=["exif.jpg"], **common)
@@ -353,7 +357,8 @@ def test_exif_focal_length_becomes_the_prior(tmp_path):
 
 
 def test_bad_options_are_one_line(small, tmp_path):
-    assert "not a COLMAP camera model" in one_error_line(sfm(small["photos"], tmp_path / "ws", "--camera-model", "FOO"))
+    assert "not a COLMAP camera model" in one_error_line(sfm(small["photos"], tmp_path / "ws",
+                                                             "--camera-model", "FOO"))
     assert "--intrinsics" in one_error_line(sfm(small["photos"], tmp_path / "ws", "--intrinsics", "1,2,3"))
     assert not (tmp_path / "ws").exists()
 
@@ -447,8 +452,8 @@ def test_database_written_in_another_order_is_renumbered_by_name(small, tmp_path
     def extract(order, renumber):
         db = tmp_path / f"{len(list(tmp_path.iterdir()))}.db"
         for name in order:
-            features_job(str(db), str(small["photos"]), [name], "SIMPLE_RADIAL", "single", None, 256, 0.004, 3200,
-                         1, 0)
+            features_job(str(db), str(small["photos"]), [name], "SIMPLE_RADIAL", "single", None, 256, 0.004,
+                         3200, 1, 0)
         assert ids_in_name_order(str(db)) == renumber
         con = sqlite3.connect(db)
         rows = {t: con.execute(f"SELECT * FROM {t} ORDER BY 1, 2").fetchall()

@@ -37,7 +37,8 @@ def _children(pid: int) -> list[int]:
         kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
     except OSError:
         return []
-    return [int(k) for k in kids if "spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes().decode(errors="replace")
+    return [int(k) for k in kids
+            if "spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes().decode(errors="replace")
             and "resource_tracker" not in Path(f"/proc/{k}/cmdline").read_bytes().decode(errors="replace")]
 
 
@@ -125,7 +126,8 @@ def test_two_overlapping_photos_one_line_naming_the_log(repo_dir, tmp_path):
 
 def _tiny_disk(path: Path, size_kb: int):
     path.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(path)], capture_output=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(path)],
+                       capture_output=True)
     if r.returncode != 0:
         pytest.skip("cannot mount a small tmpfs here (needs root) to fill a disk")
 

@@ -51,7 +51,8 @@ def depth_scale(ws: Path, scene: Path, gt_depth) -> dict:
         xy, X = np.array([o[0] for o in obs]), np.array([o[1] for o in obs])
         T = im.cam_from_world()
         z = X @ np.asarray(T.rotation.matrix())[2] + np.asarray(T.translation)[2]
-        u, v = np.round(xy[:, 0] - 0.5).astype(int), np.round(xy[:, 1] - 0.5).astype(int)  # COLMAP: centres at .5
+        # COLMAP: centres at .5
+        u, v = np.round(xy[:, 0] - 0.5).astype(int), np.round(xy[:, 1] - 0.5).astype(int)
         ok = (u >= 0) & (v >= 0) & (u < d.shape[1]) & (v < d.shape[0])
         true = d[v[ok], u[ok]]
         own.append(np.median(s * z[ok][true > 0] / true[true > 0]) if (true > 0).any() else np.nan)
@@ -62,9 +63,10 @@ def depth_scale(ws: Path, scene: Path, gt_depth) -> dict:
         true = d[v[ok], u[ok]]
         with_gt_k.append(np.median(pc[ok, 2][true > 0] / true[true > 0]) if (true > 0).any() else np.nan)
     cam = rec.cameras[ims[0].camera_id]
-    return {"views": np.array(own), "depth_gt_k": np.array(with_gt_k), "error": rec.compute_mean_reprojection_error(),
-            "f_ratio": float(cam.params[cam.focal_length_idxs()[0]] / gt[0].K[0, 0]), "f_true": float(gt[0].K[0, 0]),
-            "max_side": max(cam.width, cam.height)}
+    return {"views": np.array(own), "depth_gt_k": np.array(with_gt_k),
+            "error": rec.compute_mean_reprojection_error(),
+            "f_ratio": float(cam.params[cam.focal_length_idxs()[0]] / gt[0].K[0, 0]),
+            "f_true": float(gt[0].K[0, 0]), "max_side": max(cam.width, cam.height)}
 
 
 @pytest.fixture(scope="module")
@@ -73,8 +75,8 @@ def forward_walk(tmp_path_factory):
     12 frames 400x300 of the object scene, seed 1 (little rotation: the hard case)."""
     from pipelines.synth import render_scene
 
-    return render_scene(tmp_path_factory.mktemp("walk") / "scene", kind="object", views=12, size=(400, 300), seed=1,
-                        path="forward", points=1000)
+    return render_scene(tmp_path_factory.mktemp("walk") / "scene", kind="object", views=12, size=(400, 300),
+                        seed=1, path="forward", points=1000)
 
 
 def _sfm(scene: Path, ws: Path, *extra: str) -> None:
@@ -89,7 +91,8 @@ def test_forward_video_with_known_camera_keeps_the_depth_scale(forward_walk, tmp
     after aligning the centres (conventions of undistortion, alignment and depth are right)."""
     K = read_cam(forward_walk / "cams" / "00000000_cam.txt").K
     _sfm(forward_walk, tmp_path / "ws", "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}")
-    m = depth_scale(tmp_path / "ws", forward_walk, lambda stem: read_pfm(forward_walk / "gt" / "depth" / f"{stem}.pfm"))
+    m = depth_scale(tmp_path / "ws", forward_walk,
+                    lambda stem: read_pfm(forward_walk / "gt" / "depth" / f"{stem}.pfm"))
     assert len(m["views"]) == 12
     assert np.all(np.abs(m["views"] - 1) < 0.03), m["views"]
     assert abs(m["f_ratio"] - 1) < 1e-6
@@ -118,10 +121,12 @@ def test_forward_video_without_camera_finds_focal_and_depth_scale(forward_walk, 
     mapping = json.loads((walk_without_camera / "sfm" / "manifest.json").read_text())["steps"]["mapping"]
     starts = mapping["focal_starts"]
     assert starts["parallax_deg"] < 16 and "calibrated" in [t["start"] for t in starts["tried"]], starts
-    assert starts["unreliable"] is None, starts  # 6 of its 33 pairs have a fundamental matrix: self-calibrated
+    # 6 of its 33 pairs have a fundamental matrix: self-calibrated
+    assert starts["unreliable"] is None, starts
 
 
-def _slow_walk(tmp_path: Path, seed: int, kind: str = "object", travel: float = 0.08, right: bool = True) -> dict:
+def _slow_walk(tmp_path: Path, seed: int, kind: str = "object", travel: float = 0.08,
+               right: bool = True) -> dict:
     """`gomvs sfm` (one COLMAP thread, no camera) of a walk of ``travel`` (8 %) of the distance (12 frames
     400x300): the focal length within 3 % and every view's depth within 4 % (with ``right=False``: that,
     or the low-parallax warning; a wrong model is never returned silently); the mapping record."""
@@ -178,9 +183,9 @@ def test_slow_street_walk_drops_degenerate_models(tmp_path):
     starts run again at a 2 deg first pair. Asserted: the degenerate models are recorded and not kept,
     and the model kept is right or warned about. Which structure the 2-deg round's starts reach is
     chaotic on this walk: on session 8's machine the 1.7 start found the right one (0.176 px); on
-    session 9's (the same code and packages, another CPU) it reaches f 1.22x the truth, every depth 0.65x (0.221 px,
-    12 frames), where COLMAP's start has f 0.995x at 0.140 px but 11 frames; the low-parallax warning
-    says so (0 of 33 pairs with a fundamental matrix)."""
+    session 9's (the same code and packages, another CPU) it reaches f 1.22x the truth, every depth 0.65x
+    (0.221 px, 12 frames), where COLMAP's start has f 0.995x at 0.140 px but 11 frames; the low-parallax
+    warning says so (0 of 33 pairs with a fundamental matrix)."""
     mapping = _slow_walk(tmp_path, 3, kind="street", travel=0.1, right=False)
     starts = mapping["focal_starts"]
     first = starts["tried_at_16_deg"]
@@ -189,8 +194,9 @@ def test_slow_street_walk_drops_degenerate_models(tmp_path):
 
 
 def test_degenerate_models_are_named_and_never_kept():
-    """implausible: a focal length outside 0.25-8x the longest side, no point or under 3 an image; never_degenerate
-    raises one line naming why, both for a degenerate model kept and for every start degenerate."""
+    """implausible: a focal length outside 0.25-8x the longest side, no point or under 3 an image;
+    never_degenerate raises one line naming why, both for a degenerate model kept and for every start
+    degenerate."""
     from pipelines.cameras.refine import implausible, never_degenerate
     from pipelines.errors import GomvsError
 
@@ -238,7 +244,8 @@ def test_models_the_image_pairs_contradict_are_degenerate():
     rec = pycolmap.synthesize_dataset(o)
     cam = next(iter(rec.cameras))
     assert disagrees(rec, None) is None and disagrees(rec, {}) is None
-    for ref, ok in ((1000.0, True), (1000 / 1.99, True), (1000 * 1.99, True), (1000 / 2.01, False), (2010.0, False)):
+    for ref, ok in ((1000.0, True), (1000 / 1.99, True), (1000 * 1.99, True), (1000 / 2.01, False),
+                    (2010.0, False)):
         assert (disagrees(rec, {cam: ref}) is None) == ok, ref
     assert "fundamental matrices" in disagrees(rec, {cam: 1000 / 6.24}) and CALIBRATION_SPAN == 2.0
 
@@ -257,7 +264,8 @@ def test_unreliable_focal_length_is_named():
     assert camera_warnings({"focal_starts": {"unreliable": None}}) == []
     free = camera_warnings({"focal_starts": {"unreliable": why}})
     assert len(free) == 1 and "--intrinsics fx,fy,cx,cy" in free[0]
-    cam = {"refine": "focal", "focal_ratio": 0.85, "given": [[400, 400, 200, 150]], "final": [[340, 340, 200, 150]]}
+    cam = {"refine": "focal", "focal_ratio": 0.85, "given": [[400, 400, 200, 150]],
+           "final": [[340, 340, 200, 150]]}
     both = camera_warnings({"focal_starts": {"unreliable": why}, "camera": cam})
     assert len(both) == 2 and "drop --refine-intrinsics" in both[0] and "-15.0 %" in both[1], both
     assert camera_warnings({"camera": {**cam, "focal_ratio": 0.95}}) == []
@@ -273,7 +281,8 @@ def test_low_parallax_warning_only_where_another_focal_length_explains_the_image
 
     class Model:  # what rivals_rejected reads of a pycolmap.Reconstruction
         def __init__(self, f, error, frames=12):
-            self.cameras = {1: pycolmap.Camera(model="SIMPLE_RADIAL", width=400, height=300, params=[f, 200, 150, 0])}
+            self.cameras = {1: pycolmap.Camera(model="SIMPLE_RADIAL", width=400, height=300,
+                                               params=[f, 200, 150, 0])}
             self.error, self.frames = error, frames
 
         def compute_mean_reprojection_error(self):
@@ -283,18 +292,21 @@ def test_low_parallax_warning_only_where_another_focal_length_explains_the_image
             return self.frames
 
     def tried(*rows):
-        return {"tried": [{"start": i, "focal": f, "registered": n, "error": e, **({"implausible": "x"} if bad else {})}
+        return {"tried": [{"start": i, "focal": f, "registered": n, "error": e,
+                           **({"implausible": "x"} if bad else {})}
                           for i, (f, e, n, bad) in enumerate(rows)]}
 
     sizes = {1: 400}
     curved = tried((1.268 * 0.8, 0.566, 12, False), (0.8, 0.194, 12, False), (1.005 * 0.8, 0.195, 12, False))
     assert "1.27x the focal length at 2.9x the error" in rivals_rejected(Model(320, 0.194), curved, sizes)
-    pan = tried((1.177 * 0.8, 0.348, 12, False), (0.653 * 0.8, 0.356, 12, False), (1.176 * 0.8, 0.350, 12, False))
+    pan = tried((1.177 * 0.8, 0.348, 12, False), (0.653 * 0.8, 0.356, 12, False),
+                (1.176 * 0.8, 0.350, 12, False))
     assert rivals_rejected(Model(1.177 * 320, 0.348), pan, sizes) is None
     # no other focal length reached (same model, fewer frames, degenerate): nothing decided
     alone = tried((0.8, 0.2, 12, False), (1.3 * 0.8, 0.6, 9, False), (0.2, 0.9, 12, True))
     assert rivals_rejected(Model(320, 0.2), alone, sizes) is None
-    assert rivals_rejected(Model(320, 0.2), {**alone, "tried_at_16_deg": tried((1.3 * 0.8, 0.6, 12, False))["tried"]},
+    assert rivals_rejected(Model(320, 0.2),
+                           {**alone, "tried_at_16_deg": tried((1.3 * 0.8, 0.6, 12, False))["tried"]},
                            sizes) is not None
     assert rivals_rejected(Model(320, 0.194), curved, {}) is None  # a camera with a focal prior
 
@@ -308,8 +320,8 @@ def test_long_video_starts_map_every_kth_frame_then_all(forward_walk, walk_witho
 
     db = tmp_path / "database.db"
     shutil.copy2(walk_without_camera / "sfm" / "database.db", db)
-    info = mapping_job(str(db), str(forward_walk / "images"), str(tmp_path / "sparse"), "incremental", False, 1, 0,
-                       start_images=6)
+    info = mapping_job(str(db), str(forward_walk / "images"), str(tmp_path / "sparse"), "incremental", False,
+                       1, 0, start_images=6)
     starts = info["focal_starts"]
     assert starts["start_images"] == 6 and all(t["registered"] <= 6 for t in starts["tried"]), starts
     assert info["registered"] == 12 and starts["all_images"]["registered"] == 12, info
@@ -424,7 +436,8 @@ def test_hololens_video_depth_scale(tmp_path):
 
     m = depth_scale(tmp_path / "ws", HOLO, sensor)
     ratios = m["views"][np.isfinite(m["views"])]
-    assert len(ratios) >= 10 and abs(np.median(ratios) - 1) < 0.08 and np.all(np.abs(ratios - 1) < 0.12), ratios
+    assert (len(ratios) >= 10 and abs(np.median(ratios) - 1) < 0.08
+            and np.all(np.abs(ratios - 1) < 0.12)), ratios
     assert abs(m["f_ratio"] - 1) < 0.06, m["f_ratio"]
 
 
@@ -440,7 +453,8 @@ def test_hololens_video_with_its_recorded_camera(tmp_path):
     if not HOLO.is_dir():
         pytest.skip("../shared/data/hololens-office-video absent")
     K = read_cam(HOLO / "cams" / "00000000_cam.txt").K
-    r = CliRunner().invoke(cli, ["-q", "sfm", str(HOLO / "images"), "-w", str(tmp_path / "ws"), "--threads", "1",
+    r = CliRunner().invoke(cli,
+                           ["-q", "sfm", str(HOLO / "images"), "-w", str(tmp_path / "ws"), "--threads", "1",
                                  "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"])
     assert r.exit_code == 0, r.output
 

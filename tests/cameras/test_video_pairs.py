@@ -38,7 +38,8 @@ def _video(root: Path, seed: int, frames: int = 20) -> list[Camera]:
         C = np.array([0.0, 0.0, 1.5]) + i * walk + rng.normal(0, 0.005, 3)
         yaw = yaw0 + i * pan
         target = C + np.array([np.cos(yaw), np.sin(yaw), rng.normal(-0.15, 0.02)])
-        cam = Camera(look_at(C, target, roll=rng.normal(0, 0.02)), K.copy(), 0.25, (10 - 0.25) / 191, 192, 10.0)
+        cam = Camera(look_at(C, target, roll=rng.normal(0, 0.02)), K.copy(), 0.25, (10 - 0.25) / 191, 192,
+                     10.0)
         write_cam(root / "cams" / f"{i:08d}_cam.txt", cam)
         cv2.imwrite(str(root / "images" / f"{i:08d}.jpg"), np.full((H, W, 3), 128, np.uint8))
         cams.append(cam)
