@@ -64,7 +64,8 @@ def main() -> None:
     log.setup(quiet=True)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        scene = render_scene(tmp / "scene", kind="object", views=args.views, size=(160, 120), seed=7, points=4000)
+        scene = render_scene(tmp / "scene", kind="object", views=args.views, size=(160, 120), seed=7,
+                             points=4000)
         ws = tmp / "ws"
         rc.run(Workspace(ws), scene, conf())
         n_files = sum(len(json.loads(m.read_text()).get("files", {})) for m in ws.glob("*/manifest.json"))
@@ -77,8 +78,10 @@ def main() -> None:
         load = Path("/proc/loadavg").read_text().split()[:3]
         print(f"load average {' '.join(load)}; {args.views} views, {n_files} recorded output files")
         print(f"cached reconstruct, folders exist (old)   : median {old * 1000:7.1f} ms")
-        print(f"cached reconstruct, stat every file (new) : median {new * 1000:7.1f} ms  ({new / old:.2f}x old)")
-        print(f"cached reconstruct, --verify (sha1 all)   : median {ver * 1000:7.1f} ms  ({ver / old:.2f}x old)")
+        print(f"cached reconstruct, stat every file (new) : median {new * 1000:7.1f} ms  "
+              f"({new / old:.2f}x old)")
+        print(f"cached reconstruct, --verify (sha1 all)   : median {ver * 1000:7.1f} ms  "
+              f"({ver / old:.2f}x old)")
         for n in (int(x) for x in args.files.split(",")):
             big = tmp / f"big{n}"
             w = Workspace(big)
@@ -91,7 +94,8 @@ def main() -> None:
                 t = time.perf_counter()
                 assert w.damage("depth") == {}
                 times.append(time.perf_counter() - t)
-            print(f"Workspace.damage(), {n:5d} files ({n // 10} views): median {statistics.median(times) * 1000:7.1f} ms")
+            print(f"Workspace.damage(), {n:5d} files ({n // 10} views): median "
+                  f"{statistics.median(times) * 1000:7.1f} ms")
 
 
 if __name__ == "__main__":

@@ -99,8 +99,8 @@ def main() -> None:
                   f"confident: {float((o['confidence'][m] > thr).float().mean()):.4f}")
         a, b = outs["C"][i]["depth"], outs["torch"][i]["depth"]
         rel = ((a - b).abs() / b.clamp(min=1e-6))[m]
-        print(f"    depth C vs torch: max {float(rel.max()):.2e} relative, {float((rel > 1e-5).float().mean()):.5f} "
-              f"of the pixels apart by more than 1e-5")
+        print(f"    depth C vs torch: max {float(rel.max()):.2e} relative, "
+              f"{float((rel > 1e-5).float().mean()):.5f} of the pixels apart by more than 1e-5")
     tc = med["C", "pass 1"] + med["C", "pass 2"]
     tt = med["torch", "pass 1"] + med["torch", "pass 2"]
     print(f"  both passes: C {tc:.2f} CPU-s, torch {tt:.2f} CPU-s, torch / C = {tt / tc:.2f}x")

@@ -1,4 +1,5 @@
-"""CLI start-up: `gomvs --help`, `gomvs --version` and a fully cached `gomvs reconstruct` (issue #13, case 12).
+"""CLI start-up: `gomvs --help`, `gomvs --version` and a fully cached `gomvs reconstruct` (issue #13,
+case 12).
 
     python benchmarks/bench_cli.py                         # this tree
     python benchmarks/bench_cli.py --baseline /work/main   # and another checkout, interleaved
@@ -48,7 +49,8 @@ def main() -> None:
                     ["reconstruct", str(scene), "-w", str(ws), "--max-size", "160x120"]):
             subprocess.run([sys.executable, "-m", "gomvs_cli.main", "-q", *cmd], env=env, check=True)
         commands = {"--help": ["--help"], "--version": ["--version"],
-                    "cached reconstruct": ["-q", "reconstruct", str(scene), "-w", str(ws), "--max-size", "160x120"]}
+                    "cached reconstruct": ["-q", "reconstruct", str(scene), "-w", str(ws), "--max-size",
+                                           "160x120"]}
         load0 = Path("/proc/loadavg").read_text().split()[:3]
         times = {(c, t): [] for c in commands for t in trees}
         for _ in range(a.repeats):

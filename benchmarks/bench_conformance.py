@@ -66,14 +66,17 @@ def main() -> None:
             else:
                 npy.parent.mkdir(parents=True, exist_ok=True)
                 np.save(npy, ((inp["normal"] + 1.0) * 0.5).astype(np.float32))
-            r = CliRunner().invoke(cli, ["depth", "-w", str(tmp / "ws"), "--weights", str(g / "gomvs_random.ckpt"),
-                                         "--views", "0", "--num-views", "3", "--precision", "fp32", "--device",
+            r = CliRunner().invoke(cli,
+                                   ["depth", "-w", str(tmp / "ws"), "--weights", str(g / "gomvs_random.ckpt"),
+                                         "--views", "0", "--num-views", "3", "--precision", "fp32",
+                                    "--device",
                                          "cpu"], catch_exceptions=False)
             assert r.exit_code == 0, r.output
             d = read_pfm(tmp / "ws" / "depth" / "00000000.pfm")
             ours = official(scene, npy)
             if dtype == "float64":
-                print(f"in-process vs outputs.npz: {100 * np.mean(np.abs(ours - ref) <= 1e-4 * np.abs(ref)):.4f} % "
+                print("in-process vs outputs.npz: "
+                      f"{100 * np.mean(np.abs(ours - ref) <= 1e-4 * np.abs(ref)):.4f} % "
                       "within 1e-4")
             exact = np.mean(d == ours)
             rel = np.mean(np.abs(d - ref) <= 1e-4 * np.abs(ref))

@@ -67,7 +67,8 @@ class PeakRSS:
 
 
 def load_scene(root: Path):
-    cams = {v: io.read_cam(p) for v, p in ((int(p.name[:8]), p) for p in sorted((root / "cams").glob("*_cam.txt")))}
+    cams = {v: io.read_cam(p) for v,
+            p in ((int(p.name[:8]), p) for p in sorted((root / "cams").glob("*_cam.txt")))}
     pairs = io.read_pair(root / "pair.txt")
     return cams, pairs
 
@@ -132,7 +133,8 @@ def evaluate(depth, conf, gt, thr, extra, slant):
     return r
 
 
-def fscore(cloud: np.ndarray, scene_root: Path, taus=(0.01, 0.02, 0.05)) -> list[tuple[float, float, float, float]]:
+def fscore(cloud: np.ndarray, scene_root: Path,
+           taus=(0.01, 0.02, 0.05)) -> list[tuple[float, float, float, float]]:
     """(tau, precision, recall, F) per threshold: precision = fused points within tau of the GT mesh,
     recall = GT surface points seen by >= 2 views within tau of a fused point."""
     from pipelines.mesh.metrics import fscores
@@ -190,7 +192,8 @@ def run_mem(args):
           "views, so a scene's view count does not add to it)")
     print(f"{'sources':>8}{'before':>9}{'peak':>9}{'delta':>9}")
     for n in (1, 2, 4, 8):
-        out = subprocess.run([sys.executable, "-c", code.format(b=str(REPO / "benchmarks"), r=str(root), n=n)],
+        out = subprocess.run([sys.executable, "-c",
+                              code.format(b=str(REPO / "benchmarks"), r=str(root), n=n)],
                              capture_output=True, text=True, check=True, cwd=REPO).stdout.split()
         before, peak = float(out[-2]), float(out[-1])
         print(f"{n:>8}{before:>9.0f}{peak:>9.0f}{peak - before:>9.0f}")
@@ -199,7 +202,8 @@ def run_mem(args):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--kinds", default="object,street,room", help="comma-separated synth scene kinds")
-    ap.add_argument("--seed", type=int, default=4242, help="first seed (fresh seeds: not used in development)")
+    ap.add_argument("--seed", type=int, default=4242,
+                    help="first seed (fresh seeds: not used in development)")
     ap.add_argument("--views", type=int, default=16, help="views per rendered scene")
     ap.add_argument("--refs", type=int, default=4, help="reference views evaluated per scene (evenly spaced)")
     ap.add_argument("--src", type=int, default=4, help="source views per reference (pair.txt order)")
@@ -209,7 +213,8 @@ def main():
     ap.add_argument("--textureless", action="store_true", help="also run a textureless object scene")
     ap.add_argument("--cache", default="/tmp/bench_depth_scenes", help="where rendered scenes are kept")
     ap.add_argument("--fscore", action="store_true",
-                    help="only the F-score of the fused cloud (import -> depth -> fuse) on a fresh object scene")
+                    help="only the F-score of the fused cloud (import -> depth -> fuse) on a fresh "
+                         "object scene")
     ap.add_argument("--mem", action="store_true", help="only peak memory vs number of source views")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -228,14 +233,16 @@ def main():
     if args.textureless:
         jobs.append(("object", args.seed + 100, True))
     rows = []
-    hdr = f"{'scene':<22}{'view':>5} {'var':<4}{'med%':>7}{'<1%':>7}{'<.5%':>7}{'cover':>7}{'slant<1%':>9}{'flat>thr':>9}{'wall s':>8}{'cpu s':>7}{'MB':>6}"
+    hdr = (f"{'scene':<22}{'view':>5} {'var':<4}{'med%':>7}{'<1%':>7}{'<.5%':>7}{'cover':>7}{'slant<1%':>9}"
+           f"{'flat>thr':>9}{'wall s':>8}{'cpu s':>7}{'MB':>6}")
     print(hdr)
     print("-" * len(hdr))
     for kind, seed, flat in jobs:
         name = f"{kind}-s{seed}" + ("-flat" if flat else "")
         root = Path(args.cache) / f"{name}-{args.size[0]}x{args.size[1]}-v{args.views}"
         if not (root / "gt" / "scene.json").exists():
-            render_scene(root, kind=kind, views=args.views, size=tuple(args.size), seed=seed, textureless=flat)
+            render_scene(root, kind=kind, views=args.views, size=tuple(args.size), seed=seed,
+                         textureless=flat)
         cams, pairs = load_scene(root)
         ids = sorted(cams)
         refs = [ids[int(i)] for i in np.linspace(0, len(ids) - 1, args.refs, endpoint=False).round()]
@@ -248,18 +255,23 @@ def main():
                     out = estimate(imgs, E, K, rng, conf)
                     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
                 r = evaluate(out["depth"].numpy(), out["confidence"].numpy(), gt, thr, extra, slant)
-                r.update(scene=name, view=ref, var=vname, wall=wall, cpu=cpu, mb=mem.peak, kind=kind, flat=flat)
+                r.update(scene=name, view=ref, var=vname, wall=wall, cpu=cpu, mb=mem.peak, kind=kind,
+                         flat=flat)
                 rows.append(r)
-                print(f"{name:<22}{ref:>5} {vname:<4}{r['med']:>7.3f}{r['in1']:>7.3f}{r['in05']:>7.3f}{r['cover']:>7.3f}"
-                      f"{r.get('slant_in1', np.nan):>9.3f}{r.get('flat_conf', np.nan):>9.3f}{wall:>8.2f}{cpu:>7.2f}{mem.peak:>6.0f}",
+                print(f"{name:<22}{ref:>5} "
+                      f"{vname:<4}{r['med']:>7.3f}{r['in1']:>7.3f}{r['in05']:>7.3f}{r['cover']:>7.3f}"
+                      f"{r.get('slant_in1', np.nan):>9.3f}{r.get('flat_conf', np.nan):>9.3f}{wall:>8.2f}"
+                      f"{cpu:>7.2f}{mem.peak:>6.0f}",
                       flush=True)
     print()
     print(f"summary (medians over views; fusion threshold {thr})")
-    print(f"{'group':<16}{'var':<5}{'med%':>7}{'<1%':>7}{'<.5%':>7}{'cover':>7}{'slant<1%':>9}{'slant med%':>11}{'wall s':>8}{'cpu s':>7}")
+    print(f"{'group':<16}{'var':<5}{'med%':>7}{'<1%':>7}{'<.5%':>7}{'cover':>7}{'slant<1%':>9}"
+          f"{'slant med%':>11}{'wall s':>8}{'cpu s':>7}")
     groups = sorted({(r["kind"] + ("-flat" if r["flat"] else ""), r["var"]) for r in rows})
     groups += [("ALL", v) for v, _ in variants]
     for g, v in groups:
-        sel = [r for r in rows if r["var"] == v and (g == "ALL" and not r["flat"] or r["kind"] + ("-flat" if r["flat"] else "") == g)]
+        sel = [r for r in rows if r["var"] == v
+               and (g == "ALL" and not r["flat"] or r["kind"] + ("-flat" if r["flat"] else "") == g)]
         if not sel:
             continue
         med = lambda k, sel=sel: np.nanmedian([r.get(k, np.nan) for r in sel])  # noqa: E731
@@ -267,9 +279,11 @@ def main():
               f"{med('slant_in1'):>9.3f}{med('slant_med'):>11.3f}{med('wall'):>8.2f}{med('cpu'):>7.2f}")
     flat_rows = [r for r in rows if "flat_conf" in r and r["var"] == "gcp"]
     if flat_rows:
-        print(f"textureless pixels above threshold (gcp): median {np.median([r['flat_conf'] for r in flat_rows]):.3f}")
+        print("textureless pixels above threshold (gcp): median "
+              f"{np.median([r['flat_conf'] for r in flat_rows]):.3f}")
     print(f"peak RSS {max(r['mb'] for r in rows):.0f} MB; torch threads {args.threads}; "
-          f"load average {os.getloadavg()[0]:.1f}; maxrss {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+          f"load average {os.getloadavg()[0]:.1f}; maxrss "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -65,7 +65,8 @@ def make_gt(root: Path, rng) -> int:
         (np.abs(c[..., 2]) <= 3) & (np.linalg.norm(c[..., :2], axis=-1) <= 60))
     (root / "ObsMask").mkdir(parents=True)
     (root / "Points" / "stl").mkdir(parents=True)
-    scipy.io.savemat(root / "ObsMask" / "ObsMask1_10.mat", {"ObsMask": mask, "BB": BB, "Res": np.array([[res]])})
+    scipy.io.savemat(root / "ObsMask" / "ObsMask1_10.mat",
+                     {"ObsMask": mask, "BB": BB, "Res": np.array([[res]])})
     scipy.io.savemat(root / "ObsMask" / "Plane1.mat", {"P": np.array([[0.01], [0], [1], [0.2]])})
     io.write_ply(root / "Points" / "stl" / "stl001_total.ply", stl)
     return len(stl)
@@ -78,7 +79,8 @@ def make_cloud(path: Path, rng, n: int) -> None:
     floor = _floor(rng, n - len(dome) - n_out, 25, 70)
     surf = np.concatenate([dome, floor])
     surf += rng.normal(0, 0.05, surf.shape)
-    outliers = np.concatenate([rng.uniform(BB[0], BB[1], (n_out // 2, 3)), rng.uniform(200, 300, (n_out - n_out // 2, 3))])
+    outliers = np.concatenate([rng.uniform(BB[0], BB[1], (n_out // 2, 3)),
+                               rng.uniform(200, 300, (n_out - n_out // 2, 3))])
     io.write_ply(path, np.concatenate([surf, outliers]).astype(np.float32))
 
 
@@ -106,9 +108,11 @@ def make_eth3d(root: Path, rng, n: int) -> None:
         io.write_ply(gt / f"scan{k + 1}.ply", ((g - T[:3, 3]) @ T[:3, :3]).astype(np.float32))
         mats.append(T)
     rows = "".join(f'  <MLMesh label="scan{k + 1}.ply" filename="scan{k + 1}.ply">\n   <MLMatrix44>\n'
-                   + "".join(" ".join(f"{v:.9g}" for v in r) + " \n" for r in T) + "</MLMatrix44>\n  </MLMesh>\n"
+                   + "".join(" ".join(f"{v:.9g}" for v in r) + " \n" for r in T)
+                   + "</MLMatrix44>\n  </MLMesh>\n"
                    for k, T in enumerate(mats))
-    (gt / "scan_alignment.mlp").write_text(f"<!DOCTYPE MeshLabDocument>\n<MeshLabProject>\n <MeshGroup>\n{rows}"
+    (gt / "scan_alignment.mlp").write_text("<!DOCTYPE MeshLabDocument>\n<MeshLabProject>\n "
+                                           f"<MeshGroup>\n{rows}"
                                            " </MeshGroup>\n</MeshLabProject>\n")
     surf = surface(int(n * 0.85))
     surf += rng.normal(0, 0.005, surf.shape)
@@ -117,7 +121,8 @@ def make_eth3d(root: Path, rng, n: int) -> None:
     io.write_ply(root / "eth3d_cloud.ply", np.concatenate([surf, free, behind]).astype(np.float32))
 
 
-def timed(cmd: list[str], env: dict | None = None, cwd: Path | None = None) -> tuple[dict, subprocess.CompletedProcess]:
+def timed(cmd: list[str], env: dict | None = None,
+          cwd: Path | None = None) -> tuple[dict, subprocess.CompletedProcess]:
     """Run ``cmd`` in a fresh process: wall, CPU (user + sys), peak RSS (MiB), and the process.
 
     The figures are that child's own (os.wait4): RUSAGE_CHILDREN's maxrss is the largest child so far."""
@@ -154,7 +159,8 @@ def build_eth3d_reference(root: Path) -> Path | None:
     proc = subprocess.run([cxx, "-O3", "-DNDEBUG", "-fopenmp", "-o", str(exe), str(HERE / "ref_eth3d.cc")],
                           capture_output=True, text=True)
     if proc.returncode:
-        print("ETH3D reference skipped: it did not build (needs nanoflann.hpp: apt-get install libnanoflann-dev):\n"
+        print("ETH3D reference skipped: it did not build (needs nanoflann.hpp: apt-get install "
+              "libnanoflann-dev):\n"
               + proc.stderr.strip().splitlines()[0])
         return None
     return exe
@@ -170,7 +176,8 @@ def run_reference(bench: str, root: Path, k: int, exe: Path | None) -> dict | No
             return None
         vis = root / f"ref_dtu_{k}"
         vis.mkdir(exist_ok=True)
-        r, proc = timed([sys.executable, str(HERE / "ref_dtueval.py"), "--data", str(root / "cloud.ply"), "--scan", "1",
+        r, proc = timed([sys.executable, str(HERE / "ref_dtueval.py"), "--data", str(root / "cloud.ply"),
+                         "--scan", "1",
                          "--dataset_dir", str(root / "gt"), "--vis_out_dir", str(vis), "--seed", "0"])
         acc, comp, _ = map(float, proc.stdout.split()[-3:])
         r["scores"] = f"acc {acc:.5f} comp {comp:.5f} mm"
@@ -178,10 +185,11 @@ def run_reference(bench: str, root: Path, k: int, exe: Path | None) -> dict | No
         if exe is None:
             return None
         r, proc = timed([str(exe), str(root / "eth3d" / "eth3d_cloud.ply"),
-                         str(root / "eth3d" / "gt" / "dslr_scan_eval" / "scan_alignment.mlp"), "0.01,0.02,0.05,0.1,0.2,0.5"])
+                         str(root / "eth3d" / "gt" / "dslr_scan_eval" / "scan_alignment.mlp"),
+                         "0.01,0.02,0.05,0.1,0.2,0.5"])
         lines = {ln.split(":")[0]: ln.split(":")[1].split() for ln in proc.stdout.splitlines() if ":" in ln}
-        r["scores"] = (f"acc/comp/F1 @2cm {float(lines['Accuracies'][1]):.4f} {float(lines['Completenesses'][1]):.4f} "
-                       f"{float(lines['F1-scores'][1]):.4f}")
+        r["scores"] = (f"acc/comp/F1 @2cm {float(lines['Accuracies'][1]):.4f} "
+                       f"{float(lines['Completenesses'][1]):.4f} {float(lines['F1-scores'][1]):.4f}")
     r["steps"] = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else ""
     return r
 
@@ -191,7 +199,8 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=2_000_000)
     ap.add_argument("--keep", type=Path, help="write the data here and keep it")
     ap.add_argument("--bench", nargs="+", default=["dtu", "eth3d"], choices=["dtu", "eth3d"])
-    ap.add_argument("--code", type=Path, action="append", help="checkout whose code runs (repeatable; default: this one)")
+    ap.add_argument("--code", type=Path, action="append",
+                    help="checkout whose code runs (repeatable; default: this one)")
     ap.add_argument("--repeat", type=int, default=1, help="runs per checkout; the table gives medians")
     ap.add_argument("--no-reference", action="store_true", help="skip the restated official programs")
     ap.add_argument("--reference-repeat", type=int, help="runs of each reference (default: --repeat)")
@@ -207,11 +216,14 @@ def main() -> None:
             make_cloud(root / "cloud.ply", rng, args.points)
         if "eth3d" in args.bench and not (root / "eth3d" / "eth3d_cloud.ply").exists():
             make_eth3d(root / "eth3d", rng, args.points)
-        print("| benchmark | code | points | scores | scoring (s) | total wall (s) | total CPU (s) | load avg | peak RSS (MiB) |")
+        print("| benchmark | code | points | scores | scoring (s) | total wall (s) | total CPU (s) | load "
+              "avg | peak RSS (MiB) |")
         print("|---|---|---|---|---|---|---|---|---|")
         for code in codes:  # a checkout with C kernels builds them on first use: not part of the timing
-            subprocess.run([sys.executable, "-c", "try:\n from pipelines.evaluate import native; native.lib(); getattr(native, \"scan_lib\", list)()\n"
-                            "except ImportError: pass"], env={**os.environ, "PYTHONPATH": str(code)}, cwd=code)
+            subprocess.run([sys.executable, "-c",
+                            "try:\n from pipelines.evaluate import native; native.lib(); getattr(native, "
+                            "\"scan_lib\", list)()\nexcept ImportError: pass"],
+                           env={**os.environ, "PYTHONPATH": str(code)}, cwd=code)
         exe = build_eth3d_reference(root) if "eth3d" in args.bench and not args.no_reference else None
         meds: dict = {}
         for bench in args.bench:
@@ -227,40 +239,48 @@ def main() -> None:
                     med = {k: float(np.median([x[k] for x in refs])) for k in ("wall", "cpu", "load", "peak")}
                     meds[(bench, "reference")] = med
                     name = "DTUeval-python (restated)" if bench == "dtu" else "ETH3D C++ (restated)"
-                    print(f"| {bench} | {name} | {args.points} | {refs[0]['scores']} | - | {med['wall']:.2f} | "
-                          f"{med['cpu']:.2f} | {med['load']:.1f} | {med['peak']:.0f} |", flush=True)
+                    print(f"| {bench} | {name} | {args.points} | {refs[0]['scores']} | - | "
+                          f"{med['wall']:.2f} | {med['cpu']:.2f} | {med['load']:.1f} | {med['peak']:.0f} |",
+                          flush=True)
                     print(f"|  | reference steps: {refs[0]['steps']} |  |  |  |  |  |  |  |", flush=True)
             for code in codes:
                 runs = []
                 for k in range(args.repeat):
                     out = root / f"report_{bench}_{k}"
                     if bench == "dtu":
-                        cli = ["eval", str(root / "cloud.ply"), "--dtu", str(root / "gt"), "--scan", "1", "-o", str(out)]
-                    else:
-                        cli = ["eval", str(root / "eth3d" / "eth3d_cloud.ply"), "--eth3d", str(root / "eth3d" / "gt"),
+                        cli = ["eval", str(root / "cloud.ply"), "--dtu", str(root / "gt"), "--scan", "1",
                                "-o", str(out)]
-                    load = os.getloadavg()[0]  # the machine is shared: wall time means little when this is high
+                    else:
+                        cli = ["eval", str(root / "eth3d" / "eth3d_cloud.ply"), "--eth3d",
+                               str(root / "eth3d" / "gt"), "-o", str(out)]
+                    # the machine is shared: wall time means little when this is high
+                    load = os.getloadavg()[0]
                     r = run_cli(code, cli)
                     rep = json.loads((out / "report.json").read_text())["results"][0]
                     s = rep["scores"]
                     if bench == "dtu":
                         r["scores"] = f"acc {s['accuracy']:.5f} comp {s['completeness']:.5f} mm"
                     else:
-                        r["scores"] = f"acc/comp/F1 @2cm {s['accuracy'][1]:.4f} {s['completeness'][1]:.4f} {s['f1'][1]:.4f}"
+                        r["scores"] = (f"acc/comp/F1 @2cm {s['accuracy'][1]:.4f} {s['completeness'][1]:.4f} "
+                                       f"{s['f1'][1]:.4f}")
                     runs.append({**r, "load": load, "seconds": rep["seconds"], "n": s["n_points"]})
-                med = {k: float(np.median([x[k] for x in runs])) for k in ("seconds", "wall", "cpu", "load", "peak")}
+                med = {k: float(np.median([x[k] for x in runs]))
+                       for k in ("seconds", "wall", "cpu", "load", "peak")}
                 meds[(bench, str(code))] = med
-                print(f"| {bench} | {code} | {runs[0]['n']} | {runs[0]['scores']} | {med['seconds']:.2f} | {med['wall']:.2f} | "
-                      f"{med['cpu']:.2f} | {med['load']:.1f} | {med['peak']:.0f} |", flush=True)
+                print(f"| {bench} | {code} | {runs[0]['n']} | {runs[0]['scores']} | {med['seconds']:.2f} | "
+                      f"{med['wall']:.2f} | {med['cpu']:.2f} | {med['load']:.1f} | {med['peak']:.0f} |",
+                      flush=True)
         if any(key[1] == "reference" for key in meds):
-            print("\n| benchmark | code | reference / gomvs, wall | reference / gomvs, CPU |\n|---|---|---|---|")
+            print("\n| benchmark | code | reference / gomvs, wall | reference / gomvs, CPU "
+                  "|\n|---|---|---|---|")
             for (bench, code), med in meds.items():
                 ref = meds.get((bench, "reference"))
                 if ref and code != "reference":
-                    print(f"| {bench} | {code} | {ref['wall'] / med['wall']:.2f}x | {ref['cpu'] / med['cpu']:.2f}x |")
+                    print(f"| {bench} | {code} | {ref['wall'] / med['wall']:.2f}x | "
+                          f"{ref['cpu'] / med['cpu']:.2f}x |")
         print("scoring = the benchmark's evaluate() inside the process (reading GT, reduction / beam tests, "
-              "distances, colours); total = the whole `gomvs eval` process: imports, PLY reading, scoring, coloured "
-              "clouds, plots; CPU = user + sys of that process; medians over --repeat runs")
+              "distances, colours); total = the whole `gomvs eval` process: imports, PLY reading, scoring, "
+              "coloured clouds, plots; CPU = user + sys of that process; medians over --repeat runs")
 
 
 if __name__ == "__main__":

@@ -90,7 +90,8 @@ def ray_cast(cam: Camera, hw) -> tuple[np.ndarray, np.ndarray]:
 
 def texture(p: np.ndarray) -> np.ndarray:
     """Procedural colour of world points [...,3] -> uint8 [...,3]."""
-    v = 0.5 + 0.25 * np.sin(7 * p[..., 0]) * np.cos(5 * p[..., 1]) + 0.25 * np.sin(11 * p[..., 2] + 3 * p[..., 0])
+    v = (0.5 + 0.25 * np.sin(7 * p[..., 0]) * np.cos(5 * p[..., 1])
+         + 0.25 * np.sin(11 * p[..., 2] + 3 * p[..., 0]))
     checker = ((np.floor(p[..., 0] * 2) + np.floor(p[..., 1] * 2)) % 2) * 0.2
     rgb = np.stack([v, 0.6 * v + checker, 1 - 0.7 * v], -1)
     return (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
@@ -334,7 +335,8 @@ def colmap_fusion(sc: dict, root: Path, max_depth_error: float = 0.01) -> tuple[
     with open(mvs / "sparse/images.txt", "w") as f:
         for i, c in enumerate(cams):
             q = _quat(c.R)
-            f.write(f"{i + 1} {q[0]} {q[1]} {q[2]} {q[3]} {c.t[0]} {c.t[1]} {c.t[2]} {i + 1} {view_name(i)}.png\n")
+            f.write(f"{i + 1} {q[0]} {q[1]} {q[2]} {q[3]} {c.t[0]} {c.t[1]} {c.t[2]} {i + 1} "
+                    f"{view_name(i)}.png\n")
             f.write(" ".join(f"{x} {y} {p}" for x, y, p in obs[i]) + "\n")
     with open(mvs / "sparse/points3D.txt", "w") as f:
         for p, tr in tracks.items():
@@ -344,13 +346,15 @@ def colmap_fusion(sc: dict, root: Path, max_depth_error: float = 0.01) -> tuple[
     import torch
 
     for i, c in enumerate(cams):
-        cv2.imwrite(str(mvs / "images" / f"{view_name(i)}.png"), cv2.cvtColor(sc["images"][i], cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(mvs / "images" / f"{view_name(i)}.png"),
+                    cv2.cvtColor(sc["images"][i], cv2.COLOR_RGB2BGR))
         d = sc["depths"][i]
         name = f"{view_name(i)}.png.geometric.bin"
         pycolmap.DepthMap.from_array(d, 0.5, 15.0).write(str(mvs / "stereo/depth_maps" / name))
         nrm = ff.normals_at(torch.from_numpy(d), c.K, torch.arange(h * w)).numpy().reshape(3, h, w)
         nrm = nrm.transpose(1, 2, 0) * (d > 0)[..., None]  # camera frame, facing the camera (as COLMAP's)
-        pycolmap.NormalMap.from_array(np.ascontiguousarray(nrm, np.float32)).write(str(mvs / "stereo/normal_maps" / name))
+        pycolmap.NormalMap.from_array(np.ascontiguousarray(nrm, np.float32)).write(
+            str(mvs / "stereo/normal_maps" / name))
     (mvs / "stereo/fusion.cfg").write_text("".join(f"{view_name(i)}.png\n" for i in range(n)))
     opts = pycolmap.StereoFusionOptions()
     opts.num_threads = 2
@@ -376,9 +380,11 @@ def main() -> None:
     ap.add_argument("--size", type=int, nargs=2, default=[640, 480])
     ap.add_argument("--sources", type=int, default=10)
     ap.add_argument("--rel-base", type=float, default=0.004,
-                    help="dynamic relative-depth step (release 1/1300); 0.004 puts the loosest level at 4 %%, "
-                         "matched to the 1 %% input noise. pycolmap gets max_depth_error = 10x this.")
-    ap.add_argument("--release-max", type=int, default=50, help="run the release re-statement up to this many views")
+                    help="dynamic relative-depth step (release 1/1300); 0.004 puts the loosest level "
+                         "at 4 %%, matched to the 1 %% input noise. pycolmap gets max_depth_error = "
+                         "10x this.")
+    ap.add_argument("--release-max", type=int, default=50,
+                    help="run the release re-statement up to this many views")
     ap.add_argument("--skip-colmap", action="store_true")
     ap.add_argument("--keep", type=Path, default=None, help="keep the workspaces here")
     args = ap.parse_args()
@@ -392,7 +398,8 @@ def main() -> None:
         n_out = sum(int(o.sum()) for o in sc["outliers"])
 
         def outliers_kept(view, pixel, sc=sc, n_out=n_out):
-            return sum(int(sc["outliers"][v].reshape(-1)[pixel[view == v]].sum()) for v in np.unique(view)) / n_out
+            return sum(int(sc["outliers"][v].reshape(-1)[pixel[view == v]].sum())
+                       for v in np.unique(view)) / n_out
 
         from pipelines import fusion
         from pipelines.io import read_ply
@@ -406,15 +413,16 @@ def main() -> None:
                                      fusion.make_conf("default", dyn_depth_base=args.rel_base))
             kept = outliers_kept(mem["view"], mem["pixel"])
             del mem
-        rows.append(dict(n=n, method="gomvs fuse (dynamic)", seconds=res["seconds"], peak_mb=res["peak_mb"], **s,
-                         outliers_kept=kept, reads=res["stats"]["reads"]))
+        rows.append(dict(n=n, method="gomvs fuse (dynamic)", seconds=res["seconds"], peak_mb=res["peak_mb"],
+                         **s, outliers_kept=kept, reads=res["stats"]["reads"]))
         del cloud
         if n <= args.release_max:
             t0 = time.perf_counter()
             rel = release_dynamic_fusion(root, rel_diff_base=args.rel_base)
             dt = time.perf_counter() - t0
             rows.append(dict(n=n, method="release dynamic_fusion (numpy)", seconds=dt, peak_mb=float("nan"),
-                             **score(rel["xyz"], gtp, sigma), outliers_kept=outliers_kept(rel["view"], rel["pixel"]),
+                             **score(rel["xyz"], gtp, sigma),
+                             outliers_kept=outliers_kept(rel["view"], rel["pixel"]),
                              reads=n * (args.sources + 1)))
             del rel
         if not args.skip_colmap:
@@ -422,11 +430,12 @@ def main() -> None:
             rows.append(dict(n=n, method="pycolmap stereo_fusion", seconds=dt, peak_mb=float("nan"),
                              **score(xyz, gtp, sigma), outliers_kept=float("nan"), reads=float("nan")))
         print(f"[{n} views done; sigma = {sigma:.4f}]", file=sys.stderr, flush=True)
-    hdr = (f"{'views':>5}  {'method':<31} {'time s':>7} {'peak MB':>8} {'points':>10} {'acc/sig':>8} {'comp %':>7} "
-           f"{'far %':>6} {'outl %':>6} {'reads':>6}")
-    print(f"\nsize {args.size[0]}x{args.size[1]}, {args.sources} sources, noise 1 % (sigma = 1 % of median depth), "
-          f"5 % outliers; acc = mean distance to the true surface / sigma; comp = GT points within 2 sigma; "
-          f"far = points > 5 sigma off; outl = injected outlier pixels that survived; load {os.getloadavg()[0]:.1f}")
+    hdr = (f"{'views':>5}  {'method':<31} {'time s':>7} {'peak MB':>8} {'points':>10} {'acc/sig':>8} "
+           f"{'comp %':>7} {'far %':>6} {'outl %':>6} {'reads':>6}")
+    print(f"\nsize {args.size[0]}x{args.size[1]}, {args.sources} sources, noise 1 % (sigma = 1 % of median "
+          f"depth), 5 % outliers; acc = mean distance to the true surface / sigma; comp = GT points within "
+          "2 sigma; far = points > 5 sigma off; outl = injected outlier pixels that survived; load "
+          f"{os.getloadavg()[0]:.1f}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:

@@ -70,8 +70,8 @@ def main() -> None:
     a = ap.parse_args()
     print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"cpu capability {torch.backends.cpu.get_cpu_capability()}")
-    print("| layer | dtype | reference s | gather s | fast s | native s | fast vs reference | native vs reference "
-          "| native vs gather | max abs(fast - gather) | max abs(native - gather) |")
+    print("| layer | dtype | reference s | gather s | fast s | native s | fast vs reference | native vs "
+          "reference | native vs gather | max abs(fast - gather) | max abs(native - gather) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, c, co, d, h, w, s in LAYERS:
         for dtype in (torch.float32, torch.bfloat16):
@@ -104,7 +104,8 @@ def row(name: str, c: int, co: int, d: int, h: int, w: int, s: int, dtype: torch
         t_c = best(c_path, repeat) if has_c else float("nan")
         err_c = (c_path() - want).abs().max().item() if has_c else float("nan")
     return (f"| {name} | {str(dtype).replace('torch.', '')} | {t_ref:.3f} | {t_gather:.3f} | {t_fast:.3f} | "
-            f"{t_c:.3f} | {t_ref / t_fast:.2f}x | {t_ref / t_c:.2f}x | {t_gather / t_c:.2f}x | {err:.1e} | {err_c:.1e} |")
+            f"{t_c:.3f} | {t_ref / t_fast:.2f}x | {t_ref / t_c:.2f}x | {t_gather / t_c:.2f}x | {err:.1e} | "
+            f"{err_c:.1e} |")
 
 if __name__ == "__main__":
     main()

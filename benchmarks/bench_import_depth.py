@@ -68,7 +68,8 @@ def main() -> None:
                                  points=100_000)
             noise = SIGMA * scale_of(scene)
             for name, step in (("release", 1), ("release-half", 2), ("colmap", 1)):
-                src = colmap_dense(scene, tmp / name) if name == "colmap" else release_output(scene, tmp / name, step)
+                src = (colmap_dense(scene, tmp / name) if name == "colmap"
+                       else release_output(scene, tmp / name, step))
                 ws = tmp / f"ws-{name}"
                 r, t_imp = gomvs("import", src, "-w", ws)
                 if r.exit_code != 0:
@@ -81,8 +82,8 @@ def main() -> None:
                 xyz = read_ply(ws / "fused.ply")["xyz"]
                 d = mesh_distance(scene, xyz)
                 comp = completeness(scene, xyz, 4 * noise + footprint(scene, step))
-                print(f"{kind:8} {name:14} {t_imp:8.2f} {t_fuse:7.2f} {len(xyz):8d} {np.median(d) / noise:9.3f} "
-                      f"{np.percentile(d, 90) / noise:9.3f} {comp:6.3f}")
+                print(f"{kind:8} {name:14} {t_imp:8.2f} {t_fuse:7.2f} {len(xyz):8d} "
+                      f"{np.median(d) / noise:9.3f} {np.percentile(d, 90) / noise:9.3f} {comp:6.3f}")
                 shutil.rmtree(ws, ignore_errors=True)
 
 

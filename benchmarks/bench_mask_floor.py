@@ -60,7 +60,8 @@ def report(name: str, depths, cams, noises, ws: Path | None = None, mesh: Path |
     rng = np.random.default_rng(0)
     for noise in noises:
         p = inside_all(exact_points(depths, cams, noise, rng), cams, masks).mean()
-        print(f"{name:<34} exact depth{f' +{noise * 100:.2f} % noise' if noise else '':<15} mask precision {p:.4f}",
+        print(f"{name:<34} exact depth{f' +{noise * 100:.2f} % noise' if noise else '':<15} mask "
+              f"precision {p:.4f}",
               flush=True)
     if ws is not None:
         pts = io.read_ply(ws / "fused.ply")["xyz"].astype(np.float64)
@@ -95,7 +96,8 @@ def main() -> None:
 
     for seed in (int(s) for s in args.seeds.split(",")):
         s = render_sample("object", seed=seed, views=args.views, size=tuple(args.size), shadows=False)
-        report(f"object s{seed} {args.size[0]}x{args.size[1]} v{args.views}", list(s["depth"]), s["cams"], noises)
+        report(f"object s{seed} {args.size[0]}x{args.size[1]} v{args.views}", list(s["depth"]), s["cams"],
+               noises)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,8 @@ def scene(w: int, h: int, kind: str = "room", seed: int = 2):
     return r["depth"][0], r["normals"][0], cams[0].K, r["part"][0], r["planar"][0]
 
 
-def bench_omnidata(w: int, h: int, tile: int, overlap: int, batch: int, device: str, precision: str, runs: int):
+def bench_omnidata(w: int, h: int, tile: int, overlap: int, batch: int, device: str, precision: str,
+                   runs: int):
     from pipelines.normals.omnidata import build, make_predictor
     from pipelines.normals.tiling import TilingConf, predict_tiled, tile_boxes
 
@@ -116,7 +117,8 @@ def bench_merge(w: int, h: int, tile: int, overlap: int, max_deg: float, noise: 
         ctrl.add(standin(image[None, :, y:y + tile, x:x + tile])[0], y, x)
     cerr = angle_deg(ctrl.result().numpy(), gt)
     return {"image": f"{w}x{h}", "tile/overlap": f"{tile}/{overlap}", "per-tile rot <= deg": max_deg,
-            "noise": noise, "median err deg": float(np.median(err)), "p90 err deg": float(np.percentile(err, 90)),
+            "noise": noise, "median err deg": float(np.median(err)),
+            "p90 err deg": float(np.percentile(err, 90)),
             "seam/interior (mean)": float(err[band].mean() / err[~band].mean()),
             "no-align median deg": float(np.median(cerr)), "merge s (excl. model)": secs}
 
@@ -134,7 +136,8 @@ def bench_from_depth(w: int, h: int, kind: str):
         n = normals_from_depth(d, Kt, max_depth_jump=jump)[0].numpy()
         secs = time.perf_counter() - t
         err = angle_deg(n, gt)
-        ok = (maximum_filter(part, 9) == minimum_filter(part, 9)) & (minimum_filter((depth > 0).astype(np.uint8), 9) > 0)
+        ok = ((maximum_filter(part, 9) == minimum_filter(part, 9))
+              & (minimum_filter((depth > 0).astype(np.uint8), 9) > 0))
         rows.append({"scene": f"{kind} {w}x{h}", "max_depth_jump": jump, "s": secs,
                      "planar median deg": float(np.median(err[planar & ok])),
                      "overall median deg (no edges)": float(np.median(err[ok])),
@@ -173,7 +176,8 @@ def main() -> None:
         print(table(bench_from_depth(w, h, "room") + bench_from_depth(w, h, "object")))
     if a.part in ("all", "omnidata"):
         print("\n## Omnidata DPT-Hybrid tiled inference (random weights)\n")
-        print(table([bench_omnidata(w, h, a.tile_size, a.overlap, a.batch_size, a.device, a.precision, a.runs)]))
+        print(table([bench_omnidata(w, h, a.tile_size, a.overlap, a.batch_size, a.device, a.precision,
+                                    a.runs)]))
 
 
 if __name__ == "__main__":

@@ -89,9 +89,10 @@ def dtu(args) -> None:
         cams = [w.camera(v) for v in ids]
         out[mode] = disp(cams, False), disp(cams, True)
     m = w.manifest("sfm")["refine_poses"]
-    print(f"DTU scan 24, cams perturbed {args.deg} deg / {100 * args.rel:.1f} % of the depth: px {out['given'][0]:.2f} "
-          f"-> {out['refined'][0]:.2f}, relative {out['given'][1]:.2f} -> {out['refined'][1]:.2f}; reprojection error "
-          f"{m['error_given_px']:.3f} -> {m['error_after_px']:.3f} px in {m['rounds']} rounds, applied {m['applied']}")
+    print(f"DTU scan 24, cams perturbed {args.deg} deg / {100 * args.rel:.1f} % of the depth: px "
+          f"{out['given'][0]:.2f} -> {out['refined'][0]:.2f}, relative {out['given'][1]:.2f} -> "
+          f"{out['refined'][1]:.2f}; reprojection error {m['error_given_px']:.3f} -> "
+          f"{m['error_after_px']:.3f} px in {m['rounds']} rounds, applied {m['applied']}")
 
 
 def main() -> None:
@@ -101,7 +102,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=10)
     ap.add_argument("--size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
     ap.add_argument("--deg", type=float, default=0.5, help="rotation of each perturbed cam (degrees)")
-    ap.add_argument("--rel", type=float, default=0.01, help="centre move of each perturbed cam, x its median depth")
+    ap.add_argument("--rel", type=float, default=0.01,
+                    help="centre move of each perturbed cam, x its median depth")
     ap.add_argument("--no-depth", action="store_true", help="skip the depth comparison")
     ap.add_argument("--dtu", action="store_true", help="the real DTU views instead of synthetic scenes")
     ap.add_argument("--cache", default="/tmp/bench_pose_refine")
@@ -112,8 +114,8 @@ def main() -> None:
         return dtu(args)
     root = Path(args.cache)
     rows = []
-    print(f"perturbation {args.deg} deg, {100 * args.rel:.1f} % of the depth; {args.views} views {args.size[0]}x"
-          f"{args.size[1]}")
+    print(f"perturbation {args.deg} deg, {100 * args.rel:.1f} % of the depth; {args.views} views "
+          f"{args.size[0]}x{args.size[1]}")
     print(f"{'scene':<22}{'px given':>9}{'refined':>8}{'rel given':>10}{'refined':>8}{'err px':>14}"
           f"{'w1% given':>10}{'refined':>8}{'s':>6}")
     for kind in args.kinds.split(","):
@@ -130,7 +132,8 @@ def main() -> None:
                 shutil.rmtree(wsp, ignore_errors=True)
                 wss[mode] = Workspace(wsp)
                 t0 = time.perf_counter()
-                import_scene.run(wss[mode], import_scene.ImportConf(scene=bad, refine_poses=mode == "refined"))
+                import_scene.run(wss[mode],
+                                 import_scene.ImportConf(scene=bad, refine_poses=mode == "refined"))
                 secs = time.perf_counter() - t0
             rec = wss["refined"].manifest("sfm")["refine_poses"]
             cams = {m: [w.camera(v) for v in range(args.views)] for m, w in wss.items()}
@@ -138,8 +141,8 @@ def main() -> None:
                  "px_refined": displacement(true, cams["refined"], False),
                  "rel_given": displacement(true, cams["given"], True),
                  "rel_refined": displacement(true, cams["refined"], True),
-                 "err_given": rec["error_given_px"], "err_refined": rec["error_after_px"], "applied": rec["applied"],
-                 "seconds": secs}
+                 "err_given": rec["error_given_px"], "err_refined": rec["error_after_px"],
+                 "applied": rec["applied"], "seconds": secs}
             if not args.no_depth:
                 conf = depth_stage.DepthConf(method="classic-sweep", device="cpu", num_views=4, views=[0, 3])
                 for m, w in wss.items():
@@ -147,12 +150,15 @@ def main() -> None:
                     r[f"w1_{m}"] = depth_within(w, true, [0, 3])
             rows.append(r)
             err = f"{r['err_given']:.2f}->{r['err_refined']:.2f}" + ("" if r["applied"] else "*")
-            print(f"{name:<22}{r['px_given']:>9.2f}{r['px_refined']:>8.2f}{r['rel_given']:>10.2f}{r['rel_refined']:>8.2f}"
-                  f"{err:>14}{r.get('w1_given', float('nan')):>10.3f}{r.get('w1_refined', float('nan')):>8.3f}"
+            print(f"{name:<22}{r['px_given']:>9.2f}{r['px_refined']:>8.2f}{r['rel_given']:>10.2f}"
+                  f"{r['rel_refined']:>8.2f}{err:>14}{r.get('w1_given', float('nan')):>10.3f}"
+                  f"{r.get('w1_refined', float('nan')):>8.3f}"
                   f"{r['seconds']:>6.1f}", flush=True)
-    med = {k: float(np.median([r[k] for r in rows])) for k in ("px_given", "px_refined", "rel_given", "rel_refined")}
-    print(f"medians: px {med['px_given']:.2f} -> {med['px_refined']:.2f} ({med['px_given'] / med['px_refined']:.1f}x), "
-          f"relative {med['rel_given']:.2f} -> {med['rel_refined']:.2f} ({med['rel_given'] / med['rel_refined']:.1f}x)"
+    med = {k: float(np.median([r[k] for r in rows])) for k in ("px_given", "px_refined", "rel_given",
+                                                               "rel_refined")}
+    print(f"medians: px {med['px_given']:.2f} -> {med['px_refined']:.2f} "
+          f"({med['px_given'] / med['px_refined']:.1f}x), relative {med['rel_given']:.2f} -> "
+          f"{med['rel_refined']:.2f} ({med['rel_given'] / med['rel_refined']:.1f}x)"
           "  (* = refinement not applied: under 20 % less error)")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))

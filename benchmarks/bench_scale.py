@@ -9,8 +9,9 @@ CPU each (``ray.cluster_utils.Cluster``, started once, outside the timings), eve
 empty depth stage. Ray's workers run at niceness 0 here (``RAY_worker_niceness``, Ray's default is
 15), like the local ones. Prints the median wall time of each, views/s, the ratios the issue asks for,
 CPU seconds per view (the work itself, both passes, which a busy machine does not inflate the
-way it does wall time) and the driver's own CPU per view beside it, peak RSS per worker (from the manifest; for workers 1 it is this process), whether every run's files equal the serial run's bit for
-bit, and the load average before and after (the machine is shared: compare within one run).
+way it does wall time) and the driver's own CPU per view beside it, peak RSS per worker (from the manifest;
+for workers 1 it is this process), whether every run's files equal the serial run's bit for bit, and the load
+average before and after (the machine is shared: compare within one run).
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ from pipelines.workspace import Workspace  # noqa: E402
 
 
 def files(ws: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(ws)): p.read_bytes() for d in ("depth", "confidence") for p in (ws / d).glob("*.pfm")}
+    return {str(p.relative_to(ws)): p.read_bytes()
+            for d in ("depth", "confidence") for p in (ws / d).glob("*.pfm")}
 
 
 def timed(base: Path, work: Path, par: ParallelConf) -> tuple[float, float, list[dict], float, dict]:
@@ -51,7 +53,8 @@ def timed(base: Path, work: Path, par: ParallelConf) -> tuple[float, float, list
     depth_stage.run(ws, depth_stage.DepthConf(parallel=par))
     wall, driver = time.perf_counter() - t0, time.process_time() - c0
     m = ws.manifest("depth")
-    passes = [m[k] for k in m if k.startswith("workers") and m.get(k)]  # one entry per pass (pass1, pass2, last)
+    # one entry per pass (pass1, pass2, last)
+    passes = [m[k] for k in m if k.startswith("workers") and m.get(k)]
     busiest = sum(max(w["cpu_seconds"] for w in p.values()) for p in passes)
     return wall, driver, [w for p in passes for w in p.values()], busiest, files(work)
 
@@ -84,10 +87,12 @@ def main() -> None:
             # Ray starts its workers at nice 15 (to keep its daemons responsive); the local workers run
             # at 0, and on this shared machine nice 15 alone halves a worker's CPU share.
             os.environ.setdefault("RAY_worker_niceness", "0")
-            cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+            cluster = Cluster(initialize_head=True,
+                              head_node_args={"num_cpus": 1, "include_dashboard": False})
             cluster.add_node(num_cpus=1)
             cluster.wait_for_nodes()
-        runs = {"workers 1": ParallelConf(workers=1), f"workers {args.workers}": ParallelConf(workers=args.workers)}
+        runs = {"workers 1": ParallelConf(workers=1),
+                f"workers {args.workers}": ParallelConf(workers=args.workers)}
         if cluster is not None:
             runs["ray 2 nodes x 1 cpu"] = ParallelConf(ray=cluster.address)
         times: dict[str, list[float]] = {k: [] for k in runs}
@@ -117,11 +122,11 @@ def main() -> None:
             if cluster is not None:
                 cluster.shutdown()
     med = {k: statistics.median(v) for k, v in times.items()}
-    print(f"\n{args.views} views {args.size[0]}x{args.size[1]}, training-free method, {args.repeats} repeats, "
-          f"{os.cpu_count()} cores; load average before {load0[0]:.1f}/{load0[1]:.1f}, after "
+    print(f"\n{args.views} views {args.size[0]}x{args.size[1]}, training-free method, {args.repeats} "
+          f"repeats, {os.cpu_count()} cores; load average before {load0[0]:.1f}/{load0[1]:.1f}, after "
           f"{os.getloadavg()[0]:.1f}/{os.getloadavg()[1]:.1f}")
-    print("run | median s | views/s | CPU s per view (views) | driver CPU s per view | peak RSS per worker MB | "
-          "same files as serial")
+    print("run | median s | views/s | CPU s per view (views) | driver CPU s per view | peak RSS per "
+          "worker MB | same files as serial")
     print("--- | --- | --- | --- | --- | --- | ---")
     for k in runs:
         print(f"{k} | {med[k]:.1f} | {args.views / med[k]:.3f} | {statistics.median(cpu[k]):.2f} | "
@@ -130,7 +135,8 @@ def main() -> None:
     print(f"throughput workers {args.workers} / workers 1: {one / many:.2f}x (target >= 1.8x)")
     b1, bn = statistics.median(bound["workers 1"]), statistics.median(bound[f"workers {args.workers}"])
     print(f"CPU-bound estimate (driver CPU + busiest worker's CPU per pass; worker start-up and idle at "
-          f"the pass barrier not counted): workers 1 {b1:.1f} s, workers {args.workers} {bn:.1f} s, {b1 / bn:.2f}x")
+          f"the pass barrier not counted): workers 1 {b1:.1f} s, workers {args.workers} {bn:.1f} s, "
+          f"{b1 / bn:.2f}x")
     if cluster is not None:
         r = med["ray 2 nodes x 1 cpu"]
         print(f"ray overhead vs workers {args.workers}: {100 * (r / many - 1):+.1f} % (target <= 10 %)")

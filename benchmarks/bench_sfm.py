@@ -50,7 +50,8 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.views:
-            scene = render_scene(Path(tmp) / f"scene{n}", kind=args.kind, views=n, size=tuple(args.size), seed=0)
+            scene = render_scene(Path(tmp) / f"scene{n}", kind=args.kind, views=n, size=tuple(args.size),
+                                 seed=0)
             ws = Path(tmp) / f"ws{n}"
             t0 = time.perf_counter()
             run(Workspace(ws), SfmConf(images=scene / "images", num_threads=args.threads))
@@ -63,7 +64,8 @@ def main() -> None:
             child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
             own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
             st = m["step_seconds"]
-            rows.append((n, m["options"]["matcher"], f"{m['registered']}/{n}", st.get("features", 0), st.get("matching", 0),
+            rows.append((n, m["options"]["matcher"], f"{m['registered']}/{n}", st.get("features", 0),
+                         st.get("matching", 0),
                          st.get("mapping", 0), st.get("undistort", 0), total, hit, child, own, rot, cerr))
     head = ("views", "matcher", "reg", "extract s", "match s", "map s", "undist s", "total s", "cache-hit s",
             "peak child MB", "peak self MB", "rot med deg", "centre med %")

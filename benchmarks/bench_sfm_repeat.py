@@ -43,8 +43,8 @@ def run(code: Path, images: Path, ws: Path, threads: int) -> tuple[float, float]
     """Wall and CPU seconds of one `gomvs sfm --force` in a fresh process (CPU: this child and its
     COLMAP children, from the rusage of waited-for children)."""
     env = {**os.environ, "PYTHONPATH": str(code)}
-    cmd = [sys.executable, "-c", "from gomvs_cli.main import cli; cli()", "-q", "sfm", str(images), "-w", str(ws),
-           "--threads", str(threads), "--force"]
+    cmd = [sys.executable, "-c", "from gomvs_cli.main import cli; cli()", "-q", "sfm", str(images), "-w",
+           str(ws), "--threads", str(threads), "--force"]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     r = subprocess.run(cmd, env=env, cwd=code, capture_output=True, text=True)
@@ -58,7 +58,8 @@ def run(code: Path, images: Path, ws: Path, threads: int) -> tuple[float, float]
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
-    ap.add_argument("--code", type=Path, action="append", help="checkout(s) whose code runs (default: this one)")
+    ap.add_argument("--code", type=Path, action="append",
+                    help="checkout(s) whose code runs (default: this one)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--keep", type=Path, help="keep the workspaces here")
@@ -93,8 +94,10 @@ def _bench(args, codes: list[Path], root: Path) -> None:
                 got.append((wall, cpu, cams_digest(ws)))
                 print(f"{name} | {code.name} | {i} | {wall:.1f} | {cpu:.1f} | {got[-1][2]}", flush=True)
             if got:
-                summary.append(f"{name} {code.name}: {len(got)} runs, median wall {np.median([g[0] for g in got]):.1f} s, "
-                               f"CPU {np.median([g[1] for g in got]):.1f} s, {len({g[2] for g in got})} distinct cameras")
+                summary.append(f"{name} {code.name}: {len(got)} runs, median wall "
+                               f"{np.median([g[0] for g in got]):.1f} s, CPU "
+                               f"{np.median([g[1] for g in got]):.1f} s, {len({g[2] for g in got})} "
+                               "distinct cameras")
     print("\n".join(summary))
     print(f"load average after: {open('/proc/loadavg').read().split()[:3]}")
 

@@ -36,8 +36,8 @@ def main() -> None:
     ap.add_argument("--mapper", default="global")
     ap.add_argument("--threads", type=int, default=-1)
     ap.add_argument("--keep", type=Path, default=None,
-                    help="keep the scene and workspace here; a rerun with the same --keep reuses the rendered "
-                         "scene and resumes the COLMAP steps an interrupted run finished")
+                    help="keep the scene and workspace here; a rerun with the same --keep reuses the "
+                         "rendered scene and resumes the COLMAP steps an interrupted run finished")
     args = ap.parse_args()
     log.setup(quiet=True)
     with tempfile.TemporaryDirectory() as tmp:
@@ -50,7 +50,8 @@ def main() -> None:
             scene = render_scene(scene, kind=args.kind, views=args.views, size=tuple(args.size), seed=0,
                                  points=20_000)
             render_s = time.perf_counter() - t0
-            print(f"rendered {args.views} views {args.size[0]}x{args.size[1]} in {render_s:.0f} s", flush=True)
+            print(f"rendered {args.views} views {args.size[0]}x{args.size[1]} in {render_s:.0f} s",
+                  flush=True)
         ws = Workspace(root / "ws")
         t1 = time.perf_counter()
         run(ws, SfmConf(images=scene / "images", matcher=args.matcher, mapper=args.mapper,
@@ -61,8 +62,9 @@ def main() -> None:
         own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         steps = ", ".join(f"{k} {v:.0f} s" for k, v in m.get("step_seconds", {}).items())
         print(f"views {args.views} | matcher {m['options']['matcher']} | mapper {args.mapper} | registered "
-              f"{m['registered']}/{args.views} | sfm {total:.0f} s ({steps}) | peak COLMAP child {child:.0f} MB | "
-              f"peak self {own:.0f} MB | load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+              f"{m['registered']}/{args.views} | sfm {total:.0f} s ({steps}) | peak COLMAP child "
+              f"{child:.0f} MB | peak self {own:.0f} MB | load {os.getloadavg()[0]:.1f} on "
+              f"{os.cpu_count()} cores")
 
 
 if __name__ == "__main__":

@@ -34,8 +34,8 @@ def sfm_check(scene: Path, work: Path) -> tuple[int, int, float]:
     ext.num_threads, ext.max_image_size = 2, -1
     ext.sift.max_num_features = 4096
     db = work / "db.db"
-    pycolmap.extract_features(db, scene / "images", camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                              extraction_options=ext, device=pycolmap.Device.cpu)
+    pycolmap.extract_features(db, scene / "images", camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
     m = pycolmap.FeatureMatchingOptions()
     m.num_threads = 2
     pycolmap.match_exhaustive(db, matching_options=m, device=pycolmap.Device.cpu)
@@ -66,7 +66,8 @@ def main() -> None:
     ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
     ap.add_argument("--sfm", action="store_true", help="also run pycolmap SfM on the photos")
     args = ap.parse_args()
-    head = f"{'kind':8} {'seed':>4} {'views':>5} {'size':>9} {'wall s':>7} {'cpu s':>6} {'cpu/view':>8} {'extent':>7}"
+    head = (f"{'kind':8} {'seed':>4} {'views':>5} {'size':>9} {'wall s':>7} {'cpu s':>6} "
+            f"{'cpu/view':>8} {'extent':>7}")
     if args.sfm:
         head += f" {'registered':>10} {'points':>7} {'rot err':>8}"
     print(head)

@@ -62,7 +62,8 @@ def run_method(scene: Path, work: Path, method: str, weights: str | None, views:
     t = time.perf_counter()
     extra = trained_settings(weights) if (method == "gomvs" and not args.official_settings) else {}
     depth_run(ws, DepthConf(method=method, weights=weights, views=views, num_views=args.views,
-                            max_size=args.size, device=args.device, precision=args.precision, **extra), force=True)
+                            max_size=args.size, device=args.device, precision=args.precision, **extra),
+              force=True)
     seconds = time.perf_counter() - t
     rows = []
     for v in views:
@@ -90,7 +91,8 @@ def main(argv=None) -> int:
     ap.add_argument("--normals", choices=["none", "gt"], default="none",
                     help="none: each method's fallback (normals of the coarser depth); gt: exact normals")
     ap.add_argument("--official-settings", action="store_true",
-                    help="run the checkpoint with 48/32/8 hypotheses, ratios 4/1/0.5 instead of its training ones")
+                    help="run the checkpoint with 48/32/8 hypotheses, ratios 4/1/0.5 instead of its "
+                         "training ones")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default; 1 on a busy CPU)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--precision", default="fp32")
@@ -124,7 +126,8 @@ def main(argv=None) -> int:
             try:
                 r = run_method(scene, root / f"ws_{kind}_{seed}_{method}", method, weights, views, args)
             except Exception as e:  # one broken method must not hide the other's numbers
-                print(f"{kind}/{seed:<15} {method:<8} FAILED: {e.__class__.__name__}: {str(e)[:150]}", flush=True)
+                print(f"{kind}/{seed:<15} {method:<8} FAILED: {e.__class__.__name__}: {str(e)[:150]}",
+                      flush=True)
                 continue
             r.update(scene=f"{kind}/{seed}", method=method)
             rows.append(r)
@@ -135,10 +138,12 @@ def main(argv=None) -> int:
         if not m:
             continue
         print(f"{'MEAN':<22} {method:<8} {np.mean([r['rel_median'] for r in m]):>10.4f} "
-              f"{np.mean([r['within_1pct'] for r in m]):>7.1%} {np.mean([r['within_5pct'] for r in m]):>7.1%} "
-              f"{np.mean([r['coverage'] for r in m]):>7.1%} {np.mean([r['seconds_per_view'] for r in m]):>7.1f}")
+              f"{np.mean([r['within_1pct'] for r in m]):>7.1%} "
+              f"{np.mean([r['within_5pct'] for r in m]):>7.1%} {np.mean([r['coverage'] for r in m]):>7.1%} "
+              f"{np.mean([r['seconds_per_view'] for r in m]):>7.1f}")
     if args.json:
-        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2))
+        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows},
+                                        indent=2))
     if not args.keep:
         shutil.rmtree(root, ignore_errors=True)
     return 0

@@ -1,7 +1,8 @@
 """Cameras from a forward-moving video (issue 14.5): focal length and depth scale of `gomvs sfm`
 without known intrinsics, on synthetic walks whose truth is known and on the HoloLens video.
 
-    python benchmarks/bench_video.py [--keep DIR] [--cases straight curved ...] [--matcher sequential exhaustive]
+    python benchmarks/bench_video.py [--keep DIR] [--cases straight curved ...] [--matcher sequential
+    exhaustive]
                                      [--code /work/main --code .]
 
 Each case renders a synthetic forward walk (``gomvs synth --path forward:...``; 12 frames at
@@ -31,7 +32,8 @@ frames with sensor depth), runs ``gomvs sfm`` in a fresh process (synthetic: --m
 ``--code DIR`` (repeatable) runs the command with another checkout's code on the same frames, so
 before and after are one invocation. ``--repeat N`` runs each case N times (fresh workspaces) and ends
 with one line per case and code: how many runs, how many distinct cameras (a digest of WS/cams, last
-column "cams"; SfM is repeatable when it is 1) and how many runs had a view's depth over 10 % off. Scenes are rendered once (by this checkout) and kept in --keep.
+column "cams"; SfM is repeatable when it is 1) and how many runs had a view's depth over 10 % off. Scenes are
+rendered once (by this checkout) and kept in --keep.
 """
 
 from __future__ import annotations
@@ -55,13 +57,15 @@ from pipelines.io import read_cam, read_pfm  # noqa: E402
 from tests.cameras.test_video import depth_scale  # noqa: E402  (the measure the tests assert)
 
 HOLO = Path(__file__).resolve().parents[2] / "shared" / "data" / "hololens-office-video"
+# held out: not looked at while the escape step was built
+# held out (the degenerate-model rule was built on it)
 CASES = {  # name: (scene kind, camera path, seed)
     "straight": ("object", "forward", 1),
     "straight-s2": ("object", "forward", 2),
     "straight-s3": ("object", "forward", 3),
     "slow": ("object", "forward:travel=0.08", 1),
-    "slow-s2": ("object", "forward:travel=0.08", 2),  # held out: not looked at while the escape step was built
-    "slow-street": ("street", "forward:travel=0.1", 3),  # held out (the degenerate-model rule was built on it)
+    "slow-s2": ("object", "forward:travel=0.08", 2),
+    "slow-street": ("street", "forward:travel=0.1", 3),
     # held out: not looked at while the degenerate-model rule was built (wv14)
     "slow-street-s4": ("street", "forward:travel=0.1", 4),
     "slow-room-s5": ("room", "forward:travel=0.1", 5),
@@ -107,10 +111,11 @@ def cams_digest(ws: Path) -> str:
 
 def run_sfm(code: Path, images: Path, ws: Path, extra: list[str], threads: int) -> float:
     env = {**os.environ, "PYTHONPATH": str(code)}
-    cmd = [sys.executable, "-c", "from gomvs_cli.main import cli; cli()", "-q", "sfm", str(images), "-w", str(ws),
-           "--threads", str(threads), *extra]
+    cmd = [sys.executable, "-c", "from gomvs_cli.main import cli; cli()", "-q", "sfm", str(images), "-w",
+           str(ws), "--threads", str(threads), *extra]
     t0 = time.perf_counter()
-    r = subprocess.run(cmd, env=env, cwd=code, capture_output=True, text=True)  # cwd: "-c" puts it first on sys.path
+    # cwd: "-c" puts it first on sys.path
+    r = subprocess.run(cmd, env=env, cwd=code, capture_output=True, text=True)
     if r.returncode:  # a row that says so; the other cases still run
         raise RuntimeError((r.stdout + r.stderr).strip().splitlines()[-1][:160])
     return time.perf_counter() - t0
@@ -119,13 +124,15 @@ def run_sfm(code: Path, images: Path, ws: Path, extra: list[str], threads: int) 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
-    ap.add_argument("--code", type=Path, action="append", help="checkout(s) whose code runs gomvs sfm (default: this one)")
+    ap.add_argument("--code", type=Path, action="append",
+                    help="checkout(s) whose code runs gomvs sfm (default: this one)")
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--size", type=int, nargs=2, default=[400, 300])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--keep", type=Path, help="keep scenes and workspaces here (scenes are reused)")
     ap.add_argument("--matcher", nargs="+", default=["sequential"], help="synthetic cases: matcher(s) to run")
-    ap.add_argument("--repeat", type=int, default=1, help="runs per case and code (repeatability: the cams column)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs per case and code (repeatability: the cams column)")
     args = ap.parse_args()
     codes = [c.resolve() for c in (args.code or [Path(__file__).resolve().parents[1]])]
     log.setup(quiet=True)
@@ -156,7 +163,8 @@ def main() -> None:
             if not (scene / "gt" / "scene.json").exists():
                 render_scene(scene, kind=kind, views=args.views, size=tuple(args.size), seed=seed, path=path,
                              points=1000)
-            runs = {m: ["--matcher", m, *(["--overlap", "5"] if m == "sequential" else [])] for m in args.matcher}
+            runs = {m: ["--matcher", m, *(["--overlap", "5"] if m == "sequential" else [])]
+                    for m in args.matcher}
             path = f"{kind} {path} s{seed}"
         for matcher, extra in runs.items():
             for code, rep in ((c, r) for c in codes for r in range(args.repeat)):
@@ -172,37 +180,45 @@ def main() -> None:
                 manifest = json.loads((ws / "sfm" / "manifest.json").read_text())
                 mapping = manifest.get("steps", {}).get("mapping", {})
                 starts = mapping.get("focal_starts") or {}
-                # the model the mapper reached from COLMAP's own start ("none": no model, the other starts ran)
-                first = next((t for t in starts.get("tried") or [] if t["start"] in ("colmap", "given, held", "given")),
-                             None)
-                colmap = ("none" if starts else "-") if first is None else (f"{first['focal'] * m['max_side'] / m['f_true']:.3f}, "
-                                                    f"{first['error']:.3f}")
-                def show(t, r=m["max_side"] / m["f_true"], n=mapping.get("images", 0)):  # "!": degenerate, never chosen
-                    return (f"{t['start']}:{t['focal'] * r:.3f}/{t['error']:.3f}" + ("!" if "implausible" in t else "")
+                # the model the mapper reached from COLMAP's own start ("none": no model, the other
+                # starts ran)
+                first = next((t for t in starts.get("tried") or []
+                              if t["start"] in ("colmap", "given, held", "given")), None)
+                colmap = (("none" if starts else "-") if first is None
+                          else f"{first['focal'] * m['max_side'] / m['f_true']:.3f}, {first['error']:.3f}")
+                # "!": degenerate, never chosen
+                def show(t, r=m["max_side"] / m["f_true"], n=mapping.get("images", 0)):
+                    return (f"{t['start']}:{t['focal'] * r:.3f}/{t['error']:.3f}"
+                            + ("!" if "implausible" in t else "")
                             + (f"[{t['registered']} fr]" if t["registered"] < n else "")
                             + (f"(free {t['focal_free'] * r:.3f})" if "focal_free" in t else ""))
 
                 every = " ".join(show(t) for t in starts.get("tried") or [])
                 if starts.get("tried_at_16_deg") is not None:  # the first round, before the 2-deg first pair
-                    every = f"at 16 deg: {' '.join(show(t) for t in starts['tried_at_16_deg'])}; at 2 deg: {every}"
+                    every = (f"at 16 deg: {' '.join(show(t) for t in starts['tried_at_16_deg'])}; "
+                             f"at 2 deg: {every}")
                 if starts.get("stopped_early"):  # COLMAP's and the calibrated start agreed: no free starts
                     every += " (stopped early)"
                 if (starts.get("principal_point_escape") or {}).get("kept"):  # left a wrong model
                     esc = starts["principal_point_escape"]
-                    every += f" (principal-point escape kept: {esc['error_held']:.3f} -> {esc['error_after']:.3f} px)"
+                    every += (f" (principal-point escape kept: {esc['error_held']:.3f} -> "
+                              f"{esc['error_after']:.3f} px)")
                 if starts.get("unreliable"):  # SfM warned: the images do not fix the focal length
                     every += " (WARNED: focal unreliable)"
-                elif starts.get("focal_decided"):  # no pair has a fundamental matrix, but the starts' rivals lost
+                # no pair has a fundamental matrix, but the starts' rivals lost
+                elif starts.get("focal_decided"):
                     every += f" (not warned: {starts['focal_decided']})"
                 if "all_images" in starts:  # the starts mapped every k-th frame; the winner then all of them
                     every += f" (starts on {starts['start_images']} frames)"
                 print(" | ".join([name, path, matcher, code.name, f"{len(m['views'])}", f"{m['f_ratio']:.3f}",
                                   f"{np.median(v):.3f}", f"{v.min():.3f}-{v.max():.3f}",
                                   f"{np.nanmedian(m['depth_gt_k']):.3f}", f"{m['error']:.3f}",
-                                  f"{starts.get('parallax_deg', '-')}", f"{starts.get('chosen', '-')}", colmap,
-                                  f"{seconds:.0f}", every or "-", cams_digest(ws)]), flush=True)
+                                  f"{starts.get('parallax_deg', '-')}", f"{starts.get('chosen', '-')}",
+                                  colmap, f"{seconds:.0f}", every or "-", cams_digest(ws)]), flush=True)
                 tally.setdefault((name, matcher, code.name), []).append(
-                    (cams_digest(ws), bool(np.any(np.abs(v - 1) > 0.1)) or mapping.get("registered", 0) < mapping.get("images", 0)))
+                    (cams_digest(ws),
+                     bool(np.any(np.abs(v - 1) > 0.1))
+                     or mapping.get("registered", 0) < mapping.get("images", 0)))
     for (name, matcher, code), got in tally.items():
         print(f"{name} {matcher} {code}: {len(got)} runs, {len({g[0] for g in got})} distinct cameras, "
               f"{sum(g[1] for g in got)} wrong (a view's depth over 10 % off, a frame left out, or failed)")

@@ -73,7 +73,8 @@ def main() -> None:
     data_in_obs = data_in[grid_inbound][in_obs]
     step("mask")
 
-    stl = np.asarray(o3d.io.read_point_cloud(f"{args.dataset_dir}/Points/stl/stl{args.scan:03}_total.ply").points)
+    stl = np.asarray(
+        o3d.io.read_point_cloud(f"{args.dataset_dir}/Points/stl/stl{args.scan:03}_total.ply").points)
     nn_engine.fit(stl)
     dist_d2s, _ = nn_engine.kneighbors(data_in_obs, n_neighbors=1, return_distance=True)
     mean_d2s = dist_d2s[dist_d2s < args.max_dist].mean()

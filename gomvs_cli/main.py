@@ -19,7 +19,8 @@ from .commands.common import REPORT_KEY
 # command name -> its module in gomvs_cli/commands, imported only when that command runs (or --help
 # lists them all): `gomvs eval` no longer loads every stage (0.1-0.3 s of start-up under load)
 COMMANDS = {"reconstruct": "reconstruct", "sfm": "sfm", "import": "import_scene", "normals": "normals",
-            "depth": "depth", "fuse": "fuse", "mesh": "mesh", "eval": "evaluate", "train": "train", "synth": "synth"}
+            "depth": "depth", "fuse": "fuse", "mesh": "mesh", "eval": "evaluate", "train": "train",
+            "synth": "synth"}
 
 
 class GomvsGroup(click.Group):
@@ -54,8 +55,8 @@ class GomvsGroup(click.Group):
             click.echo(f"error: {e}", err=True)
             ctx.exit(e.exit_code)
         except KeyboardInterrupt:
-            click.echo("interrupted: finished work (per-view results, COLMAP steps) is kept; rerun the same command "
-                       "to resume", err=True)
+            click.echo("interrupted: finished work (per-view results, COLMAP steps) is kept; rerun the same "
+                       "command to resume", err=True)
             ctx.exit(130)
         except MemoryError:
             click.echo("error: out of memory; lower --max-size or the number of views", err=True)
@@ -66,8 +67,9 @@ class GomvsGroup(click.Group):
             if log.verbose():
                 traceback.print_exc()
             where = e.filename or ctx.meta.get("gomvs.workspace") or "a file"
-            click.echo(f"error: cannot write {where}: {e.strerror}; what was finished before is kept (a rerun "
-                       "resumes it); free disk space or make the folder writable, then rerun the same command",
+            click.echo(f"error: cannot write {where}: {e.strerror}; what was finished before is kept "
+                       "(a rerun resumes it); free disk space or make the folder writable, then rerun the "
+                       "same command",
                        err=True)
             ctx.exit(1)
         except Exception as e:
@@ -84,8 +86,8 @@ class GomvsGroup(click.Group):
 
 def _unloadable(name: str, why: str) -> click.Command:
     def fail() -> None:
-        raise click.ClickException(f"`gomvs {name}` cannot load ({why}); reinstall gomvs with its dependencies "
-                                   "(pip install -e .); the other commands still work")
+        raise click.ClickException(f"`gomvs {name}` cannot load ({why}); reinstall gomvs with its "
+                                   "dependencies (pip install -e .); the other commands still work")
 
     return click.Command(name, callback=fail, help=f"(cannot load: {why})", add_help_option=False,
                          context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
@@ -115,7 +117,8 @@ def _refresh_report(ctx: click.Context, started: float) -> None:
 
 @click.group(cls=GomvsGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="gomvs")
-@click.option("-v", "--verbose", is_flag=True, help="Show detail: per-view timings, COLMAP's log, tracebacks.")
+@click.option("-v", "--verbose", is_flag=True,
+              help="Show detail: per-view timings, COLMAP's log, tracebacks.")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
 def cli(verbose: bool, quiet: bool) -> None:
     """gomvs: photos to a dense, coloured point cloud with GoMVS, and benchmark scores.

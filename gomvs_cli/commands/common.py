@@ -95,7 +95,8 @@ method_option = click.option(
 
 
 def not_built(command: str, issue: int) -> None:
-    raise NotBuiltError(f"`gomvs {command}` is not built yet (tracked in issue #{issue}); nothing was written")
+    raise NotBuiltError(f"`gomvs {command}` is not built yet (tracked in issue #{issue}); "
+                        "nothing was written")
 
 
 def parallel_options(f):

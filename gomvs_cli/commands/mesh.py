@@ -14,7 +14,8 @@ from .common import force_option, open_workspace, workspace_option
 @click.option("--max-depth", type=int, default=10, show_default=True,
               help="Upper bound on the automatic depth (memory and time grow ~4x per level).")
 @click.option("--density-drop", type=float, default=None,
-              help="Drop surface whose Poisson density is this many octree levels below the median (0 = off).")
+              help="Drop surface whose Poisson density is this many octree levels below the median "
+                   "(0 = off).")
 @click.option("--trim-cells", type=float, default=None,
               help="Drop surface farther than this many octree cells from the nearest fused point.")
 @click.option("--trim-spacings", type=float, default=None,
@@ -24,8 +25,9 @@ from .common import force_option, open_workspace, workspace_option
               help="Also drop surface whose nearby fused normals disagree with it: mean |cos| below this "
                    "(0.5 = 60 degrees; 0 = off).")
 @click.option("--trim-split/--no-trim-split", default=None,
-              help="Split Poisson's long edges before the distance trim, so the coarse surface through sparse "
-                   "points is kept within the trim radius (default on; --no-trim-split: trim Poisson's vertices).")
+              help="Split Poisson's long edges before the distance trim, so the coarse surface "
+                   "through sparse points is kept within the trim radius (default on; --no-trim-split: trim "
+                   "Poisson's vertices).")
 @click.option("--vis-free", type=int, default=None, metavar="N",
               help="Also drop surface that at least N views saw through (in front of their confident depth "
                    "by more than --vis-rel, and more such views than views that saw surface there; 0 = off).")

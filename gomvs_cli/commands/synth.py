@@ -26,12 +26,13 @@ from pipelines.synth.look import LOOKS
 @click.option("--noise", "noise", type=float, default=0.0, show_default=True,
               help="Gaussian image noise, standard deviation in 8-bit grey levels.")
 @click.option("--path", "path", default="orbit", show_default=True, metavar="orbit|forward[:KEY=V,...]",
-              help="Camera path: orbit (around / along the scene) or forward (a hand-held video walking towards it); "
-                   "forward:travel=0.5,turn=30,pan=20,dist=2 sets its speed, curve, gaze sweep and distance.")
+              help="Camera path: orbit (around / along the scene) or forward (a hand-held video walking "
+                   "towards it); forward:travel=0.5,turn=30,pan=20,dist=2 sets its speed, curve, gaze sweep "
+                   "and distance.")
 @click.option("--look", "look", default="plain", show_default=True, metavar="|".join(LOOKS),
-              help="How it looks: albedo, pattern, exposure between views (dark, lowcontrast, stripes, walls, "
-                   "exposure, hard), and a real camera with glossy materials (photo, hard-photo: highlights, "
-                   "lens blur, vignetting, sensor noise, JPEG).")
+              help="How it looks: albedo, pattern, exposure between views (dark, lowcontrast, "
+                   "stripes, walls, exposure, hard), and a real camera with glossy materials (photo, "
+                   "hard-photo: highlights, lens blur, vignetting, sensor noise, JPEG).")
 def command(out: Path, kind: str, views: int, size: tuple[int, int], seed: int, textureless: bool,
             points: int, noise: float, path: str, look: str) -> None:
     """Render a synthetic scene into OUT: images/, cams/, pair.txt and exact GT in gt/.

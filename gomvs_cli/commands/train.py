@@ -38,7 +38,8 @@ def _list(spec: str | None) -> list[str] | None:
 
 
 @click.command("train")
-@click.option("--data", type=click.Choice(["synthetic", "dtu", "blendedmvs"]), default="synthetic", show_default=True,
+@click.option("--data", type=click.Choice(["synthetic", "dtu", "blendedmvs"]), default="synthetic",
+              show_default=True,
               help="Training data: synthetic scenes rendered on the fly (no download), the DTU training set "
                    "(MVSNet layout: Rectified/, Cameras/, Depths_raw/) or BlendedMVS (low-res).")
 @click.option("--root", type=click.Path(path_type=Path), help="Dataset folder (dtu, blendedmvs).")
@@ -47,11 +48,15 @@ def _list(spec: str | None) -> list[str] | None:
 @click.option("--normals", type=click.Path(path_type=Path),
               help="Normal maps folder (GoMVS layout: {scan}_train/NNNNNN_normal.npy for DTU, {scan}/... for "
                    "BlendedMVS). Default ROOT/normals; without one, normals come from the GT depth.")
-@click.option("--scans", help="Comma-separated training scans (default: all found except the validation scans).")
-@click.option("--val-scans", help="Comma-separated held-out scans for validation (default: the dataset's usual ones).")
+@click.option("--scans",
+              help="Comma-separated training scans (default: all found except the validation scans).")
+@click.option("--val-scans",
+              help="Comma-separated held-out scans for validation (default: the dataset's usual ones).")
 @click.option("--steps", type=int, help="Optimizer steps to train for (synthetic default 2000).")
-@click.option("--epochs", type=int, help="Passes over the training set (DTU/BlendedMVS default 16, as the release).")
-@click.option("--batch-size", type=int, default=1, show_default=True, help="Samples per GPU (or CPU) per micro-batch.")
+@click.option("--epochs", type=int,
+              help="Passes over the training set (DTU/BlendedMVS default 16, as the release).")
+@click.option("--batch-size", type=int, default=1, show_default=True,
+              help="Samples per GPU (or CPU) per micro-batch.")
 @click.option("--accum", type=int, default=1, show_default=True,
               help="Gradient accumulation: micro-batches per optimizer step.")
 @click.option("--lr", type=float, help="Learning rate (default: 1e-3; BlendedMVS fine-tuning 2e-4).")
@@ -62,8 +67,10 @@ def _list(spec: str | None) -> list[str] | None:
 @click.option("--warmup", type=int, default=500, show_default=True,
               help="Linear lr warm-up iterations from 1/3 (capped at a tenth of the run).")
 @click.option("--weight-decay", type=float, default=1e-4, show_default=True, help="Adam weight decay.")
-@click.option("--grad-clip", type=float, default=0.0, show_default=True, help="Max gradient norm; 0 = no clipping.")
-@click.option("--views", type=int, help="Views per sample, reference included (DTU 5, BlendedMVS 9, synthetic 5).")
+@click.option("--grad-clip", type=float, default=0.0, show_default=True,
+              help="Max gradient norm; 0 = no clipping.")
+@click.option("--views", type=int,
+              help="Views per sample, reference included (DTU 5, BlendedMVS 9, synthetic 5).")
 @click.option("--size", "size", help="Training crop WxH, multiples of 32 (DTU 640x512, BlendedMVS 768x576, "
                                       "synthetic 320x256).")
 @click.option("--ndepths", default="48,32,8", show_default=True, help="Hypotheses per stage.")
@@ -71,12 +78,14 @@ def _list(spec: str | None) -> list[str] | None:
 @click.option("--interval-scale", type=float, help="Scale of the cam file's depth interval (DTU 1.06).")
 @click.option("--loss-weights", default="1,1,1", show_default=True, help="Per-stage loss weights (dlossw).")
 @click.option("--mask-out-of-range", is_flag=True,
-              help="Drop GT pixels outside a stage's hypothesis range from the loss (the release snaps them).")
+              help="Drop GT pixels outside a stage's hypothesis range from the loss "
+                   "(the release snaps them).")
 @click.option("--aug-scale", help="Random zoom range lo,hi, e.g. 1,1.3 (default none).")
 @click.option("--aug-jitter", type=float, help="Colour jitter strength (default 0.1 synthetic, 0 otherwise).")
-@click.option("--aug-noise", type=float, default=0.0, show_default=True, help="Pixel noise std (8-bit units).")
-@click.option("--synth-kind", type=click.Choice(["mix", "object", "street", "room"]), default="mix", show_default=True,
-              help="Synthetic scene kind.")
+@click.option("--aug-noise", type=float, default=0.0, show_default=True,
+              help="Pixel noise std (8-bit units).")
+@click.option("--synth-kind", type=click.Choice(["mix", "object", "street", "room"]), default="mix",
+              show_default=True, help="Synthetic scene kind.")
 @click.option("--synth-scenes", type=int, default=0, show_default=True,
               help="Synthetic: 0 = a new random scene for every sample; N = cycle through N scenes.")
 @click.option("--normal-noise", type=float, default=0.05, show_default=True,
@@ -90,15 +99,23 @@ def _list(spec: str | None) -> list[str] | None:
               help="bf16 autocast (CPU/CUDA) or fp16 autocast with loss scaling (CUDA).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
               help="Where to train; multi-GPU: launch with torchrun --nproc_per_node N.")
-@click.option("--resume", type=click.Path(path_type=Path), help="Continue a run from its checkpoint (model, optimizer, step).")
+@click.option("--resume", type=click.Path(path_type=Path),
+              help="Continue a run from its checkpoint (model, optimizer, step).")
 @click.option("--init", type=click.Path(path_type=Path),
-              help="Start from these weights (fine-tuning, e.g. the official DTU checkpoint), fresh optimizer.")
-@click.option("--val-every", type=int, default=0, show_default=True, help="Steps between validation passes (0 = at the end).")
-@click.option("--val-samples", type=int, default=8, show_default=True, help="Held-out samples per validation pass.")
-@click.option("--save-every", type=int, default=0, show_default=True, help="Steps between checkpoints (0 = at the end).")
-@click.option("--keep", type=int, default=3, show_default=True, help="Numbered checkpoints kept (plus last.ckpt).")
-@click.option("--log-every", type=int, default=10, show_default=True, help="Steps between log lines when not on a terminal.")
-@click.option("--seed", type=int, default=1, show_default=True, help="Seed of weights, data order and augmentation.")
+              help="Start from these weights (fine-tuning, e.g. the official DTU checkpoint), fresh "
+                   "optimizer.")
+@click.option("--val-every", type=int, default=0, show_default=True,
+              help="Steps between validation passes (0 = at the end).")
+@click.option("--val-samples", type=int, default=8, show_default=True,
+              help="Held-out samples per validation pass.")
+@click.option("--save-every", type=int, default=0, show_default=True,
+              help="Steps between checkpoints (0 = at the end).")
+@click.option("--keep", type=int, default=3, show_default=True,
+              help="Numbered checkpoints kept (plus last.ckpt).")
+@click.option("--log-every", type=int, default=10, show_default=True,
+              help="Steps between log lines when not on a terminal.")
+@click.option("--seed", type=int, default=1, show_default=True,
+              help="Seed of weights, data order and augmentation.")
 @click.option("--workers", type=int, default=0, show_default=True, help="Data-loader worker processes.")
 @click.option("--threads", type=int, default=0, show_default=True,
               help="Torch CPU threads (0 = default; 1 is fastest on a busy shared CPU).")
@@ -117,15 +134,18 @@ def command(**o) -> None:
 
     conf = TrainConf(
         data=o["data"], out=o["out"], root=o["root"], normals=o["normals"], scans=_list(o["scans"]),
-        val_scans=_list(o["val_scans"]), steps=o["steps"], epochs=o["epochs"], schedule_epochs=o["schedule_epochs"],
+        val_scans=_list(o["val_scans"]), steps=o["steps"], epochs=o["epochs"],
+                     schedule_epochs=o["schedule_epochs"],
         batch_size=o["batch_size"], accum=o["accum"], lr=o["lr"], weight_decay=o["weight_decay"],
         lrepochs=o["lrepochs"], warmup_iters=o["warmup"], grad_clip=o["grad_clip"], views=o["views"],
         size=_size(o["size"]), ndepths=tuple(int(v) for v in _floats(o["ndepths"], 3, "--ndepths")),
         interval_ratios=_floats(o["depth_inter_r"], 3, "--depth-inter-r"), interval_scale=o["interval_scale"],
-        loss_weights=_floats(o["loss_weights"], 3, "--loss-weights"), mask_out_of_range=o["mask_out_of_range"],
+        loss_weights=_floats(o["loss_weights"], 3, "--loss-weights"),
+                     mask_out_of_range=o["mask_out_of_range"],
         aug_scale=_floats(o["aug_scale"], 2, "--aug-scale") or (1.0, 1.0), aug_jitter=o["aug_jitter"],
         aug_noise=o["aug_noise"], synth_kind=o["synth_kind"], synth_scenes=o["synth_scenes"],
-        normal_noise=o["normal_noise"], normal_drop=o["normal_drop"], time_limit=o["time_limit"], precision=o["precision"], device=o["device"], resume=o["resume"],
+        normal_noise=o["normal_noise"], normal_drop=o["normal_drop"], time_limit=o["time_limit"],
+                     precision=o["precision"], device=o["device"], resume=o["resume"],
         init=o["init"], val_every=o["val_every"], val_samples=o["val_samples"], save_every=o["save_every"],
         keep=o["keep"], log_every=o["log_every"], seed=o["seed"], workers=o["workers"], threads=o["threads"],
         command=" ".join(shlex.quote(a) for a in ["gomvs"] + sys.argv[1:]),

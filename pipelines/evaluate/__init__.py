@@ -162,8 +162,8 @@ def _run(conf: EvalConfig, kind: str, timer: log.Timer, plotter) -> dict:
     if failed:
         e = failed[0]
         where = e.filename or out
-        raise GomvsError(f"{where}: cannot write the report ({e.strerror or e}); the scores are printed above but "
-                         "not saved; choose a writable report folder with -o DIR")
+        raise GomvsError(f"{where}: cannot write the report ({e.strerror or e}); the scores are printed "
+                         "above but not saved; choose a writable report folder with -o DIR")
     log.summary("eval", f"{kind} scores for {len(results)} {'scene' if len(results) == 1 else 'scenes'}",
                 timer.elapsed, str(out))
     return rep

@@ -89,12 +89,13 @@ def evaluate_workspace(ws: Path, conf) -> dict:
         expect = missing[0][2] if missing else gt_dir / "XXXXXXXX.pfm"
         raise GomvsError(f"no GT depth matches the estimates in {est_dir}: expected e.g. {expect}")
     if missing:
-        log.warn(f"{len(missing)} views have no GT depth in {gt_dir} (e.g. {missing[0][2].name}); scored the other "
-                 f"{len(pairs)}")
+        log.warn(f"{len(missing)} views have no GT depth in {gt_dir} (e.g. {missing[0][2].name}); scored "
+                 f"the other {len(pairs)}")
     res = evaluate_maps(pairs, conf.depth_rel, conf.depth_abs)
     s = res["all"]
     if s["pixels"] == 0:
-        raise GomvsError(f"{est_dir}: no pixel has both an estimate and GT depth; are the maps of the same views?")
+        raise GomvsError(f"{est_dir}: no pixel has both an estimate and GT depth; are the maps of the "
+                         "same views?")
     x_abs = np.linspace(0, 5 * max(s["abs_median"], 1e-12), 101)
     x_rel = np.linspace(0, 0.2, 101)
 
@@ -104,8 +105,10 @@ def evaluate_workspace(ws: Path, conf) -> dict:
     plots = [{"file": "depth_abs_cumulative.png", "title": "Depth: cumulative absolute error",
               "xlabel": "|d - g| (scene units)", "ylabel": "fraction of scored pixels", "x": x_abs.tolist(),
               "series": {"absolute error": cum(res["abs"], x_abs)}},
-             {"file": "depth_rel_cumulative.png", "title": "Depth: cumulative relative error", "xlabel": "|d - g| / g",
-              "ylabel": "fraction of scored pixels", "x": x_rel.tolist(), "series": {"relative error": cum(res["rel"], x_rel)}}]
+             {"file": "depth_rel_cumulative.png", "title": "Depth: cumulative relative error",
+              "xlabel": "|d - g| / g",
+              "ylabel": "fraction of scored pixels", "x": x_rel.tolist(),
+              "series": {"relative error": cum(res["rel"], x_rel)}}]
     return {"benchmark": "gt_depth", "name": Path(ws).name or str(ws), "source": str(est_dir), "scores": s,
             "per_view": res["views"], "plots": plots, "vis": [], "seconds": timer.elapsed,
             "options": {"gt_depth": str(gt_dir), "rel_thresholds": list(conf.depth_rel),

@@ -54,7 +54,8 @@ class DTUGroundTruth:
 
 def gt_paths(root: Path, scan: int) -> dict[str, Path]:
     root = Path(root)
-    return {"mask": root / "ObsMask" / f"ObsMask{scan}_10.mat", "plane": root / "ObsMask" / f"Plane{scan}.mat",
+    return {"mask": root / "ObsMask" / f"ObsMask{scan}_10.mat",
+            "plane": root / "ObsMask" / f"Plane{scan}.mat",
             "stl": root / "Points" / "stl" / f"stl{scan:03d}_total.ply"}
 
 
@@ -67,13 +68,14 @@ def _loadmat(path: Path, names: tuple[str, ...]) -> dict:
     try:
         mat = scipy.io.loadmat(str(path))
     except NotImplementedError:
-        raise GomvsError(f"{path}: a MATLAB v7.3 (HDF5) file; re-save it as v5 (save(..., '-v7')) so it can be "
-                         "read") from None
+        raise GomvsError(f"{path}: a MATLAB v7.3 (HDF5) file; re-save it as v5 (save(..., '-v7')) so "
+                         "it can be read") from None
     except Exception as e:
         raise GomvsError(f"{path}: not a readable MATLAB .mat file ({e})") from None
     for n in names:
         if n not in mat:
-            raise GomvsError(f"{path}: variable '{n}' is missing (found {sorted(k for k in mat if k[0] != '_')})")
+            raise GomvsError(f"{path}: variable '{n}' is missing (found "
+                             f"{sorted(k for k in mat if k[0] != '_')})")
     return mat
 
 
@@ -83,11 +85,13 @@ def load_gt(root: Path, scan: int) -> DTUGroundTruth:
     m = _loadmat(paths["mask"], ("ObsMask", "BB", "Res"))
     p = _loadmat(paths["plane"], ("P",))
     if not paths["stl"].is_file():
-        raise GomvsError(f"DTU ground truth missing: expected {paths['stl']} (Points/stl/ of the DTU download)")
+        raise GomvsError(f"DTU ground truth missing: expected {paths['stl']} (Points/stl/ of the DTU "
+                         "download)")
     bb = np.asarray(m["BB"], np.float64)
     mask = np.asarray(m["ObsMask"]).astype(bool)
     if bb.shape != (2, 3) or mask.ndim != 3:
-        raise GomvsError(f"{paths['mask']}: expected BB 2x3 and a 3-D ObsMask, got {bb.shape} and {mask.shape}")
+        raise GomvsError(f"{paths['mask']}: expected BB 2x3 and a 3-D ObsMask, got {bb.shape} and "
+                         f"{mask.shape}")
     plane = np.asarray(p["P"], np.float64).ravel()
     if plane.size != 4:
         raise GomvsError(f"{paths['plane']}: P should hold 4 numbers, it holds {plane.size}")
@@ -117,7 +121,8 @@ def above_plane(points: np.ndarray, plane: np.ndarray) -> np.ndarray:
     return points @ plane[:3] + plane[3] > 0
 
 
-def max_dist_cp(to_tree: cKDTree, from_pts: np.ndarray, bb: np.ndarray, max_dist: float = MAX_DIST_CP) -> np.ndarray:
+def max_dist_cp(to_tree: cKDTree, from_pts: np.ndarray, bb: np.ndarray,
+                max_dist: float = MAX_DIST_CP) -> np.ndarray:
     """MaxDistCP: nearest distance to the "to" points, exact below ``max_dist``, else ``max_dist``.
 
     Points outside the block grid [BB0, BB0 + (floor((BB1-BB0)/max_dist)+1)*max_dist) keep max_dist.
@@ -136,13 +141,13 @@ def max_dist_cp(to_tree: cKDTree, from_pts: np.ndarray, bb: np.ndarray, max_dist
 def _frame_hint(points: np.ndarray, gt: DTUGroundTruth) -> str:
     lo, hi = points.min(0), points.max(0)
     return (f"cloud box {np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()} vs mask box "
-            f"{np.round(gt.bb[0], 1).tolist()}..{np.round(gt.bb[1], 1).tolist()} mm: is it this scan, in DTU world "
-            "coordinates and in mm? (neural-surface outputs need their scale_mat applied first)")
+            f"{np.round(gt.bb[0], 1).tolist()}..{np.round(gt.bb[1], 1).tolist()} mm: is it this scan, in "
+            "DTU world coordinates and in mm? (neural-surface outputs need their scale_mat applied first)")
 
 
 def _stats(d: np.ndarray) -> dict:
-    return {"mean": float(d.mean()), "median": float(np.median(d)), "var": float(d.var(ddof=1)) if len(d) > 1 else 0.0,
-            "n": int(len(d))}
+    return {"mean": float(d.mean()), "median": float(np.median(d)),
+            "var": float(d.var(ddof=1)) if len(d) > 1 else 0.0, "n": int(len(d))}
 
 
 def evaluate(points: np.ndarray, gt: DTUGroundTruth, *, dst: float = 0.2, seed: int | None = 0,
@@ -159,8 +164,8 @@ def evaluate(points: np.ndarray, gt: DTUGroundTruth, *, dst: float = 0.2, seed: 
     data_in_mask = in_obs_mask(points, gt.obs_mask, gt.bb, gt.res)
     stl_above = above_plane(gt.stl, gt.plane)
     if not data_in_mask.any():
-        raise GomvsError(f"{source}: none of its {len(points)} points falls inside the DTU observation mask of scan "
-                         f"{gt.scan}; {_frame_hint(points, gt)}")
+        raise GomvsError(f"{source}: none of its {len(points)} points falls inside the DTU observation mask "
+                         f"of scan {gt.scan}; {_frame_hint(points, gt)}")
     # data -> stl only for the masked points (the others never enter a statistic)
     d_data = np.full(len(points), np.nan)
     d_data[data_in_mask] = max_dist_cp(gt.stl_tree, points[data_in_mask], gt.bb)
@@ -175,10 +180,11 @@ def evaluate(points: np.ndarray, gt: DTUGroundTruth, *, dst: float = 0.2, seed: 
                          f"({int(data_in_mask.sum())} of {len(points)} inside the observation mask); "
                          f"{_frame_hint(points, gt)}")
     if data_in_mask.mean() < 0.01:
-        log.warn(f"{source}: only {100 * data_in_mask.mean():.2f} % of the points fall inside the mask of scan "
-                 f"{gt.scan}; check the frame and units (mm)")
+        log.warn(f"{source}: only {100 * data_in_mask.mean():.2f} % of the points fall inside the mask "
+                 f"of scan {gt.scan}; check the frame and units (mm)")
     acc, comp = _stats(acc_s), _stats(comp_s)
-    scores = {"accuracy": acc["mean"], "completeness": comp["mean"], "overall": (acc["mean"] + comp["mean"]) / 2,
+    scores = {"accuracy": acc["mean"], "completeness": comp["mean"],
+              "overall": (acc["mean"] + comp["mean"]) / 2,
               "accuracy_median": acc["median"], "completeness_median": comp["median"],
               "accuracy_var": acc["var"], "completeness_var": comp["var"],
               "n_points": int(n_in), "n_reduced": int(len(points)), "n_in_mask": int(data_in_mask.sum()),
@@ -186,7 +192,8 @@ def evaluate(points: np.ndarray, gt: DTUGroundTruth, *, dst: float = 0.2, seed: 
     grid = np.geomspace(0.01, MAX_DIST, 200)
     name = f"scan{gt.scan:03d}"
     plot = {"file": f"{name}_cumulative.png", "title": f"DTU scan {gt.scan}: cumulative distance",
-            "xlabel": "distance (mm)", "ylabel": "fraction of points <= distance", "x": grid.tolist(), "logx": True,
+            "xlabel": "distance (mm)", "ylabel": "fraction of points <= distance", "x": grid.tolist(),
+            "logx": True,
             "series": {"accuracy (data to stl, in ObsMask)": _cumulative(d_data[data_in_mask], grid),
                        "completeness (stl to data, above plane)": _cumulative(d_stl[stl_above], grid)}}
     vis = [{"file": f"{name}_accuracy.ply", "xyz": points, "rgb": vis_colors(d_data, data_in_mask)},
@@ -222,4 +229,5 @@ def parse_scans(spec: str) -> list[int]:
     try:
         return io.parse_id_list(spec)
     except ValueError:
-        raise GomvsError(f"--scan '{spec}': expected a scan number, a list like 1,4,9-12, 'test' or 'all'") from None
+        raise GomvsError(f"--scan '{spec}': expected a scan number, a list like 1,4,9-12, "
+                         "'test' or 'all'") from None

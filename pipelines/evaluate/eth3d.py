@@ -91,7 +91,8 @@ def double_coordinates(path: Path) -> bool:
     """True if the PLY header declares double x: the official tool then silently scores 0."""
     with open(path, "rb") as f:
         head = f.read(4096).split(b"end_header")[0].decode("latin-1").split("\n")
-    return any(line.split()[:3] in (["property", "double", "x"], ["property", "float64", "x"]) for line in head)
+    return any(line.split()[:3] in (["property", "double", "x"], ["property", "float64", "x"])
+               for line in head)
 
 
 # ------------------------------------------------------------------------------------------ scoring
@@ -144,7 +145,8 @@ def _beam_hits(p_s: np.ndarray, scan: dict, r0: float, tan_div: np.float32,
             sel = np.flatnonzero(group == g)
             for a in range(0, len(sel), chunk // 10):
                 sub = sel[a:a + chunk // 10]
-                pairs = cKDTree(pdir[sub]).sparse_distance_matrix(tree, float(chord[sub].max()), output_type="ndarray")
+                pairs = cKDTree(pdir[sub]).sparse_distance_matrix(tree, float(chord[sub].max()),
+                                                                  output_type="ndarray")
                 test(big[sub[pairs["i"]]], pairs["j"], True)
     return d2min, front
 
@@ -172,7 +174,8 @@ def prepare_scan(q: np.ndarray) -> dict:
     _, az, inc = f32.spherical(q)
     cell_az, cell_inc = f32.grid_cells(az, inc)
     order, start = f32.grid_index(cell_az, cell_inc)
-    return {"q": q, "qn": qn, "qdir": qdir, "cell_az": cell_az, "cell_inc": cell_inc, "order": order, "start": start}
+    return {"q": q, "qn": qn, "qdir": qdir, "cell_az": cell_az, "cell_inc": cell_inc, "order": order,
+            "start": start}
 
 
 def nearest_d2(rec: np.ndarray, gt: np.ndarray, radius: float) -> np.ndarray:
@@ -202,7 +205,8 @@ def nearest_d2(rec: np.ndarray, gt: np.ndarray, radius: float) -> np.ndarray:
         per_cube = float(seen.mean()) if seen.any() else 1.0
         if per_cube > 64:
             grid = native.NearestGrid(rec, max(h * float(np.sqrt(16 / per_cube)), floor_h), lo, hi)
-        d2, far = grid.query(gt, radius)  # (reconstruction points farther than radius from the GT box: left out)
+        # (reconstruction points farther than radius from the GT box: left out)
+        d2, far = grid.query(gt, radius)
     if far.any():
         from scipy.spatial import cKDTree  # (imported on use: 0.2 s, which the grid alone never needs)
 
@@ -234,7 +238,8 @@ def completeness_sweep(d2_gt: np.ndarray, gt_ids: list[np.ndarray], t2: np.ndarr
     return cw[np.searchsorted(d2_gt[order], t2, side="right")] / n_cells
 
 
-def accuracy_sweep(d2: np.ndarray, front: np.ndarray, rec_ids: list[np.ndarray], t2: np.ndarray) -> np.ndarray:
+def accuracy_sweep(d2: np.ndarray, front: np.ndarray, rec_ids: list[np.ndarray],
+                   t2: np.ndarray) -> np.ndarray:
     """Accuracy at every squared tolerance of ``t2`` (ascending) at once: mean over cells with valid
     (accurate or inaccurate) points of accurate/valid, the ratio a float division as in the C++.
 
@@ -295,7 +300,8 @@ def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolera
     rec = rec_in[perm]
     grid_t = np.unique(np.concatenate([tols, np.geomspace(tols[0] / 5, tols[-1], curve_points)]))
     # completeness: GT points in the global frame (PCL's float transform), nearest reconstruction point
-    gt = np.concatenate([f32.scan_to_global(s, T) for s, T in scans]) if scans else np.zeros((0, 3), np.float32)
+    gt = (np.concatenate([f32.scan_to_global(s, T) for s, T in scans]) if scans
+          else np.zeros((0, 3), np.float32))
     gt = gt[spatial_order(gt, 0.1)]
     d2_gt = nearest_d2(rec, gt, tols[-1] * (1 + 1e-5))
     d2_gt[d2_gt > tols2[-1]] = np.inf
@@ -321,7 +327,8 @@ def evaluate(rec: np.ndarray, scans: list[tuple[np.ndarray, np.ndarray]], tolera
     d2_rec, front_rec = np.empty_like(d2min), np.empty_like(front)
     d2_rec[perm], front_rec[perm] = d2min, front  # back to the input order
     d2min, front = d2_rec, front_rec
-    return {"tolerances": tols, "tolerances_squared": tols2, "table": table, "curve_t": grid_t, "curve": curve,
+    return {"tolerances": tols, "tolerances_squared": tols2, "table": table, "curve_t": grid_t,
+            "curve": curve,
             "gt": gt, "d2_gt": d2_gt, "d2_rec": d2min, "front": front, "n_gt_cells": n_gt_cells}
 
 
@@ -340,22 +347,25 @@ def evaluate_file(cloud: Path, conf) -> dict:
     notes = []
     if double_coordinates(cloud):
         notes.append("this PLY stores double x/y/z: read correctly here, but the official ETH3D evaluator "
-                     "silently loads such files as all zeros and scores 0; save float32 coordinates to submit")
-    res = evaluate(rec, scans, conf.tolerances, conf.voxel_size, conf.beam_start_radius, conf.beam_divergence_deg)
+                     "silently loads such files as all zeros and scores 0; save float32 coordinates to "
+                     "submit")
+    res = evaluate(rec, scans, conf.tolerances, conf.voxel_size, conf.beam_start_radius,
+                   conf.beam_divergence_deg)
     tab = res["table"]
     n_obs = int((np.isfinite(res["d2_rec"]) | res["front"]).sum())
     if len(rec) and n_obs == 0:
-        notes.append("no reconstruction point lies inside any scanner beam (all unobserved): is the cloud in the "
-                     "ETH3D global frame (the frame of the provided image poses), in metres?")
+        notes.append("no reconstruction point lies inside any scanner beam (all unobserved): is the "
+                     "cloud in the ETH3D global frame (the frame of the provided image poses), in metres?")
         log.warn(notes[-1])
     name = mlp.parent.parent.name if mlp.parent.name == "dslr_scan_eval" else mlp.stem
     scores = {"tolerances": res["tolerances"].tolist(), "accuracy": tab[:, 0].tolist(),
               "completeness": tab[:, 1].tolist(), "f1": tab[:, 2].tolist(), "n_points": int(len(rec)),
               "n_gt_points": int(len(res["gt"])), "n_observed": n_obs}
     x = res["curve_t"].tolist()
-    plots = [{"file": "eth3d_f1.png", "title": f"ETH3D {name}: scores vs tolerance", "xlabel": "tolerance (m)",
-              "ylabel": "score", "x": scores["tolerances"], "logx": True,
-              "series": {"F1": scores["f1"], "accuracy": scores["accuracy"], "completeness": scores["completeness"]}},
+    plots = [{"file": "eth3d_f1.png", "title": f"ETH3D {name}: scores vs tolerance",
+              "xlabel": "tolerance (m)", "ylabel": "score", "x": scores["tolerances"], "logx": True,
+              "series": {"F1": scores["f1"], "accuracy": scores["accuracy"],
+                         "completeness": scores["completeness"]}},
              {"file": "eth3d_cumulative.png", "title": f"ETH3D {name}: cumulative accuracy and completeness",
               "xlabel": "tolerance (m)", "ylabel": "fraction (cell-averaged)", "x": x, "logx": True,
               "series": {"accuracy": res["curve"][:, 0].tolist(), "completeness": res["curve"][:, 1].tolist(),
@@ -364,12 +374,15 @@ def evaluate_file(cloud: Path, conf) -> dict:
     front = res["front"].view(np.uint8)
     for t, t2 in zip(res["tolerances"], res["tolerances_squared"]):
         missed = (res["d2_gt"] > t2).view(np.uint8)  # 0 complete (green), 1 not (red)
-        inacc = (res["d2_rec"] > t2).view(np.uint8)  # 0 accurate (green), 1 in front (red), 2 unobserved (blue)
+        # 0 accurate (green), 1 in front (red), 2 unobserved (blue)
+        inacc = (res["d2_rec"] > t2).view(np.uint8)
         vis += [{"file": f"completeness.tolerance_{t:g}.ply", "xyz": res["gt"], "classes": missed,
                  "palette": [GREEN, RED]},
-                {"file": f"accuracy.tolerance_{t:g}.ply", "xyz": rec, "classes": inacc * (np.uint8(2) - front),
-                 "palette": [GREEN, RED, BLUE]}]
-    return {"benchmark": "eth3d", "name": name, "source": str(cloud), "scores": scores, "plots": plots, "vis": vis,
-            "notes": notes, "seconds": timer.elapsed, "input": {"mlp": str(mlp), "scans": [str(p) for p, _ in entries]},
+                {"file": f"accuracy.tolerance_{t:g}.ply", "xyz": rec,
+                 "classes": inacc * (np.uint8(2) - front), "palette": [GREEN, RED, BLUE]}]
+    return {"benchmark": "eth3d", "name": name, "source": str(cloud), "scores": scores, "plots": plots,
+            "vis": vis,
+            "notes": notes, "seconds": timer.elapsed,
+            "input": {"mlp": str(mlp), "scans": [str(p) for p, _ in entries]},
             "options": {"voxel_size": conf.voxel_size, "beam_start_radius": conf.beam_start_radius,
                         "beam_divergence_deg": conf.beam_divergence_deg}}

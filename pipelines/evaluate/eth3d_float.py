@@ -134,7 +134,8 @@ def grid_index(cell_az: np.ndarray, cell_inc: np.ndarray) -> tuple[np.ndarray, n
     return order, start
 
 
-def box_candidates(box: tuple, order: np.ndarray, start: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def box_candidates(box: tuple, order: np.ndarray, start: np.ndarray,
+                   idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Every (point, scan point) pair that ClassifyPoint visits for the points ``idx``: all scan
     points in all cells of each point's box. Returns (point index [P], scan point index [P])."""
     a0, a1, c0, c1 = (b[idx] for b in box)

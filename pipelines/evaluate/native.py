@@ -7,7 +7,8 @@ numpy had to materialise every (point, candidate) pair first. As loops both run 
 
 Built on first use like the depth kernels (pipelines/native_build.py: the system C compiler, into
 ``$GOMVS_NATIVE_CACHE``, keyed by a hash of source, flags and CPU). No compiler, a failed build or
-``GOMVS_NATIVE=0``: :func:`lib` returns None and the numpy paths run instead, with the same results (tests/evaluate run both).
+``GOMVS_NATIVE=0``: :func:`lib` returns None and the numpy paths run instead, with the same results
+(tests/evaluate run both).
 """
 
 from __future__ import annotations
@@ -139,8 +140,8 @@ def classify(rec: np.ndarray, M: np.ndarray, grid: ScanGrid, r0: np.float32, tan
         return False
     assert rec.dtype == np.float32 and d2min.dtype == np.float32 and front.dtype == np.bool_
     M = np.ascontiguousarray(M, np.float32)
-    args = [_ptr(rec), _ptr(M), float(r0), float(tan_div), *map(float, consts), _ptr(grid.pack), _ptr(grid.start),
-            _ptr(d2min), _ptr(front)]
+    args = [_ptr(rec), _ptr(M), float(r0), float(tan_div), *map(float, consts), _ptr(grid.pack),
+            _ptr(grid.start), _ptr(d2min), _ptr(front)]
     _in_parts(len(rec), lambda lo, hi: k.classify(lo, hi, *args))
     return True
 
@@ -170,8 +171,8 @@ class NearestGrid:
         self.start = np.empty(self.cubes + 1, np.int64)
         self.size = 1 << max(4, int(2 * self.cubes).bit_length())  # at most half full
         self.tab = np.empty(self.size, np.int64)
-        k.nn_build(_ptr(ref), len(ref), _ptr(keys), _ptr(order), _ptr(self.dim), _ptr(self.sorted), _ptr(self.key),
-                   _ptr(self.start), _ptr(self.tab), self.size)
+        k.nn_build(_ptr(ref), len(ref), _ptr(keys), _ptr(order), _ptr(self.dim), _ptr(self.sorted),
+                   _ptr(self.key), _ptr(self.start), _ptr(self.tab), self.size)
 
     def _distinct(self, sorted_keys: np.ndarray) -> int:
         """Occupied cubes among ascending keys (the outside key, one past the last cube, not counted)."""
@@ -201,8 +202,8 @@ class NearestGrid:
         q = np.ascontiguousarray(q, np.float32)
         d2 = np.full(len(q), np.inf, np.float32)
         far = np.zeros(len(q), np.uint8)
-        args = [_ptr(q), _ptr(self.sorted), _ptr(self.key), _ptr(self.start), _ptr(self.tab), self.size, self.h,
-                _ptr(self.origin), _ptr(self.dim), float(radius), _ptr(d2), _ptr(far)]
+        args = [_ptr(q), _ptr(self.sorted), _ptr(self.key), _ptr(self.start), _ptr(self.tab), self.size,
+                self.h, _ptr(self.origin), _ptr(self.dim), float(radius), _ptr(d2), _ptr(far)]
         _in_parts(len(q), lambda lo, hi: k.nn_query(lo, hi, *args))
         return d2, far.view(bool)
 
@@ -261,8 +262,8 @@ def accuracy_sweep(first_acc: np.ndarray, first_valid: np.ndarray, rec_ids: list
     return total, cells
 
 
-def write_vertices(fd: int, xyz: np.ndarray, classes: np.ndarray | None = None, palette: np.ndarray | None = None,
-                   rgb: np.ndarray | None = None) -> bool:
+def write_vertices(fd: int, xyz: np.ndarray, classes: np.ndarray | None = None,
+                   palette: np.ndarray | None = None, rgb: np.ndarray | None = None) -> bool:
     """Write the 15-byte PLY vertex records (x, y, z float32, r, g, b uint8) of ``xyz`` [N,3] float32
     to the open file ``fd``: colours ``palette`` [K,3] uint8 indexed by ``classes`` [N] uint8, or
     ``rgb`` [N,3] uint8. False without the library or on a big-endian host (nothing written then);

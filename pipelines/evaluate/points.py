@@ -36,7 +36,8 @@ def read_xyz(path: Path) -> np.ndarray:
     lines = head[:max(end, 0)].decode("latin-1").split("\n")
     fmt = [ln.split() for ln in lines if ln.startswith("format ")]
     elements = [ln.split() for ln in lines if ln.startswith("element ")]
-    order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt[0][1] if fmt and len(fmt[0]) > 1 else "")
+    order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(
+        fmt[0][1] if fmt and len(fmt[0]) > 1 else "")
     if end < 0 or order is None or not elements or elements[0][1:2] != ["vertex"] or len(elements[0]) != 3:
         return io.read_ply(path)["xyz"]
     fields = []

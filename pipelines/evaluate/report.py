@@ -27,19 +27,23 @@ from .plots import draw as _draw
 
 # (key, heading, format) of the summary columns per benchmark
 COLUMNS = {
-    "dtu": [("accuracy", "acc.", "{:.4f}"), ("completeness", "comp.", "{:.4f}"), ("overall", "overall", "{:.4f}"),
+    "dtu": [("accuracy", "acc.", "{:.4f}"), ("completeness", "comp.", "{:.4f}"),
+            ("overall", "overall", "{:.4f}"),
             ("accuracy_median", "acc. med.", "{:.4f}"), ("completeness_median", "comp. med.", "{:.4f}"),
             ("n_reduced", "points", "{:d}"), ("n_in_mask", "in mask", "{:d}")],
-    "tnt": [("tau", "tau (m)", "{:.4f}"), ("precision", "precision", "{:.4f}"), ("recall", "recall", "{:.4f}"),
-            ("fscore", "F-score", "{:.4f}"), ("n_source", "rec. points", "{:d}"), ("n_target", "GT points", "{:d}")],
-    "gt_depth": [("views", "views", "{:d}"), ("coverage", "coverage", "{:.4f}"), ("abs_mean", "abs. err", "{:.5g}"),
+    "tnt": [("tau", "tau (m)", "{:.4f}"), ("precision", "precision", "{:.4f}"),
+            ("recall", "recall", "{:.4f}"),
+            ("fscore", "F-score", "{:.4f}"), ("n_source", "rec. points", "{:d}"),
+            ("n_target", "GT points", "{:d}")],
+    "gt_depth": [("views", "views", "{:d}"), ("coverage", "coverage", "{:.4f}"),
+                 ("abs_mean", "abs. err", "{:.5g}"),
                  ("abs_median", "abs. median", "{:.5g}"), ("rel_mean", "rel. err", "{:.5f}"),
                  ("rmse", "RMSE", "{:.5g}")],
 }
 
 
-TITLES = {"dtu": "DTU (mm; points = after the 0.2 mm reduction)", "eth3d": "ETH3D", "tnt": "Tanks and Temples",
-          "gt_depth": "depth maps vs GT depth"}
+TITLES = {"dtu": "DTU (mm; points = after the 0.2 mm reduction)", "eth3d": "ETH3D",
+          "tnt": "Tanks and Temples", "gt_depth": "depth maps vs GT depth"}
 
 
 def _fmt(fmt: str, v) -> str:
@@ -168,7 +172,8 @@ _VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("g
 def _ply_head(n: int) -> bytes:
     return ("ply\nformat binary_little_endian 1.0\n"
             f"element vertex {n}\n"
-            + "".join(f"property {'uchar' if _VERTEX[name] == np.uint8 else 'float'} {name}\n" for name in _VERTEX.names)
+            + "".join(f"property {'uchar' if _VERTEX[name] == np.uint8 else 'float'} {name}\n"
+                      for name in _VERTEX.names)
             + "end_header\n").encode()
 
 
@@ -225,7 +230,8 @@ def write_vis(result: dict, out: Path, clouds: bool = True, vis: list[dict] | No
             list(ex.map(lambda v: _write_native(out / v["file"], xyz32[id(v["xyz"])], v), todo))
     else:
         _write_records(todo, out)
-    files[:0] = [v["file"] for v in todo]  # first, before any plot drawn meanwhile (one list operation: thread-safe)
+    # first, before any plot drawn meanwhile (one list operation: thread-safe)
+    files[:0] = [v["file"] for v in todo]
 
 
 def _write_records(todo: list[dict], out: Path) -> None:
@@ -279,8 +285,8 @@ def write(results: list[dict], out: Path, kind: str, plots: bool = True, wait=No
             r["files"].append(p["file"])
     missing_mpl = not all(drawn)
     if missing_mpl:
-        log.warn("matplotlib is not installed: no PNG plots (pip install matplotlib==3.10.8); the curves are in "
-                 "report.json")
+        log.warn("matplotlib is not installed: no PNG plots (pip install matplotlib==3.10.8); the "
+                 "curves are in report.json")
     rep = build(results, out, kind)
     io.atomic_write_bytes(out / "report.json", json.dumps(rep, indent=1, default=_json_default).encode())
     io.atomic_write_bytes(out / "report.md", _markdown(rep).encode())

@@ -63,8 +63,8 @@ def scene_files(root: Path) -> dict[str, Path]:
              "log": root / f"{s}_COLMAP_SfM.log"}
     for key in ("gt", "crop", "trans"):
         if not files[key].is_file():
-            raise GomvsError(f"Tanks and Temples ground truth missing: expected {files[key]} (the scene folder is "
-                             "named after the scene, e.g. .../Ignatius/Ignatius.ply)")
+            raise GomvsError(f"Tanks and Temples ground truth missing: expected {files[key]} (the scene "
+                             "folder is named after the scene, e.g. .../Ignatius/Ignatius.ply)")
     return files
 
 
@@ -168,16 +168,16 @@ def evaluate_file(cloud: Path, conf) -> dict:
         T = np.eye(4)
     else:
         if not Path(frame).is_file() or not files["log"].is_file():
-            raise GomvsError(f"--tnt-frame {frame}: give 'colmap', 'gt' or an existing .log trajectory (and the scene "
-                             f"needs {files['log']})")
+            raise GomvsError(f"--tnt-frame {frame}: give 'colmap', 'gt' or an existing .log trajectory (and "
+                             f"the scene needs {files['log']})")
         T = trajectory_transform(Path(frame), files["log"], trans, seed=conf.seed or 0)
     if conf.tnt_icp:
         T = refine_icp(rec, gt, vol, T, tau)
     s = score(rec, gt, vol, T, tau)
     notes = []
     if len(s["source"]) == 0:
-        notes.append("no reconstruction point falls inside the crop volume after alignment: wrong frame or units? "
-                     "(try --tnt-frame gt, or a trajectory .log)")
+        notes.append("no reconstruction point falls inside the crop volume after alignment: wrong frame "
+                     "or units? (try --tnt-frame gt, or a trajectory .log)")
         log.warn(notes[-1])
     bins = np.arange(0, 5 * tau, tau / 100)
     curve = {}
@@ -186,11 +186,14 @@ def evaluate_file(cloud: Path, conf) -> dict:
     fcurve = [2 * p * r / (p + r) if p + r > 0 else 0.0 for p, r in zip(curve["precision"], curve["recall"])]
     scores = {"tau": tau, "precision": s["precision"], "recall": s["recall"], "fscore": s["fscore"],
               "n_source": int(len(s["source"])), "n_target": int(len(s["target"])), "transform": T.tolist()}
-    plots = [{"file": f"PR_{name}_@d_th_0_{int(round(tau * 1e4)):04d}.png", "title": f"{name}: precision and recall",
+    plots = [{"file": f"PR_{name}_@d_th_0_{int(round(tau * 1e4)):04d}.png",
+              "title": f"{name}: precision and recall",
               "xlabel": "distance (m)", "ylabel": "fraction", "x": bins.tolist(),
               "series": {"precision": curve["precision"], "recall": curve["recall"], "F-score": fcurve},
               "vlines": [{"x": tau, "label": f"tau = {tau:g}"}]}]
     vis = [{"file": f"{name}.precision.ply", "xyz": s["source"], "rgb": hot_r(s["d1"] / (3 * tau))},
            {"file": f"{name}.recall.ply", "xyz": s["target"], "rgb": hot_r(s["d2"] / (3 * tau))}]
-    return {"benchmark": "tnt", "name": name, "source": str(cloud), "scores": scores, "plots": plots, "vis": vis,
-            "notes": notes, "seconds": timer.elapsed, "options": {"frame": frame, "icp": conf.tnt_icp, "tau": tau}}
+    return {"benchmark": "tnt", "name": name, "source": str(cloud), "scores": scores, "plots": plots,
+            "vis": vis,
+            "notes": notes, "seconds": timer.elapsed,
+            "options": {"frame": frame, "icp": conf.tnt_icp, "tau": tau}}

@@ -109,7 +109,8 @@ def mesh_scores(vertices, triangles, gt_vertices, gt_triangles, gt_points, tol: 
         near_far = np.asarray(p_dist)[tree.query(on_mesh[far], workers=-1)[1]] > tol
         out["far_area_own"] = float((~near_far).sum() / len(s_dist))
         vv = np.asarray(vertices, np.float64)
-        out["accuracy_median_cloud_at_vertices"] = float(np.median(np.asarray(p_dist)[tree.query(vv, workers=-1)[1]]))
+        out["accuracy_median_cloud_at_vertices"] = float(
+            np.median(np.asarray(p_dist)[tree.query(vv, workers=-1)[1]]))
         e = vv[np.asarray(triangles)[:, [0, 1, 2]]] - vv[np.asarray(triangles)[:, [1, 2, 0]]]  # [T,3,3] edges
         edge = float(np.median(np.linalg.norm(e, axis=2)))
         w = tree.query_ball_point(vv, edge, workers=-1, return_length=True)  # [V] points near each vertex
@@ -128,7 +129,8 @@ def cloud_scores(xyz, gt_vertices, gt_triangles, gt_points, tol: float) -> dict:
     d = distance_to_mesh(xyz, gt_vertices, gt_triangles)
     comp = cKDTree(xyz).query(gt_points, k=1, distance_upper_bound=tol)[0] <= tol
     w = point_areas(np.asarray(xyz, np.float64), np.pi * tol ** 2)
-    return dict(accuracy_median=float(np.median(d)), accuracy_mean=float(d.mean()), far_points=float((d > tol).mean()),
+    return dict(accuracy_median=float(np.median(d)), accuracy_mean=float(d.mean()),
+                far_points=float((d > tol).mean()),
                 accuracy_median_area=weighted_median(d, w), far_area=float(w[d > tol].sum() / w.sum()),
                 completeness=float(comp.mean()), points=int(len(xyz)))
 

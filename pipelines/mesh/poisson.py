@@ -12,13 +12,13 @@
 4. Trim. Poisson closes every surface, so it invents sheets where no view looked. With
    ``density_drop``, vertices whose Poisson density (the octree depth of the samples that support
    them) is that many levels below the median go (a relative test: a fixed quantile would always
-   cut that share, even off a fully seen surface; off by default), and so does every vertex farther than ``trim_cells`` cells from the nearest
-   input point (what Poisson got: the points or their per-cell averages), after Poisson's edges
-   longer than that radius are split (its octree is coarse where points are sparse, and a vertex
-   test on triangles several cells wide would drop the surface through those points); with ``trim_spacings``
-   a point in a sparse part also keeps surface out to its own sample spacing (more complete, and
-   more invented surface where the sparse points are wrong: off by default); with ``trim_normals``
-   also every vertex whose surface the nearby points' fused normals do not agree with (mean
+   cut that share, even off a fully seen surface; off by default), and so does every vertex farther than
+   ``trim_cells`` cells from the nearest input point (what Poisson got: the points or their per-cell
+   averages), after Poisson's edges longer than that radius are split (its octree is coarse where points are
+   sparse, and a vertex test on triangles several cells wide would drop the surface through those points);
+   with ``trim_spacings`` a point in a sparse part also keeps surface out to its own sample spacing (more
+   complete, and more invented surface where the sparse points are wrong: off by default); with
+   ``trim_normals`` also every vertex whose surface the nearby points' fused normals do not agree with (mean
    |cos| below it: surface bridged across points that face elsewhere, or a patch of scattered
    normals); then, if asked, pieces with fewer than ``min_piece`` triangles.
 5. Optional quadric decimation to a triangle budget.
@@ -138,7 +138,8 @@ def voxel_average(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, 
     count = np.bincount(inv, w, len(n))
 
     def mean(a):
-        return np.stack([np.bincount(inv, w * a[:, i], len(n)) for i in range(a.shape[1])], 1) / count[:, None]
+        return (np.stack([np.bincount(inv, w * a[:, i], len(n)) for i in range(a.shape[1])], 1)
+                / count[:, None])
 
     nrm = mean(np.asarray(normals, np.float64))
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
@@ -201,9 +202,11 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     # cell's diagonal of the points it stands for; a k-d tree of all 5 M points would cost more).
     tree = cKDTree(tx)
     if p.trim_split:
-        reach = max(p.trim_cells, p.trim_max_cells if p.trim_spacings > 0 else 0) * cell  # the widest a point keeps
-        verts, tris, vcol, dens = _split_long_edges(verts, tris, vcol, dens, max(p.trim_cells, 1.0) * cell, tree,
-                                                      reach)  # never finer than a cell: a small radius would multiply the mesh
+        # the widest a point keeps
+        reach = max(p.trim_cells, p.trim_max_cells if p.trim_spacings > 0 else 0) * cell
+        # never finer than a cell: a small radius would multiply the mesh
+        verts, tris, vcol, dens = _split_long_edges(verts, tris, vcol, dens, max(p.trim_cells, 1.0) * cell,
+                                                    tree, reach)
     v_split = len(verts) - v_poisson
     far = _far_from_points(verts, tx, cell, p, tree)
     sparse = dens < np.median(dens[:v_poisson]) - p.density_drop if p.density_drop > 0 else np.zeros_like(far)
@@ -216,8 +219,8 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     if p.trim_normals > 0 and len(mesh.triangles):
         # on the trimmed surface: its vertex normals no longer lean towards cut-away sheets
         mesh.compute_vertex_normals()
-        bad = _normal_agreement(np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals), pts, keep(normals),
-                                p.normal_cells * cell) < p.trim_normals
+        bad = _normal_agreement(np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals), pts,
+                                keep(normals), p.normal_cells * cell) < p.trim_normals
         mesh.remove_vertices_by_mask(bad)
         askew = int(bad.sum())
     if p.min_piece > 0 and len(mesh.triangles):
@@ -239,7 +242,8 @@ def surface(xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray | None, p: Sur
     out = dict(
         vertices=np.asarray(mesh.vertices, np.float32),
         triangles=np.asarray(mesh.triangles, np.int32),
-        colors=(np.clip(colors * 255 + 0.5, 0, 255).astype(np.uint8) if rgb is not None and len(colors) else None),
+        colors=(np.clip(colors * 255 + 0.5, 0, 255).astype(np.uint8) if rgb is not None and len(colors)
+                else None),
         vertex_normals=np.asarray(mesh.vertex_normals, np.float32),
     )
     out["stats"] = dict(
@@ -283,7 +287,8 @@ def _split_long_edges(verts: np.ndarray, tris: np.ndarray, colors: np.ndarray | 
     verts = np.asarray(verts, np.float64)
     active = np.asarray(tris, np.int64)  # triangles that may still need splitting
     done = []  # triangles that never will: short edges, or beyond the trim
-    attrs = [np.asarray(dens, np.float64)[:, None]] + ([np.asarray(colors, np.float64)] if colors is not None else [])
+    attrs = ([np.asarray(dens, np.float64)[:, None]]
+             + ([np.asarray(colors, np.float64)] if colors is not None else []))
     for _ in range(rounds):
         e = np.stack([active, np.roll(active, -1, axis=1)], 2)  # [T,3,2]: edge j joins corner j and j+1
         long_ = np.linalg.norm(verts[e[..., 0]] - verts[e[..., 1]], axis=2) > length  # [T,3]
@@ -321,7 +326,8 @@ def _split_long_edges(verts: np.ndarray, tris: np.ndarray, colors: np.ndarray | 
     return (verts, tris.astype(np.int32), attrs[1] if colors is not None else None, attrs[0][:, 0])
 
 
-def _far_from_points(verts: np.ndarray, pts: np.ndarray, cell: float, p: SurfaceParams, tree=None) -> np.ndarray:
+def _far_from_points(verts: np.ndarray, pts: np.ndarray, cell: float, p: SurfaceParams,
+                     tree=None) -> np.ndarray:
     """[V] bool: vertices no point supports. A point supports surface within trim_cells cells, or
     within trim_spacings of its own sample spacing where the points are sparse (up to trim_max_cells
     cells): an isolated point stands for the patch around it, as far as its neighbours are away."""
@@ -349,7 +355,8 @@ def _normal_agreement(verts: np.ndarray, vnormals: np.ndarray, pts: np.ndarray, 
 
     step = max(1, len(pts) // budget)
     sub = pts[::step]
-    nsub = np.array(normals[::step], np.float64)  # a copy: normalised below, the caller's array is left as it is
+    # a copy: normalised below, the caller's array is left as it is
+    nsub = np.array(normals[::step], np.float64)
     nsub /= np.maximum(np.linalg.norm(nsub, axis=1, keepdims=True), 1e-12)
     tree, out = cKDTree(sub), np.zeros(len(verts))
     for a in range(0, len(verts), 200_000):  # in chunks: [chunk,k,3] temporaries, not [V,k,3]

@@ -10,8 +10,8 @@ import numpy as np
 from ..preview import orbit_extrinsic, write_png
 
 
-def render(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None, K: np.ndarray, E: np.ndarray,
-           hw: tuple[int, int]) -> np.ndarray:
+def render(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None, K: np.ndarray,
+           E: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """The mesh seen by camera (K, E) at size hw: [H,W,3] uint8 RGB, background dark grey.
 
     Each pixel takes the barycentric mix of its triangle's vertex colours (light grey without
@@ -49,8 +49,8 @@ def render(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | Non
     return out
 
 
-def mesh_png(path: Path, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None, K: np.ndarray,
-             E: np.ndarray, hw: tuple[int, int], width: int = 640) -> None:
+def mesh_png(path: Path, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None,
+             K: np.ndarray, E: np.ndarray, hw: tuple[int, int], width: int = 640) -> None:
     """Like preview.cloud_png for a mesh: the view of camera (K, E) beside the same camera orbited
     30 degrees about the mesh's median vertex."""
     h, w = hw

@@ -88,12 +88,13 @@ def run(ws: Workspace, conf: MeshConf | None = None, force: bool = False) -> Sta
     if not 0 <= conf.trim_normals <= 1:  # a mean |cos|: above 1 would drop every triangle
         raise GomvsError(f"--trim-normals {conf.trim_normals}: give a mean |cos| between 0 (off) and 1")
     if conf.vis_free < 0 or not 0 < conf.vis_rel < 1 or not 0 <= conf.vis_conf <= 1:
-        raise GomvsError(f"--vis-free {conf.vis_free} --vis-rel {conf.vis_rel} --vis-conf {conf.vis_conf}: give a view "
-                         "count >= 0 (0 = off), a relative depth tolerance between 0 and 1 (0.005 = 0.5 % of depth) "
-                         "and a confidence between 0 and 1")
+        raise GomvsError(f"--vis-free {conf.vis_free} --vis-rel {conf.vis_rel} --vis-conf {conf.vis_conf}: "
+                         "give a view count >= 0 (0 = off), a relative depth tolerance between 0 and 1 "
+                         "(0.005 = 0.5 % of depth) and a confidence between 0 and 1")
     fuse_key = ws.require_key("fuse", f"there is no fused cloud to mesh; run `gomvs fuse -w {ws.root}` first")
     if not ws.fused_path.exists():
-        raise GomvsError(f"{ws.fused_path}: missing although fusion ran; run `gomvs fuse -w {ws.root} --force`")
+        raise GomvsError(f"{ws.fused_path}: missing although fusion ran; run `gomvs fuse -w {ws.root} "
+                         "--force`")
     stage = ws.begin("mesh", conf.options(), {"fuse": fuse_key}, force)
     if stage is None:
         log.summary("mesh", "cached", timer.elapsed, str(ws.root / "mesh.ply"))
@@ -118,7 +119,8 @@ def run(ws: Workspace, conf: MeshConf | None = None, force: bool = False) -> Sta
         raise GomvsError(f"{ws.fused_path}: the trimmed surface is empty; {', or '.join(loosen)}")
     write_mesh(stage.out("mesh.ply"), m["vertices"], m["triangles"], m["colors"], m["vertex_normals"])
     cam, hw = _preview_camera(ws, (ws.manifest("fuse") or {}).get("options", {}).get("views"))
-    mesh_png(stage.out("mesh", "preview.png"), m["vertices"], m["triangles"], m["colors"], cam.K, cam.extrinsic, hw)
+    mesh_png(stage.out("mesh", "preview.png"), m["vertices"], m["triangles"], m["colors"], cam.K,
+             cam.extrinsic, hw)
     stats = m["stats"]
     stats["seconds_total"] = round(timer.elapsed, 2)
     result = stage.commit({"stats": stats})

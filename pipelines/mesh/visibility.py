@@ -6,8 +6,8 @@ a confident pixel. There the view's depth says one of three things:
 - **support**: the map's depth at that pixel is within ``rel`` (relative) of the vertex's depth:
   the view saw a surface there;
 - **violation**: the pixel has a confident depth and the vertex lies in front of every confident
-  depth of the 3x3 window around it by more than ``rel``: the view looked through that place and saw a surface behind it, so
-  the place is empty and the vertex invented. The window minimum, not the pixel: next to a depth
+  depth of the 3x3 window around it by more than ``rel``: the view looked through that place and saw a surface
+  behind it, so the place is empty and the vertex invented. The window minimum, not the pixel: next to a depth
   edge a vertex on the near side projects half a pixel onto the far side, and would read as seen
   through on every silhouette;
 - nothing (the vertex is behind the observed surface, hidden from that view).

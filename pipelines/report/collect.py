@@ -12,7 +12,8 @@ from ..workspace import STAGE_ORDER, Workspace
 
 HISTORY = "history.jsonl"  # WS/history.jsonl: one line per successful gomvs command in this workspace
 # What each stage reads, for the "stale" test (its manifest's upstream key differs from the current one).
-READS = {"normals": ("sfm",), "depth": ("sfm", "normals"), "fuse": ("sfm", "depth", "normals"), "mesh": ("fuse",)}
+READS = {"normals": ("sfm",), "depth": ("sfm", "normals"), "fuse": ("sfm", "depth", "normals"),
+         "mesh": ("fuse",)}
 
 
 def record_command(ws: Path, argv: list[str], started: float, seconds: float) -> None:
@@ -58,7 +59,8 @@ def stages(ws: Workspace, since: float | None) -> list[dict]:
             rows.append({"stage": s, "state": "not run"})
             continue
         up = m.get("upstream") or {}
-        stale = [u for u in READS.get(s, ()) if u in up and manifests.get(u) and up[u] != manifests[u].get("key")]
+        stale = [u for u in READS.get(s, ())
+                 if u in up and manifests.get(u) and up[u] != manifests[u].get("key")]
         created = _created_unix(m)
         # Whole-second manifests (older ones) can only be compared with the command's whole second.
         start = None if since is None else (since if "created_unix" in m else int(since))

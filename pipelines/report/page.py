@@ -59,7 +59,8 @@ def _embed(path: Path, width: int | None = None, quality: int = 88) -> str | Non
     if img is None:
         return None
     if width and img.shape[1] > width:
-        img = cv2.resize(img, (width, max(1, round(img.shape[0] * width / img.shape[1]))), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(img, (width, max(1, round(img.shape[0] * width / img.shape[1]))),
+                         interpolation=cv2.INTER_AREA)
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
     return _data_uri(buf.tobytes(), "image/jpeg") if ok else None
 
@@ -68,7 +69,8 @@ def _figure(ws: Workspace, rel: str, caption: str, width: int | None = None, cls
     uri = _embed(ws.path(rel), width)
     if uri is None:
         return f'<figure class="{cls}"><figcaption class="warn">{html.escape(rel)}: unreadable</figcaption></figure>'
-    return (f'<figure class="{cls}"><a href="{html.escape(rel)}"><img src="{uri}" alt="{html.escape(caption)}"></a>'
+    return (f'<figure class="{cls}"><a href="{html.escape(rel)}"><img src="{uri}" '
+            f'alt="{html.escape(caption)}"></a>'
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
@@ -125,7 +127,8 @@ def _options_block(rows: list[dict]) -> str:
         if r["state"] == "not run":
             continue
         opts = json.dumps(r.get("options", {}), sort_keys=True, default=str)
-        parts.append(f"<details><summary><b>{r['stage']}</b> options</summary><pre>{html.escape(opts)}</pre></details>")
+        parts.append(f"<details><summary><b>{r['stage']}</b> "
+                     f"options</summary><pre>{html.escape(opts)}</pre></details>")
     return "".join(parts)
 
 
@@ -143,7 +146,8 @@ def _sfm_section(ws: Workspace, rows: list[dict]) -> str:
     parts = ["<div class='cards'>" + "".join(f"<div class='card'><b>{html.escape(str(v))}</b><span>{k}</span></div>"
                                              for v, k in cards) + "</div>"]
     if "registered" not in m:
-        parts.append(f"<p class='muted'>Cameras imported ({html.escape(str(m.get('options', {}).get('layout', '')))}"
+        parts.append("<p class='muted'>Cameras imported "
+                     f"({html.escape(str(m.get('options', {}).get('layout', '')))}"
                      "); no SfM ran, so no sparse points.</p>")
     elif dropped:
         parts.append(f"<p class='warn'>Not registered ({len(dropped)}): {html.escape(', '.join(dropped))}</p>")
@@ -159,8 +163,8 @@ def _sfm_section(ws: Workspace, rows: list[dict]) -> str:
         png = top_view(cams, ids, *(sparse or (None, None)))
         what = "cameras (red, tick = viewing direction) and sparse points" if sparse else "cameras"
         parts.append(f"<figure class='wide' style='max-width:620px'><img src='{_data_uri(png, 'image/png')}' "
-                     f"alt='top view'><figcaption>Top view of the {what}, looking down the cameras' mean up axis."
-                     "</figcaption></figure>")
+                     f"alt='top view'><figcaption>Top view of the {what}, looking down the cameras' mean "
+                     "up axis.</figcaption></figure>")
     return "<section><h2>Cameras (SfM)</h2>" + "".join(parts) + "</section>"
 
 
@@ -172,17 +176,18 @@ def _views_section(ws: Workspace) -> str:
     cells = []
     for v in shown:
         cells.append(f"<div class='vhead'>view {v['id']} ({v['name']})</div>")
-        for kind, label in (("image", "image"), ("depth", "depth"), ("confidence", "confidence"), ("normals", "normals")):
+        for kind, label in (("image", "image"), ("depth", "depth"), ("confidence", "confidence"),
+                            ("normals", "normals")):
             if kind in v:
                 cells.append(_figure(ws, v[kind], f"{label}", THUMB))
             else:
                 cells.append(f"<figure><figcaption class='muted'>no {label} map saved</figcaption></figure>")
     more = (f"<p class='muted'>Showing {len(shown)} of {len(vs)} views; the others: "
-            f"{html.escape(', '.join(v['name'] for v in vs[MAX_VIEWS:]))} (previews in depth/, confidence/, normals/)."
-            "</p>") if len(vs) > MAX_VIEWS else ""
-    legend = ("<p class='muted'>Depth: turbo colour map, near = red, far = blue, black = no estimate. Confidence: "
-              "dark = low, white-hot = high. Normals: (n+1)/2 as RGB in the camera frame. Click a picture for the "
-              "full-size file.</p>")
+            f"{html.escape(', '.join(v['name'] for v in vs[MAX_VIEWS:]))} (previews in depth/, confidence/, "
+            "normals/).</p>") if len(vs) > MAX_VIEWS else ""
+    legend = ("<p class='muted'>Depth: turbo colour map, near = red, far = blue, black = no estimate. "
+              "Confidence: dark = low, white-hot = high. Normals: (n+1)/2 as RGB in the camera frame. Click "
+              "a picture for the full-size file.</p>")
     return f"<section><h2>Per view</h2>{legend}<div class='grid'>{''.join(cells)}</div>{more}</section>"
 
 
@@ -191,7 +196,8 @@ def _results_section(ws: Workspace, rows: list[dict]) -> str:
     figs = []
     if ws.path("fuse", "preview.png").exists():
         s = (state["fuse"].get("manifest") or {}).get("stats", {})
-        figs.append(_figure(ws, "fuse/preview.png", f"Fused cloud: {s.get('points', 0):,} points (fused.ply); "
+        figs.append(_figure(ws, "fuse/preview.png",
+                            f"Fused cloud: {s.get('points', 0):,} points (fused.ply); "
                             "left: first view, right: orbited 30°", 1200, "wide"))
     if ws.path("mesh", "preview.png").exists():
         s = (state["mesh"].get("manifest") or {}).get("stats", {})
@@ -219,8 +225,9 @@ def _eval_section(ws: Workspace) -> str:
                  + "</table>")
         title = TITLES.get(rep.get("benchmark"), rep.get("benchmark", ""))
         plots = "".join(_figure(ws, p, Path(p).name, 600) for p in rep["plots"])
-        parts.append(f"<h3>{html.escape(title)} <span class='muted'>({html.escape(rep['folder'])}/report.json)</span>"
-                     f"</h3>{table}<div class='two'>{plots}</div>")
+        parts.append(f"<h3>{html.escape(title)} <span "
+                     f"class='muted'>({html.escape(rep['folder'])}/report.json)</span></h3>{table}<div "
+                     f"class='two'>{plots}</div>")
     return "<section><h2>Evaluation</h2>" + "".join(parts) + "</section>"
 
 
@@ -272,17 +279,17 @@ def build(ws: Workspace, pictures: str | None = None, sig: str = "") -> str:
         cmd += f"<details><summary>earlier commands</summary><ul>{earlier}</ul></details>"
     peak = max((r.get("peak_rss_mb") or 0 for r in done), default=0)
     stages_html = (f"<section><h2>Stages</h2>{_stage_table(rows)}<p class='muted'>Sum of stage times "
-                   f"{_fmt_s(total)}; largest peak memory {_fmt_mb(peak or None)}. <i>cached</i>: reused from an "
-                   "earlier run with the same key; <i>stale</i>: a stage it reads has changed since, rerun it.</p>"
-                   f"{_options_block(rows)}</section>")
+                   f"{_fmt_s(total)}; largest peak memory {_fmt_mb(peak or None)}. <i>cached</i>: reused "
+                   "from an earlier run with the same key; <i>stale</i>: a stage it reads has changed since, "
+                   f"rerun it.</p>{_options_block(rows)}</section>")
     if pictures is None:
         pictures = _pictures(ws, rows)
     body = (f"<section><h2>Command</h2>{cmd or '<p class=muted>no command recorded</p>'}</section>"
             + stages_html + f"<!--pictures {sig or 'none'}-->{pictures}<!--/pictures-->")
     title = f"gomvs report: {ws.root.name}"
     return (f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<meta name='viewport' content='width=device-width,initial-scale=1'><style>{CSS}</style></head><body>"
-            f"<header><h1>{html.escape(title)}</h1><div class='sub'>{html.escape(str(ws.root))}</div></header>"
+            f"<meta name='viewport' "
+            f"content='width=device-width,initial-scale=1'><style>{CSS}</style></head><body><header><h1>{html.escape(title)}</h1><div class='sub'>{html.escape(str(ws.root))}</div></header>"
             f"<main>{body}</main></body></html>")
 
 

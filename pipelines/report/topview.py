@@ -16,8 +16,8 @@ def _up(cams: list[Camera]) -> np.ndarray:
     return up / n if n > 1e-9 else np.array([0.0, 0.0, 1.0])
 
 
-def top_view(cams: list[Camera], ids: list[int], points: np.ndarray | None = None, rgb: np.ndarray | None = None,
-             size: int = 720) -> bytes:
+def top_view(cams: list[Camera], ids: list[int], points: np.ndarray | None = None,
+             rgb: np.ndarray | None = None, size: int = 720) -> bytes:
     """PNG of cameras (dots with a viewing-direction tick, labelled by view id) and points, seen
     from above: projected on the plane orthogonal to the cameras' mean up axis."""
     up = _up(cams)
@@ -57,11 +57,12 @@ def top_view(cams: list[Camera], ids: list[int], points: np.ndarray | None = Non
             tip = px((cam.center + fwd / n * tick) @ P.T)
             cv2.line(img, tuple(map(int, c)), tuple(map(int, tip)), (40, 90, 220), 2, cv2.LINE_AA)
         cv2.circle(img, tuple(map(int, c)), 5, (20, 40, 200), -1, cv2.LINE_AA)
-        cv2.putText(img, str(i), (int(c[0]) + 7, int(c[1]) - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (30, 30, 30), 1,
-                    cv2.LINE_AA)
+        cv2.putText(img, str(i), (int(c[0]) + 7, int(c[1]) - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (30, 30, 30),
+                    1, cv2.LINE_AA)
     bar = 10 ** np.floor(np.log10(span / 4))  # a scale bar in scene units
     x0, y0 = margin, size - 18
     cv2.line(img, (x0, y0), (x0 + int(bar * scale), y0), (0, 0, 0), 2)
-    cv2.putText(img, f"{bar:g} units", (x0, y0 - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, f"{bar:g} units", (x0, y0 - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
+                cv2.LINE_AA)
     ok, buf = cv2.imencode(".png", img)
     return buf.tobytes() if ok else b""

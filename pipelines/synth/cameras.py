@@ -174,7 +174,8 @@ def forward_path(scene: Scene, views: int, K: np.ndarray, rng: np.random.Generat
     for i in range(views):
         if turn:  # the heading turns at a constant rate: the walk is a circular arc of length `travel`
             a, par = turn * t[i], UP * (ahead @ UP)  # the climb (or descent) stays linear
-            walked = par * t[i] + _about_up(ahead - par, a / 2) * (2 * np.sin(a / 2) / turn)  # the arc's chord
+            # the arc's chord
+            walked = par * t[i] + _about_up(ahead - par, a / 2) * (2 * np.sin(a / 2) / turn)
         else:
             walked = ahead * t[i]
         C = start + walked * travel + side * drift * t[i] + jitter[i]

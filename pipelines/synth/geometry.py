@@ -181,7 +181,8 @@ class _Builder:
         self.parts: list[Part] = []
         self.n = 0
 
-    def material(self, scale: float, hue=None, sat=(0.15, 0.75), val=(0.35, 0.95), textureless=False) -> Material:
+    def material(self, scale: float, hue=None, sat=(0.15, 0.75), val=(0.35, 0.95),
+                 textureless=False) -> Material:
         rng = self.rng
         h0 = rng.uniform(0, 1) if hue is None else hue
         cols = []
@@ -206,7 +207,8 @@ class _Builder:
         az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(30, 70))
         light = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         tint = np.array(colorsys.hsv_to_rgb(rng.uniform(0.05, 0.6), rng.uniform(0.0, 0.15), 1.0))
-        sky_top = np.array(colorsys.hsv_to_rgb(rng.uniform(0.5, 0.65), rng.uniform(0.2, 0.6), rng.uniform(0.6, 0.9)))
+        sky_top = np.array(colorsys.hsv_to_rgb(rng.uniform(0.5, 0.65), rng.uniform(0.2, 0.6),
+                                               rng.uniform(0.6, 0.9)))
         sky = np.stack([sky_top * 0.6 + 0.3, sky_top]) ** 2.2
         return Scene(kind, seed, np.concatenate(self.verts), np.concatenate(self.tris),
                      np.concatenate(self.tri_part), self.parts, light, tint * rng.uniform(1.0, 1.25),
@@ -271,7 +273,8 @@ def _street(rng, textureless: bool) -> Scene:
     x, facades = -L / 2, []
     while x < L / 2:
         w = rng.uniform(3.0, 6.0)
-        facades.append((x, w, rng.uniform(3.0, 10.0), 3.0 + rng.uniform(-0.8, 0.8), np.radians(rng.uniform(-12, 12))))
+        facades.append((x, w, rng.uniform(3.0, 10.0), 3.0 + rng.uniform(-0.8, 0.8),
+                        np.radians(rng.uniform(-12, 12))))
         x += w + rng.uniform(0.0, 1.2)
     plain = int(rng.integers(len(facades) // 3, 2 * len(facades) // 3 + 1))  # drawn always: same scene
     plain = plain if textureless else -1

@@ -59,7 +59,8 @@ def _frame(seed: int, octaves: int) -> tuple[np.ndarray, np.ndarray]:
     axis-aligned planes, where value noise would show the grid) and a random offset per octave."""
     rng = np.random.default_rng(seed)
     q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    return (q * np.sign(np.diag(r))).astype(np.float32), rng.uniform(-1000, 1000, (octaves, 3)).astype(np.float32)
+    return ((q * np.sign(np.diag(r))).astype(np.float32),
+            rng.uniform(-1000, 1000, (octaves, 3)).astype(np.float32))
 
 
 def fbm(p: np.ndarray, freq: float, octaves: int, seed: int, footprint: np.ndarray | None = None,
@@ -83,7 +84,8 @@ def fbm(p: np.ndarray, freq: float, octaves: int, seed: int, footprint: np.ndarr
             if len(idx) == len(p):
                 total += amp * w * (value_noise(q * np.float32(fr) + offs[o], seed * 131 + o) - 0.5)
             elif len(idx):  # fine octaves only matter for the nearby points: evaluate just those
-                total[idx] += amp * w[idx] * (value_noise(q[idx] * np.float32(fr) + offs[o], seed * 131 + o) - 0.5)
+                total[idx] += amp * w[idx] * (value_noise(q[idx] * np.float32(fr) + offs[o],
+                                                          seed * 131 + o) - 0.5)
         amp *= gain
         fr *= 2.0
     # octaves are independent: dividing by the root of the summed squared amplitudes keeps the
@@ -201,7 +203,8 @@ def render_view(scene, cam: Camera, size: tuple[int, int], shadows: bool = True,
     miss = np.flatnonzero(~np.isfinite(t))
     if len(miss):
         dm = dirs[miss]
-        up = np.clip((dm @ scene.up.astype(np.float32)) / np.linalg.norm(dm, axis=1) * 0.5 + 0.5, 0, 1)[:, None]
+        up = np.clip((dm @ scene.up.astype(np.float32)) / np.linalg.norm(dm, axis=1) * 0.5 + 0.5, 0,
+                     1)[:, None]
         img[miss] = scene.sky[0] * (1 - up) + scene.sky[1] * up
     if gain is not None:
         img *= gain
@@ -247,7 +250,8 @@ def render_views(scene, cams: list[Camera], size: tuple[int, int], shadows: bool
         "depth": np.stack([o["depth"] for o in outs]),
         "normals": np.stack([o["normal"] for o in outs]),
         "part": part,
-        "planar": np.stack([planar_mask(o["plane"], scene.planar_parts()[np.maximum(o["part"], 0)] & (o["part"] >= 0))
+        "planar": np.stack([planar_mask(o["plane"],
+                                        scene.planar_parts()[np.maximum(o["part"], 0)] & (o["part"] >= 0))
                             for o in outs]),
         "textureless": scene.textureless_parts()[np.maximum(part, 0)] & (part >= 0),
     }

@@ -223,7 +223,8 @@ def render_scene(out: Path, kind: str = "object", views: int = 16, size=(640, 48
     timer = log.Timer()
     w, h = _check_args(kind, views, size)
     out = Path(out)
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "gt" / "scene.json").exists())):
+    if out.exists() and (not out.is_dir()
+                         or (any(out.iterdir()) and not (out / "gt" / "scene.json").exists())):
         raise GomvsError(f"{out}: exists and is not an empty folder or a synth scene; choose a new folder")
     scene = make_scene(kind, seed, textureless)
     scene.look = get_look(look)  # albedo and per-view exposure (synth.look); the default changes nothing
@@ -247,7 +248,8 @@ def render_scene(out: Path, kind: str = "object", views: int = 16, size=(640, 48
     return out
 
 
-def _write(root: Path, scene: Scene, cams: list[io.Camera], size, seed, n_points, shadows, noise_sigma) -> None:
+def _write(root: Path, scene: Scene, cams: list[io.Camera], size, seed, n_points, shadows,
+           noise_sigma) -> None:
     w, h = size
     V = len(cams)
     for sub in ("images", "cams", "gt/depth", "gt/normals", "gt/planar"):
@@ -288,7 +290,8 @@ def _write(root: Path, scene: Scene, cams: list[io.Camera], size, seed, n_points
         "bbox": scene.bbox.tolist(), "textureless": bool(scene.textureless), "look": scene.look.as_dict(),
         "light_dir": scene.light_dir.tolist(), "ambient": scene.ambient,
         "depth_convention": "z-depth, integer pixels: pixel (x,y) back-projects through K^-1 [x,y,1]",
-        "parts": [{"name": p.name, "flat": p.flat, "textureless": p.material.textureless} for p in scene.parts],
+        "parts": [{"name": p.name, "flat": p.flat, "textureless": p.material.textureless}
+                  for p in scene.parts],
         "points_note": "gt/points.ply holds only surface seen by >= 1 view; property n_views counts them",
         "files": {"depth": "gt/depth", "normals": "gt/normals", "planar": "gt/planar",
                   "textureless": "gt/textureless" if scene.textureless else None,

@@ -18,7 +18,8 @@ def _scene(tmp_path):
     gt.mkdir(parents=True)
     est_all, gt_all = [], []
     for v in range(3):
-        g = np.linspace(2.0, 4.0, 32 * 40).reshape(32, 40).astype(np.float32) + v  # GT at 2x the estimate's size
+        # GT at 2x the estimate's size
+        g = np.linspace(2.0, 4.0, 32 * 40).reshape(32, 40).astype(np.float32) + v
         g[:3] = 0  # no GT there
         io.write_pfm(gt / f"{io.view_name(v)}.pfm", np.kron(g, np.ones((2, 2), np.float32)))
         d = g * (1 + rng.normal(0, 0.02, g.shape)).astype(np.float32)
@@ -42,7 +43,8 @@ def test_depth_metrics_match_direct_computation(tmp_path):
     assert abs(s["coverage"] - ok.sum() / (g > 0).sum()) < 1e-12
     np.testing.assert_allclose([s["abs_mean"], s["abs_median"], s["rel_mean"], s["rmse"]],
                                [a.mean(), np.median(a), rel.mean(), np.sqrt((a**2).mean())], rtol=1e-9)
-    assert abs(s["rel_within_0.02"] - (rel < 0.02).mean()) < 1e-12 and abs(s["within_0.1"] - (a < 0.1).mean()) < 1e-12
+    assert abs(s["rel_within_0.02"] - (rel < 0.02).mean()) < 1e-12
+    assert abs(s["within_0.1"] - (a < 0.1).mean()) < 1e-12
     assert 0.5 < s["rel_within_0.02"] < 0.8  # 2 % noise: about 68 % within 2 %
     assert len(rep["per_view"]) == 3 and "depth_rel_cumulative.png" in rep["files"]
 

@@ -52,10 +52,12 @@ def make_gt(root: Path, scan: int, seed: int = 0) -> np.ndarray:
     shape = tuple(((BB[1] - BB[0]) / res).astype(int) + 1)  # (101, 101, 51)
     c = BB[0] + np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1) * res
     rad = np.linalg.norm(c, axis=-1)
-    mask = ((np.abs(rad - 25) <= 3) & (c[..., 2] >= -3)) | ((np.abs(c[..., 2]) <= 3) & (np.linalg.norm(c[..., :2], axis=-1) <= 35))
+    mask = (((np.abs(rad - 25) <= 3) & (c[..., 2] >= -3))
+            | ((np.abs(c[..., 2]) <= 3) & (np.linalg.norm(c[..., :2], axis=-1) <= 35)))
     (root / "ObsMask").mkdir(parents=True, exist_ok=True)
     (root / "Points" / "stl").mkdir(parents=True, exist_ok=True)
-    scipy.io.savemat(root / "ObsMask" / f"ObsMask{scan}_10.mat", {"ObsMask": mask, "BB": BB, "Res": np.array([[res]])})
+    scipy.io.savemat(root / "ObsMask" / f"ObsMask{scan}_10.mat",
+                     {"ObsMask": mask, "BB": BB, "Res": np.array([[res]])})
     scipy.io.savemat(root / "ObsMask" / f"Plane{scan}.mat", {"P": PLANE.reshape(4, 1)})
     io.write_ply(root / "Points" / "stl" / f"stl{scan:03d}_total.ply", stl)
     return io.read_ply(root / "Points" / "stl" / f"stl{scan:03d}_total.ply")["xyz"]
@@ -189,7 +191,8 @@ def test_reduction_of_a_wide_cloud_with_far_points(kernels):
     rng = np.random.default_rng(3)
     base = np.array([1e4, -2e4, 3e3])
     blob = base + rng.uniform(0, 3, (20000, 3))
-    pts = np.concatenate([blob, blob[:3000] + rng.normal(0, 0.05, (3000, 3)), rng.uniform(-1e5, 1e5, (200, 3))])
+    pts = np.concatenate([blob, blob[:3000] + rng.normal(0, 0.05, (3000, 3)),
+                          rng.uniform(-1e5, 1e5, (200, 3))])
     order = np.random.default_rng(9).permutation(len(pts))
     assert np.array_equal(reduce_points(pts, 0.2, order=order), reduce_reference(pts, 0.2, order))
 
@@ -202,7 +205,8 @@ def test_mask_uses_matlab_rounding_at_ties():
     pts = np.array([[1.5, 1.0, 1.0], [1.49, 1.0, 1.0], [-0.5, 1, 1], [-0.51, 1, 1], [4.49, 1, 1]])
     got = dtu.in_obs_mask(pts, mask, bb, 1.0)
     assert got.tolist() == [True, False, False, False, False]
-    np.testing.assert_array_equal(dtu.matlab_round(np.array([2.5, -2.5, 0.5, -0.5, 1.4999])), [3, -3, 1, -1, 1])
+    np.testing.assert_array_equal(dtu.matlab_round(np.array([2.5, -2.5, 0.5, -0.5, 1.4999])),
+                                  [3, -3, 1, -1, 1])
 
 
 def test_mesh_supsamp_matches_loops():
@@ -244,7 +248,8 @@ def test_sparse_cloud_matches_reference_exactly(scene, tmp_path):
     assert abs(s["overall"] - (ref["accuracy"] + ref["completeness"]) / 2) < 1e-6
     # the missing cap costs completeness, the outliers in the mask cost accuracy (sanity of the scene)
     assert 0.03 < s["accuracy"] < 1.0 and s["completeness"] > s["accuracy"]
-    assert {"scan003_accuracy.ply", "scan003_completeness.ply", "scan003_cumulative.png"} <= set(rep["results"][0]["files"])
+    assert ({"scan003_accuracy.ply", "scan003_completeness.ply", "scan003_cumulative.png"}
+            <= set(rep["results"][0]["files"]))
     vis = io.read_ply(tmp_path / "rep" / "scan003_completeness.ply")
     below = np.c_[vis["xyz"], np.ones(len(vis["xyz"]))] @ PLANE <= 0
     assert (vis["rgb"][below] == [0, 0, 255]).all()  # below the plane: blue, as DTUeval-python
@@ -256,7 +261,8 @@ def test_dense_cloud_reduction_active(scene):
     sequential reference; different seeds stay within the official run-to-run spread."""
     rng = np.random.default_rng(11)
     base = scene["data"]
-    dense = np.concatenate([base, base + rng.normal(0, 0.06, base.shape), base + rng.normal(0, 0.06, base.shape)])
+    dense = np.concatenate([base, base + rng.normal(0, 0.06, base.shape),
+                            base + rng.normal(0, 0.06, base.shape)])
     gt = dtu.load_gt(scene["gt"], 3)
     runs = [dtu.evaluate(dense, gt, seed=s, source="dense")["scores"] for s in range(3)]
     assert runs[0]["n_reduced"] < 0.8 * len(dense)
@@ -279,10 +285,12 @@ def test_mesh_without_faces_double_ply_and_mesh_mode(scene, tmp_path):
     v["x"], v["y"], v["z"] = data.T
     f = np.empty(0, [("vertex_indices", "i4", (3,))])
     PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(f, "face")]).write(str(tmp_path / "m.ply"))
-    r = _eval([tmp_path / "m.ply", "--dtu", scene["gt"], "--scan", "3", "-o", tmp_path / "o", "--no-clouds", "--no-plots"])
+    r = _eval([tmp_path / "m.ply", "--dtu", scene["gt"], "--scan", "3", "-o", tmp_path / "o", "--no-clouds",
+               "--no-plots"])
     assert r.exit_code == 0, r.output
     got = json.loads((tmp_path / "o" / "report.json").read_text())["results"][0]["scores"]
-    assert abs(got["accuracy"] - want["accuracy"]) < 1e-9 and abs(got["completeness"] - want["completeness"]) < 1e-9
+    assert abs(got["accuracy"] - want["accuracy"]) < 1e-9
+    assert abs(got["completeness"] - want["completeness"]) < 1e-9
     # a real mesh: one 10x10 mm square at z = 0.3 over the floor, up-sampled like MeshSupSamp
     sq = np.array([[-40.0, -5, 0.3], [-30, -5, 0.3], [-30, 5, 0.3], [-40, 5, 0.3]]) + [0.0123, 0.0077, 0]
     tri = np.array([[0, 1, 2], [0, 2, 3]])
@@ -291,7 +299,8 @@ def test_mesh_without_faces_double_ply_and_mesh_mode(scene, tmp_path):
     vv["x"], vv["y"], vv["z"] = sq.T.astype(np.float32)
     ff = np.empty(2, [("vertex_indices", "i4", (3,))])
     ff["vertex_indices"] = tri
-    PlyData([PlyElement.describe(vv, "vertex"), PlyElement.describe(ff, "face")]).write(str(tmp_path / "sq.ply"))
+    PlyData([PlyElement.describe(vv, "vertex"),
+             PlyElement.describe(ff, "face")]).write(str(tmp_path / "sq.ply"))
     r = _eval([tmp_path / "sq.ply", "--dtu", scene["gt"], "--scan", "3", "-o", tmp_path / "o2", "--no-plots"])
     assert r.exit_code == 0, r.output
     got = json.loads((tmp_path / "o2" / "report.json").read_text())["results"][0]["scores"]
@@ -324,8 +333,8 @@ def test_several_scans_through_a_pattern(scene, tmp_path):
     make_gt(tmp_path / "gt", 2, seed=4)
     for s in (1, 2):
         io.write_ply(tmp_path / f"mvs{s:03d}_l3.ply", make_recon(seed=s))
-    r = _eval([str(tmp_path / "mvs{scan:03d}_l3.ply"), "--dtu", tmp_path / "gt", "--scan", "1,2", "-o", tmp_path / "o",
-               "--no-clouds", "--no-plots"])
+    r = _eval([str(tmp_path / "mvs{scan:03d}_l3.ply"), "--dtu", tmp_path / "gt", "--scan", "1,2", "-o",
+               tmp_path / "o", "--no-clouds", "--no-plots"])
     assert r.exit_code == 0, r.output
     rep = json.loads((tmp_path / "o" / "report.json").read_text())
     accs = [x["scores"]["accuracy"] for x in rep["results"]]
@@ -339,7 +348,8 @@ def test_maxdistcp_block_grid_semantics():
     rng = np.random.default_rng(2)
     bb = np.array([[0.0, 0.0, 0.0], [130.0, 70.0, 50.0]])  # grid: x < 180, y < 120, z < 60
     to = rng.uniform(-20, 200, (3000, 3))
-    frm = np.concatenate([rng.uniform(-20, 200, (3000, 3)), [[-0.3, 10, 10], [179.9, 10, 10], [180.0, 10, 10]]])
+    frm = np.concatenate([rng.uniform(-20, 200, (3000, 3)),
+                          [[-0.3, 10, 10], [179.9, 10, 10], [180.0, 10, 10]]])
     got = dtu.max_dist_cp(cKDTree(to), frm, bb)
     ref = _maxdistcp_ref(to, frm, bb)
     close = ref < 60

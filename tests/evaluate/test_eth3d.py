@@ -38,7 +38,8 @@ def wall(dist, half):
 
 def _mlp(path: Path, names, mats):
     rows = "".join(f'  <MLMesh label="{n}" filename="{n}">\n   <MLMatrix44>\n'
-                   + "".join(" ".join(f"{v:.17g}" for v in r) + " \n" for r in T) + "</MLMatrix44>\n  </MLMesh>\n"
+                   + "".join(" ".join(f"{v:.17g}" for v in r) + " \n" for r in T)
+                   + "</MLMatrix44>\n  </MLMesh>\n"
                    for n, T in zip(names, mats))
     path.write_text(f"<!DOCTYPE MeshLabDocument>\n<MeshLabProject>\n <MeshGroup>\n{rows} </MeshGroup>\n"
                     " <RasterGroup/>\n</MeshLabProject>\n")
@@ -56,8 +57,10 @@ def scene(tmp_path_factory):
     io.write_ply(ev / "scan2.ply", s2)
     s1, s2 = io.read_ply(ev / "scan1.ply")["xyz"], io.read_ply(ev / "scan2.ply")["xyz"]  # as stored (float32)
     _mlp(ev / "scan_alignment.mlp", ["scan1.ply"], [T1])
-    _mlp(root / "two_scans.mlp", ["courtyard/dslr_scan_eval/scan1.ply", "courtyard/dslr_scan_eval/scan2.ply"], [T1, T2])
-    return {"root": root, "scene": root / "courtyard", "two": root / "two_scans.mlp", "scans": [(s1, T1), (s2, T2)]}
+    _mlp(root / "two_scans.mlp", ["courtyard/dslr_scan_eval/scan1.ply", "courtyard/dslr_scan_eval/scan2.ply"],
+         [T1, T2])
+    return {"root": root, "scene": root / "courtyard", "two": root / "two_scans.mlp",
+            "scans": [(s1, T1), (s2, T2)]}
 
 
 def glob(q, T):
@@ -134,7 +137,8 @@ def eth3d_reference(rec, scans, tols, voxel=0.01, r0=0.001125, div=0.011):
     tol2 = f4(np.asarray(tols)) * f4(np.asarray(tols))
     gt = np.concatenate([pcl_transform(q, T) for q, T in scans])
     # nearest reconstruction point by exhaustive search, its squared distance as FLANN sums it
-    near = np.concatenate([_sqdist(g, rec.astype(float)).argmin(1) for g in np.array_split(gt.astype(float), len(gt) // 512 + 1)])
+    near = np.concatenate([_sqdist(g, rec.astype(float)).argmin(1)
+                           for g in np.array_split(gt.astype(float), len(gt) // 512 + 1)])
     dv = gt - rec[near]
     d2_gt = (dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1]) + dv[:, 2] * dv[:, 2]
     d2 = np.full(len(rec), np.inf, f4)
@@ -154,7 +158,8 @@ def eth3d_reference(rec, scans, tols, voxel=0.01, r0=0.001125, div=0.011):
         p_az, p_inc = _angles(ps, rs)
         rh = np.sqrt(ps[:, 0] * ps[:, 0] + ps[:, 1] * ps[:, 1])
         vert = np.where(beam >= rs, f4(np.pi), np.arcsin(np.minimum(beam / rs, 1).astype(float)).astype(f4))
-        hor = np.where((beam >= rs) | (beam >= rh), f4(np.pi), np.arcsin(np.minimum(beam / rh, 1).astype(float)).astype(f4))
+        hor = np.where((beam >= rs) | (beam >= rh), f4(np.pi),
+                       np.arcsin(np.minimum(beam / rh, 1).astype(float)).astype(f4))
         a_lo, a_hi = _azimuth_cell(p_az - hor), _azimuth_cell(p_az + hor)
         i_lo, i_hi = _inclination_cell(p_inc - vert), _inclination_cell(p_inc + vert)
         for a in range(0, len(ps), 256):
@@ -167,7 +172,8 @@ def eth3d_reference(rec, scans, tols, voxel=0.01, r0=0.001125, div=0.011):
             dot = eigen_sum(u[:, 0] * pi_[:, 0], u[:, 1] * pi_[:, 1], u[:, 2] * pi_[:, 2])
             rel = (dot >= 0) & (sq(pi_ - dot[:, None] * u) <= beam[i] * beam[i])
             width = a_hi[i] - a_lo[i]
-            rel &= (q_ci[j] >= i_lo[i]) & (q_ci[j] <= i_hi[i]) & ((width >= 2047) | (np.mod(q_ca[j] - a_lo[i], 2048) <= width))
+            rel &= ((q_ci[j] >= i_lo[i]) & (q_ci[j] <= i_hi[i])
+                    & ((width >= 2047) | (np.mod(q_ca[j] - a_lo[i], 2048) <= width)))
             i, j, dot = i[rel], j[rel], dot[rel]
             np.minimum.at(d2, i, sq(q[j] - ps[i]))
             front[i[dot < qn[j]]] = True
@@ -324,7 +330,8 @@ def test_fast_ply_reader_reads_what_plyfile_reads(tmp_path):
         fields = [("x", typ), ("y", typ), ("z", typ)] + ([("red", "u1"), ("quality", "f8")] if extra else [])
         v = np.zeros(len(xyz), fields)
         v["x"], v["y"], v["z"] = xyz.T
-        elements = [PlyElement.describe(v, "vertex")] + ([PlyElement.describe(faces, "face")] if extra else [])
+        elements = ([PlyElement.describe(v, "vertex")]
+                    + ([PlyElement.describe(faces, "face")] if extra else []))
         path = tmp_path / f"c{k}.ply"
         PlyData(elements, text=text, byte_order=order).write(str(path))
         got = read_xyz(path)
@@ -402,7 +409,8 @@ def test_axis_aligned_ground_truth_matches_the_official_rules(room, tmp_path):
     rng = np.random.default_rng(3)
     gt = np.concatenate([pcl_transform(q, T) for q, T in scans]).astype(float)
     part = gt[rng.random(len(gt)) < 0.35]
-    rec = np.concatenate([part + rng.normal(0, 0.012, part.shape), rng.uniform([3.4, 2.4, 0], [4, 3, 0.3], (300, 3))])
+    rec = np.concatenate([part + rng.normal(0, 0.012, part.shape),
+                          rng.uniform([3.4, 2.4, 0], [4, 3, 0.3], (300, 3))])
     got, _, _ = run_eval(rec, root / "scan_alignment.mlp", tmp_path, "room", OPTS)
     ref = eth3d_reference(rec, scans, TOLS)
     np.testing.assert_allclose(got, ref, atol=1e-6)
@@ -417,7 +425,8 @@ def test_axis_aligned_ground_truth_matches_the_official_rules(room, tmp_path):
         cells = Counter()
         done = Counter()
         for s in (0.0, 0.5):
-            for c, ok in zip(map(tuple, np.floor(g64 / np.float32(0.01) + np.float32(s)).astype(int)), near <= t * t):
+            for c, ok in zip(map(tuple, np.floor(g64 / np.float32(0.01) + np.float32(s)).astype(int)),
+                             near <= t * t):
                 cells[(s, *c)] += 1
                 done[(s, *c)] += ok
         comp64.append(np.mean([done[k] / cells[k] for k in cells]))
@@ -534,7 +543,8 @@ def test_nearest_distances_grid_equals_brute_force(monkeypatch):
         want = np.empty(len(gt), np.float32)
         for a in range(0, len(gt), 250):
             dv = gt[a:a + 250, None, :] - rec[None]
-            want[a:a + 250] = ((dv[..., 0] * dv[..., 0] + dv[..., 1] * dv[..., 1]) + dv[..., 2] * dv[..., 2]).min(1)
+            want[a:a + 250] = ((dv[..., 0] * dv[..., 0] + dv[..., 1] * dv[..., 1])
+                               + dv[..., 2] * dv[..., 2]).min(1)
         within = want <= np.float32(0.5) ** 2
         assert within.sum() > 1000 and (~within).sum() > 50
         for flag in ("0", "1"):

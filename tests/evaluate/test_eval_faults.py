@@ -80,7 +80,8 @@ def test_full_disk_while_writing_the_coloured_clouds(eth3d, monkeypatch):
 
     monkeypatch.setattr(report.io, "atomic_save", full)
     out = eth3d / "rep_clouds"
-    r = CliRunner().invoke(cli, ["eval", str(eth3d / "rec.ply"), "--eth3d", str(eth3d / "scene"), "-o", str(out)])
+    r = CliRunner().invoke(cli,
+                           ["eval", str(eth3d / "rec.ply"), "--eth3d", str(eth3d / "scene"), "-o", str(out)])
     assert r.exit_code == 1, r.output
     assert r.output.index("accuracy") < r.output.index("error: ")
     last = r.output.strip().splitlines()[-1]

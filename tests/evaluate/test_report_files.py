@@ -18,8 +18,8 @@ def _vis(rng, n):
     xyz = rng.normal(0, 3, (n, 4))[:, :3]  # float64, not contiguous: converted once per cloud
     vis = []
     for k, palette in enumerate(([[0, 255, 0], [255, 0, 0]], [[0, 255, 0], [255, 0, 0], [0, 0, 255]])):
-        vis.append({"file": f"classes_{k}.ply", "xyz": xyz, "classes": rng.integers(0, len(palette), n).astype(np.uint8),
-                    "palette": palette})
+        vis.append({"file": f"classes_{k}.ply", "xyz": xyz,
+                    "classes": rng.integers(0, len(palette), n).astype(np.uint8), "palette": palette})
     rgb = rng.uniform(-40, 300, (n, 3))  # clipped to 0..255, then cut to uint8 as numpy casts
     vis.append({"file": "rgb.ply", "xyz": xyz[::-1], "rgb": rgb})
     return vis
@@ -72,7 +72,8 @@ def test_c_writer_reports_a_full_disk_and_a_bad_class():
 
 
 SPEC = {"title": "scores vs tolerance", "xlabel": "tolerance (m)", "ylabel": "score", "logx": True,
-        "x": [0.01, 0.02, 0.05, 0.1], "series": {"F1": np.float32([0.2, 0.5, 0.8, 0.9]), "acc": [0.1, 0.4, 0.7, 1.0]},
+        "x": [0.01, 0.02, 0.05, 0.1],
+        "series": {"F1": np.float32([0.2, 0.5, 0.8, 0.9]), "acc": [0.1, 0.4, 0.7, 1.0]},
         "vlines": [{"x": 0.02, "label": "tau"}]}
 CURVE = {"title": "cumulative", "xlabel": "d", "ylabel": "fraction", "x": np.geomspace(0.001, 1, 40),
          "series": {"a": np.linspace(0, 1, 40) ** 2}}
@@ -91,7 +92,8 @@ def test_plots_from_the_helper_process_equal_plots_drawn_here(tmp_path):
     from pipelines.evaluate import plots
 
     p = plots.Plotter()
-    assert os.getsid(p.proc.pid) != os.getsid(0)  # its own session: a Ctrl-C at the terminal does not reach it
+    # its own session: a Ctrl-C at the terminal does not reach it
+    assert os.getsid(p.proc.pid) != os.getsid(0)
     (tmp_path / "here").mkdir()
     p.send([(SPEC, tmp_path / "f1.png"), (CURVE, tmp_path / "cum.png")])
     assert p.results(None) == [True, True]  # None: nothing may be drawn here
@@ -123,7 +125,8 @@ def test_helper_without_matplotlib_and_a_failed_write(tmp_path, monkeypatch, cap
             p.results(None)
         assert e.value.errno == errno.ENOENT and "missing" in str(e.value.filename)
     _shadow_matplotlib(tmp_path, monkeypatch, "raise ImportError('no matplotlib here')\n")
-    res = {"name": "ws", "source": "ws/depth", "seconds": 0.1, "scores": {}, "plots": [dict(SPEC, file="f1.png")]}
+    res = {"name": "ws", "source": "ws/depth", "seconds": 0.1, "scores": {},
+           "plots": [dict(SPEC, file="f1.png")]}
     p = plots.Plotter()
     rep = report.write([res], tmp_path / "rep", "gt_depth", plotter=p)
     assert rep["results"][0]["files"] == [] and not (tmp_path / "rep" / "f1.png").exists()

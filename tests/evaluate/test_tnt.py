@@ -60,7 +60,8 @@ def scene(tmp_path_factory):
     rng = np.random.default_rng(0)
     gt = np.concatenate(box_scene(rng, 120_000))
     io.write_ply(d / "Barn.ply", gt)
-    crop = {"class_name": "SelectionPolygonVolume", "orthogonal_axis": "Z", "axis_min": ZMIN, "axis_max": ZMAX,
+    crop = {"class_name": "SelectionPolygonVolume", "orthogonal_axis": "Z", "axis_min": ZMIN,
+            "axis_max": ZMAX,
             "bounding_polygon": [[x, y, 0.0] for x, y in POLY], "version_major": 1, "version_minor": 0}
     (d / "Barn.json").write_text(json.dumps(crop))
     S = similarity(0.8, 40, [0.3, -0.2, 0.1])  # GT -> reference COLMAP frame; trans is its inverse
@@ -141,15 +142,18 @@ def test_given_alignment_matches_reference(scene, tmp_path):
 
 
 def test_trajectory_registration_and_icp(scene, tmp_path):
-    base = run_eval(scene["root"] / "rec.ply", scene["scene"], tmp_path / "a", "--no-clouds", "--no-plots")["scores"]
+    base = run_eval(scene["root"] / "rec.ply", scene["scene"], tmp_path / "a", "--no-clouds",
+                    "--no-plots")["scores"]
     own = run_eval(scene["root"] / "own.ply", scene["scene"], tmp_path / "b", "--tnt-frame",
                    str(scene["root"] / "own.log"), "--no-clouds", "--no-plots")["scores"]
     assert abs(own["fscore"] - base["fscore"]) < 2e-3
     # start ~1.7 cm off (in the GT frame): ICP brings the score back
     off = io.read_ply(scene["root"] / "rec.ply")["xyz"] + [0.01, -0.008, 0.004]
     io.write_ply(tmp_path / "off.ply", off)
-    raw = run_eval(tmp_path / "off.ply", scene["scene"], tmp_path / "c", "--no-clouds", "--no-plots")["scores"]
-    icp = run_eval(tmp_path / "off.ply", scene["scene"], tmp_path / "d", "--tnt-icp", "--no-clouds", "--no-plots")["scores"]
+    raw = run_eval(tmp_path / "off.ply", scene["scene"], tmp_path / "c", "--no-clouds",
+                   "--no-plots")["scores"]
+    icp = run_eval(tmp_path / "off.ply", scene["scene"], tmp_path / "d", "--tnt-icp", "--no-clouds",
+                   "--no-plots")["scores"]
     assert icp["fscore"] > raw["fscore"] + 0.02 and abs(icp["fscore"] - base["fscore"]) < 0.02
 
 

@@ -81,11 +81,12 @@ def test_sparse_patch_keeps_its_surface_without_inventing_any():
     pts, nrm, rgb = xyz[keep], nrm[keep], rgb[keep]
     gt = sample_surface(scene, 20_000, seed=7)[0]
     gt = gt[(gt[:, 0] > a + 0.05) & (gt[:, 0] < b - 0.05)]  # GT inside the sparse slab
-    runs = [surface(pts, nrm, rgb, SurfaceParams(**o)) for o in ({"trim_split": False}, {}, {"trim_spacings": 1.0})]
+    runs = [surface(pts, nrm, rgb, SurfaceParams(**o))
+            for o in ({"trim_split": False}, {}, {"trim_spacings": 1.0})]
     tol = runs[0]["stats"]["cell"]  # one cell: the fixed radius is 1.5 of them
     cloud = metrics.cloud_scores(pts, scene.vertices, scene.triangles, gt, tol)
-    old, split, spaced = (metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, tol,
-                                              30_000) for m in runs)
+    old, split, spaced = (metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles,
+                                              gt, tol, 30_000) for m in runs)
     # Measured: completeness within one cell 0.16 (vertices trimmed as they come) / 0.48 (split) /
     # 0.82 (spaced) / 0.18 (points).
     assert runs[0]["stats"]["split_vertices"] == 0 < runs[1]["stats"]["split_vertices"]
@@ -93,8 +94,10 @@ def test_sparse_patch_keeps_its_surface_without_inventing_any():
     assert spaced["completeness"] >= split["completeness"], (split, spaced)
     # far area within one cell: 0.8 % (old) / 0.8 % (split) / 1.5 % (spaced); accuracy 1.22 / 1.36 / 1.68 mm
     # vs the points' 1.34 (the kept sparse surface is the coarse octree's, less accurate than its points)
-    assert split["far_area"] <= 0.02 and split["accuracy_median"] <= 1.1 * cloud["accuracy_median"], (split, cloud)
-    assert spaced["far_area"] <= 0.02 and spaced["accuracy_median"] <= 1.4 * cloud["accuracy_median"], (spaced, cloud)
+    assert (split["far_area"] <= 0.02
+            and split["accuracy_median"] <= 1.1 * cloud["accuracy_median"]), (split, cloud)
+    assert (spaced["far_area"] <= 0.02
+            and spaced["accuracy_median"] <= 1.4 * cloud["accuracy_median"]), (spaced, cloud)
 
 
 def test_trim_normals_cuts_surface_the_fused_normals_do_not_face():
@@ -108,7 +111,8 @@ def test_trim_normals_cuts_surface_the_fused_normals_do_not_face():
     xyz = xyz + nrm * np.random.default_rng(8).normal(0, 0.002, (len(xyz), 1))
     gt = sample_surface(scene, 20_000, seed=9)[0]
     plain, cut = (surface(xyz, nrm, rgb, SurfaceParams(trim_normals=t)) for t in (0.0, 0.5))
-    p, c = (metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, TOL, 50_000)
+    p, c = (metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, TOL,
+                                50_000)
             for m in (plain, cut))
     assert plain["stats"]["trimmed_askew"] == 0 < cut["stats"]["trimmed_askew"]
     assert p["far_area"] > 0.005 and c["far_area"] <= 0.3 * p["far_area"], (p, c)
@@ -179,15 +183,19 @@ def test_mesh_cache_and_option_change(mesh_chain, tmp_path):
     assert man2["options"]["trim_split"] is True  # the default; the rule before is one flag away
     r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000", "--no-trim-split"])
     man3 = json.loads((ws / "mesh" / "manifest.json").read_text())
-    assert r.exit_code == 0 and man3["options"]["trim_split"] is False and man3["key"] not in (key, man2["key"]), r.output
+    assert (r.exit_code == 0 and man3["options"]["trim_split"] is False
+            and man3["key"] not in (key, man2["key"])), r.output
     assert man3["stats"]["split_vertices"] == 0
     # the free-space test reads the workspace's depth maps; off (0) is the rule before it
     assert man3["options"]["vis_free"] == 0 and man3["stats"]["trimmed_seen_through"] == 0
     # ...and with it off, its tolerances are not read: changing one is a cache hit, not a new solve
-    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000", "--no-trim-split", "--vis-rel", "0.02"])
+    r = CliRunner().invoke(cli,
+                           ["mesh", "-w", str(ws), "--simplify", "3000", "--no-trim-split", "--vis-rel",
+                            "0.02"])
     assert r.exit_code == 0 and "cached" in r.output, r.output
     assert json.loads((ws / "mesh" / "manifest.json").read_text())["key"] == man3["key"]
-    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000", "--no-trim-split", "--vis-free", "1",
+    r = CliRunner().invoke(cli,
+                           ["mesh", "-w", str(ws), "--simplify", "3000", "--no-trim-split", "--vis-free", "1",
                                  "--vis-rel", "0.002"])
     man4 = json.loads((ws / "mesh" / "manifest.json").read_text())
     assert r.exit_code == 0 and man4["options"]["vis_free"] == 1 and man4["key"] != man3["key"], r.output
@@ -213,28 +221,32 @@ def test_mesh_before_fusion_says_what_to_run(tmp_path):
 
 def test_trim_normals_out_of_range_is_one_line(tmp_path):
     """A mean |cos| above 1 would drop every triangle and then blame --trim-cells: say so up front."""
-    line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(tmp_path / "ws"), "--trim-normals", "1.5"]))
+    line = _one_error_line(CliRunner().invoke(cli,
+                                              ["mesh", "-w", str(tmp_path / "ws"), "--trim-normals", "1.5"]))
     assert "--trim-normals 1.5" in line and "between 0" in line
 
 
 @pytest.mark.parametrize("radius", ["0", "-1"])
 def test_trim_radius_not_positive_is_one_line(tmp_path, radius):
     """A radius of 0 trims every vertex; before that the edge split would cut the mesh ~40x finer."""
-    line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(tmp_path / "ws"), "--trim-cells", radius]))
+    line = _one_error_line(CliRunner().invoke(cli,
+                                              ["mesh", "-w", str(tmp_path / "ws"), "--trim-cells", radius]))
     assert f"--trim-cells {float(radius)}" in line and "positive" in line
 
 
 @pytest.mark.parametrize("options, names, not_named", [
     ([], ["--trim-cells"], ["--density-drop", "--vis-free"]),  # the defaults: only the distance trim is on
-    (["--density-drop", "2", "--vis-free", "2"], ["--trim-cells", "--density-drop (now 2.0)", "--vis-free (now 2)"], [])])
-def test_empty_surface_names_only_the_trims_that_are_on(mesh_chain, tmp_path, monkeypatch, options, names, not_named):
+    (["--density-drop", "2", "--vis-free", "2"],
+     ["--trim-cells", "--density-drop (now 2.0)", "--vis-free (now 2)"], [])])
+def test_empty_surface_names_only_the_trims_that_are_on(mesh_chain, tmp_path, monkeypatch, options, names,
+                                                        not_named):
     """Advice to raise a trim that is off (density_drop 0) would turn it on and cut more."""
     import pipelines.mesh.stage as mesh_stage
 
     ws = tmp_path / "ws"
     shutil.copytree(mesh_chain[1], ws, ignore=shutil.ignore_patterns("mesh", "mesh.ply"))
-    empty = {"vertices": np.zeros((0, 3)), "triangles": np.zeros((0, 3), int), "colors": None, "vertex_normals": None,
-             "stats": {}}
+    empty = {"vertices": np.zeros((0, 3)), "triangles": np.zeros((0, 3), int), "colors": None,
+             "vertex_normals": None, "stats": {}}
     monkeypatch.setattr(mesh_stage, "surface", lambda *a, **k: empty)
     line = _one_error_line(CliRunner().invoke(cli, ["mesh", "-w", str(ws), *options]))
     assert "trimmed surface is empty" in line

@@ -88,7 +88,8 @@ def test_far_area_is_split_by_whether_the_points_under_it_are_wrong():
     lift = ((x > -0.2) & (x < 0.4)) * 0.05
     V = np.column_stack([x.ravel(), y.ravel(), lift.ravel()])
     i = np.arange(n * n).reshape(n, n)[:-1, :-1].ravel()
-    T = np.vstack([np.column_stack([i, i + 1, i + n + 1]), np.column_stack([i, i + n + 1, i + n])]).astype(np.int32)
+    T = np.vstack([np.column_stack([i, i + 1, i + n + 1]),
+                   np.column_stack([i, i + n + 1, i + n])]).astype(np.int32)
     pts = np.column_stack([x.ravel(), y.ravel(), (((x > -0.2) & (x < 0.1)) * 0.05).ravel()])
     gp = np.column_stack([np.random.default_rng(2).uniform(-1, 1, (5_000, 2)), np.zeros(5_000)])
     ms = metrics.mesh_scores(V, T, gv, gt, gp, TOL, samples=40_000,
@@ -108,7 +109,8 @@ def test_point_weighted_vertex_median_samples_the_surface_like_the_cloud():
     x, y = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))
     V = np.column_stack([x.ravel(), y.ravel(), np.where(x < -0.2 + 1e-9, 0.0005, 0.005).ravel()])
     i = np.arange(n * n).reshape(n, n)[:-1, :-1].ravel()
-    T = np.vstack([np.column_stack([i, i + 1, i + n + 1]), np.column_stack([i, i + n + 1, i + n])]).astype(np.int32)
+    T = np.vstack([np.column_stack([i, i + 1, i + n + 1]),
+                   np.column_stack([i, i + n + 1, i + n])]).astype(np.int32)
     rng = np.random.default_rng(3)
     left = np.column_stack([rng.uniform([-1, -1], [-0.2, 1], (64_000, 2)), np.zeros(64_000)])
     right = np.column_stack([rng.uniform([-0.2, -1], [1, 1], (6_000, 2)), np.zeros(6_000)])

@@ -86,7 +86,8 @@ def test_invented_sheet_in_front_of_the_views_is_removed_and_true_surface_kept()
         return area * on.mean()
 
     def score(m):
-        return metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, TOL, 50_000)
+        return metrics.mesh_scores(m["vertices"], m["triangles"], scene.vertices, scene.triangles, gt, TOL,
+                                   50_000)
 
     plain = surface(pts, nn, col, SurfaceParams())
     cut = surface(pts, nn, col, SurfaceParams(vis_free=2), views=lambda: iter(views))

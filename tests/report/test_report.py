@@ -109,7 +109,8 @@ def test_report_content_images_and_links(ws, mesh_chain):
 def test_sfm_figures_dropped_photos_and_stale_stages(ws):
     # The page reads what SfM recorded: registered/total, the dropped photos by name, the error.
     m = json.loads((ws / "sfm" / "manifest.json").read_text())
-    m.update(registered=5, images=7, unregistered=["IMG_0042.jpg", "IMG_0043.jpg"], reprojection_error=0.61, points=812)
+    m.update(registered=5, images=7, unregistered=["IMG_0042.jpg", "IMG_0043.jpg"], reprojection_error=0.61,
+             points=812)
     (ws / "sfm" / "manifest.json").write_text(json.dumps(m))
     f = json.loads((ws / "fuse" / "manifest.json").read_text())
     f["key"] = "000000000000"  # fusion reran with other options since the mesh was made
@@ -123,7 +124,8 @@ def _chromium() -> str | None:
     return shutil.which("chromium") or shutil.which("chromium-browser")
 
 
-@pytest.mark.skipif(_chromium() is None, reason="chromium is not installed (.ci/run installs Debian's package)")
+@pytest.mark.skipif(_chromium() is None,
+                    reason="chromium is not installed (.ci/run installs Debian's package)")
 def test_report_in_headless_chromium(ws, tmp_path):
     page = report.write(ws)
     shot = tmp_path / "report.png"
@@ -157,9 +159,11 @@ def test_cached_rerun_reuses_the_pictures_and_a_changed_manifest_remakes_them(ws
     assert pictures.search(text).group(0) == pictures.search(before).group(0)
     assert len(_parse(ws / "report.html").imgs) >= 6 * 3 + 3
 
-    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000"])  # a new mesh manifest and preview
+    # a new mesh manifest and preview
+    r = CliRunner().invoke(cli, ["mesh", "-w", str(ws), "--simplify", "3000"])
     assert r.exit_code == 0, r.output
     text = (ws / "report.html").read_text()
     assert any(str(p).endswith("mesh/preview.png") for p in made)
     tris = json.loads((ws / "mesh" / "manifest.json").read_text())["stats"]["triangles"]
-    assert f"Mesh: {tris:,} triangles" in text and pictures.search(text).group(0) != pictures.search(before).group(0)
+    assert f"Mesh: {tris:,} triangles" in text
+    assert pictures.search(text).group(0) != pictures.search(before).group(0)
