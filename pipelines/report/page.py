@@ -28,16 +28,20 @@ MAX_VIEWS = 24  # previews shown per kind; the rest are listed by name (all are 
 THUMB = 224  # thumbnail width, px
 
 CSS = """
-body{font:15px/1.45 system-ui,-apple-system,'Segoe UI',Roboto,sans-serif;margin:0;background:#f4f5f7;color:#1d232b}
+body{font:15px/1.45 system-ui,-apple-system,'Segoe UI',Roboto,sans-serif;margin:0;\
+background:#f4f5f7;color:#1d232b}
 header{background:#1d2a3a;color:#fff;padding:22px 32px}header h1{margin:0 0 4px;font-size:24px}
 header .sub{color:#b8c4d4;font-size:13px}main{max-width:1220px;margin:0 auto;padding:8px 24px 40px}
 section{background:#fff;border-radius:10px;box-shadow:0 1px 3px #0002;margin:18px 0;padding:16px 22px}
 h2{font-size:18px;margin:4px 0 12px;color:#24405e}code,pre{font:13px ui-monospace,Menlo,Consolas,monospace}
-pre{background:#f0f2f5;padding:10px 12px;border-radius:6px;white-space:pre-wrap;word-break:break-all;margin:6px 0}
-table{border-collapse:collapse;width:100%;font-size:14px}th,td{padding:6px 10px;border-bottom:1px solid #e3e6ea;
+pre{background:#f0f2f5;padding:10px 12px;border-radius:6px;white-space:pre-wrap;word-break:break-all;\
+margin:6px 0}
+table{border-collapse:collapse;width:100%;font-size:14px}\
+th,td{padding:6px 10px;border-bottom:1px solid #e3e6ea;
 text-align:right}th{background:#f0f2f5;font-weight:600}td:first-child,th:first-child{text-align:left}
 .state{display:inline-block;padding:1px 9px;border-radius:10px;font-size:12px;font-weight:600}
-.ran{background:#d8f3dc;color:#1b5e20}.cached{background:#e3ecfa;color:#1a4b8c}.stale{background:#fff1c2;color:#7a5600}
+.ran{background:#d8f3dc;color:#1b5e20}.cached{background:#e3ecfa;color:#1a4b8c}\
+.stale{background:#fff1c2;color:#7a5600}
 .notrun{background:#eee;color:#777}.cards{display:flex;gap:14px;flex-wrap:wrap;margin:4px 0}
 .card{flex:1;min-width:150px;background:#f7f9fb;border:1px solid #e3e6ea;border-radius:8px;padding:10px 14px}
 .card b{display:block;font-size:22px;color:#24405e}.card span{font-size:12px;color:#667}
@@ -45,7 +49,8 @@ text-align:right}th{background:#f0f2f5;font-weight:600}td:first-child,th:first-c
 .grid img,.wide img{width:100%;border-radius:4px;display:block;background:#222}
 figcaption{font-size:12px;color:#667;margin:2px 0 6px}.wide{margin:8px 0}.two{display:grid;
 grid-template-columns:1fr 1fr;gap:18px;align-items:start}.muted{color:#778;font-size:13px}.warn{color:#8a4b00}
-.stages td:nth-child(2){text-align:left}.vhead{grid-column:1/-1;font-weight:600;font-size:13px;margin-top:6px;color:#445}
+.stages td:nth-child(2){text-align:left}\
+.vhead{grid-column:1/-1;font-weight:600;font-size:13px;margin-top:6px;color:#445}
 """
 
 
@@ -68,7 +73,8 @@ def _embed(path: Path, width: int | None = None, quality: int = 88) -> str | Non
 def _figure(ws: Workspace, rel: str, caption: str, width: int | None = None, cls: str = "") -> str:
     uri = _embed(ws.path(rel), width)
     if uri is None:
-        return f'<figure class="{cls}"><figcaption class="warn">{html.escape(rel)}: unreadable</figcaption></figure>'
+        return (f'<figure class="{cls}"><figcaption class="warn">{html.escape(rel)}: unreadable'
+                '</figcaption></figure>')
     return (f'<figure class="{cls}"><a href="{html.escape(rel)}"><img src="{uri}" '
             f'alt="{html.escape(caption)}"></a>'
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
@@ -92,13 +98,16 @@ def _stage_outputs(row: dict) -> str:
     st = row["stage"]
     if st == "sfm":
         if "registered" in m:
-            return f"{m['registered']}/{m.get('images', '?')} photos registered, {m.get('points', '?')} points"
+            return (f"{m['registered']}/{m.get('images', '?')} photos registered, "
+                    f"{m.get('points', '?')} points")
         return f"{m.get('views', '?')} views imported ({(m.get('options') or {}).get('layout', '')})"
     if st == "normals":
         n = len(m.get("maps") or [])
-        return f"{n} normal maps ({m.get('source', '?')})" if n else f"none saved: from the {m.get('source', '?')} depth"
+        return (f"{n} normal maps ({m.get('source', '?')})" if n
+                else f"none saved: from the {m.get('source', '?')} depth")
     if st == "depth":
-        return f"{len(m.get('views') or [])} depth maps ({m.get('method', m.get('options', {}).get('method', ''))})"
+        return (f"{len(m.get('views') or [])} depth maps "
+                f"({m.get('method', m.get('options', {}).get('method', ''))})")
     if st == "fuse":
         return f"{s.get('points', 0):,} points from {s.get('views', '?')} views"
     if st == "mesh":
@@ -114,8 +123,10 @@ def _stage_table(rows: list[dict]) -> str:
         label = {"ran": "ran now", "cached": "cached", "stale": "stale", "not run": "not run"}[r["state"]]
         body.append(f"<tr><td><b>{r['stage']}</b></td><td><span class='state {cls}'>{label}</span>{why}</td>"
                     f"<td>{_fmt_s(r.get('seconds'))}</td><td>{_fmt_mb(r.get('peak_rss_mb'))}</td>"
-                    f"<td style='text-align:left'>{html.escape(_stage_outputs(r)) if r['state'] != 'not run' else ''}</td>"
-                    f"<td><code>{r.get('key') or ''}</code></td><td>{html.escape(r.get('created') or '')}</td></tr>")
+                    "<td style='text-align:left'>"
+                    f"{html.escape(_stage_outputs(r)) if r['state'] != 'not run' else ''}</td>"
+                    f"<td><code>{r.get('key') or ''}</code></td>"
+                    f"<td>{html.escape(r.get('created') or '')}</td></tr>")
     head = ("<tr><th>stage</th><th style='text-align:left'>cache</th><th>time</th><th>peak memory</th>"
             "<th style='text-align:left'>result</th><th>key</th><th>written</th></tr>")
     return f"<table class='stages'>{head}{''.join(body)}</table>"
@@ -143,14 +154,17 @@ def _sfm_section(ws: Workspace, rows: list[dict]) -> str:
                   (f"{m.get('points', '?')}", "sparse points")]
     cards.append((str(m.get("views", "?")), "views for depth"))
     dropped = m.get("unregistered") or []
-    parts = ["<div class='cards'>" + "".join(f"<div class='card'><b>{html.escape(str(v))}</b><span>{k}</span></div>"
-                                             for v, k in cards) + "</div>"]
+    parts = ["<div class='cards'>"
+             + "".join(f"<div class='card'><b>{html.escape(str(v))}</b><span>{k}</span></div>"
+                       for v, k in cards)
+             + "</div>"]
     if "registered" not in m:
         parts.append("<p class='muted'>Cameras imported "
                      f"({html.escape(str(m.get('options', {}).get('layout', '')))}"
                      "); no SfM ran, so no sparse points.</p>")
     elif dropped:
-        parts.append(f"<p class='warn'>Not registered ({len(dropped)}): {html.escape(', '.join(dropped))}</p>")
+        parts.append(f"<p class='warn'>Not registered ({len(dropped)}): "
+                     f"{html.escape(', '.join(dropped))}</p>")
     else:
         parts.append("<p class='muted'>Every photo was registered.</p>")
     try:
@@ -289,7 +303,8 @@ def build(ws: Workspace, pictures: str | None = None, sig: str = "") -> str:
     title = f"gomvs report: {ws.root.name}"
     return (f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<meta name='viewport' "
-            f"content='width=device-width,initial-scale=1'><style>{CSS}</style></head><body><header><h1>{html.escape(title)}</h1><div class='sub'>{html.escape(str(ws.root))}</div></header>"
+            f"content='width=device-width,initial-scale=1'><style>{CSS}</style></head><body><header>"
+            f"<h1>{html.escape(title)}</h1><div class='sub'>{html.escape(str(ws.root))}</div></header>"
             f"<main>{body}</main></body></html>")
 
 
