@@ -45,6 +45,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -129,17 +130,41 @@ def same_fraction(depth: np.ndarray, ref: np.ndarray) -> float:
     return float((np.abs(depth - ref) <= 1e-4 * np.abs(ref)).mean())
 
 
-def thread_times() -> tuple[float, float]:
+class ThreadClock:
     """(seconds on a CPU, seconds runnable but waiting for one), summed over this process's threads
-    (Linux /proc/self/task/*/schedstat; zeros elsewhere)."""
-    on = wait = 0
-    for f in Path("/proc/self/task").glob("*/schedstat"):
-        try:
-            a, b = f.read_text().split()[:2]
-        except (OSError, ValueError):  # a thread that ended meanwhile
-            continue
-        on, wait = on + int(a), wait + int(b)
-    return on / 1e9, wait / 1e9
+    (Linux /proc/self/task/*/schedstat; zeros elsewhere). A thread's counters vanish when it ends (the
+    C kernels' OpenMP teams come and go), so while started a sampler keeps each thread's last reading
+    every 10 ms, and an ended thread counts with it (at most its last 10 ms are lost)."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, tuple[int, int]] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _scan(self) -> None:
+        for f in Path("/proc/self/task").glob("*/schedstat"):
+            try:
+                a, b = f.read_text().split()[:2]
+            except (OSError, ValueError):  # a thread that ended meanwhile
+                continue
+            self.last[f.parent.name] = (int(a), int(b))
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.01):
+            self._scan()
+
+    def __enter__(self) -> "ThreadClock":
+        self._thread = threading.Thread(target=self._run, daemon=True, name="bench-clock")
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def totals(self) -> tuple[float, float]:
+        self._scan()
+        return (sum(a for a, _ in self.last.values()) / 1e9, sum(b for _, b in self.last.values()) / 1e9)
 
 
 def busy_seconds() -> float:
@@ -179,13 +204,14 @@ def one(config: str, size: str, device: str, views: int, repeat: int, out: str |
         for _ in range(repeat):
             profile.start()  # the last pass's profile is kept (it costs a clock read per band)
             ru = resource.getrusage(resource.RUSAGE_SELF)
-            (on0, wait0), b0 = thread_times(), busy_seconds()
-            t, c = time.perf_counter(), time.process_time()
-            res = model(*args)
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
-            times.append((time.perf_counter() - t, time.process_time() - c))
-            (on1, wait1), b1 = thread_times(), busy_seconds()
+            with ThreadClock() as clock:
+                (on0, wait0), b0 = clock.totals(), busy_seconds()
+                t, c = time.perf_counter(), time.process_time()
+                res = model(*args)
+                if dev.type == "cuda":
+                    torch.cuda.synchronize()
+                times.append((time.perf_counter() - t, time.process_time() - c))
+                (on1, wait1), b1 = clock.totals(), busy_seconds()
             ru1 = resource.getrusage(resource.RUSAGE_SELF)  # page faults: the kernel's share of the CPU time
             kernel = (ru1.ru_stime - ru.ru_stime, ru1.ru_minflt - ru.ru_minflt)
             # Where the threads' time went (under load: waiting for a CPU, or blocked on each other),
