@@ -40,7 +40,7 @@ from .common import force_option, open_workspace, verify_option, workspace_optio
                    "read.")
 def command(scene: Path, workspace: Path, force: bool, max_size: int, num_src: int, recompute_pairs: bool,
             threads: int, allow_missing: bool, no_depth: bool, refine_poses: bool, refine_intrinsics: bool,
-            readout: float) -> None:
+            readout: str) -> None:
     """Import SCENE, a scene that already has cameras, into the workspace (same layout as `gomvs sfm`).
 
     \b

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import log
 from ..errors import GomvsError
 
 MAX_STEP_DEG = 30.0
@@ -198,6 +199,9 @@ def estimate_readout(frame, extrinsics: list[np.ndarray], where: str = "the fram
         raise GomvsError(f"{where}: --rolling-shutter auto found {n} feature matches between frames that move "
                          "(it needs the camera to travel and at least 50 matches); give the readout as a number")
     cost = np.array([epipolar_error(matches, Ks, extrinsics, turn, heights, r) for r in SEARCH])
+    if cost.argmin() == len(SEARCH) - 1:  # the minimum may lie past the search: clipped, so say so
+        log.warn(f"{where}: --rolling-shutter auto found its best readout at the search's end "
+                 f"({SEARCH[-1]:.2f} frame steps); the true one may be longer: give it as a number")
     i = int(np.clip(cost.argmin(), 1, len(SEARCH) - 2))
     c0, c1, c2 = cost[i - 1: i + 2]
     curv = c0 - 2 * c1 + c2  # vertex of the parabola through the three readouts around the minimum

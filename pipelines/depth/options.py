@@ -164,6 +164,11 @@ def _read_fields(resolved: dict, n_sources: int) -> dict:
                    ["extra_reach"] if out["extra_vis"] == "all" or not out["refine"] else [])
     for k in unread:
         out[k] = default[k]
+    out["pm_max_cost"] = min(out["pm_max_cost"], 2.0)  # every value from 2 up is off (review 10, item 4)
+    if out["pm_max_cost"] < 2.0 and out["pm_check"]:
+        # f9a93cf: the gate judges only pixels that took a carried plane (before, also those pm_check
+        # rejected): other maps for the same fields, so maps cached before it must not be a hit
+        out["pm_gate"] = "taken"
     # A field added after the key's first format, at the value that computes what keys without it
     # computed, is left out, so adding it does not re-key every cached workspace (review 8, item 1).
     for k, same_as_before in ADDED_FIELDS.items():

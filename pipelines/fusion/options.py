@@ -118,6 +118,12 @@ class FuseConf:
         skip |= {k for k, old in ADDED_FIELDS.items() if getattr(self, k) == old}
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
+    def __post_init__(self) -> None:
+        # 0 would turn the one-source rule off silently; past dyn_max_level it would count sources
+        # consistent at no level, keeping every point one source sees (review 10, item 21)
+        if not 1 <= self.dyn_two_view_level <= self.dyn_max_level:
+            raise GomvsError(f"fusion options: dyn_two_view_level must be 1..dyn_max_level ({self.dyn_max_level})")
+
 
 # What the options left at None become, by the depth manifest's method. The training-free methods'
 # maps get the two rules the release lacks: dyn_two_view (on 7 held-out 640x480 scenes F rose at 1, 2

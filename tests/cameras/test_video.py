@@ -157,6 +157,7 @@ def test_slow_walk_leaves_the_wrong_model_through_the_principal_point(tmp_path):
     assert escape["kept"] and escape["error_after"] < 0.9 * escape["error_held"], escape
 
 
+@pytest.mark.slow  # ~60 CPU-s: four mapping starts, then the 2-deg round
 def test_slow_walk_without_a_first_pair_maps_at_a_low_first_angle(tmp_path, monkeypatch):
     """Seed 2. Before: no focal start found a first pair at COLMAP's 16 deg (nor does the true camera
     given): "SfM registered 0 of 12 images". Mapping again with the first pair's angle allowed down

@@ -81,3 +81,15 @@ def test_a_negative_max_cost_is_one_line():
 
     with pytest.raises(GomvsError, match="pm_max_cost must be at least 0"):
         ClassicConf(pm_max_cost=-0.1)
+    with pytest.raises(GomvsError, match="pm_view_gap must be at least 0"):
+        ClassicConf(pm_view_gap=float("nan"))
+
+
+@pytest.mark.parametrize("name,value", [("pm_max_cost", float("nan")), ("var_floor_sigma", float("inf")),
+                                        ("windows", [5, float("nan"), 5])])
+def test_a_typed_nan_or_infinity_is_one_line(name, value):
+    """`--option x=NaN` parses (JSON allows NaN and Infinity) but means nothing: refused in one line."""
+    from pipelines.errors import GomvsError
+
+    with pytest.raises(GomvsError, match="finite"):
+        ClassicConf.checked({name: value})

@@ -388,6 +388,10 @@ def test_options_the_method_does_not_read_share_one_depth_key():
     assert key(sweep_sources=2) != key()
     assert key(sources=8) != key()
     assert key("classic-sweep", num_views=9) != key("classic-sweep")
+    # the pm_max_cost gate with pm_check computes other maps since f9a93cf: maps cached before it re-key
+    assert "pm_gate" in key(pm_max_cost=0.9, pm_check=True)["classic"]
+    assert "pm_gate" not in key(pm_max_cost=0.9)["classic"] and "pm_gate" not in key(pm_check=True)["classic"]
+    assert key(pm_max_cost=2.5) == key()  # from 2 up the gate is off
 
 
 def test_the_default_training_free_key_is_pinned():

@@ -146,10 +146,13 @@ def test_two_view_level_keeps_a_noisy_surface_two_views_see():
         kept[level] = len(out["xyz"]) / inliers
         assert _outliers_kept(sc, out) < 0.005
         assert bench.surface_distance(out["xyz"].astype(np.float64)).mean() < 0.5 * sigma
-    assert kept[1] < 0.5 < 0.65 < kept[4], kept  # measured 0.43 -> 0.70
+    assert kept[1] < 0.5 and kept[4] > 0.65, kept  # measured 0.43 -> 0.70
     # the field at its old value stays out of the fuse key (cached clouds keep their keys)
     assert "dyn_two_view_level" not in fusion.FuseConf().options()
     assert fusion.FuseConf(dyn_two_view_level=4).options()["dyn_two_view_level"] == 4
+    for bad in (0, 11):  # off without saying so / counting sources consistent at no level
+        with pytest.raises(GomvsError, match="dyn_two_view_level"):
+            fusion.make_conf("default", dyn_two_view_level=bad)
 
 
 def test_surface_seen_by_two_views_is_fused_without_its_outliers(tmp_path):

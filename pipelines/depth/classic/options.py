@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 from pipelines.errors import GomvsError
@@ -302,6 +303,8 @@ class ClassicConf:
             raise GomvsError("classic depth: sources must be at least 1 and sweep_sources at least 0")
         if not 0.0 <= self.pm_max_cost:  # also NaN; a negative value would drop every refined pixel
             raise GomvsError("classic depth: pm_max_cost must be at least 0 (2 = off)")
+        if not 0.0 <= self.pm_view_gap:  # also NaN, which would zero every view's weight
+            raise GomvsError("classic depth: pm_view_gap must be at least 0 (0 = off)")
 
     @classmethod
     def checked(cls, options: dict | None) -> "ClassicConf":
@@ -326,6 +329,8 @@ class ClassicConf:
                 what = {"int": "an integer", "float": "a number", "bool": "true or false", "str": "a string",
                         "tuple": "a list of lists" if nested else "a list"}.get(want.__name__, want.__name__)
                 raise GomvsError(f"--option {key}={value!r}: expected {what} (now {list(now) if nested else now!r})")
+            if not _finite(value):  # JSON's NaN and Infinity parse as floats: maps without meaning, no error
+                raise GomvsError(f"--option {key}={value!r}: expected a finite number")
         try:
             return cls.from_options(options)  # the method's own checks (one entry per stage ...)
         except (TypeError, ValueError) as e:
@@ -354,3 +359,12 @@ def conf_for(depth_conf) -> ClassicConf:
             raise GomvsError("--method classic-sweep is the one-pass method; drop the passes option")
         options["passes"] = 1
     return ClassicConf.from_options(options)
+
+
+def _finite(value) -> bool:
+    """No NaN or infinity in a number or in a (nested) list of them."""
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, (list, tuple)):
+        return all(_finite(v) for v in value)
+    return True
